@@ -1,0 +1,244 @@
+//! The `sweep` command line. `--json` prints exactly one JSON document on
+//! stdout; progress and logs go to stderr.
+
+mod table;
+
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Mutex;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde_json::json;
+
+use crate::engine::conj::CurvePoint;
+use crate::engine::experiment::{RunHooks, run_experiment};
+use crate::engine::map::{Map, PRESETS};
+use crate::engine::optimal;
+use crate::engine::spec::Experiment;
+use crate::reproduce;
+
+#[derive(Parser, Debug)]
+#[command(name = "sweep", version, about = "Train and serve cooperative search policies for robot teams")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Debug, Clone, Copy)]
+struct Compute {
+    /// Worker threads for training runs (default: all cores).
+    #[arg(long, env = "SWEEP_THREADS")]
+    threads: Option<usize>,
+}
+
+impl Compute {
+    fn threads(&self) -> usize {
+        self.threads
+            .filter(|&t| t > 0)
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+    }
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List the built-in maps.
+    Maps {
+        #[arg(long, env = "SWEEP_JSON")]
+        json: bool,
+    },
+    /// Exact optimal average steps of a map (one or two agents).
+    Optimal {
+        /// Preset name or path to a map file ('#' target, '.' clear).
+        #[arg(long, env = "SWEEP_MAP")]
+        map: String,
+        #[arg(long, default_value_t = 1, env = "SWEEP_AGENTS")]
+        agents: usize,
+        #[arg(long, env = "SWEEP_JSON")]
+        json: bool,
+    },
+    /// Train an experiment locally and print the thesis-style row.
+    Train {
+        /// Path to the spec JSON ('-' for stdin).
+        spec: PathBuf,
+        #[arg(long, env = "SWEEP_JSON")]
+        json: bool,
+        /// Include every run's learning curve in the JSON.
+        #[arg(long)]
+        curves: bool,
+        #[command(flatten)]
+        compute: Compute,
+    },
+    /// Run the thesis's experiments (Tables 5.1 and 5.2) beside its numbers.
+    Reproduce {
+        /// Fewer runs and updates (all 27 rows still present), about a minute.
+        #[arg(long)]
+        quick: bool,
+        #[arg(long, env = "SWEEP_JSON")]
+        json: bool,
+        #[command(flatten)]
+        compute: Compute,
+    },
+}
+
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Maps { json } => maps(json),
+        Command::Optimal { map, agents, json } => optimal_cmd(&map, agents, json),
+        Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),
+        Command::Reproduce { quick, json, compute } => reproduce_cmd(quick, json, compute.threads()),
+    }
+}
+
+fn print_json(value: &serde_json::Value) -> Result<()> {
+    let mut out = std::io::stdout().lock();
+    serde_json::to_writer_pretty(&mut out, value)?;
+    writeln!(out)?;
+    Ok(())
+}
+
+fn maps(json: bool) -> Result<()> {
+    let mut list = Vec::new();
+    for (name, _) in PRESETS {
+        let map = Map::preset(name).context("preset map")?;
+        let opt = optimal::single_agent_average(&map)?;
+        list.push(json!({
+            "name": name, "width": map.width(), "height": map.height(),
+            "targets": map.target_count(), "rows": map.rows(),
+            "optimal_average_steps": opt.value(),
+        }));
+        if !json {
+            println!("{name}  {}x{}  {} targets  optimal {:.4} steps", map.width(), map.height(), map.target_count(), opt.value());
+            for row in map.rows() {
+                println!("    {row}");
+            }
+        }
+    }
+    if json {
+        print_json(&json!({ "maps": list }))?;
+    }
+    Ok(())
+}
+
+/// A preset name, or else a file path.
+pub fn load_map(arg: &str) -> Result<Map> {
+    if let Some(map) = Map::preset(arg) {
+        return Ok(map);
+    }
+    let text = std::fs::read_to_string(arg)
+        .with_context(|| format!("{arg:?} is neither a preset ({}) nor a readable file", preset_names()))?;
+    Map::parse(&text).with_context(|| format!("map file {arg}"))
+}
+
+fn preset_names() -> String {
+    PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+}
+
+fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
+    let map = load_map(map_arg)?;
+    let avg = match agents {
+        1 => optimal::single_agent_average(&map)?,
+        2 => optimal::two_agent_average(&map)?,
+        n => bail!("--agents {n}: the exact solver handles 1 or 2 agents"),
+    };
+    let single = optimal::single_agent_average(&map)?;
+    let mut doc = json!({
+        "map": map_arg, "agents": agents,
+        "optimal_average_steps": avg.value(),
+        "total_steps": avg.total_steps, "starts": avg.starts,
+    });
+    if agents == 2 {
+        doc["percent_of_single_agent"] = json!(100.0 * avg.value() / single.value());
+    }
+    if json {
+        return print_json(&doc);
+    }
+    println!("{map_arg}, {agents} agent(s): optimal average {:.4} steps (= {}/{})", avg.value(), avg.total_steps, avg.starts);
+    if agents == 2 {
+        println!("  {:.1} % of the optimal single agent's {:.4}", 100.0 * avg.value() / single.value(), single.value());
+    }
+    Ok(())
+}
+
+/// Progress bar fed by policy updates of all runs.
+struct Progress {
+    bar: ProgressBar,
+    seen: Mutex<u64>,
+}
+
+impl Progress {
+    fn new(total_updates: u64, label: &str) -> Progress {
+        let bar = ProgressBar::with_draw_target(Some(total_updates), ProgressDrawTarget::stderr());
+        if !std::io::stderr().is_terminal() {
+            bar.set_draw_target(ProgressDrawTarget::hidden());
+        }
+        bar.set_style(
+            ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} updates (max) {elapsed}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.set_message(label.to_string());
+        Progress { bar, seen: Mutex::new(0) }
+    }
+}
+
+impl RunHooks for Progress {
+    fn on_update(&self, _run: usize, _point: &CurvePoint) {
+        if let Ok(mut seen) = self.seen.lock() {
+            *seen += 1;
+            if *seen % 64 == 0 {
+                self.bar.set_position(*seen);
+            }
+        }
+    }
+}
+
+fn read_spec(path: &PathBuf) -> Result<Experiment> {
+    let text = if path.as_os_str() == "-" {
+        std::io::read_to_string(std::io::stdin())?
+    } else {
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?
+    };
+    Experiment::from_json(&text).map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))
+}
+
+fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()> {
+    let experiment = read_spec(path)?;
+    let progress = Progress::new(experiment.runs as u64 * experiment.optimizer.max_updates, &experiment.label());
+    let report = run_experiment(&experiment, threads, &progress);
+    progress.bar.finish_and_clear();
+    if json {
+        let mut doc = serde_json::to_value(&report)?;
+        if curves {
+            doc["curves"] = serde_json::to_value(report.runs.iter().map(|r| &r.curve).collect::<Vec<_>>())?;
+        }
+        return print_json(&doc);
+    }
+    println!("{}", table::report(&report));
+    Ok(())
+}
+
+fn reproduce_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
+    let plan = reproduce::plan(quick);
+    let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
+    let progress = Progress::new(total, "reproduce");
+    let rows = reproduce::run(&plan, threads, &progress);
+    progress.bar.finish_and_clear();
+    if json {
+        return print_json(&json!({ "quick": quick, "threads": threads, "rows": rows }));
+    }
+    println!("{}", table::reproduction(&rows));
+    Ok(())
+}

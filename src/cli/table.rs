@@ -1,0 +1,93 @@
+//! Plain-text tables laid out like the thesis's.
+
+use std::fmt::Write;
+
+use crate::engine::experiment::Report;
+use crate::reproduce::ReproducedRow;
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or("-".into(), |p| format!("{p:.1}"))
+}
+
+pub fn report(r: &Report) -> String {
+    let s = &r.summary;
+    let mut out = String::new();
+    let _ = writeln!(out, "{}", r.experiment.label());
+    if let Some(o) = r.optimal_average_steps {
+        let _ = write!(out, "optimal single-agent steps {o:.4}");
+    }
+    if let Some(o) = r.optimal_two_agent_average_steps {
+        let _ = write!(out, ", optimal two-agent steps {o:.4}");
+    }
+    let _ = writeln!(out);
+    let label = if r.experiment.agents == 1 { "% from opt" } else { "% of single" };
+    let _ = writeln!(
+        out,
+        "{:>9} {:>11} {:>7} {:>9} {:>4} {:>9} {:>12} {:>9}",
+        "s(theta)", label, "sigma", "eta_beta", "bad", "updates", "steps learn", "greedy s"
+    );
+    let percent = if r.experiment.agents == 1 { s.percent_from_optimal } else { s.percent_of_single_agent };
+    let _ = writeln!(
+        out,
+        "{:>9.4} {:>11} {:>7.2} {:>9.4} {:>4} {:>9.0} {:>12.0} {:>9.4}",
+        s.mean_steps, pct(percent), s.std_steps, s.mean_discounted_return, s.bad_runs,
+        s.mean_policy_updates, s.mean_steps_during_learning, s.greedy_mean_steps
+    );
+    if let Some(p) = s.percent_of_two_agent_optimum {
+        let _ = writeln!(out, "{p:.1} % of the exact two-agent optimum");
+    }
+    let _ = writeln!(out, "\nrun  seed        s(theta)  sigma  capped  bad  updates  stop               params sha256");
+    for run in &r.runs {
+        let _ = writeln!(
+            out,
+            "{:>3}  {:<10} {:>9.4} {:>6.2} {:>7} {:>4} {:>8}  {:<18} {}",
+            run.index, run.seed, run.mean_steps, run.std_steps, run.capped_episodes,
+            if run.bad { "yes" } else { "" }, run.policy_updates, format!("{:?}", run.stop_reason), &run.parameters_sha256[..16]
+        );
+    }
+    let _ = writeln!(out, "\nwall time {:.1} s", r.wall_seconds);
+    out
+}
+
+pub fn reproduction(rows: &[ReproducedRow]) -> String {
+    let mut out = String::new();
+    for table in ["5.1", "5.2"] {
+        let two = table == "5.2";
+        let _ = writeln!(
+            out,
+            "\nTable {table} ({}) — ours | thesis",
+            if two { "two agents, % of single agent" } else { "one agent, % from optimal" }
+        );
+        let _ = writeln!(
+            out,
+            "{:<26} {:<11} {:>17} {:>13} {:>11} {:>15} {:>7} {:>13} {:>21}",
+            "experiment", "map", "s(theta)", "%", "sigma", "eta_beta", "bad", "updates", "steps during learning"
+        );
+        for r in rows.iter().filter(|r| r.table == table) {
+            let (o, t) = (&r.ours, &r.thesis);
+            let ours_pct = if two { o.percent_of_single_agent } else { o.percent_from_optimal };
+            let eta = match t.mean_discounted_return {
+                Some(e) => format!("{:.3}|{e:.3}", o.mean_discounted_return),
+                None => format!("{:.3}|-", o.mean_discounted_return),
+            };
+            let steps = match t.steps_during_learning {
+                Some(s) => format!("{:.2}M|{:.2}M", o.mean_steps_during_learning / 1e6, s / 1e6),
+                None => format!("{:.2}M|-", o.mean_steps_during_learning / 1e6),
+            };
+            let _ = writeln!(
+                out,
+                "{:<26} {:<11} {:>17} {:>13} {:>11} {:>15} {:>7} {:>13} {:>21}",
+                r.experiment,
+                r.map,
+                format!("{:.4}|{:.4}", o.mean_steps, t.mean_steps),
+                format!("{}|{}", pct(ours_pct), t.percent),
+                format!("{:.2}|{:.2}", o.std_steps, t.std_steps),
+                eta,
+                format!("{}/{}|{}", o.bad_runs, o.runs, t.bad_runs),
+                format!("{:.0}|{:.0}", o.mean_policy_updates, t.policy_updates),
+                steps
+            );
+        }
+    }
+    out
+}

@@ -1,0 +1,331 @@
+//! CONJPOMDP (thesis Algorithm 2, Polak-Ribiere) with GSEARCH (Algorithm 3),
+//! as a resumable state machine: one call to [`Trainer::update`] is one policy
+//! update, and the whole state between updates serialises to bytes.
+//!
+//! Every gradient evaluation is a fresh GPOMDP simulation. Every line search
+//! starts at s0 (SPEC: carrying the last step size over made most runs
+//! collapse into saturated, looping policies); trial points are all measured
+//! from the same start point theta0; after `line_search_tries` bracketing
+//! evaluations without a bracket, no step is taken.
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+use super::EngineError;
+use super::gpomdp::{EstimateStats, Record, fast_estimate};
+use super::problem::{BASELINE_FILTER_ALPHA, Baseline, Problem};
+use super::rng::Rng;
+
+/// Settings of the search (spec field `optimizer`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ConjSettings {
+    /// s0: the first trial step of every line search.
+    pub initial_step: f64,
+    /// epsilon: stop when ||Delta||^2 < epsilon; also GSEARCH's resolution.
+    pub gradient_tolerance: f64,
+    pub max_updates: u64,
+    /// Bracketing evaluations per line search before giving up (no step).
+    pub line_search_tries: u32,
+    /// Stop when the average reward has stopped improving (thesis 5.2.1).
+    pub reward_convergence: Option<RewardConvergence>,
+}
+
+/// Thesis 5.2.1's third criterion, made precise: with m1 the mean of the
+/// per-update average reward over the previous `window` updates and m2 over
+/// the last `window`, stop once m2 - m1 < tolerance * |m1|.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConvergence {
+    pub window: usize,
+    pub tolerance: f64,
+}
+
+/// Why a run stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    GradientTolerance,
+    MaxUpdates,
+    RewardConverged,
+}
+
+/// One point of a learning curve: what one policy update measured.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// 1-based index of the policy update.
+    pub update: u64,
+    /// Average steps per episode in the simulation at the updated parameters.
+    pub mean_steps: f64,
+    /// Average reward per agent-step in that simulation.
+    pub mean_reward: f64,
+    /// ||Delta||^2 of the gradient at the updated parameters.
+    pub gradient_norm_sq: f64,
+    /// Time steps simulated by this run so far, every estimate counted.
+    pub steps_during_learning: u64,
+    /// Step taken along the search direction (0 when GSEARCH gave up).
+    pub step_size: f64,
+}
+
+/// Everything that decides what a run does next. Serialised as a checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingState {
+    pub theta: Vec<f64>,
+    /// g: the last gradient estimate (empty before the first one).
+    pub gradient: Vec<f64>,
+    /// h: the conjugate search direction.
+    pub direction: Vec<f64>,
+    pub rng: Rng,
+    pub updates: u64,
+    pub steps_during_learning: u64,
+    pub gradient_evaluations: u64,
+    /// b measured by the previous estimate (`previous` baseline).
+    pub previous_baseline: f64,
+    /// Low-pass filtered b (`filtered` baseline); `None` before the first.
+    pub filtered_baseline: Option<f64>,
+    /// Per-update average rewards kept for the convergence test (2 windows).
+    pub reward_history: VecDeque<f64>,
+    pub stopped: Option<StopReason>,
+}
+
+/// Version tag in front of serialised states; bump on any layout change.
+const STATE_VERSION: u8 = 1;
+
+impl TrainingState {
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = vec![STATE_VERSION];
+        // Serialising plain data into a Vec cannot fail.
+        out.extend(postcard::to_allocvec(self).unwrap_or_default());
+        out
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<TrainingState, EngineError> {
+        match bytes.split_first() {
+            Some((&STATE_VERSION, body)) => postcard::from_bytes(body)
+                .map_err(|e| EngineError::BadCheckpoint(format!("cannot decode training state: {e}"))),
+            Some((v, _)) => Err(EngineError::BadCheckpoint(format!("unknown training state version {v}"))),
+            None => Err(EngineError::BadCheckpoint("empty training state".into())),
+        }
+    }
+}
+
+/// One training run: problem, settings, state and reusable scratch space.
+pub struct Trainer<'p> {
+    problem: &'p Problem,
+    settings: ConjSettings,
+    state: TrainingState,
+    record: Record,
+    trial: Vec<f64>,
+    delta: Vec<f64>,
+}
+
+impl<'p> Trainer<'p> {
+    /// A fresh run: weights U(-scale, scale) drawn from the run's generator.
+    pub fn new(problem: &'p Problem, settings: ConjSettings, seed: u64) -> Trainer<'p> {
+        let mut rng = Rng::new(seed, 0);
+        let theta = problem.shape.init(problem.init_scale, &mut rng);
+        let state = TrainingState {
+            theta,
+            gradient: Vec::new(),
+            direction: Vec::new(),
+            rng,
+            updates: 0,
+            steps_during_learning: 0,
+            gradient_evaluations: 0,
+            previous_baseline: 0.0,
+            filtered_baseline: None,
+            reward_history: VecDeque::new(),
+            stopped: None,
+        };
+        Trainer::resume(problem, settings, state)
+    }
+
+    /// Continues from a saved state; the run then ends exactly as the
+    /// uninterrupted run would have.
+    pub fn resume(problem: &'p Problem, settings: ConjSettings, state: TrainingState) -> Trainer<'p> {
+        let k = problem.shape.params();
+        Trainer { problem, settings, state, record: Record::default(), trial: vec![0.0; k], delta: vec![0.0; k] }
+    }
+
+    /// Resumes from serialised bytes, refusing a state of another shape.
+    pub fn from_bytes(problem: &'p Problem, settings: ConjSettings, bytes: &[u8]) -> Result<Trainer<'p>, EngineError> {
+        let state = TrainingState::from_bytes(bytes)?;
+        let k = problem.shape.params();
+        let ok = |v: &Vec<f64>, allow_empty: bool| v.len() == k || (allow_empty && v.is_empty());
+        if !ok(&state.theta, false) || !ok(&state.gradient, true) || !ok(&state.direction, true) {
+            return Err(EngineError::BadCheckpoint(format!(
+                "state has {} parameters, this experiment's network has {k}",
+                state.theta.len()
+            )));
+        }
+        Ok(Trainer::resume(problem, settings, state))
+    }
+
+    pub fn state(&self) -> &TrainingState {
+        &self.state
+    }
+    pub fn into_state(self) -> TrainingState {
+        self.state
+    }
+    pub fn stopped(&self) -> Option<StopReason> {
+        self.state.stopped
+    }
+
+    /// GRAD(theta): one fresh simulation; writes Delta into `out`.
+    fn grad(&mut self, theta_is_trial: bool, out_is_delta: bool) -> EstimateStats {
+        let theta = if theta_is_trial { &self.trial } else { &self.state.theta };
+        let stats = self.record.simulate(self.problem, theta, &mut self.state.rng);
+        let b = match self.problem.baseline {
+            Baseline::None => 0.0,
+            Baseline::Previous => self.state.previous_baseline,
+            Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
+            Baseline::Current => stats.mean_return_to_go,
+        };
+        let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
+        fast_estimate(self.problem, theta, &self.record, b, out);
+        self.state.previous_baseline = stats.mean_return_to_go;
+        self.state.filtered_baseline = Some(match self.state.filtered_baseline {
+            None => stats.mean_return_to_go,
+            Some(f) => f + BASELINE_FILTER_ALPHA * (stats.mean_return_to_go - f),
+        });
+        self.state.steps_during_learning += stats.steps as u64;
+        self.state.gradient_evaluations += 1;
+        stats
+    }
+
+    /// Delta . h at theta0 + s h, with Delta written to `self.delta`.
+    fn projection_at(&mut self, step: f64) -> f64 {
+        for ((t, th), h) in self.trial.iter_mut().zip(&self.state.theta).zip(&self.state.direction) {
+            *t = th + step * h;
+        }
+        self.grad(true, true);
+        dot(&self.delta, &self.state.direction)
+    }
+
+    /// GSEARCH: returns the chosen step size, 0 if nothing was bracketed.
+    fn gsearch(&mut self) -> f64 {
+        let eps = self.settings.gradient_tolerance;
+        let tries = self.settings.line_search_tries;
+        let mut s = self.settings.initial_step;
+        let mut p = self.projection_at(s);
+        let (s_minus, p_minus, s_plus, p_plus);
+        if p < 0.0 {
+            // Step back to bracket the maximum.
+            let (mut sp, mut pp) = (s, p);
+            let mut bracketed = false;
+            for _ in 0..tries {
+                (sp, pp) = (s, p);
+                s /= 2.0;
+                p = self.projection_at(s);
+                if p > -eps {
+                    bracketed = true;
+                    break;
+                }
+            }
+            if !bracketed {
+                return 0.0;
+            }
+            (s_minus, p_minus, s_plus, p_plus) = (s, p, sp, pp);
+        } else {
+            // Step forward to bracket the maximum.
+            let (mut sm, mut pm) = (s, p);
+            let mut bracketed = false;
+            for _ in 0..tries {
+                (sm, pm) = (s, p);
+                s *= 2.0;
+                p = self.projection_at(s);
+                if p < eps {
+                    bracketed = true;
+                    break;
+                }
+            }
+            if !bracketed {
+                return 0.0;
+            }
+            (s_minus, p_minus, s_plus, p_plus) = (sm, pm, s, p);
+        }
+        if p_minus > 0.0 && p_plus < 0.0 {
+            (s_minus * p_plus - s_plus * p_minus) / (p_plus - p_minus)
+        } else {
+            (s_minus + s_plus) / 2.0
+        }
+    }
+
+    /// One CONJPOMDP iteration; `None` once the run has stopped.
+    pub fn update(&mut self) -> Option<CurvePoint> {
+        if self.state.stopped.is_some() {
+            return None;
+        }
+        if self.state.gradient.is_empty() {
+            self.state.gradient = vec![0.0; self.problem.shape.params()];
+            self.grad(false, false);
+            self.state.direction = self.state.gradient.clone();
+        }
+        if dot(&self.state.gradient, &self.state.gradient) < self.settings.gradient_tolerance {
+            self.state.stopped = Some(StopReason::GradientTolerance);
+            return None;
+        }
+        if self.state.updates >= self.settings.max_updates {
+            self.state.stopped = Some(StopReason::MaxUpdates);
+            return None;
+        }
+        let step = self.gsearch();
+        for (th, h) in self.state.theta.iter_mut().zip(&self.state.direction) {
+            *th += step * h;
+        }
+        let stats = self.grad(false, true);
+        // Polak-Ribiere: gamma = (Delta - g).Delta / ||g||^2, h = Delta + gamma h.
+        let g_norm = dot(&self.state.gradient, &self.state.gradient);
+        let delta_norm = dot(&self.delta, &self.delta);
+        let gamma = (delta_norm - dot(&self.state.gradient, &self.delta)) / g_norm;
+        for (h, d) in self.state.direction.iter_mut().zip(&self.delta) {
+            *h = d + gamma * *h;
+        }
+        if dot(&self.state.direction, &self.delta) < 0.0 {
+            self.state.direction.copy_from_slice(&self.delta);
+        }
+        self.state.gradient.copy_from_slice(&self.delta);
+        self.state.updates += 1;
+        self.note_reward(stats.mean_reward);
+        Some(CurvePoint {
+            update: self.state.updates,
+            mean_steps: stats.mean_episode_steps(),
+            mean_reward: stats.mean_reward,
+            gradient_norm_sq: delta_norm,
+            steps_during_learning: self.state.steps_during_learning,
+            step_size: step,
+        })
+    }
+
+    fn note_reward(&mut self, reward: f64) {
+        let Some(rc) = self.settings.reward_convergence else { return };
+        let history = &mut self.state.reward_history;
+        history.push_back(reward);
+        while history.len() > 2 * rc.window {
+            history.pop_front();
+        }
+        if history.len() == 2 * rc.window {
+            let older: f64 = history.iter().take(rc.window).sum::<f64>() / rc.window as f64;
+            let recent: f64 = history.iter().skip(rc.window).sum::<f64>() / rc.window as f64;
+            if recent - older < rc.tolerance * older.abs() {
+                self.state.stopped = Some(StopReason::RewardConverged);
+            }
+        }
+    }
+
+    /// Runs to the end, handing every curve point to `on_point`; `keep_going`
+    /// is asked before each update (cancellation).
+    pub fn run(&mut self, mut on_point: impl FnMut(&CurvePoint), mut keep_going: impl FnMut() -> bool) {
+        while keep_going() {
+            match self.update() {
+                Some(point) => on_point(&point),
+                None => break,
+            }
+        }
+    }
+}
+
+#[inline]
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}

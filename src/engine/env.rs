@@ -1,0 +1,259 @@
+//! The search mission as an environment (SPEC "The task" and "Rewards").
+//!
+//! N agents move simultaneously; one time step is every agent moving once.
+//! A move off the grid leaves the agent in place; the cell an agent stands on
+//! is searched. The episode ends when no target is left.
+
+use serde::{Deserialize, Serialize};
+
+use super::map::Map;
+use super::rng::Rng;
+use super::sensor::{CLEAR_VALUE, TARGET_VALUE};
+
+/// Actions in the one order used everywhere (outputs, protos, JSON).
+pub const ACTIONS: [&str; 4] = ["up", "left", "down", "right"];
+
+/// Which rewards each agent learns from (thesis 4.5.2, 5.2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardScheme {
+    /// Own rewards; the terminal reward goes to whoever searched last.
+    Local,
+    /// Every agent receives the sum of all agents' local rewards.
+    Global,
+    /// Own rewards, and every agent receives the terminal reward.
+    Combined,
+}
+
+/// The four reward values (all spec fields).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Rewards {
+    /// Every move (replaced by `off_map` for a move off the grid).
+    pub step: f64,
+    pub off_map: f64,
+    /// Searching a target; agents searching one target in one step share it.
+    pub search: f64,
+    /// The end of the episode.
+    pub terminal: f64,
+}
+
+impl Default for Rewards {
+    fn default() -> Self {
+        Rewards { step: -0.1, off_map: -1.0, search: 0.8, terminal: 5.0 }
+    }
+}
+
+/// Static description of one environment: map, neighbours, rewards.
+#[derive(Clone, Debug)]
+pub struct World {
+    pub map: Map,
+    pub agents: usize,
+    pub rewards: Rewards,
+    pub scheme: RewardScheme,
+    /// `moves[4 * cell + action]` is the destination cell, or `u16::MAX`
+    /// when the move would leave the grid.
+    moves: Vec<u16>,
+}
+
+impl World {
+    pub fn new(map: Map, agents: usize, rewards: Rewards, scheme: RewardScheme) -> World {
+        let (w, h) = (map.width(), map.height());
+        let mut moves = Vec::with_capacity(4 * w * h);
+        for cell in 0..w * h {
+            let (x, y) = (cell % w, cell / w);
+            let up = if y > 0 { cell - w } else { usize::from(u16::MAX) };
+            let left = if x > 0 { cell - 1 } else { usize::from(u16::MAX) };
+            let down = if y + 1 < h { cell + w } else { usize::from(u16::MAX) };
+            let right = if x + 1 < w { cell + 1 } else { usize::from(u16::MAX) };
+            moves.extend([up, left, down, right].map(|c| c as u16));
+        }
+        World { map, agents, rewards, scheme, moves }
+    }
+
+    /// Destination of `action` from `cell`, `None` off the grid.
+    #[inline]
+    pub fn destination(&self, cell: usize, action: usize) -> Option<usize> {
+        let to = self.moves[4 * cell + action];
+        (to != u16::MAX).then_some(usize::from(to))
+    }
+}
+
+/// The changing part: cell values, agent positions, targets left.
+#[derive(Clone, Debug)]
+pub struct EnvState {
+    /// 1.0 for a target still to search, 0.2 for clear (what the sensor reads).
+    pub values: Vec<f64>,
+    pub positions: Vec<usize>,
+    pub remaining: usize,
+    /// Time steps taken in this episode.
+    pub steps: usize,
+    /// Scratch: whether agent i searched a target this step.
+    searched: Vec<bool>,
+}
+
+impl EnvState {
+    pub fn new(world: &World) -> EnvState {
+        EnvState {
+            values: vec![CLEAR_VALUE; world.map.cells()],
+            positions: vec![0; world.agents],
+            remaining: 0,
+            steps: 0,
+            searched: vec![false; world.agents],
+        }
+    }
+
+    /// Starts an episode from uniformly drawn start cells (independent per
+    /// agent); start cells are searched at once, without reward.
+    pub fn reset_random(&mut self, world: &World, rng: &mut Rng) {
+        let cells = world.map.cells() as u32;
+        for p in self.positions.iter_mut() {
+            *p = rng.below(cells) as usize;
+        }
+        self.restart(world);
+    }
+
+    /// Starts an episode from the given start cells.
+    pub fn reset_at(&mut self, world: &World, starts: &[usize]) {
+        self.positions.copy_from_slice(starts);
+        self.restart(world);
+    }
+
+    fn restart(&mut self, world: &World) {
+        let mut remaining = 0;
+        for (v, &t) in self.values.iter_mut().zip(world.map.targets()) {
+            *v = if t { TARGET_VALUE } else { CLEAR_VALUE };
+            remaining += usize::from(t);
+        }
+        for &p in &self.positions {
+            if self.values[p] == TARGET_VALUE {
+                self.values[p] = CLEAR_VALUE;
+                remaining -= 1;
+            }
+        }
+        self.remaining = remaining;
+        self.steps = 0;
+    }
+
+    pub fn done(&self) -> bool {
+        self.remaining == 0
+    }
+
+    /// Moves every agent at once and writes each agent's reward under the
+    /// world's scheme into `rewards`. Returns whether the episode ended.
+    pub fn step(&mut self, world: &World, actions: &[usize], rewards: &mut [f64]) -> bool {
+        let r = &world.rewards;
+        let n = self.positions.len();
+        for i in 0..n {
+            match world.destination(self.positions[i], actions[i]) {
+                Some(to) => {
+                    self.positions[i] = to;
+                    rewards[i] = r.step;
+                }
+                None => rewards[i] = r.off_map,
+            }
+            self.searched[i] = self.values[self.positions[i]] == TARGET_VALUE;
+        }
+        // Agents on the same newly searched target share its reward.
+        let mut searchers = 0usize;
+        for i in 0..n {
+            if !self.searched[i] {
+                continue;
+            }
+            searchers += 1;
+            let cell = self.positions[i];
+            let sharing = (0..n).filter(|&j| self.searched[j] && self.positions[j] == cell).count();
+            rewards[i] += r.search / sharing as f64;
+        }
+        for i in 0..n {
+            if self.searched[i] {
+                let cell = self.positions[i];
+                if self.values[cell] == TARGET_VALUE {
+                    self.values[cell] = CLEAR_VALUE;
+                    self.remaining -= 1;
+                }
+            }
+        }
+        self.steps += 1;
+        let done = self.remaining == 0;
+        match world.scheme {
+            RewardScheme::Local => {
+                if done {
+                    // Whoever searched in the final step shares the terminal reward.
+                    for i in 0..n {
+                        if self.searched[i] {
+                            rewards[i] += r.terminal / searchers as f64;
+                        }
+                    }
+                }
+            }
+            RewardScheme::Combined => {
+                if done {
+                    rewards[..n].iter_mut().for_each(|x| *x += r.terminal);
+                }
+            }
+            RewardScheme::Global => {
+                let total: f64 = rewards[..n].iter().sum::<f64>() + if done { r.terminal } else { 0.0 };
+                rewards[..n].iter_mut().for_each(|x| *x = total);
+            }
+        }
+        done
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn world(agents: usize, scheme: RewardScheme) -> World {
+        let map = Map::parse("##.\n.#.\n...").expect("map");
+        World::new(map, agents, Rewards::default(), scheme)
+    }
+
+    #[test]
+    fn single_agent_rewards() {
+        let w = world(1, RewardScheme::Local);
+        let mut s = EnvState::new(&w);
+        s.reset_at(&w, &[0]);
+        assert_eq!(s.remaining, 2);
+        let mut r = [0.0];
+        assert!(!s.step(&w, &[0], &mut r)); // up: off the grid
+        assert_eq!(r[0], -1.0);
+        assert!(!s.step(&w, &[3], &mut r)); // right onto a target
+        assert!((r[0] - 0.7).abs() < 1e-12);
+        assert!(s.step(&w, &[2], &mut r)); // down onto the last target
+        assert!((r[0] - 5.7).abs() < 1e-12);
+        assert_eq!(s.steps, 3);
+    }
+
+    #[test]
+    fn shared_target_and_schemes() {
+        // Agents at cells 0 and 2 both step onto cell 1, the last target.
+        for (scheme, expected) in [
+            (RewardScheme::Local, [0.3 + 2.5, 0.3 + 2.5]),
+            (RewardScheme::Combined, [0.3 + 5.0, 0.3 + 5.0]),
+            (RewardScheme::Global, [0.6 + 5.0, 0.6 + 5.0]),
+        ] {
+            let map = Map::parse("##.\n...\n...").expect("map");
+            let w = World::new(map, 2, Rewards::default(), scheme);
+            let mut s = EnvState::new(&w);
+            s.reset_at(&w, &[0, 2]);
+            assert_eq!(s.remaining, 1);
+            let mut r = [0.0; 2];
+            assert!(s.step(&w, &[3, 1], &mut r));
+            for (g, e) in r.iter().zip(expected) {
+                assert!((g - e).abs() < 1e-12, "{scheme:?}: {r:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn global_sums_moves_of_both() {
+        let w = world(2, RewardScheme::Global);
+        let mut s = EnvState::new(&w);
+        s.reset_at(&w, &[8, 6]);
+        let mut r = [0.0; 2];
+        s.step(&w, &[3, 1], &mut r); // both off the grid
+        assert_eq!(r, [-2.0, -2.0]);
+    }
+}

@@ -1,0 +1,122 @@
+//! Evaluation of a final policy (thesis 5.1): episodes from uniform random
+//! starts, actions sampled from the stochastic policy (or greedy, as an extra
+//! column); s = mean steps, sigma = their standard deviation (population),
+//! eta_beta = mean discounted return sum_t beta^t r_{t+1}, averaged over
+//! agents. Episodes stop at the cap and are counted; a capped episode counts
+//! with its capped length.
+
+use serde::{Deserialize, Serialize};
+
+use super::env::EnvState;
+use super::policy::{self, OUTPUTS};
+use super::problem::Problem;
+use super::rng::Rng;
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalStats {
+    pub episodes: usize,
+    pub mean_steps: f64,
+    pub std_steps: f64,
+    pub mean_discounted_return: f64,
+    pub capped_episodes: usize,
+}
+
+/// How actions are chosen during evaluation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ActionChoice {
+    Sampled,
+    Greedy,
+}
+
+/// Reusable buffers so that an evaluation step allocates nothing.
+pub struct Evaluator<'p> {
+    problem: &'p Problem,
+    env: EnvState,
+    x: Vec<f64>,
+    hidden: Vec<f64>,
+    actions: Vec<usize>,
+    rewards: Vec<f64>,
+}
+
+impl<'p> Evaluator<'p> {
+    pub fn new(problem: &'p Problem) -> Evaluator<'p> {
+        Evaluator {
+            problem,
+            env: EnvState::new(&problem.world),
+            x: vec![0.0; problem.shape.inputs],
+            hidden: vec![0.0; problem.shape.hidden],
+            actions: vec![0; problem.world.agents],
+            rewards: vec![0.0; problem.world.agents],
+        }
+    }
+
+    /// Every agent's action in the current state.
+    fn choose_actions(&mut self, theta: &[f64], choice: ActionChoice, rng: &mut Rng) {
+        let p = self.problem;
+        let mut probs = [0.0; OUTPUTS];
+        for a in 0..p.world.agents {
+            p.sensor.observe(&self.env.values, &self.env.positions, a, &mut self.x);
+            p.shape.forward(theta, &self.x, &mut self.hidden, &mut probs);
+            self.actions[a] = match choice {
+                ActionChoice::Sampled => policy::sample(&probs, rng),
+                ActionChoice::Greedy => policy::greedy(&probs),
+            };
+        }
+    }
+
+    /// Plays one episode from the current start; returns (steps, mean
+    /// discounted return over agents, capped).
+    fn play(&mut self, theta: &[f64], choice: ActionChoice, rng: &mut Rng) -> (usize, f64, bool) {
+        let p = self.problem;
+        let n = p.world.agents;
+        let mut ret = 0.0;
+        let mut discount = 1.0;
+        while !self.env.done() {
+            if self.env.steps >= p.max_episode_steps {
+                return (self.env.steps, ret, true);
+            }
+            self.choose_actions(theta, choice, rng);
+            self.env.step(&p.world, &self.actions, &mut self.rewards);
+            ret += discount * self.rewards.iter().sum::<f64>() / n as f64;
+            discount *= p.beta;
+        }
+        (self.env.steps, ret, false)
+    }
+
+    /// `episodes` episodes from random starts drawn from `rng`.
+    pub fn evaluate(&mut self, theta: &[f64], episodes: usize, choice: ActionChoice, rng: &mut Rng) -> EvalStats {
+        let (mut sum, mut sum_sq, mut ret_sum, mut capped) = (0.0, 0.0, 0.0, 0);
+        for _ in 0..episodes {
+            self.env.reset_random(&self.problem.world, rng);
+            let (steps, ret, cap) = self.play(theta, choice, rng);
+            let s = steps as f64;
+            sum += s;
+            sum_sq += s * s;
+            ret_sum += ret;
+            capped += usize::from(cap);
+        }
+        let n = episodes.max(1) as f64;
+        let mean = sum / n;
+        EvalStats {
+            episodes,
+            mean_steps: mean,
+            std_steps: (sum_sq / n - mean * mean).max(0.0).sqrt(),
+            mean_discounted_return: ret_sum / n,
+            capped_episodes: capped,
+        }
+    }
+
+    /// One episode from given start cells; the cells visited step by step
+    /// (index 0 is the start), for replays and tests.
+    pub fn trajectory(&mut self, theta: &[f64], starts: &[usize], choice: ActionChoice, rng: &mut Rng) -> Vec<Vec<usize>> {
+        self.env.reset_at(&self.problem.world, starts);
+        let mut path = vec![self.env.positions.clone()];
+        let p = self.problem;
+        while !self.env.done() && self.env.steps < p.max_episode_steps {
+            self.choose_actions(theta, choice, rng);
+            self.env.step(&p.world, &self.actions, &mut self.rewards);
+            path.push(self.env.positions.clone());
+        }
+        path
+    }
+}

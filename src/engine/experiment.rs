@@ -1,0 +1,238 @@
+//! An experiment end to end: `runs` independent seeded training runs in
+//! parallel, each final policy evaluated, and the thesis-style summary.
+//!
+//! Runs are independent and each is sequential, so results are bit-identical
+//! whatever the thread count.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::conj::{CurvePoint, StopReason, Trainer};
+use super::eval::{ActionChoice, EvalStats, Evaluator};
+use super::optimal;
+use super::problem::Problem;
+use super::rng::Rng;
+use super::spec::Experiment;
+
+/// A run is *bad* when its s is more than this times the best run's s...
+pub const BAD_RUN_FACTOR: f64 = 1.5;
+/// ...or when more than this share of its evaluation episodes hit the cap.
+pub const BAD_RUN_CAPPED_SHARE: f64 = 0.01;
+
+/// The outcome of one training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunOutcome {
+    pub index: usize,
+    pub seed: u64,
+    pub mean_steps: f64,
+    pub std_steps: f64,
+    pub mean_discounted_return: f64,
+    pub capped_episodes: usize,
+    pub greedy_mean_steps: f64,
+    pub greedy_capped_episodes: usize,
+    pub bad: bool,
+    pub policy_updates: u64,
+    pub steps_during_learning: u64,
+    pub gradient_evaluations: u64,
+    pub stop_reason: StopReason,
+    /// sha256 of the final parameters as little-endian f64s.
+    pub parameters_sha256: String,
+    #[serde(skip)]
+    pub theta: Vec<f64>,
+    #[serde(skip)]
+    pub curve: Vec<CurvePoint>,
+}
+
+/// The thesis-style row: means over the runs that are not bad.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub runs: usize,
+    pub bad_runs: usize,
+    pub mean_steps: f64,
+    /// Mean over good runs of each policy's sigma(theta).
+    pub std_steps: f64,
+    pub mean_discounted_return: f64,
+    /// One agent: s / optimal - 1, in percent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub percent_from_optimal: Option<f64>,
+    /// Several agents: s / optimal single-agent steps, in percent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub percent_of_single_agent: Option<f64>,
+    /// Two agents: s / exact two-agent optimum, in percent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub percent_of_two_agent_optimum: Option<f64>,
+    pub mean_policy_updates: f64,
+    pub mean_steps_during_learning: f64,
+    pub greedy_mean_steps: f64,
+    pub capped_episodes: usize,
+}
+
+/// Everything `sweep train --json` prints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    pub experiment: Experiment,
+    pub optimal_average_steps: Option<f64>,
+    pub optimal_two_agent_average_steps: Option<f64>,
+    pub summary: Summary,
+    pub runs: Vec<RunOutcome>,
+    pub wall_seconds: f64,
+}
+
+/// Callbacks a caller can hook into a run (progress bars, cancellation).
+pub trait RunHooks: Sync {
+    fn on_update(&self, _run: usize, _point: &CurvePoint) {}
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// No hooks.
+pub struct Quiet;
+impl RunHooks for Quiet {}
+
+pub fn parameters_sha256(theta: &[f64]) -> String {
+    let mut hasher = Sha256::new();
+    for x in theta {
+        hasher.update(x.to_le_bytes());
+    }
+    hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Evaluates final parameters the way every run is evaluated.
+pub fn evaluate_policy(problem: &Problem, experiment: &Experiment, seed: u64, theta: &[f64]) -> (EvalStats, EvalStats) {
+    let mut evaluator = Evaluator::new(problem);
+    let episodes = experiment.evaluation_episodes;
+    let sampled = evaluator.evaluate(theta, episodes, ActionChoice::Sampled, &mut Rng::new(seed, 1));
+    let greedy = evaluator.evaluate(theta, episodes, ActionChoice::Greedy, &mut Rng::new(seed, 2));
+    (sampled, greedy)
+}
+
+/// Builds a run's outcome from its final trainer state.
+pub fn finish_run(problem: &Problem, experiment: &Experiment, index: usize, trainer: Trainer<'_>, curve: Vec<CurvePoint>) -> RunOutcome {
+    let seed = experiment.run_seed(index);
+    let stop_reason = trainer.stopped().unwrap_or(StopReason::MaxUpdates);
+    let state = trainer.into_state();
+    let (sampled, greedy) = evaluate_policy(problem, experiment, seed, &state.theta);
+    RunOutcome {
+        index,
+        seed,
+        mean_steps: sampled.mean_steps,
+        std_steps: sampled.std_steps,
+        mean_discounted_return: sampled.mean_discounted_return,
+        capped_episodes: sampled.capped_episodes,
+        greedy_mean_steps: greedy.mean_steps,
+        greedy_capped_episodes: greedy.capped_episodes,
+        bad: false,
+        policy_updates: state.updates,
+        steps_during_learning: state.steps_during_learning,
+        gradient_evaluations: state.gradient_evaluations,
+        stop_reason,
+        parameters_sha256: parameters_sha256(&state.theta),
+        theta: state.theta,
+        curve,
+    }
+}
+
+/// Trains and evaluates run `index` of an experiment from scratch.
+pub fn train_run(problem: &Problem, experiment: &Experiment, index: usize, hooks: &dyn RunHooks) -> RunOutcome {
+    let mut trainer = Trainer::new(problem, experiment.optimizer, experiment.run_seed(index));
+    let mut curve = Vec::new();
+    trainer.run(
+        |p| {
+            hooks.on_update(index, p);
+            curve.push(*p);
+        },
+        || !hooks.cancelled(),
+    );
+    finish_run(problem, experiment, index, trainer, curve)
+}
+
+/// Marks bad runs (documented rule) and computes the summary row.
+pub fn summarise(runs: &mut [RunOutcome], experiment: &Experiment, optimal_single: Option<f64>, optimal_two: Option<f64>) -> Summary {
+    let best = runs.iter().map(|r| r.mean_steps).fold(f64::INFINITY, f64::min);
+    for r in runs.iter_mut() {
+        let capped_share = r.capped_episodes as f64 / experiment.evaluation_episodes.max(1) as f64;
+        r.bad = r.mean_steps > BAD_RUN_FACTOR * best || capped_share > BAD_RUN_CAPPED_SHARE;
+    }
+    let good: Vec<&RunOutcome> = runs.iter().filter(|r| !r.bad).collect();
+    // If every run is bad, the row still reports them all rather than nothing.
+    let rows: Vec<&RunOutcome> = if good.is_empty() { runs.iter().collect() } else { good };
+    let mean = |f: &dyn Fn(&RunOutcome) -> f64| rows.iter().map(|r| f(r)).sum::<f64>() / rows.len().max(1) as f64;
+    let s = mean(&|r| r.mean_steps);
+    let single = experiment.agents == 1;
+    Summary {
+        runs: runs.len(),
+        bad_runs: runs.iter().filter(|r| r.bad).count(),
+        mean_steps: s,
+        std_steps: mean(&|r| r.std_steps),
+        mean_discounted_return: mean(&|r| r.mean_discounted_return),
+        percent_from_optimal: optimal_single.filter(|_| single).map(|o| 100.0 * (s / o - 1.0)),
+        percent_of_single_agent: optimal_single.filter(|_| !single).map(|o| 100.0 * s / o),
+        percent_of_two_agent_optimum: optimal_two.filter(|_| experiment.agents == 2).map(|o| 100.0 * s / o),
+        mean_policy_updates: mean(&|r| r.policy_updates as f64),
+        mean_steps_during_learning: mean(&|r| r.steps_during_learning as f64),
+        greedy_mean_steps: mean(&|r| r.greedy_mean_steps),
+        capped_episodes: runs.iter().map(|r| r.capped_episodes).sum(),
+    }
+}
+
+/// The exact optima an experiment is compared with (None beyond the solvers).
+pub fn optima(experiment: &Experiment) -> (Option<f64>, Option<f64>) {
+    let map = experiment.map();
+    let single = optimal::single_agent_average(&map).ok().map(|a| a.value());
+    let two = if experiment.agents == 2 { optimal::two_agent_average(&map).ok().map(|a| a.value()) } else { None };
+    (single, two)
+}
+
+/// Runs a whole experiment on `threads` threads.
+pub fn run_experiment(experiment: &Experiment, threads: usize, hooks: &dyn RunHooks) -> Report {
+    let started = Instant::now();
+    let problem = experiment.problem();
+    let mut runs = parallel_map((0..experiment.runs).collect(), threads, |_, i| train_run(&problem, experiment, i, hooks));
+    let (single, two) = optima(experiment);
+    let summary = summarise(&mut runs, experiment, single, two);
+    Report {
+        experiment: experiment.clone(),
+        optimal_average_steps: single,
+        optimal_two_agent_average_steps: two,
+        summary,
+        runs,
+        wall_seconds: started.elapsed().as_secs_f64(),
+    }
+}
+
+/// Maps `f` over `items` on `threads` scoped threads, results in item order.
+/// Work is handed out one item at a time, so give the longest items first.
+pub fn parallel_map<T: Send, R: Send>(items: Vec<T>, threads: usize, f: impl Fn(usize, T) -> R + Sync) -> Vec<R> {
+    let n = items.len();
+    let slots: Vec<Mutex<Option<T>>> = items.into_iter().map(|t| Mutex::new(Some(t))).collect();
+    let results: Vec<Mutex<Option<R>>> = (0..n).map(|_| Mutex::new(None)).collect();
+    let next = AtomicUsize::new(0);
+    std::thread::scope(|scope| {
+        for _ in 0..threads.clamp(1, n.max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= n {
+                        break;
+                    }
+                    let item = slots[i].lock().ok().and_then(|mut s| s.take());
+                    if let Some(item) = item {
+                        let r = f(i, item);
+                        if let Ok(mut slot) = results[i].lock() {
+                            *slot = Some(r);
+                        }
+                    }
+                }
+            });
+        }
+    });
+    results
+        .into_iter()
+        .map(|m| m.into_inner().ok().flatten().unwrap_or_else(|| unreachable!("every item was processed")))
+        .collect()
+}

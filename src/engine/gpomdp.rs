@@ -1,0 +1,216 @@
+//! GPOMDP gradient estimates (thesis Algorithm 1, eqs. 4.12, 5.1, 5.4).
+//!
+//! One simulation of T time steps is recorded; two estimators read the same
+//! record, so both see the very same random draws:
+//! - [`trace_estimate`], the reference: one eligibility trace z per agent,
+//!   z <- beta z + score, Delta <- Delta + (r z_mean - Delta)/(t+1);
+//! - [`fast_estimate`], used in training: each step's score weighted by its
+//!   discounted reward-to-go at the episode's end (or at T), one pass, no trace.
+//!
+//! They agree to rounding (tested to 1e-9).
+
+use super::env::EnvState;
+use super::policy::{self, OUTPUTS};
+use super::problem::{EpisodeMode, Problem};
+use super::rng::Rng;
+
+/// What one gradient estimate measured besides the gradient itself.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EstimateStats {
+    /// Time steps simulated (each is one move of every agent).
+    pub steps: usize,
+    /// Episodes that reached the terminal state.
+    pub episodes_completed: usize,
+    /// Sum of the completed episodes' lengths.
+    pub completed_steps: usize,
+    /// Mean reward per agent per time step.
+    pub mean_reward: f64,
+    /// Mean discounted reward-to-go J(t+1) over agents and steps: the
+    /// baseline quantity b (see [`Baseline`](super::problem::Baseline)).
+    pub mean_return_to_go: f64,
+}
+
+impl EstimateStats {
+    /// Average episode length: over completed episodes, else the steps spent
+    /// (a lower bound, when no episode finished within T).
+    pub fn mean_episode_steps(&self) -> f64 {
+        if self.episodes_completed > 0 {
+            self.completed_steps as f64 / self.episodes_completed as f64
+        } else {
+            self.steps as f64
+        }
+    }
+}
+
+/// The record of one simulation, reused between estimates (no allocation in
+/// steady state).
+#[derive(Clone, Debug, Default)]
+pub struct Record {
+    agents: usize,
+    inputs: usize,
+    hidden: usize,
+    steps: usize,
+    xs: Vec<f64>,
+    hs: Vec<f64>,
+    ps: Vec<[f64; OUTPUTS]>,
+    actions: Vec<u8>,
+    rewards: Vec<f64>,
+    /// Discounted reward-to-go J(t+1) of each (step, agent).
+    returns: Vec<f64>,
+    /// `true` at the last step of an episode (terminal or cut at T).
+    episode_end: Vec<bool>,
+    env: Option<EnvState>,
+    actions_now: Vec<usize>,
+    rewards_now: Vec<f64>,
+}
+
+impl Record {
+    fn prepare(&mut self, problem: &Problem) {
+        let (n, i, h) = (problem.world.agents, problem.shape.inputs, problem.shape.hidden);
+        let t = problem.steps_per_estimate;
+        self.agents = n;
+        self.inputs = i;
+        self.hidden = h;
+        self.steps = 0;
+        self.xs.resize(t * n * i, 0.0);
+        self.hs.resize(t * n * h, 0.0);
+        self.ps.resize(t * n, [0.0; OUTPUTS]);
+        self.actions.resize(t * n, 0);
+        self.rewards.resize(t * n, 0.0);
+        self.returns.resize(t * n, 0.0);
+        self.episode_end.resize(t, false);
+        self.actions_now.resize(n, 0);
+        self.rewards_now.resize(n, 0.0);
+        if self.env.as_ref().is_none_or(|e| e.positions.len() != n || e.values.len() != problem.world.map.cells()) {
+            self.env = Some(EnvState::new(&problem.world));
+        }
+    }
+
+    /// Simulates up to T steps of `theta` and records them.
+    pub fn simulate(&mut self, problem: &Problem, theta: &[f64], rng: &mut Rng) -> EstimateStats {
+        self.prepare(problem);
+        let Some(mut env) = self.env.take() else { unreachable!("prepared above") };
+        let (n, ni, nh) = (self.agents, self.inputs, self.hidden);
+        let t_max = problem.steps_per_estimate;
+        let mut stats = EstimateStats::default();
+        let mut reward_sum = 0.0;
+        let mut episode_start = 0;
+        env.reset_random(&problem.world, rng);
+        let mut t = 0;
+        while t < t_max {
+            if env.done() {
+                // A start that searched every target: nothing to learn from.
+                stats.episodes_completed += 1;
+                env.reset_random(&problem.world, rng);
+                continue;
+            }
+            for a in 0..n {
+                let k = t * n + a;
+                let x = &mut self.xs[k * ni..(k + 1) * ni];
+                problem.sensor.observe(&env.values, &env.positions, a, x);
+                let h = &mut self.hs[k * nh..(k + 1) * nh];
+                problem.shape.forward(theta, x, h, &mut self.ps[k]);
+                let u = policy::sample(&self.ps[k], rng);
+                self.actions[k] = u as u8;
+                self.actions_now[a] = u;
+            }
+            let done = env.step(&problem.world, &self.actions_now, &mut self.rewards_now);
+            self.rewards[t * n..(t + 1) * n].copy_from_slice(&self.rewards_now);
+            reward_sum += self.rewards_now.iter().sum::<f64>();
+            t += 1;
+            let cut = t == t_max;
+            self.episode_end[t - 1] = done || cut;
+            if done || cut {
+                self.discount_back(problem.beta, episode_start, t);
+                episode_start = t;
+            }
+            if done {
+                stats.episodes_completed += 1;
+                stats.completed_steps += env.steps;
+                if problem.episodes == EpisodeMode::NonRepeating {
+                    break;
+                }
+                env.reset_random(&problem.world, rng);
+            }
+        }
+        self.steps = t;
+        stats.steps = t;
+        let agent_steps = (t * n).max(1) as f64;
+        stats.mean_reward = reward_sum / agent_steps;
+        stats.mean_return_to_go = self.returns[..t * n].iter().sum::<f64>() / agent_steps;
+        self.env = Some(env);
+        stats
+    }
+
+    /// J(t+1) = r_{t+1} + beta J(t+2) within the episode [start, end).
+    fn discount_back(&mut self, beta: f64, start: usize, end: usize) {
+        let n = self.agents;
+        for a in 0..n {
+            let mut j = 0.0;
+            for t in (start..end).rev() {
+                j = self.rewards[t * n + a] + beta * j;
+                self.returns[t * n + a] = j;
+            }
+        }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+}
+
+/// Fast form: Delta = 1/(T N) sum_{t,n} score_{t,n} (J_n(t+1) - b).
+pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &Record, baseline: f64, grad: &mut [f64]) {
+    grad.fill(0.0);
+    let (n, ni, nh) = (record.agents, record.inputs, record.hidden);
+    for k in 0..record.steps * n {
+        let weight = record.returns[k] - baseline;
+        let x = &record.xs[k * ni..(k + 1) * ni];
+        let h = &record.hs[k * nh..(k + 1) * nh];
+        let u = usize::from(record.actions[k]);
+        problem.shape.add_score(theta, x, h, &record.ps[k], u, weight, grad);
+    }
+    let scale = 1.0 / (record.steps.max(1) * n) as f64;
+    grad.iter_mut().for_each(|g| *g *= scale);
+}
+
+/// Reference form: Algorithm 1 with one trace per agent and eq. 4.12; the
+/// baseline enters as b times the sum of scores (its trace-free equivalent).
+pub fn trace_estimate(problem: &Problem, theta: &[f64], record: &Record, baseline: f64, grad: &mut [f64]) {
+    let (n, ni, nh) = (record.agents, record.inputs, record.hidden);
+    let k_params = problem.shape.params();
+    let mut z = vec![0.0; n * k_params];
+    let mut score = vec![0.0; k_params];
+    let mut score_sum = vec![0.0; k_params];
+    let mut delta = vec![0.0; k_params];
+    let mut rz = vec![0.0; k_params];
+    for t in 0..record.steps {
+        rz.fill(0.0);
+        for a in 0..n {
+            let k = t * n + a;
+            score.fill(0.0);
+            let x = &record.xs[k * ni..(k + 1) * ni];
+            let h = &record.hs[k * nh..(k + 1) * nh];
+            let u = usize::from(record.actions[k]);
+            problem.shape.add_score(theta, x, h, &record.ps[k], u, 1.0, &mut score);
+            let za = &mut z[a * k_params..(a + 1) * k_params];
+            let r = record.rewards[k];
+            for p in 0..k_params {
+                za[p] = problem.beta * za[p] + score[p];
+                rz[p] += r * za[p] / n as f64;
+                score_sum[p] += score[p] / n as f64;
+            }
+        }
+        let step = 1.0 / (t + 1) as f64;
+        for p in 0..k_params {
+            delta[p] += step * (rz[p] - delta[p]);
+        }
+        if record.episode_end[t] {
+            z.fill(0.0);
+        }
+    }
+    let steps = record.steps.max(1) as f64;
+    for p in 0..k_params {
+        grad[p] = delta[p] - baseline * score_sum[p] / steps;
+    }
+}

@@ -1,0 +1,41 @@
+//! The numerical engine: maps, environment, sensor, policy network, GPOMDP,
+//! CONJPOMDP/GSEARCH, exact optima and evaluation.
+//!
+//! Pure Rust with no async runtime, database or transport, so a robot can
+//! embed it. Tour:
+//! - [`map`]: grids, text form, presets;
+//! - [`env`]: agents moving, rewards and schemes;
+//! - [`sensor`]: the ring sensor, precomputed per map;
+//! - [`policy`]: the tanh/softmax network and its score;
+//! - [`gpomdp`]: gradient estimates (trace reference and fast form);
+//! - [`conj`]: CONJPOMDP + GSEARCH as a resumable state machine;
+//! - [`optimal`]: exact single- and two-agent optima;
+//! - [`eval`]: evaluation of final policies;
+//! - [`spec`]: the experiment spec and its validation;
+//! - [`experiment`]: runs in parallel and the thesis-style summary.
+
+pub mod conj;
+pub mod env;
+pub mod eval;
+pub mod experiment;
+pub mod gpomdp;
+pub mod map;
+pub mod optimal;
+pub mod policy;
+pub mod problem;
+pub mod rng;
+pub mod sensor;
+pub mod spec;
+
+pub use spec::SpecError;
+
+/// Errors of the engine.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Spec(#[from] SpecError),
+    #[error("exact optimum unavailable: {0}")]
+    OptimumUnavailable(String),
+    #[error("bad checkpoint: {0}")]
+    BadCheckpoint(String),
+}

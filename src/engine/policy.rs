@@ -1,0 +1,223 @@
+//! The policy network of thesis 4.4: inputs -> H tanh nodes -> 4 exp outputs,
+//! mu(u) = y_u / sum_k y_k (a softmax, computed stably by subtracting the
+//! largest logit). All agents share one parameter vector theta.
+//!
+//! theta layout (row-major): W1 [H x I], b1 [H], W2 [4 x H], b2 [4].
+
+use serde::{Deserialize, Serialize};
+
+use super::rng::Rng;
+
+pub const OUTPUTS: usize = 4;
+
+/// Sizes of the network; theta's length follows from them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shape {
+    pub inputs: usize,
+    pub hidden: usize,
+}
+
+impl Shape {
+    pub fn params(&self) -> usize {
+        self.hidden * self.inputs + self.hidden + OUTPUTS * self.hidden + OUTPUTS
+    }
+    fn w1(&self) -> std::ops::Range<usize> {
+        0..self.hidden * self.inputs
+    }
+    fn b1(&self) -> std::ops::Range<usize> {
+        let s = self.hidden * self.inputs;
+        s..s + self.hidden
+    }
+    fn w2(&self) -> std::ops::Range<usize> {
+        let s = self.hidden * self.inputs + self.hidden;
+        s..s + OUTPUTS * self.hidden
+    }
+    fn b2(&self) -> std::ops::Range<usize> {
+        let s = self.hidden * self.inputs + self.hidden + OUTPUTS * self.hidden;
+        s..s + OUTPUTS
+    }
+
+    /// Initial parameters: every entry uniform in (-scale, scale).
+    pub fn init(&self, scale: f64, rng: &mut Rng) -> Vec<f64> {
+        (0..self.params()).map(|_| rng.uniform_in(-scale, scale)).collect()
+    }
+
+    /// Forward pass: hidden activations into `hidden`, action probabilities
+    /// into `probs`.
+    #[inline]
+    pub fn forward(&self, theta: &[f64], x: &[f64], hidden: &mut [f64], probs: &mut [f64; OUTPUTS]) {
+        debug_assert_eq!(theta.len(), self.params());
+        debug_assert_eq!(x.len(), self.inputs);
+        let w1 = &theta[self.w1()];
+        let b1 = &theta[self.b1()];
+        for (j, hj) in hidden.iter_mut().enumerate().take(self.hidden) {
+            let row = &w1[j * self.inputs..(j + 1) * self.inputs];
+            let v: f64 = row.iter().zip(x).map(|(w, xi)| w * xi).sum::<f64>() + b1[j];
+            *hj = v.tanh();
+        }
+        let w2 = &theta[self.w2()];
+        let b2 = &theta[self.b2()];
+        let mut logits = [0.0; OUTPUTS];
+        for (k, lk) in logits.iter_mut().enumerate() {
+            let row = &w2[k * self.hidden..(k + 1) * self.hidden];
+            *lk = row.iter().zip(hidden.iter()).map(|(w, h)| w * h).sum::<f64>() + b2[k];
+        }
+        softmax(&logits, probs);
+    }
+
+    /// Adds `weight * grad log mu_action(theta, x)` to `grad` (eqs. 4.10 and
+    /// 4.11), given the forward pass's `hidden` and `probs`.
+    #[inline]
+    pub fn add_score(
+        &self,
+        theta: &[f64],
+        x: &[f64],
+        hidden: &[f64],
+        probs: &[f64; OUTPUTS],
+        action: usize,
+        weight: f64,
+        grad: &mut [f64],
+    ) {
+        // Output layer: d log mu_u / d logit_k = [k == u] - p_k (eq. 4.10).
+        let mut dlogit = [0.0; OUTPUTS];
+        for k in 0..OUTPUTS {
+            dlogit[k] = weight * (f64::from(u8::from(k == action)) - probs[k]);
+        }
+        let (h, inputs) = (self.hidden, self.inputs);
+        let w2 = &theta[self.w2()];
+        {
+            let g_w2 = &mut grad[self.w2()];
+            for k in 0..OUTPUTS {
+                let row = &mut g_w2[k * h..(k + 1) * h];
+                for (g, hj) in row.iter_mut().zip(hidden) {
+                    *g += dlogit[k] * hj;
+                }
+            }
+        }
+        {
+            let g_b2 = &mut grad[self.b2()];
+            for k in 0..OUTPUTS {
+                g_b2[k] += dlogit[k];
+            }
+        }
+        // Hidden layer (eq. 4.11): sum_k ([k == u] - p_k) W2[k,j] (1 - h_j^2) x_i.
+        let (g_w1, g_b1) = grad[..self.b1().end].split_at_mut(h * inputs);
+        for j in 0..h {
+            let back: f64 = (0..OUTPUTS).map(|k| dlogit[k] * w2[k * h + j]).sum();
+            let dh = back * (1.0 - hidden[j] * hidden[j]);
+            g_b1[j] += dh;
+            let row = &mut g_w1[j * inputs..(j + 1) * inputs];
+            for (g, xi) in row.iter_mut().zip(x) {
+                *g += dh * xi;
+            }
+        }
+    }
+}
+
+/// Numerically stable softmax.
+#[inline]
+pub fn softmax(logits: &[f64; OUTPUTS], probs: &mut [f64; OUTPUTS]) {
+    let max = logits.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let mut sum = 0.0;
+    for k in 0..OUTPUTS {
+        probs[k] = (logits[k] - max).exp();
+        sum += probs[k];
+    }
+    let inv = 1.0 / sum;
+    probs.iter_mut().for_each(|p| *p *= inv);
+}
+
+/// Draws an action from `probs` with one uniform draw.
+#[inline]
+pub fn sample(probs: &[f64; OUTPUTS], rng: &mut Rng) -> usize {
+    let u = rng.uniform();
+    let mut acc = 0.0;
+    for (k, p) in probs.iter().enumerate().take(OUTPUTS - 1) {
+        acc += p;
+        if u < acc {
+            return k;
+        }
+    }
+    OUTPUTS - 1
+}
+
+/// The most likely action (ties go to the earlier action in ACTIONS order).
+#[inline]
+pub fn greedy(probs: &[f64; OUTPUTS]) -> usize {
+    let mut best = 0;
+    for k in 1..OUTPUTS {
+        if probs[k] > probs[best] {
+            best = k;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn log_mu(shape: &Shape, theta: &[f64], x: &[f64], action: usize) -> f64 {
+        let mut h = vec![0.0; shape.hidden];
+        let mut p = [0.0; OUTPUTS];
+        shape.forward(theta, x, &mut h, &mut p);
+        p[action].ln()
+    }
+
+    /// grad log mu against central finite differences, on random parameters
+    /// (scale 1, so tanh is well into its curved part) and random inputs.
+    /// Tolerance: relative error 1e-6 on components above 1e-4 in size,
+    /// absolute 1e-8 below (step 1e-5: truncation error ~1e-10).
+    #[test]
+    fn score_matches_finite_differences() {
+        let mut rng = Rng::new(42, 0);
+        for trial in 0..20 {
+            let shape = Shape { inputs: 3 + trial % 5, hidden: 2 + trial % 7 };
+            let theta = shape.init(1.0, &mut rng);
+            let x: Vec<f64> = (0..shape.inputs).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+            let action = rng.below(4) as usize;
+            let mut h = vec![0.0; shape.hidden];
+            let mut p = [0.0; OUTPUTS];
+            shape.forward(&theta, &x, &mut h, &mut p);
+            let mut grad = vec![0.0; shape.params()];
+            shape.add_score(&theta, &x, &h, &p, action, 1.0, &mut grad);
+            let eps = 1e-5;
+            for k in 0..shape.params() {
+                let mut plus = theta.clone();
+                plus[k] += eps;
+                let mut minus = theta.clone();
+                minus[k] -= eps;
+                let fd = (log_mu(&shape, &plus, &x, action) - log_mu(&shape, &minus, &x, action)) / (2.0 * eps);
+                let err = (fd - grad[k]).abs();
+                if fd.abs() > 1e-4 {
+                    assert!(err / fd.abs() < 1e-6, "trial {trial} param {k}: {} vs {fd}", grad[k]);
+                } else {
+                    assert!(err < 1e-8, "trial {trial} param {k}: {} vs {fd}", grad[k]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn softmax_is_stable_for_huge_logits() {
+        let mut p = [0.0; OUTPUTS];
+        softmax(&[1000.0, 999.0, -1000.0, 0.0], &mut p);
+        assert!(p.iter().all(|x| x.is_finite()));
+        assert!((p.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!(p[0] > p[1] && p[1] > p[3]);
+    }
+
+    #[test]
+    fn sampling_follows_probabilities() {
+        let mut rng = Rng::new(5, 0);
+        let probs = [0.1, 0.2, 0.3, 0.4];
+        let mut counts = [0usize; 4];
+        for _ in 0..40_000 {
+            counts[sample(&probs, &mut rng)] += 1;
+        }
+        for (c, p) in counts.iter().zip(probs) {
+            assert!((*c as f64 / 40_000.0 - p).abs() < 0.01, "{counts:?}");
+        }
+        assert_eq!(greedy(&probs), 3);
+    }
+}

@@ -1,0 +1,59 @@
+//! A compiled experiment: everything a run needs that never changes while it
+//! trains (world, sensor tables, network shape, GPOMDP settings).
+
+use serde::{Deserialize, Serialize};
+
+use super::env::World;
+use super::policy::Shape;
+use super::sensor::Sensor;
+
+/// How GPOMDP spends its T steps (thesis 5.1.1 and 5.1.2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeMode {
+    /// Restart episodes until T steps are spent; z is reset at each episode end.
+    Repeating,
+    /// Stop at the first episode's end (or after T steps).
+    NonRepeating,
+}
+
+/// Which average is subtracted from the discounted reward-to-go (5.1.3).
+///
+/// The thesis's eqs. 5.3/5.4 read literally subtract eta x (steps left in the
+/// episode); with a negative eta that rewards longer episodes (SPEC). The
+/// reading used here: eta_beta is the *discounted reward per step*, i.e. the
+/// mean over the estimate's steps of the discounted reward-to-go J(t+1), and
+/// it is subtracted once per step: Delta = 1/T sum_t score_t (J(t+1) - b).
+/// A constant b leaves the estimate unbiased (E[score] = 0) and removes the
+/// large common offset that J carries, which is what lowers the variance.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Baseline {
+    None,
+    /// b measured during the previous gradient estimate.
+    Previous,
+    /// b of the current estimate, subtracted after the fact (eq. 5.4's idea).
+    Current,
+    /// Low-pass filter (alpha 0.1) of the previous estimates' b.
+    Filtered,
+}
+
+/// Low-pass constant of the `filtered` baseline (thesis 5.1.3).
+pub const BASELINE_FILTER_ALPHA: f64 = 0.1;
+
+#[derive(Clone, Debug)]
+pub struct Problem {
+    pub world: World,
+    pub sensor: Sensor,
+    pub shape: Shape,
+    /// GPOMDP discount beta in [0, 1).
+    pub beta: f64,
+    /// T: time steps per gradient estimate.
+    pub steps_per_estimate: usize,
+    pub episodes: EpisodeMode,
+    pub baseline: Baseline,
+    /// Evaluation episodes stop (and count as capped) after this many steps.
+    pub max_episode_steps: usize,
+    /// Scale of the uniform initial weights U(-scale, scale).
+    pub init_scale: f64,
+}

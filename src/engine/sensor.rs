@@ -1,0 +1,307 @@
+//! The sensor of thesis 4.3 as fixed by SPEC: concentric square rings around
+//! the agent, each cut by its diagonals into up/left/down/right areas; an
+//! area's feature is the weighted mean of its cells' values (a diagonal cell
+//! counts half in each of its two areas, outside cells count 0.0); the map
+//! features are scaled to unit length. Other agents are appended per
+//! [`ObserveOthers`].
+//!
+//! Per-map tables are built once so that an observation allocates nothing.
+
+use serde::{Deserialize, Serialize};
+
+use super::map::Map;
+
+/// Value of a target cell, a clear cell, and anything outside the grid.
+pub const TARGET_VALUE: f64 = 1.0;
+pub const CLEAR_VALUE: f64 = 0.2;
+
+/// How an agent perceives the other agents (thesis 4.5.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObserveOthers {
+    /// Not at all (the thesis's "independent" agents).
+    None,
+    /// (dx, dy) of each other agent divided by (W-1, H-1), appended after the
+    /// normalisation; the input size depends on the agent count.
+    Relative,
+    /// One more feature per sensor area: the weighted share of the other
+    /// agents standing in it; the input size is independent of agent count.
+    Density,
+}
+
+/// One (area, weight) contribution of a cell to a feature. At most two per
+/// cell (a diagonal cell belongs to two areas).
+fn areas_of(dx: i64, dy: i64) -> [(usize, f64); 2] {
+    // Area order follows the actions: 0 up, 1 left, 2 down, 3 right.
+    let (ax, ay) = (dx.abs(), dy.abs());
+    let vertical = if dy < 0 { 0 } else { 2 };
+    let horizontal = if dx < 0 { 1 } else { 3 };
+    if ax == ay {
+        [(vertical, 0.5), (horizontal, 0.5)]
+    } else if ay > ax {
+        [(vertical, 1.0), (vertical, 0.0)]
+    } else {
+        [(horizontal, 1.0), (horizontal, 0.0)]
+    }
+}
+
+/// Precomputed sensor for one map and one layer layout.
+#[derive(Clone, Debug)]
+pub struct Sensor {
+    width: usize,
+    height: usize,
+    layers: usize,
+    /// Ring index (0-based) of each Chebyshev distance, or `usize::MAX` when
+    /// the distance lies beyond the outermost ring.
+    ring_of_distance: Vec<usize>,
+    /// Per agent cell: range into `entry_*` of the in-grid contributions.
+    offsets: Vec<u32>,
+    entry_cell: Vec<u16>,
+    entry_feature: Vec<u8>,
+    /// Weight already divided by the area's total weight (outside included),
+    /// so a feature is a plain dot product with the cell values.
+    entry_weight: Vec<f64>,
+    mode: ObserveOthers,
+    agents: usize,
+}
+
+impl Sensor {
+    /// `layers` are the ring lengths l_n (all >= 1, validated by the spec).
+    pub fn new(map: &Map, layers: &[usize], mode: ObserveOthers, agents: usize) -> Sensor {
+        let (w, h) = (map.width(), map.height());
+        let max_distance = w.max(h);
+        let mut ring_of_distance = vec![usize::MAX; max_distance + 1];
+        let mut inner = 0;
+        for (ring, &len) in layers.iter().enumerate() {
+            for d in inner + 1..=inner + len {
+                if d <= max_distance {
+                    ring_of_distance[d] = ring;
+                }
+            }
+            inner += len;
+        }
+        // Total weight of each area of each ring: every cell at that distance
+        // counts, in the grid or not. Ring of distance d has 8d cells.
+        let mut area_total = vec![0.0; 4 * layers.len()];
+        let mut inner = 0;
+        for (ring, &len) in layers.iter().enumerate() {
+            // Each area of distance d holds 2d cells of weight (2d-1 full + 2 halves).
+            for d in inner + 1..=inner + len {
+                for a in 0..4 {
+                    area_total[4 * ring + a] += 2.0 * d as f64;
+                }
+            }
+            inner += len;
+        }
+        let mut offsets = Vec::with_capacity(w * h + 1);
+        let (mut entry_cell, mut entry_feature, mut entry_weight) = (vec![], vec![], vec![]);
+        offsets.push(0);
+        for pos in 0..w * h {
+            let (px, py) = ((pos % w) as i64, (pos / w) as i64);
+            for cell in 0..w * h {
+                let (dx, dy) = ((cell % w) as i64 - px, (cell / w) as i64 - py);
+                let d = dx.abs().max(dy.abs()) as usize;
+                if d == 0 || ring_of_distance[d] == usize::MAX {
+                    continue;
+                }
+                let ring = ring_of_distance[d];
+                for (area, weight) in areas_of(dx, dy) {
+                    if weight > 0.0 {
+                        let feature = 4 * ring + area;
+                        entry_cell.push(cell as u16);
+                        entry_feature.push(feature as u8);
+                        entry_weight.push(weight / area_total[feature]);
+                    }
+                }
+            }
+            offsets.push(entry_cell.len() as u32);
+        }
+        Sensor {
+            width: w,
+            height: h,
+            layers: layers.len(),
+            ring_of_distance,
+            offsets,
+            entry_cell,
+            entry_feature,
+            entry_weight,
+            mode,
+            agents,
+        }
+    }
+
+    /// Number of map features (4 per ring).
+    pub fn map_features(&self) -> usize {
+        4 * self.layers
+    }
+
+    /// Length of the whole observation vector.
+    pub fn input_len(&self) -> usize {
+        match self.mode {
+            ObserveOthers::None => self.map_features(),
+            ObserveOthers::Relative => self.map_features() + 2 * (self.agents - 1),
+            ObserveOthers::Density => 2 * self.map_features(),
+        }
+    }
+
+    pub fn mode(&self) -> ObserveOthers {
+        self.mode
+    }
+
+    /// Writes the observation of the agent `me` into `out` (length
+    /// [`input_len`](Self::input_len)). `values` holds each cell's current
+    /// value (1.0 target, 0.2 clear); `positions` every agent's cell.
+    pub fn observe(&self, values: &[f64], positions: &[usize], me: usize, out: &mut [f64]) {
+        let pos = positions[me];
+        let nf = self.map_features();
+        let (map_part, rest) = out.split_at_mut(nf);
+        map_part.fill(0.0);
+        let (lo, hi) = (self.offsets[pos] as usize, self.offsets[pos + 1] as usize);
+        for k in lo..hi {
+            let cell = self.entry_cell[k] as usize;
+            map_part[self.entry_feature[k] as usize] += self.entry_weight[k] * values[cell];
+        }
+        let norm = map_part.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if norm > 0.0 {
+            let inv = 1.0 / norm;
+            map_part.iter_mut().for_each(|x| *x *= inv);
+        }
+        match self.mode {
+            ObserveOthers::None => {}
+            ObserveOthers::Relative => self.relative(positions, me, rest),
+            ObserveOthers::Density => self.density(positions, me, rest),
+        }
+    }
+
+    fn relative(&self, positions: &[usize], me: usize, out: &mut [f64]) {
+        let (px, py) = self.xy(positions[me]);
+        let sx = (self.width.max(2) - 1) as f64;
+        let sy = (self.height.max(2) - 1) as f64;
+        let others = positions.iter().enumerate().filter(|&(i, _)| i != me);
+        for (slot, (_, &p)) in others.enumerate() {
+            let (x, y) = self.xy(p);
+            out[2 * slot] = (x - px) as f64 / sx;
+            out[2 * slot + 1] = (y - py) as f64 / sy;
+        }
+    }
+
+    fn density(&self, positions: &[usize], me: usize, out: &mut [f64]) {
+        out.fill(0.0);
+        let others = positions.len().saturating_sub(1);
+        if others == 0 {
+            return;
+        }
+        let share = 1.0 / others as f64;
+        let (px, py) = self.xy(positions[me]);
+        for (i, &p) in positions.iter().enumerate() {
+            if i == me {
+                continue;
+            }
+            let (x, y) = self.xy(p);
+            let (dx, dy) = (x - px, y - py);
+            let d = dx.abs().max(dy.abs()) as usize;
+            if d == 0 || self.ring_of_distance[d] == usize::MAX {
+                continue;
+            }
+            let ring = self.ring_of_distance[d];
+            for (area, weight) in areas_of(dx, dy) {
+                out[4 * ring + area] += weight * share;
+            }
+        }
+    }
+
+    fn xy(&self, cell: usize) -> (i64, i64) {
+        ((cell % self.width) as i64, (cell / self.width) as i64)
+    }
+}
+
+/// The default layer lengths (SPEC): the thesis's layouts for its maps and
+/// the same pattern elsewhere, the last layer making the sum max(W,H)-1.
+pub fn default_layers(map: &Map) -> Vec<usize> {
+    let reach = map.width().max(map.height()) - 1;
+    let prefix: &[usize] = match map.width().max(map.height()) {
+        0..=3 => &[1],
+        4..=6 => &[1, 2],
+        _ => &[1, 1, 2],
+    };
+    let mut layers = Vec::new();
+    let mut sum = 0;
+    for &l in prefix {
+        if sum + l >= reach {
+            break;
+        }
+        layers.push(l);
+        sum += l;
+    }
+    layers.push(reach - sum);
+    layers
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn observe(map: &Map, layers: &[usize], positions: &[usize], mode: ObserveOthers) -> Vec<f64> {
+        let sensor = Sensor::new(map, layers, mode, positions.len());
+        let values: Vec<f64> = (0..map.cells())
+            .map(|c| if map.is_target(c) { TARGET_VALUE } else { CLEAR_VALUE })
+            .collect();
+        let mut out = vec![f64::NAN; sensor.input_len()];
+        sensor.observe(&values, positions, 0, &mut out);
+        out
+    }
+
+    /// SPEC's worked example, computed by hand there.
+    #[test]
+    fn worked_example_from_spec() {
+        let map = Map::preset("thesis-3x3").expect("preset");
+        let got = observe(&map, &[1, 1], &[0], ObserveOthers::None);
+        let raw = [0.0, 0.0, 0.35, 0.75, 0.0, 0.0, 0.125, 0.125];
+        let norm = raw.iter().map(|x: &f64| x * x).sum::<f64>().sqrt();
+        for (g, r) in got.iter().zip(raw) {
+            assert!((g - r / norm).abs() < 1e-12, "{got:?}");
+        }
+        let printed = [0.0, 0.0, 0.4136, 0.8862, 0.0, 0.0, 0.1477, 0.1477];
+        for (g, p) in got.iter().zip(printed) {
+            assert!((g - p).abs() < 5e-5, "{got:?}");
+        }
+    }
+
+    /// A second case by hand: centre of 3x3 with one target above it.
+    /// Ring 1 up = (1.0 full + 0.2 x 0.5 twice)/2 = 0.6; left, down and right
+    /// = (0.2 full + 0.2 x 0.5 twice)/2 = 0.2 each.
+    /// Ring 2 is entirely outside: zeros.
+    #[test]
+    fn centre_cell_by_hand() {
+        let map = Map::parse(".#.\n...\n...").expect("map");
+        let got = observe(&map, &[1, 1], &[4], ObserveOthers::None);
+        let raw = [0.6, 0.2, 0.2, 0.2, 0.0, 0.0, 0.0, 0.0];
+        let norm = raw.iter().map(|x: &f64| x * x).sum::<f64>().sqrt();
+        for (g, r) in got.iter().zip(raw) {
+            assert!((g - r / norm).abs() < 1e-12, "{got:?}");
+        }
+    }
+
+    #[test]
+    fn relative_and_density_features() {
+        let map = Map::preset("thesis-3x3").expect("preset");
+        // Agent 0 at (0,0), agent 1 at (2,1): dx = 2/2, dy = 1/2.
+        let rel = observe(&map, &[1, 1], &[0, 5], ObserveOthers::Relative);
+        assert_eq!(&rel[8..], &[1.0, 0.5]);
+        // Agent 1 at (1,1) is on ring 1's down/right diagonal: half each.
+        let den = observe(&map, &[1, 1], &[0, 4], ObserveOthers::Density);
+        assert_eq!(&den[8..], &[0.0, 0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn default_layers_match_the_thesis() {
+        let layers: Vec<Vec<usize>> = ["thesis-3x3", "thesis-6x6", "thesis-8x8"]
+            .iter()
+            .filter_map(|n| Map::preset(n))
+            .map(|m| default_layers(&m))
+            .collect();
+        assert_eq!(layers, vec![vec![1, 1], vec![1, 2, 2], vec![1, 1, 2, 3]]);
+        let small = Map::parse("#.\n..").expect("map");
+        assert_eq!(default_layers(&small), vec![1]);
+    }
+}

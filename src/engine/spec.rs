@@ -1,0 +1,356 @@
+//! The experiment spec: one serde type users write, validated once into an
+//! [`Experiment`] with every default filled in.
+//!
+//! Unknown fields are rejected; every error names the field, the value and
+//! the rule. Defaults reproduce the thesis's settings on its maps and follow
+//! the same pattern elsewhere (see [`Experiment`]'s field docs and README).
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use super::conj::{ConjSettings, RewardConvergence};
+use super::env::{RewardScheme, Rewards, World};
+use super::map::{Map, PRESETS};
+use super::policy::Shape;
+use super::problem::{Baseline, EpisodeMode, Problem};
+use super::sensor::{ObserveOthers, Sensor, default_layers};
+
+/// A rejected spec: which field, what value, which rule.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, thiserror::Error)]
+pub struct SpecError {
+    /// Dotted path of the field (`optimizer.initial_step`); empty for the
+    /// document as a whole.
+    pub field: String,
+    pub value: String,
+    pub rule: String,
+}
+
+impl fmt::Display for SpecError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.field.is_empty() {
+            write!(f, "{}", self.rule)
+        } else if self.value.is_empty() {
+            write!(f, "{}: {}", self.field, self.rule)
+        } else {
+            write!(f, "{}: {} (got {})", self.field, self.rule, self.value)
+        }
+    }
+}
+
+fn err(field: &str, value: impl fmt::Display, rule: impl Into<String>) -> SpecError {
+    SpecError { field: field.to_string(), value: value.to_string(), rule: rule.into() }
+}
+
+/// What a user writes. Every field but `map` is optional.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentSpec {
+    pub name: Option<String>,
+    /// A preset name (`"thesis-6x6"`) or `{"rows": ["#..", ...]}`.
+    pub map: Option<Value>,
+    pub agents: Option<usize>,
+    pub reward: Option<RewardScheme>,
+    pub observe_others: Option<ObserveOthers>,
+    pub beta: Option<f64>,
+    pub hidden: Option<usize>,
+    pub sensor_layers: Option<Vec<usize>>,
+    pub steps_per_estimate: Option<usize>,
+    pub episodes: Option<EpisodeMode>,
+    pub baseline: Option<Baseline>,
+    pub rewards: Option<Rewards>,
+    pub optimizer: Option<OptimizerSpec>,
+    pub runs: Option<usize>,
+    pub seed: Option<u64>,
+    pub evaluation_episodes: Option<usize>,
+    pub max_episode_steps: Option<usize>,
+    /// Initial weights are drawn from U(-x, x); default 0.1.
+    pub initial_weight_range: Option<f64>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizerSpec {
+    pub initial_step: Option<f64>,
+    pub gradient_tolerance: Option<f64>,
+    pub max_updates: Option<u64>,
+    pub line_search_tries: Option<u32>,
+    /// `null` disables the test; absent takes the default (on for 2+ agents).
+    #[serde(default, deserialize_with = "present")]
+    pub reward_convergence: Option<Option<RewardConvergence>>,
+}
+
+/// Distinguishes an explicit `null` (Some(None)) from an absent field (None).
+fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<RewardConvergence>>, D::Error> {
+    Option::<RewardConvergence>::deserialize(d).map(Some)
+}
+
+/// The map as stored in a resolved experiment.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum MapSource {
+    Preset(String),
+    Rows { rows: Vec<String> },
+}
+
+/// A validated experiment: every field concrete. Serialises to a spec that
+/// validates back to itself.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: Option<String>,
+    pub map: MapSource,
+    pub agents: usize,
+    /// Default: `local` for one agent, `combined` (the thesis's best) for more.
+    pub reward: RewardScheme,
+    /// Default: `none` for one agent, `relative` (the thesis's) for more.
+    pub observe_others: ObserveOthers,
+    pub beta: f64,
+    /// Default by max(W,H) <= 3 / <= 6 / larger: 12/24/48 for one agent,
+    /// 16/32/64 for two or more (thesis 5.1, 5.2).
+    pub hidden: usize,
+    /// Default: 3x3 [1,1], 6x6 [1,2,2], 8x8 [1,1,2,3]; elsewhere the same
+    /// prefix by size, the last layer making the sum max(W,H)-1.
+    pub sensor_layers: Vec<usize>,
+    /// Default: 100 for one agent; 100/200/400 by size for more.
+    pub steps_per_estimate: usize,
+    pub episodes: EpisodeMode,
+    pub baseline: Baseline,
+    pub rewards: Rewards,
+    pub optimizer: ConjSettings,
+    pub runs: usize,
+    pub seed: u64,
+    pub evaluation_episodes: usize,
+    /// Evaluation episode cap. Default 32 x W x H.
+    pub max_episode_steps: usize,
+    pub initial_weight_range: f64,
+}
+
+fn size_class(map: &Map) -> usize {
+    match map.width().max(map.height()) {
+        0..=3 => 0,
+        4..=6 => 1,
+        _ => 2,
+    }
+}
+
+fn check_range<T: PartialOrd + fmt::Display + Copy>(field: &str, v: T, lo: T, hi: T) -> Result<T, SpecError> {
+    if v < lo || v > hi {
+        return Err(err(field, v, format!("must be between {lo} and {hi}")));
+    }
+    Ok(v)
+}
+
+fn check_finite(field: &str, v: f64) -> Result<f64, SpecError> {
+    if !v.is_finite() {
+        return Err(err(field, v, "must be a finite number"));
+    }
+    Ok(v)
+}
+
+fn resolve_map(value: Option<&Value>) -> Result<(MapSource, Map), SpecError> {
+    let presets = PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ");
+    match value {
+        None | Some(Value::Null) => Err(err("map", "", format!("is required: a preset ({presets}) or {{\"rows\": [...]}}"))),
+        Some(Value::String(name)) => match Map::preset(name) {
+            Some(map) => Ok((MapSource::Preset(name.clone()), map)),
+            None => Err(err("map", format!("{name:?}"), format!("unknown preset; known: {presets}"))),
+        },
+        Some(Value::Object(obj)) => {
+            if let Some(key) = obj.keys().find(|k| k.as_str() != "rows") {
+                return Err(err(&format!("map.{key}"), "", "unknown field; a map object has only \"rows\""));
+            }
+            let rows = match obj.get("rows") {
+                Some(Value::Array(rows)) => rows,
+                _ => return Err(err("map.rows", "", "must be an array of strings such as \"#..#\"")),
+            };
+            let mut text = Vec::with_capacity(rows.len());
+            for (i, row) in rows.iter().enumerate() {
+                match row {
+                    Value::String(s) => text.push(s.clone()),
+                    other => return Err(err(&format!("map.rows[{i}]"), other, "must be a string of '#' and '.'")),
+                }
+            }
+            let map = Map::from_rows(&text).map_err(|e| err("map.rows", "", e.to_string()))?;
+            Ok((MapSource::Rows { rows: text }, map))
+        }
+        Some(other) => Err(err("map", other, format!("must be a preset name ({presets}) or {{\"rows\": [...]}}"))),
+    }
+}
+
+impl ExperimentSpec {
+    /// Parses JSON; type errors and unknown fields name their field.
+    pub fn from_json(text: &str) -> Result<ExperimentSpec, SpecError> {
+        let de = &mut serde_json::Deserializer::from_str(text);
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let message = inner.to_string();
+            // serde reports unknown fields at the parent's path; name the field itself.
+            let field = match message.strip_prefix("unknown field `").and_then(|m| m.split('`').next()) {
+                Some(name) if path == "." => name.to_string(),
+                Some(name) => format!("{path}.{name}"),
+                None if path == "." => String::new(),
+                None => path,
+            };
+            let rule = if inner.is_syntax() || inner.is_eof() {
+                format!("the body is not valid JSON: {message}")
+            } else {
+                message
+            };
+            SpecError { field, value: String::new(), rule }
+        })
+    }
+
+    /// Validates and fills in defaults.
+    pub fn resolve(&self) -> Result<Experiment, SpecError> {
+        let (map_source, map) = resolve_map(self.map.as_ref())?;
+        if let Some(name) = &self.name {
+            if name.chars().count() > 200 {
+                return Err(err("name", format!("{} characters", name.chars().count()), "must be at most 200 characters"));
+            }
+            if name.chars().any(char::is_control) {
+                return Err(err("name", format!("{name:?}"), "must not contain control characters"));
+            }
+        }
+        let agents = check_range("agents", self.agents.unwrap_or(1), 1, 8)?;
+        let class = size_class(&map);
+        let multi = agents > 1;
+        let reward = self.reward.unwrap_or(if multi { RewardScheme::Combined } else { RewardScheme::Local });
+        let observe_others =
+            self.observe_others.unwrap_or(if multi { ObserveOthers::Relative } else { ObserveOthers::None });
+        let beta = check_finite("beta", self.beta.unwrap_or(0.95))?;
+        if !(0.0..1.0).contains(&beta) {
+            return Err(err("beta", beta, "must be at least 0 and below 1"));
+        }
+        let default_hidden = if multi { [16, 32, 64][class] } else { [12, 24, 48][class] };
+        let hidden = check_range("hidden", self.hidden.unwrap_or(default_hidden), 1, 512)?;
+        let sensor_layers = match &self.sensor_layers {
+            None => default_layers(&map),
+            Some(layers) => {
+                if layers.is_empty() || layers.len() > 8 {
+                    return Err(err("sensor_layers", format!("{layers:?}"), "must hold 1 to 8 layer lengths"));
+                }
+                for (i, &l) in layers.iter().enumerate() {
+                    check_range(&format!("sensor_layers[{i}]"), l, 1, 64)?;
+                }
+                layers.clone()
+            }
+        };
+        let default_t = if multi { [100, 200, 400][class] } else { 100 };
+        let steps_per_estimate = check_range("steps_per_estimate", self.steps_per_estimate.unwrap_or(default_t), 1, 1_000_000)?;
+        let rewards = self.rewards.unwrap_or_default();
+        for (field, v) in [
+            ("rewards.step", rewards.step),
+            ("rewards.off_map", rewards.off_map),
+            ("rewards.search", rewards.search),
+            ("rewards.terminal", rewards.terminal),
+        ] {
+            check_finite(field, v)?;
+            if v.abs() > 1e6 {
+                return Err(err(field, v, "must be between -1000000 and 1000000"));
+            }
+        }
+        let opt = self.optimizer.clone().unwrap_or_default();
+        let initial_step = check_finite("optimizer.initial_step", opt.initial_step.unwrap_or(0.01))?;
+        if initial_step <= 0.0 || initial_step > 1000.0 {
+            return Err(err("optimizer.initial_step", initial_step, "must be above 0 and at most 1000"));
+        }
+        let gradient_tolerance = check_finite("optimizer.gradient_tolerance", opt.gradient_tolerance.unwrap_or(1e-4))?;
+        if gradient_tolerance < 0.0 {
+            return Err(err("optimizer.gradient_tolerance", gradient_tolerance, "must be at least 0"));
+        }
+        let max_updates = check_range("optimizer.max_updates", opt.max_updates.unwrap_or(10_000), 1, 1_000_000)?;
+        let line_search_tries = check_range("optimizer.line_search_tries", opt.line_search_tries.unwrap_or(4), 1, 30)?;
+        let reward_convergence = match opt.reward_convergence {
+            None => multi.then_some(RewardConvergence { window: 200, tolerance: 0.01 }),
+            Some(rc) => rc,
+        };
+        if let Some(rc) = reward_convergence {
+            check_range("optimizer.reward_convergence.window", rc.window, 1, 100_000)?;
+            let tol = check_finite("optimizer.reward_convergence.tolerance", rc.tolerance)?;
+            if tol < 0.0 {
+                return Err(err("optimizer.reward_convergence.tolerance", tol, "must be at least 0"));
+            }
+        }
+        let runs = check_range("runs", self.runs.unwrap_or(10), 1, 100)?;
+        let evaluation_episodes = check_range("evaluation_episodes", self.evaluation_episodes.unwrap_or(1000), 1, 100_000)?;
+        let max_episode_steps =
+            check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * map.cells()), 1, 1_000_000)?;
+        let initial_weight_range = check_finite("initial_weight_range", self.initial_weight_range.unwrap_or(0.1))?;
+        if initial_weight_range <= 0.0 || initial_weight_range > 10.0 {
+            return Err(err("initial_weight_range", initial_weight_range, "must be above 0 and at most 10"));
+        }
+        Ok(Experiment {
+            name: self.name.clone(),
+            map: map_source,
+            agents,
+            reward,
+            observe_others,
+            beta,
+            hidden,
+            sensor_layers,
+            steps_per_estimate,
+            episodes: self.episodes.unwrap_or(EpisodeMode::Repeating),
+            baseline: self.baseline.unwrap_or(Baseline::None),
+            rewards,
+            optimizer: ConjSettings { initial_step, gradient_tolerance, max_updates, line_search_tries, reward_convergence },
+            runs,
+            seed: self.seed.unwrap_or(1),
+            evaluation_episodes,
+            max_episode_steps,
+            initial_weight_range,
+        })
+    }
+}
+
+impl Experiment {
+    /// Parses and validates a JSON spec in one go.
+    pub fn from_json(text: &str) -> Result<Experiment, SpecError> {
+        ExperimentSpec::from_json(text)?.resolve()
+    }
+
+    pub fn map(&self) -> Map {
+        match &self.map {
+            MapSource::Preset(name) => Map::preset(name),
+            MapSource::Rows { rows } => Map::from_rows(rows).ok(),
+        }
+        .unwrap_or_else(|| unreachable!("validated at resolve"))
+    }
+
+    /// A display name: the given name, else "<map> <agents>x <reward>".
+    pub fn label(&self) -> String {
+        self.name.clone().unwrap_or_else(|| {
+            let map = match &self.map {
+                MapSource::Preset(n) => n.clone(),
+                MapSource::Rows { rows } => format!("{}x{} map", rows.first().map_or(0, |r| r.len()), rows.len()),
+            };
+            format!("{map}, {} agent(s), {:?} reward", self.agents, self.reward).to_lowercase()
+        })
+    }
+
+    /// Builds the immutable problem (sensor tables etc.).
+    pub fn problem(&self) -> Problem {
+        let map = self.map();
+        let sensor = Sensor::new(&map, &self.sensor_layers, self.observe_others, self.agents);
+        let shape = Shape { inputs: sensor.input_len(), hidden: self.hidden };
+        Problem {
+            world: World::new(map, self.agents, self.rewards, self.reward),
+            sensor,
+            shape,
+            beta: self.beta,
+            steps_per_estimate: self.steps_per_estimate,
+            episodes: self.episodes,
+            baseline: self.baseline,
+            max_episode_steps: self.max_episode_steps,
+            init_scale: self.initial_weight_range,
+        }
+    }
+
+    /// The seed of run `index` (0-based): `seed + index`, so a single run can
+    /// be repeated alone with `runs: 1` and that seed.
+    pub fn run_seed(&self, index: usize) -> u64 {
+        self.seed.wrapping_add(index as u64)
+    }
+}

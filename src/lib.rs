@@ -1,0 +1,10 @@
+//! sweep: trains cooperative search policies for robot teams with the
+//! policy-gradient methods of D. Martin's thesis (GPOMDP estimates inside
+//! CONJPOMDP conjugate-gradient search) and serves the result.
+//!
+//! - [`engine`]: the numerical engine (no async, no I/O), embeddable on a robot;
+//! - [`cli`]: the `sweep` command line.
+
+pub mod cli;
+pub mod reproduce;
+pub mod engine;
