@@ -8,7 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::env::EnvState;
-use super::policy::{self, OUTPUTS};
+use super::policy::{self, OUTPUTS, Policy};
 use super::problem::Problem;
 use super::rng::Rng;
 
@@ -51,12 +51,12 @@ impl<'p> Evaluator<'p> {
     }
 
     /// Every agent's action in the current state.
-    fn choose_actions(&mut self, theta: &[f64], choice: ActionChoice, rng: &mut Rng) {
+    fn choose_actions(&mut self, net: &Policy, choice: ActionChoice, rng: &mut Rng) {
         let p = self.problem;
         let mut probs = [0.0; OUTPUTS];
         for a in 0..p.world.agents {
             p.sensor.observe(&self.env.values, &self.env.positions, a, &mut self.x);
-            p.shape.forward(theta, &self.x, &mut self.hidden, &mut probs);
+            net.forward(&self.x, &mut self.hidden, &mut probs);
             self.actions[a] = match choice {
                 ActionChoice::Sampled => policy::sample(&probs, rng),
                 ActionChoice::Greedy => policy::greedy(&probs),
@@ -66,7 +66,7 @@ impl<'p> Evaluator<'p> {
 
     /// Plays one episode from the current start; returns (steps, mean
     /// discounted return over agents, capped).
-    fn play(&mut self, theta: &[f64], choice: ActionChoice, rng: &mut Rng) -> (usize, f64, bool) {
+    fn play(&mut self, net: &Policy, choice: ActionChoice, rng: &mut Rng) -> (usize, f64, bool) {
         let p = self.problem;
         let n = p.world.agents;
         let mut ret = 0.0;
@@ -75,7 +75,7 @@ impl<'p> Evaluator<'p> {
             if self.env.steps >= p.max_episode_steps {
                 return (self.env.steps, ret, true);
             }
-            self.choose_actions(theta, choice, rng);
+            self.choose_actions(net, choice, rng);
             self.env.step(&p.world, &self.actions, &mut self.rewards);
             ret += discount * self.rewards.iter().sum::<f64>() / n as f64;
             discount *= p.beta;
@@ -85,10 +85,11 @@ impl<'p> Evaluator<'p> {
 
     /// `episodes` episodes from random starts drawn from `rng`.
     pub fn evaluate(&mut self, theta: &[f64], episodes: usize, choice: ActionChoice, rng: &mut Rng) -> EvalStats {
+        let net = Policy::new(self.problem.shape, theta);
         let (mut sum, mut sum_sq, mut ret_sum, mut capped) = (0.0, 0.0, 0.0, 0);
         for _ in 0..episodes {
             self.env.reset_random(&self.problem.world, rng);
-            let (steps, ret, cap) = self.play(theta, choice, rng);
+            let (steps, ret, cap) = self.play(&net, choice, rng);
             let s = steps as f64;
             sum += s;
             sum_sq += s * s;
@@ -109,11 +110,12 @@ impl<'p> Evaluator<'p> {
     /// One episode from given start cells; the cells visited step by step
     /// (index 0 is the start), for replays and tests.
     pub fn trajectory(&mut self, theta: &[f64], starts: &[usize], choice: ActionChoice, rng: &mut Rng) -> Vec<Vec<usize>> {
+        let net = Policy::new(self.problem.shape, theta);
         self.env.reset_at(&self.problem.world, starts);
         let mut path = vec![self.env.positions.clone()];
         let p = self.problem;
         while !self.env.done() && self.env.steps < p.max_episode_steps {
-            self.choose_actions(theta, choice, rng);
+            self.choose_actions(&net, choice, rng);
             self.env.step(&p.world, &self.actions, &mut self.rewards);
             path.push(self.env.positions.clone());
         }

@@ -10,7 +10,7 @@
 //! They agree to rounding (tested to 1e-9).
 
 use super::env::EnvState;
-use super::policy::{self, OUTPUTS};
+use super::policy::{self, OUTPUTS, Policy};
 use super::problem::{EpisodeMode, Problem};
 use super::rng::Rng;
 
@@ -60,6 +60,7 @@ pub struct Record {
     /// `true` at the last step of an episode (terminal or cut at T).
     episode_end: Vec<bool>,
     env: Option<EnvState>,
+    policy: Option<Policy>,
     actions_now: Vec<usize>,
     rewards_now: Vec<f64>,
 }
@@ -90,6 +91,13 @@ impl Record {
     pub fn simulate(&mut self, problem: &Problem, theta: &[f64], rng: &mut Rng) -> EstimateStats {
         self.prepare(problem);
         let Some(mut env) = self.env.take() else { unreachable!("prepared above") };
+        let net = match self.policy.take() {
+            Some(mut p) if p.shape() == problem.shape => {
+                p.set_theta(theta);
+                p
+            }
+            _ => Policy::new(problem.shape, theta),
+        };
         let (n, ni, nh) = (self.agents, self.inputs, self.hidden);
         let t_max = problem.steps_per_estimate;
         let mut stats = EstimateStats::default();
@@ -109,7 +117,7 @@ impl Record {
                 let x = &mut self.xs[k * ni..(k + 1) * ni];
                 problem.sensor.observe(&env.values, &env.positions, a, x);
                 let h = &mut self.hs[k * nh..(k + 1) * nh];
-                problem.shape.forward(theta, x, h, &mut self.ps[k]);
+                net.forward(x, h, &mut self.ps[k]);
                 let u = policy::sample(&self.ps[k], rng);
                 self.actions[k] = u as u8;
                 self.actions_now[a] = u;
@@ -139,6 +147,7 @@ impl Record {
         stats.mean_reward = reward_sum / agent_steps;
         stats.mean_return_to_go = self.returns[..t * n].iter().sum::<f64>() / agent_steps;
         self.env = Some(env);
+        self.policy = Some(net);
         stats
     }
 

@@ -18,6 +18,7 @@ pub mod conj;
 pub mod env;
 pub mod eval;
 pub mod experiment;
+pub mod fastmath;
 pub mod gpomdp;
 pub mod map;
 pub mod optimal;

@@ -6,9 +6,12 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::fastmath;
 use super::rng::Rng;
 
 pub const OUTPUTS: usize = 4;
+/// Largest hidden layer the spec allows (scratch buffers are sized by it).
+pub const MAX_HIDDEN: usize = 512;
 
 /// Sizes of the network; theta's length follows from them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,29 +45,6 @@ impl Shape {
         (0..self.params()).map(|_| rng.uniform_in(-scale, scale)).collect()
     }
 
-    /// Forward pass: hidden activations into `hidden`, action probabilities
-    /// into `probs`.
-    #[inline]
-    pub fn forward(&self, theta: &[f64], x: &[f64], hidden: &mut [f64], probs: &mut [f64; OUTPUTS]) {
-        debug_assert_eq!(theta.len(), self.params());
-        debug_assert_eq!(x.len(), self.inputs);
-        let w1 = &theta[self.w1()];
-        let b1 = &theta[self.b1()];
-        for (j, hj) in hidden.iter_mut().enumerate().take(self.hidden) {
-            let row = &w1[j * self.inputs..(j + 1) * self.inputs];
-            let v: f64 = row.iter().zip(x).map(|(w, xi)| w * xi).sum::<f64>() + b1[j];
-            *hj = v.tanh();
-        }
-        let w2 = &theta[self.w2()];
-        let b2 = &theta[self.b2()];
-        let mut logits = [0.0; OUTPUTS];
-        for (k, lk) in logits.iter_mut().enumerate() {
-            let row = &w2[k * self.hidden..(k + 1) * self.hidden];
-            *lk = row.iter().zip(hidden.iter()).map(|(w, h)| w * h).sum::<f64>() + b2[k];
-        }
-        softmax(&logits, probs);
-    }
-
     /// Adds `weight * grad log mu_action(theta, x)` to `grad` (eqs. 4.10 and
     /// 4.11), given the forward pass's `hidden` and `probs`.
     #[inline]
@@ -84,33 +64,111 @@ impl Shape {
             dlogit[k] = weight * (f64::from(u8::from(k == action)) - probs[k]);
         }
         let (h, inputs) = (self.hidden, self.inputs);
+        let hidden = &hidden[..h];
         let w2 = &theta[self.w2()];
-        {
-            let g_w2 = &mut grad[self.w2()];
-            for k in 0..OUTPUTS {
-                let row = &mut g_w2[k * h..(k + 1) * h];
-                for (g, hj) in row.iter_mut().zip(hidden) {
-                    *g += dlogit[k] * hj;
-                }
+        let (g_w1, rest) = grad.split_at_mut(h * inputs);
+        let (g_b1, rest) = rest.split_at_mut(h);
+        let (g_w2, g_b2) = rest.split_at_mut(OUTPUTS * h);
+        // Hidden layer (eq. 4.11): dh_j = sum_k ([k == u] - p_k) W2[k,j] (1 - h_j^2);
+        // summed output by output so that every loop is a vectorisable axpy.
+        let mut dh_buf = [0.0f64; MAX_HIDDEN];
+        let dh = &mut dh_buf[..h];
+        for k in 0..OUTPUTS {
+            let d = dlogit[k];
+            let w2_row = &w2[k * h..(k + 1) * h];
+            for (b, w) in dh.iter_mut().zip(w2_row) {
+                *b += d * w;
+            }
+            for (g, hj) in g_w2[k * h..(k + 1) * h].iter_mut().zip(hidden) {
+                *g += d * hj;
+            }
+            g_b2[k] += d;
+        }
+        for ((b, g), hj) in dh.iter_mut().zip(g_b1.iter_mut()).zip(hidden) {
+            *b *= 1.0 - hj * hj;
+            *g += *b;
+        }
+        for (j, &dj) in dh.iter().enumerate() {
+            for (g, xi) in g_w1[j * inputs..(j + 1) * inputs].iter_mut().zip(x) {
+                *g += dj * xi;
             }
         }
-        {
-            let g_b2 = &mut grad[self.b2()];
-            for k in 0..OUTPUTS {
-                g_b2[k] += dlogit[k];
-            }
-        }
-        // Hidden layer (eq. 4.11): sum_k ([k == u] - p_k) W2[k,j] (1 - h_j^2) x_i.
-        let (g_w1, g_b1) = grad[..self.b1().end].split_at_mut(h * inputs);
+    }
+}
+
+/// A network ready to run: the parameters plus a column-major copy of W1,
+/// so that the hidden layer is computed as I vectorised axpy passes of length
+/// H (no horizontal sums). Rebuild with [`Policy::set_theta`] when theta moves.
+#[derive(Clone, Debug)]
+pub struct Policy {
+    shape: Shape,
+    theta: Vec<f64>,
+    /// W1 transposed: `w1t[i * H + j] = W1[j, i]`.
+    w1t: Vec<f64>,
+}
+
+impl Policy {
+    pub fn new(shape: Shape, theta: &[f64]) -> Policy {
+        let mut p = Policy { shape, theta: Vec::new(), w1t: vec![0.0; shape.hidden * shape.inputs] };
+        p.set_theta(theta);
+        p
+    }
+
+    pub fn set_theta(&mut self, theta: &[f64]) {
+        debug_assert_eq!(theta.len(), self.shape.params());
+        self.theta.clear();
+        self.theta.extend_from_slice(theta);
+        let (h, i) = (self.shape.hidden, self.shape.inputs);
+        let w1 = &theta[self.shape.w1()];
         for j in 0..h {
-            let back: f64 = (0..OUTPUTS).map(|k| dlogit[k] * w2[k * h + j]).sum();
-            let dh = back * (1.0 - hidden[j] * hidden[j]);
-            g_b1[j] += dh;
-            let row = &mut g_w1[j * inputs..(j + 1) * inputs];
-            for (g, xi) in row.iter_mut().zip(x) {
-                *g += dh * xi;
+            for k in 0..i {
+                self.w1t[k * h + j] = w1[j * i + k];
             }
         }
+    }
+
+    pub fn shape(&self) -> Shape {
+        self.shape
+    }
+    pub fn theta(&self) -> &[f64] {
+        &self.theta
+    }
+
+    /// Forward pass: hidden activations into `hidden`, action probabilities
+    /// into `probs`.
+    #[inline]
+    pub fn forward(&self, x: &[f64], hidden: &mut [f64], probs: &mut [f64; OUTPUTS]) {
+        let s = &self.shape;
+        debug_assert_eq!(x.len(), s.inputs);
+        let hidden = &mut hidden[..s.hidden];
+        hidden.copy_from_slice(&self.theta[s.b1()]);
+        for (i, &xi) in x.iter().enumerate() {
+            // Features outside the grid are exactly 0: nothing to add.
+            if xi == 0.0 {
+                continue;
+            }
+            let col = &self.w1t[i * s.hidden..(i + 1) * s.hidden];
+            for (hj, w) in hidden.iter_mut().zip(col) {
+                *hj += xi * w;
+            }
+        }
+        // A separate pass so that the tanh kernel vectorises across nodes.
+        for hj in hidden.iter_mut() {
+            *hj = fastmath::tanh(*hj);
+        }
+        let w2 = &self.theta[s.w2()];
+        let b2 = &self.theta[s.b2()];
+        let mut logits = [0.0; OUTPUTS];
+        for (k, lk) in logits.iter_mut().enumerate() {
+            *lk = fastmath::dot(&w2[k * s.hidden..(k + 1) * s.hidden], hidden) + b2[k];
+        }
+        softmax(&logits, probs);
+    }
+
+    /// Adds `weight * grad log mu_action(theta, x)` to `grad`.
+    #[inline]
+    pub fn add_score(&self, x: &[f64], hidden: &[f64], probs: &[f64; OUTPUTS], action: usize, weight: f64, grad: &mut [f64]) {
+        self.shape.add_score(&self.theta, x, hidden, probs, action, weight, grad);
     }
 }
 
@@ -120,7 +178,7 @@ pub fn softmax(logits: &[f64; OUTPUTS], probs: &mut [f64; OUTPUTS]) {
     let max = logits.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let mut sum = 0.0;
     for k in 0..OUTPUTS {
-        probs[k] = (logits[k] - max).exp();
+        probs[k] = fastmath::exp(logits[k] - max);
         sum += probs[k];
     }
     let inv = 1.0 / sum;
@@ -160,7 +218,7 @@ mod tests {
     fn log_mu(shape: &Shape, theta: &[f64], x: &[f64], action: usize) -> f64 {
         let mut h = vec![0.0; shape.hidden];
         let mut p = [0.0; OUTPUTS];
-        shape.forward(theta, x, &mut h, &mut p);
+        Policy::new(*shape, theta).forward(x, &mut h, &mut p);
         p[action].ln()
     }
 
@@ -178,7 +236,7 @@ mod tests {
             let action = rng.below(4) as usize;
             let mut h = vec![0.0; shape.hidden];
             let mut p = [0.0; OUTPUTS];
-            shape.forward(&theta, &x, &mut h, &mut p);
+            Policy::new(shape, &theta).forward(&x, &mut h, &mut p);
             let mut grad = vec![0.0; shape.params()];
             shape.add_score(&theta, &x, &h, &p, action, 1.0, &mut grad);
             let eps = 1e-5;
