@@ -182,7 +182,7 @@ impl<'p> Trainer<'p> {
             Baseline::Current => stats.mean_return_to_go,
         };
         let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
-        fast_estimate(self.problem, theta, &self.record, b, out);
+        fast_estimate(self.problem, theta, &mut self.record, b, out);
         self.state.previous_baseline = stats.mean_return_to_go;
         self.state.filtered_baseline = Some(match self.state.filtered_baseline {
             None => stats.mean_return_to_go,

@@ -21,6 +21,9 @@ pub struct EvalStats {
     pub capped_episodes: usize,
 }
 
+/// Greedy evaluation enumerates every start tuple up to this many.
+pub const EXHAUSTIVE_STARTS: usize = 4096;
+
 /// How actions are chosen during evaluation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ActionChoice {
@@ -71,9 +74,20 @@ impl<'p> Evaluator<'p> {
         let n = p.world.agents;
         let mut ret = 0.0;
         let mut discount = 1.0;
+        // A greedy policy is deterministic: once it goes more steps without
+        // searching anything than there are position tuples, a state has
+        // repeated and it loops forever. Stop there and count it as capped.
+        let stall_limit = p.world.map.cells().saturating_pow(n as u32);
+        let (mut last_progress, mut remaining) = (0, self.env.remaining);
         while !self.env.done() {
             if self.env.steps >= p.max_episode_steps {
                 return (self.env.steps, ret, true);
+            }
+            if self.env.remaining < remaining {
+                (last_progress, remaining) = (self.env.steps, self.env.remaining);
+            }
+            if choice == ActionChoice::Greedy && self.env.steps - last_progress > stall_limit {
+                return (p.max_episode_steps, ret, true);
             }
             self.choose_actions(net, choice, rng);
             self.env.step(&p.world, &self.actions, &mut self.rewards);
@@ -103,6 +117,42 @@ impl<'p> Evaluator<'p> {
             mean_steps: mean,
             std_steps: (sum_sq / n - mean * mean).max(0.0).sqrt(),
             mean_discounted_return: ret_sum / n,
+            capped_episodes: capped,
+        }
+    }
+
+    /// Greedy evaluation: from every start tuple when there are at most
+    /// `EXHAUSTIVE_STARTS` of them (the exact average of a deterministic
+    /// policy), else from `episodes` random starts.
+    pub fn evaluate_greedy(&mut self, theta: &[f64], episodes: usize, rng: &mut Rng) -> EvalStats {
+        let p = self.problem;
+        let (cells, n) = (p.world.map.cells(), p.world.agents);
+        let tuples = cells.checked_pow(n as u32).filter(|&t| t <= EXHAUSTIVE_STARTS);
+        let Some(tuples) = tuples else {
+            return self.evaluate(theta, episodes, ActionChoice::Greedy, rng);
+        };
+        let net = Policy::new(p.shape, theta);
+        let (mut sum, mut sum_sq, mut ret_sum, mut capped) = (0.0, 0.0, 0.0, 0);
+        let mut starts = vec![0; n];
+        for t in 0..tuples {
+            for (a, s) in starts.iter_mut().enumerate() {
+                *s = (t / cells.pow(a as u32)) % cells;
+            }
+            self.env.reset_at(&p.world, &starts);
+            let (steps, ret, cap) = self.play(&net, ActionChoice::Greedy, rng);
+            let s = steps as f64;
+            sum += s;
+            sum_sq += s * s;
+            ret_sum += ret;
+            capped += usize::from(cap);
+        }
+        let count = tuples as f64;
+        let mean = sum / count;
+        EvalStats {
+            episodes: tuples,
+            mean_steps: mean,
+            std_steps: (sum_sq / count - mean * mean).max(0.0).sqrt(),
+            mean_discounted_return: ret_sum / count,
             capped_episodes: capped,
         }
     }

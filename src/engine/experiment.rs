@@ -107,7 +107,7 @@ pub fn evaluate_policy(problem: &Problem, experiment: &Experiment, seed: u64, th
     let mut evaluator = Evaluator::new(problem);
     let episodes = experiment.evaluation_episodes;
     let sampled = evaluator.evaluate(theta, episodes, ActionChoice::Sampled, &mut Rng::new(seed, 1));
-    let greedy = evaluator.evaluate(theta, episodes, ActionChoice::Greedy, &mut Rng::new(seed, 2));
+    let greedy = evaluator.evaluate_greedy(theta, episodes, &mut Rng::new(seed, 2));
     (sampled, greedy)
 }
 

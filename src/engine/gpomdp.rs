@@ -63,6 +63,9 @@ pub struct Record {
     policy: Option<Policy>,
     actions_now: Vec<usize>,
     rewards_now: Vec<f64>,
+    /// Fast-form scratch: weighted d log mu / d logit and d / d hidden-input.
+    dlogits: Vec<f64>,
+    dhs: Vec<f64>,
 }
 
 impl Record {
@@ -169,18 +172,72 @@ impl Record {
 }
 
 /// Fast form: Delta = 1/(T N) sum_{t,n} score_{t,n} (J_n(t+1) - b).
-pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &Record, baseline: f64, grad: &mut [f64]) {
-    grad.fill(0.0);
-    let (n, ni, nh) = (record.agents, record.inputs, record.hidden);
-    for k in 0..record.steps * n {
+///
+/// The score is linear in its weight, so each record's weighted output and
+/// hidden deltas are formed first and the weight gradients become two small
+/// matrix products (deltas^T x activations) with register-blocked sums.
+pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, baseline: f64, grad: &mut [f64]) {
+    let shape = problem.shape;
+    let (ni, nh) = (record.inputs, record.hidden);
+    let rows = record.steps * record.agents;
+    record.dlogits.resize(rows * OUTPUTS, 0.0);
+    record.dhs.resize(rows * nh, 0.0);
+    let w2 = &theta[shape.w2()];
+    let (g_w1, rest) = grad.split_at_mut(nh * ni);
+    let (g_b1, rest) = rest.split_at_mut(nh);
+    let (g_w2, g_b2) = rest.split_at_mut(OUTPUTS * nh);
+    g_b1.fill(0.0);
+    g_b2.fill(0.0);
+    for k in 0..rows {
         let weight = record.returns[k] - baseline;
-        let x = &record.xs[k * ni..(k + 1) * ni];
-        let h = &record.hs[k * nh..(k + 1) * nh];
         let u = usize::from(record.actions[k]);
-        problem.shape.add_score(theta, x, h, &record.ps[k], u, weight, grad);
+        let dl = &mut record.dlogits[k * OUTPUTS..(k + 1) * OUTPUTS];
+        for o in 0..OUTPUTS {
+            dl[o] = weight * (f64::from(u8::from(o == u)) - record.ps[k][o]);
+            g_b2[o] += dl[o];
+        }
+        let dh = &mut record.dhs[k * nh..(k + 1) * nh];
+        dh.fill(0.0);
+        for o in 0..OUTPUTS {
+            for (d, w) in dh.iter_mut().zip(&w2[o * nh..(o + 1) * nh]) {
+                *d += dl[o] * w;
+            }
+        }
+        let h = &record.hs[k * nh..(k + 1) * nh];
+        for ((d, hj), g) in dh.iter_mut().zip(h).zip(g_b1.iter_mut()) {
+            *d *= 1.0 - hj * hj;
+            *g += *d;
+        }
     }
-    let scale = 1.0 / (record.steps.max(1) * n) as f64;
+    outer_sum(g_w2, &record.dlogits, &record.hs[..rows * nh], rows, OUTPUTS, nh);
+    outer_sum(g_w1, &record.dhs, &record.xs[..rows * ni], rows, nh, ni);
+    let scale = 1.0 / (record.steps.max(1) * record.agents) as f64;
     grad.iter_mut().for_each(|g| *g *= scale);
+}
+
+/// out[r][c] = sum_k a[k][r] b[k][c] for a (n x rows), b (n x cols); the
+/// accumulators of 8 columns stay in registers over k.
+fn outer_sum(out: &mut [f64], a: &[f64], b: &[f64], n: usize, rows: usize, cols: usize) {
+    for r in 0..rows {
+        for c0 in (0..cols).step_by(8) {
+            let width = (cols - c0).min(8);
+            let mut acc = [0.0f64; 8];
+            for k in 0..n {
+                let ar = a[k * rows + r];
+                let bk = &b[k * cols + c0..k * cols + c0 + width];
+                if width == 8 {
+                    for q in 0..8 {
+                        acc[q] += ar * bk[q];
+                    }
+                } else {
+                    for q in 0..width {
+                        acc[q] += ar * bk[q];
+                    }
+                }
+            }
+            out[r * cols + c0..r * cols + c0 + width].copy_from_slice(&acc[..width]);
+        }
+    }
 }
 
 /// Reference form: Algorithm 1 with one trace per agent and eq. 4.12; the

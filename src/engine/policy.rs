@@ -24,18 +24,18 @@ impl Shape {
     pub fn params(&self) -> usize {
         self.hidden * self.inputs + self.hidden + OUTPUTS * self.hidden + OUTPUTS
     }
-    fn w1(&self) -> std::ops::Range<usize> {
+    pub fn w1(&self) -> std::ops::Range<usize> {
         0..self.hidden * self.inputs
     }
-    fn b1(&self) -> std::ops::Range<usize> {
+    pub fn b1(&self) -> std::ops::Range<usize> {
         let s = self.hidden * self.inputs;
         s..s + self.hidden
     }
-    fn w2(&self) -> std::ops::Range<usize> {
+    pub fn w2(&self) -> std::ops::Range<usize> {
         let s = self.hidden * self.inputs + self.hidden;
         s..s + OUTPUTS * self.hidden
     }
-    fn b2(&self) -> std::ops::Range<usize> {
+    pub fn b2(&self) -> std::ops::Range<usize> {
         let s = self.hidden * self.inputs + self.hidden + OUTPUTS * self.hidden;
         s..s + OUTPUTS
     }

@@ -182,18 +182,17 @@ fn resolve_map(value: Option<&Value>) -> Result<(MapSource, Map), SpecError> {
 impl ExperimentSpec {
     /// Parses JSON; type errors and unknown fields name their field.
     pub fn from_json(text: &str) -> Result<ExperimentSpec, SpecError> {
+        // serde would accept a struct written as an array; a spec is an object.
+        if !text.trim_start().starts_with('{') {
+            return Err(err("", "", "the spec must be a JSON object such as {\"map\": \"thesis-6x6\"}"));
+        }
         let de = &mut serde_json::Deserializer::from_str(text);
         serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
             let inner = e.into_inner();
             let message = inner.to_string();
-            // serde reports unknown fields at the parent's path; name the field itself.
-            let field = match message.strip_prefix("unknown field `").and_then(|m| m.split('`').next()) {
-                Some(name) if path == "." => name.to_string(),
-                Some(name) => format!("{path}.{name}"),
-                None if path == "." => String::new(),
-                None => path,
-            };
+            // The path names the offending field itself (unknown ones included).
+            let field = if path == "." || inner.is_syntax() || inner.is_eof() { String::new() } else { path };
             let rule = if inner.is_syntax() || inner.is_eof() {
                 format!("the body is not valid JSON: {message}")
             } else {

@@ -1,0 +1,127 @@
+//! Engine properties: trace vs fast form, determinism across thread counts,
+//! stop/serialise/resume, evaluation.
+
+use sweep::engine::conj::{CurvePoint, Trainer, TrainingState};
+use sweep::engine::experiment::{Quiet, run_experiment};
+use sweep::engine::gpomdp::{Record, fast_estimate, trace_estimate};
+use sweep::engine::rng::Rng;
+use sweep::engine::spec::Experiment;
+
+fn experiment(json: &str) -> Experiment {
+    Experiment::from_json(json).unwrap_or_else(|e| panic!("test spec {json}: {e}"))
+}
+
+/// The fast form equals Algorithm 1's trace form (with eq. 4.12 for several
+/// agents and the baseline term) to 1e-9 relative to the gradient's size.
+#[test]
+fn fast_form_equals_trace_form() {
+    let specs = [
+        r#"{"map": "thesis-3x3"}"#,
+        r#"{"map": "thesis-6x6", "episodes": "non_repeating"}"#,
+        r#"{"map": "thesis-8x8", "steps_per_estimate": 300}"#,
+        r#"{"map": "thesis-6x6", "agents": 2, "reward": "global"}"#,
+        r#"{"map": "thesis-3x3", "agents": 2, "reward": "local", "observe_others": "density"}"#,
+        r#"{"map": "thesis-8x8", "agents": 3, "reward": "combined", "beta": 0.5}"#,
+    ];
+    let mut rng = Rng::new(9, 0);
+    for spec in specs {
+        let problem = experiment(spec).problem();
+        for (scale, baseline) in [(0.1, 0.0), (1.0, 1.7), (3.0, -0.4)] {
+            let theta = problem.shape.init(scale, &mut rng);
+            let mut record = Record::default();
+            record.simulate(&problem, &theta, &mut rng);
+            let mut fast = vec![0.0; problem.shape.params()];
+            let mut trace = vec![0.0; problem.shape.params()];
+            fast_estimate(&problem, &theta, &mut record, baseline, &mut fast);
+            trace_estimate(&problem, &theta, &record, baseline, &mut trace);
+            let size = trace.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            let diff = fast.iter().zip(&trace).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(size > 0.0, "{spec}: zero gradient");
+            assert!(diff <= 1e-9 * size, "{spec} scale {scale}: max diff {diff:e} vs size {size:e}");
+        }
+    }
+}
+
+fn comparable(json: &str) -> serde_json::Value {
+    let mut v: serde_json::Value = serde_json::from_str(json).unwrap_or_default();
+    v["wall_seconds"] = serde_json::Value::Null;
+    v
+}
+
+#[test]
+fn same_result_whatever_the_thread_count() {
+    let exp = experiment(r#"{"map": "thesis-3x3", "runs": 4, "evaluation_episodes": 100, "optimizer": {"max_updates": 60}}"#);
+    let one = run_experiment(&exp, 1, &Quiet);
+    let three = run_experiment(&exp, 3, &Quiet);
+    let a = comparable(&serde_json::to_string(&one).unwrap_or_default());
+    let b = comparable(&serde_json::to_string(&three).unwrap_or_default());
+    assert_eq!(a, b);
+    for (x, y) in one.runs.iter().zip(&three.runs) {
+        assert_eq!(x.theta, y.theta);
+        assert_eq!(x.curve, y.curve);
+    }
+    // Different seeds give different runs (the test could not pass trivially).
+    assert_ne!(one.runs[0].parameters_sha256, one.runs[1].parameters_sha256);
+}
+
+fn run_to_end(trainer: &mut Trainer<'_>) -> Vec<CurvePoint> {
+    let mut curve = Vec::new();
+    trainer.run(|p| curve.push(*p), || true);
+    curve
+}
+
+/// Stop after k updates, serialise, resume in a new object: the rest of the
+/// run is exactly the uninterrupted run's.
+#[test]
+fn resume_from_bytes_equals_uninterrupted_run() {
+    for spec in [
+        r#"{"map": "thesis-3x3", "baseline": "filtered", "optimizer": {"max_updates": 150}}"#,
+        r#"{"map": "thesis-6x6", "agents": 2, "baseline": "previous", "optimizer": {"max_updates": 80, "reward_convergence": {"window": 10, "tolerance": 0.5}}}"#,
+    ] {
+        let exp = experiment(spec);
+        let problem = exp.problem();
+        let mut whole = Trainer::new(&problem, exp.optimizer, 77);
+        let full_curve = run_to_end(&mut whole);
+        for k in [0usize, 1, 37] {
+            let mut first = Trainer::new(&problem, exp.optimizer, 77);
+            let mut curve: Vec<CurvePoint> = Vec::new();
+            for _ in 0..k {
+                if let Some(p) = first.update() {
+                    curve.push(p);
+                }
+            }
+            let bytes = first.state().to_bytes();
+            drop(first);
+            let mut resumed = Trainer::from_bytes(&problem, exp.optimizer, &bytes).expect("valid state");
+            curve.extend(run_to_end(&mut resumed));
+            assert_eq!(curve, full_curve, "{spec}: resumed after {k}");
+            assert_eq!(resumed.state(), whole.state(), "{spec}: resumed after {k}");
+        }
+    }
+}
+
+#[test]
+fn corrupt_or_mismatched_state_is_refused() {
+    let small = experiment(r#"{"map": "thesis-3x3"}"#).problem();
+    let large = experiment(r#"{"map": "thesis-8x8"}"#).problem();
+    let settings = experiment(r#"{"map": "thesis-3x3"}"#).optimizer;
+    let bytes = Trainer::new(&small, settings, 1).state().to_bytes();
+    assert!(Trainer::from_bytes(&large, settings, &bytes).is_err());
+    assert!(TrainingState::from_bytes(&bytes[..bytes.len() / 2]).is_err());
+    assert!(TrainingState::from_bytes(&[]).is_err());
+    assert!(TrainingState::from_bytes(&[99, 1, 2]).is_err());
+}
+
+/// On the 3x3 map the thesis's method reaches the optimum (SPEC's
+/// independent reading: ~2 000 updates). A short, cheap end-to-end check
+/// that learning happens at all: s falls far below the random policy's.
+#[test]
+fn training_improves_on_the_small_map() {
+    let exp = experiment(r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 300, "optimizer": {"max_updates": 1500}}"#);
+    let report = run_experiment(&exp, 2, &Quiet);
+    let first = report.runs[0].curve.first().map(|p| p.mean_steps).unwrap_or(0.0);
+    assert!(first > 5.0, "random start policy should need many steps, got {first}");
+    assert!(report.summary.mean_steps < 3.3, "{:?}", report.summary);
+    let pct = report.summary.percent_from_optimal.unwrap_or(f64::MAX);
+    assert!(pct < 6.0, "{pct}");
+}
