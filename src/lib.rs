@@ -6,5 +6,5 @@
 //! - [`cli`]: the `sweep` command line.
 
 pub mod cli;
-pub mod reproduce;
 pub mod engine;
+pub mod reproduce;

@@ -21,7 +21,11 @@ use crate::engine::spec::Experiment;
 use crate::reproduce;
 
 #[derive(Parser, Debug)]
-#[command(name = "sweep", version, about = "Train and serve cooperative search policies for robot teams")]
+#[command(
+    name = "sweep",
+    version,
+    about = "Train and serve cooperative search policies for robot teams"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -98,8 +102,17 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Maps { json } => maps(json),
         Command::Optimal { map, agents, json } => optimal_cmd(&map, agents, json),
-        Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),
-        Command::Reproduce { quick, json, compute } => reproduce_cmd(quick, json, compute.threads()),
+        Command::Train {
+            spec,
+            json,
+            curves,
+            compute,
+        } => train(&spec, json, curves, compute.threads()),
+        Command::Reproduce {
+            quick,
+            json,
+            compute,
+        } => reproduce_cmd(quick, json, compute.threads()),
     }
 }
 
@@ -121,7 +134,13 @@ fn maps(json: bool) -> Result<()> {
             "optimal_average_steps": opt.value(),
         }));
         if !json {
-            println!("{name}  {}x{}  {} targets  optimal {:.4} steps", map.width(), map.height(), map.target_count(), opt.value());
+            println!(
+                "{name}  {}x{}  {} targets  optimal {:.4} steps",
+                map.width(),
+                map.height(),
+                map.target_count(),
+                opt.value()
+            );
             for row in map.rows() {
                 println!("    {row}");
             }
@@ -138,13 +157,21 @@ pub fn load_map(arg: &str) -> Result<Map> {
     if let Some(map) = Map::preset(arg) {
         return Ok(map);
     }
-    let text = std::fs::read_to_string(arg)
-        .with_context(|| format!("{arg:?} is neither a preset ({}) nor a readable file", preset_names()))?;
+    let text = std::fs::read_to_string(arg).with_context(|| {
+        format!(
+            "{arg:?} is neither a preset ({}) nor a readable file",
+            preset_names()
+        )
+    })?;
     Map::parse(&text).with_context(|| format!("map file {arg}"))
 }
 
 fn preset_names() -> String {
-    PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+    PRESETS
+        .iter()
+        .map(|(n, _)| *n)
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
@@ -166,9 +193,18 @@ fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
     if json {
         return print_json(&doc);
     }
-    println!("{map_arg}, {agents} agent(s): optimal average {:.4} steps (= {}/{})", avg.value(), avg.total_steps, avg.starts);
+    println!(
+        "{map_arg}, {agents} agent(s): optimal average {:.4} steps (= {}/{})",
+        avg.value(),
+        avg.total_steps,
+        avg.starts
+    );
     if agents == 2 {
-        println!("  {:.1} % of the optimal single agent's {:.4}", 100.0 * avg.value() / single.value(), single.value());
+        println!(
+            "  {:.1} % of the optimal single agent's {:.4}",
+            100.0 * avg.value() / single.value(),
+            single.value()
+        );
     }
     Ok(())
 }
@@ -190,7 +226,10 @@ impl Progress {
                 .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
         bar.set_message(label.to_string());
-        Progress { bar, seen: Mutex::new(0) }
+        Progress {
+            bar,
+            seen: Mutex::new(0),
+        }
     }
 }
 
@@ -211,18 +250,23 @@ fn read_spec(path: &PathBuf) -> Result<Experiment> {
     } else {
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?
     };
-    Experiment::from_json(&text).map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))
+    Experiment::from_json(&text)
+        .map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))
 }
 
 fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()> {
     let experiment = read_spec(path)?;
-    let progress = Progress::new(experiment.runs as u64 * experiment.optimizer.max_updates, &experiment.label());
+    let progress = Progress::new(
+        experiment.runs as u64 * experiment.optimizer.max_updates,
+        &experiment.label(),
+    );
     let report = run_experiment(&experiment, threads, &progress);
     progress.bar.finish_and_clear();
     if json {
         let mut doc = serde_json::to_value(&report)?;
         if curves {
-            doc["curves"] = serde_json::to_value(report.runs.iter().map(|r| &r.curve).collect::<Vec<_>>())?;
+            doc["curves"] =
+                serde_json::to_value(report.runs.iter().map(|r| &r.curve).collect::<Vec<_>>())?;
         }
         return print_json(&doc);
     }
@@ -232,7 +276,10 @@ fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()>
 
 fn reproduce_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
     let plan = reproduce::plan(quick);
-    let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
+    let total: u64 = plan
+        .iter()
+        .map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates)
+        .sum();
     let progress = Progress::new(total, "reproduce");
     let rows = reproduce::run(&plan, threads, &progress);
     progress.bar.finish_and_clear();

@@ -34,9 +34,10 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
 #[inline]
 pub fn exp(y: f64) -> f64 {
     let y = y.clamp(-700.0, 700.0);
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-01;
-    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
-    const INV_LN2: f64 = 1.442_695_040_888_963_387_00;
+    // ln 2 split into a head with trailing zero bits and a tail (fdlibm).
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
+    const INV_LN2: f64 = std::f64::consts::LOG2_E;
     // Round-to-nearest through the 1.5 * 2^52 trick: plain adds and integer
     // bit operations, which vectorise (a float-to-int cast does not, on SSE2).
     const MAGIC: f64 = 6_755_399_441_055_744.0;
