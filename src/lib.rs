@@ -3,8 +3,11 @@
 //! CONJPOMDP conjugate-gradient search) and serves the result.
 //!
 //! - [`engine`]: the numerical engine (no async, no I/O), embeddable on a robot;
+//! - [`service`]: `sweep serve`, the REST + gRPC job server;
+//! - [`reproduce`]: the thesis's tables;
 //! - [`cli`]: the `sweep` command line.
 
 pub mod cli;
 pub mod engine;
 pub mod reproduce;
+pub mod service;

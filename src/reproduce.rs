@@ -162,13 +162,9 @@ fn spec(map: &str, agents: usize, extra: serde_json::Value, quick: bool) -> Expe
     if quick {
         spec.runs = Some(QUICK_RUNS);
         spec.evaluation_episodes = Some(QUICK_EVALUATION_EPISODES);
-        spec.optimizer = Some(OptimizerSpec {
-            max_updates: Some(QUICK_MAX_UPDATES),
-            ..Default::default()
-        });
+        spec.optimizer = Some(OptimizerSpec { max_updates: Some(QUICK_MAX_UPDATES), ..Default::default() });
     }
-    spec.resolve()
-        .unwrap_or_else(|e| unreachable!("built-in spec is valid: {e}"))
+    spec.resolve().unwrap_or_else(|e| unreachable!("built-in spec is valid: {e}"))
 }
 
 /// The 27 rows, in the thesis's order.
@@ -220,11 +216,8 @@ pub fn plan(quick: bool) -> Vec<PlannedRow> {
 /// Runs every run of every row on one pool, the costliest first.
 pub fn run(plan: &[PlannedRow], threads: usize, hooks: &dyn RunHooks) -> Vec<ReproducedRow> {
     let problems: Vec<_> = plan.iter().map(|r| r.experiment.problem()).collect();
-    let mut jobs: Vec<(usize, usize)> = plan
-        .iter()
-        .enumerate()
-        .flat_map(|(i, r)| (0..r.experiment.runs).map(move |j| (i, j)))
-        .collect();
+    let mut jobs: Vec<(usize, usize)> =
+        plan.iter().enumerate().flat_map(|(i, r)| (0..r.experiment.runs).map(move |j| (i, j))).collect();
     let cost = |&(i, _): &(usize, usize)| {
         let e = &plan[i].experiment;
         (e.steps_per_estimate * e.agents) as u64 * e.optimizer.max_updates * e.hidden as u64
@@ -238,11 +231,7 @@ pub fn run(plan: &[PlannedRow], threads: usize, hooks: &dyn RunHooks) -> Vec<Rep
     plan.iter()
         .enumerate()
         .map(|(i, row)| {
-            let mut runs: Vec<RunOutcome> = outcomes
-                .iter()
-                .filter(|o| o.0 == i)
-                .map(|o| o.1.clone())
-                .collect();
+            let mut runs: Vec<RunOutcome> = outcomes.iter().filter(|o| o.0 == i).map(|o| o.1.clone()).collect();
             runs.sort_by_key(|r| r.index);
             let cpu_seconds = outcomes.iter().filter(|o| o.0 == i).map(|o| o.2).sum();
             let (single, two) = experiment::optima(&row.experiment);

@@ -8,16 +8,9 @@ use std::process::Command;
 use sweep::engine::spec::Experiment;
 
 fn sweep(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_sweep"))
-        .args(args)
-        .env("SWEEP_THREADS", "2")
-        .output()
-        .expect("run sweep");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_sweep")).args(args).env("SWEEP_THREADS", "2").output().expect("run sweep");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
 fn json(args: &[&str]) -> serde_json::Value {
@@ -49,12 +42,7 @@ fn optimal_reads_map_files_and_reports_errors() {
     std::fs::create_dir_all(&dir).expect("tmp dir");
     let good = dir.join("good.txt");
     std::fs::write(&good, "#.\n.#\n").expect("write");
-    let doc = json(&[
-        "optimal",
-        "--map",
-        good.to_str().unwrap_or_default(),
-        "--json",
-    ]);
+    let doc = json(&["optimal", "--map", good.to_str().unwrap_or_default(), "--json"]);
     // Starts on a target need 2 steps, starts on a clear cell 3.
     assert_eq!(doc["optimal_average_steps"], 2.5);
     let bad = dir.join("bad.txt");
@@ -69,12 +57,7 @@ fn optimal_reads_map_files_and_reports_errors() {
 #[test]
 fn maps_lists_presets() {
     let doc = json(&["maps", "--json"]);
-    let names: Vec<&str> = doc["maps"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .filter_map(|m| m["name"].as_str())
-        .collect();
+    let names: Vec<&str> = doc["maps"].as_array().into_iter().flatten().filter_map(|m| m["name"].as_str()).collect();
     assert_eq!(names, ["thesis-3x3", "thesis-6x6", "thesis-8x8"]);
 }
 
@@ -83,7 +66,11 @@ fn train_json_has_the_documented_fields() {
     let dir = std::env::temp_dir().join(format!("sweep-train-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp dir");
     let spec = dir.join("spec.json");
-    std::fs::write(&spec, r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 50, "optimizer": {"max_updates": 40}}"#).expect("write");
+    std::fs::write(
+        &spec,
+        r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 50, "optimizer": {"max_updates": 40}}"#,
+    )
+    .expect("write");
     let doc = json(&["train", spec.to_str().unwrap_or_default(), "--json"]);
     for field in [
         "mean_steps",
@@ -94,29 +81,15 @@ fn train_json_has_the_documented_fields() {
         "mean_policy_updates",
         "mean_steps_during_learning",
     ] {
-        assert!(
-            doc["summary"][field].is_number(),
-            "summary.{field} missing: {}",
-            doc["summary"]
-        );
+        assert!(doc["summary"][field].is_number(), "summary.{field} missing: {}", doc["summary"]);
     }
-    for field in [
-        "seed",
-        "mean_steps",
-        "bad",
-        "policy_updates",
-        "steps_during_learning",
-        "parameters_sha256",
-    ] {
+    for field in ["seed", "mean_steps", "bad", "policy_updates", "steps_during_learning", "parameters_sha256"] {
         assert!(!doc["runs"][0][field].is_null(), "runs[0].{field} missing");
     }
     assert!(doc["optimal_average_steps"].is_number() && doc["wall_seconds"].is_number());
     std::fs::write(&spec, r#"{"map": "thesis-3x3", "beta": 2}"#).expect("write");
     let (ok, _, stderr) = sweep(&["train", spec.to_str().unwrap_or_default()]);
-    assert!(
-        !ok && stderr.contains("beta: must be at least 0 and below 1 (got 2"),
-        "{stderr}"
-    );
+    assert!(!ok && stderr.contains("beta: must be at least 0 and below 1 (got 2"), "{stderr}");
 }
 
 /// `examples/` holds one spec per thesis experiment, identical to what
@@ -127,17 +100,11 @@ fn examples_match_the_reproduce_plan() {
     let mut examples = Vec::new();
     for entry in std::fs::read_dir(&dir).expect("examples dir").flatten() {
         let text = std::fs::read_to_string(entry.path()).expect("read example");
-        let exp = Experiment::from_json(&text)
-            .unwrap_or_else(|e| panic!("{}: {e}", entry.path().display()));
+        let exp = Experiment::from_json(&text).unwrap_or_else(|e| panic!("{}: {e}", entry.path().display()));
         examples.push(exp);
     }
     for row in sweep::reproduce::plan(false) {
         let found = examples.iter().find(|e| e.name == row.experiment.name);
-        assert_eq!(
-            found,
-            Some(&row.experiment),
-            "example for {:?}",
-            row.experiment.name
-        );
+        assert_eq!(found, Some(&row.experiment), "example for {:?}", row.experiment.name);
     }
 }

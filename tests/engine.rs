@@ -37,15 +37,9 @@ fn fast_form_equals_trace_form() {
             fast_estimate(&problem, &theta, &mut record, baseline, &mut fast);
             trace_estimate(&problem, &theta, &record, baseline, &mut trace);
             let size = trace.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-            let diff = fast
-                .iter()
-                .zip(&trace)
-                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            let diff = fast.iter().zip(&trace).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
             assert!(size > 0.0, "{spec}: zero gradient");
-            assert!(
-                diff <= 1e-9 * size,
-                "{spec} scale {scale}: max diff {diff:e} vs size {size:e}"
-            );
+            assert!(diff <= 1e-9 * size, "{spec} scale {scale}: max diff {diff:e} vs size {size:e}");
         }
     }
 }
@@ -58,9 +52,8 @@ fn comparable(json: &str) -> serde_json::Value {
 
 #[test]
 fn same_result_whatever_the_thread_count() {
-    let exp = experiment(
-        r#"{"map": "thesis-3x3", "runs": 4, "evaluation_episodes": 100, "optimizer": {"max_updates": 60}}"#,
-    );
+    let exp =
+        experiment(r#"{"map": "thesis-3x3", "runs": 4, "evaluation_episodes": 100, "optimizer": {"max_updates": 60}}"#);
     let one = run_experiment(&exp, 1, &Quiet);
     let three = run_experiment(&exp, 3, &Quiet);
     let a = comparable(&serde_json::to_string(&one).unwrap_or_default());
@@ -102,8 +95,7 @@ fn resume_from_bytes_equals_uninterrupted_run() {
             }
             let bytes = first.state().to_bytes();
             drop(first);
-            let mut resumed =
-                Trainer::from_bytes(&problem, exp.optimizer, &bytes).expect("valid state");
+            let mut resumed = Trainer::from_bytes(&problem, exp.optimizer, &bytes).expect("valid state");
             curve.extend(run_to_end(&mut resumed));
             assert_eq!(curve, full_curve, "{spec}: resumed after {k}");
             assert_eq!(resumed.state(), whole.state(), "{spec}: resumed after {k}");
@@ -132,15 +124,8 @@ fn training_improves_on_the_small_map() {
         r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 300, "optimizer": {"max_updates": 1500}}"#,
     );
     let report = run_experiment(&exp, 2, &Quiet);
-    let first = report.runs[0]
-        .curve
-        .first()
-        .map(|p| p.mean_steps)
-        .unwrap_or(0.0);
-    assert!(
-        first > 5.0,
-        "random start policy should need many steps, got {first}"
-    );
+    let first = report.runs[0].curve.first().map(|p| p.mean_steps).unwrap_or(0.0);
+    assert!(first > 5.0, "random start policy should need many steps, got {first}");
     assert!(report.summary.mean_steps < 3.3, "{:?}", report.summary);
     let pct = report.summary.percent_from_optimal.unwrap_or(f64::MAX);
     assert!(pct < 6.0, "{pct}");

@@ -14,30 +14,12 @@ fn rejects(json: &str) -> SpecError {
 #[test]
 fn minimal_spec_takes_thesis_defaults() {
     let one = Experiment::from_json(r##"{"map": "thesis-6x6"}"##).expect("valid");
-    assert_eq!(
-        (
-            one.hidden,
-            one.steps_per_estimate,
-            one.sensor_layers.clone()
-        ),
-        (24, 100, vec![1, 2, 2])
-    );
-    assert_eq!(
-        (
-            one.beta,
-            one.optimizer.initial_step,
-            one.optimizer.gradient_tolerance
-        ),
-        (0.95, 0.01, 1e-4)
-    );
-    assert_eq!(
-        (one.optimizer.max_updates, one.runs, one.evaluation_episodes),
-        (10_000, 10, 1000)
-    );
+    assert_eq!((one.hidden, one.steps_per_estimate, one.sensor_layers.clone()), (24, 100, vec![1, 2, 2]));
+    assert_eq!((one.beta, one.optimizer.initial_step, one.optimizer.gradient_tolerance), (0.95, 0.01, 1e-4));
+    assert_eq!((one.optimizer.max_updates, one.runs, one.evaluation_episodes), (10_000, 10, 1000));
     let two = Experiment::from_json(r##"{"map": "thesis-8x8", "agents": 2}"##).expect("valid");
     assert_eq!((two.hidden, two.steps_per_estimate), (64, 400));
-    let two_small =
-        Experiment::from_json(r##"{"map": "thesis-3x3", "agents": 2}"##).expect("valid");
+    let two_small = Experiment::from_json(r##"{"map": "thesis-3x3", "agents": 2}"##).expect("valid");
     assert_eq!((two_small.hidden, two_small.steps_per_estimate), (16, 100));
     // The resolved experiment is itself a valid spec that resolves to itself.
     let text = serde_json::to_string(&two).expect("serialise");
@@ -50,88 +32,28 @@ fn every_rule_names_field_value_and_rule() {
         (r##"{}"##, "map", "is required"),
         (r##"{"map": "nowhere"}"##, "map", "unknown preset"),
         (r##"{"map": 3}"##, "map", "must be a preset name"),
-        (
-            r##"{"map": {"rows": ["#.", ".x"]}}"##,
-            "map.rows",
-            "line 2, column 2",
-        ),
-        (
-            r##"{"map": {"rows": ["#..", ".#"]}}"##,
-            "map.rows",
-            "line 2: row has 2 cells",
-        ),
+        (r##"{"map": {"rows": ["#.", ".x"]}}"##, "map.rows", "line 2, column 2"),
+        (r##"{"map": {"rows": ["#..", ".#"]}}"##, "map.rows", "line 2: row has 2 cells"),
         (r##"{"map": {"rows": []}}"##, "map.rows", "empty"),
-        (
-            r##"{"map": {"rows": ["..", ".."]}}"##,
-            "map.rows",
-            "no target",
-        ),
-        (
-            r##"{"map": {"rows": [1]}}"##,
-            "map.rows[0]",
-            "must be a string",
-        ),
-        (
-            r##"{"map": {"rows": ["#."], "cols": 2}}"##,
-            "map.cols",
-            "unknown field",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "agents": 0}"##,
-            "agents",
-            "between 1 and 8",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "agents": 9}"##,
-            "agents",
-            "between 1 and 8",
-        ),
+        (r##"{"map": {"rows": ["..", ".."]}}"##, "map.rows", "no target"),
+        (r##"{"map": {"rows": [1]}}"##, "map.rows[0]", "must be a string"),
+        (r##"{"map": {"rows": ["#."], "cols": 2}}"##, "map.cols", "unknown field"),
+        (r##"{"map": "thesis-3x3", "agents": 0}"##, "agents", "between 1 and 8"),
+        (r##"{"map": "thesis-3x3", "agents": 9}"##, "agents", "between 1 and 8"),
         (r##"{"map": "thesis-3x3", "beta": 1.0}"##, "beta", "below 1"),
-        (
-            r##"{"map": "thesis-3x3", "beta": -0.1}"##,
-            "beta",
-            "at least 0",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "hidden": 0}"##,
-            "hidden",
-            "between 1 and 512",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "sensor_layers": []}"##,
-            "sensor_layers",
-            "1 to 8",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "sensor_layers": [1, 0]}"##,
-            "sensor_layers[1]",
-            "between 1 and 64",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "steps_per_estimate": 0}"##,
-            "steps_per_estimate",
-            "between 1 and 1000000",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "rewards": {"step": 1e7}}"##,
-            "rewards.step",
-            "between -1000000 and 1000000",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "optimizer": {"initial_step": 0}}"##,
-            "optimizer.initial_step",
-            "above 0",
-        ),
+        (r##"{"map": "thesis-3x3", "beta": -0.1}"##, "beta", "at least 0"),
+        (r##"{"map": "thesis-3x3", "hidden": 0}"##, "hidden", "between 1 and 512"),
+        (r##"{"map": "thesis-3x3", "sensor_layers": []}"##, "sensor_layers", "1 to 8"),
+        (r##"{"map": "thesis-3x3", "sensor_layers": [1, 0]}"##, "sensor_layers[1]", "between 1 and 64"),
+        (r##"{"map": "thesis-3x3", "steps_per_estimate": 0}"##, "steps_per_estimate", "between 1 and 1000000"),
+        (r##"{"map": "thesis-3x3", "rewards": {"step": 1e7}}"##, "rewards.step", "between -1000000 and 1000000"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"initial_step": 0}}"##, "optimizer.initial_step", "above 0"),
         (
             r##"{"map": "thesis-3x3", "optimizer": {"gradient_tolerance": -1}}"##,
             "optimizer.gradient_tolerance",
             "at least 0",
         ),
-        (
-            r##"{"map": "thesis-3x3", "optimizer": {"max_updates": 0}}"##,
-            "optimizer.max_updates",
-            "between 1",
-        ),
+        (r##"{"map": "thesis-3x3", "optimizer": {"max_updates": 0}}"##, "optimizer.max_updates", "between 1"),
         (
             r##"{"map": "thesis-3x3", "optimizer": {"line_search_tries": 31}}"##,
             "optimizer.line_search_tries",
@@ -147,96 +69,30 @@ fn every_rule_names_field_value_and_rule() {
             "optimizer.reward_convergence.tolerance",
             "at least 0",
         ),
-        (
-            r##"{"map": "thesis-3x3", "runs": 0}"##,
-            "runs",
-            "between 1 and 100",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "evaluation_episodes": 0}"##,
-            "evaluation_episodes",
-            "between 1",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "max_episode_steps": 0}"##,
-            "max_episode_steps",
-            "between 1",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "initial_weight_range": 0}"##,
-            "initial_weight_range",
-            "above 0",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "name": "a\u0007b"}"##,
-            "name",
-            "control characters",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "colour": "red"}"##,
-            "colour",
-            "unknown field `colour`",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "optimizer": {"speed": 1}}"##,
-            "optimizer.speed",
-            "unknown field `speed`",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "rewards": {"bonus": 1}}"##,
-            "rewards.bonus",
-            "unknown field `bonus`",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "agents": "two"}"##,
-            "agents",
-            "invalid type",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "reward": "selfish"}"##,
-            "reward",
-            "unknown variant `selfish`",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "baseline": "median"}"##,
-            "baseline",
-            "unknown variant",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "episodes": "forever"}"##,
-            "episodes",
-            "unknown variant",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "observe_others": "all"}"##,
-            "observe_others",
-            "unknown variant",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "runs": 2.5}"##,
-            "runs",
-            "invalid type",
-        ),
-        (
-            r##"{"map": "thesis-3x3", "seed": -1}"##,
-            "seed",
-            "invalid value",
-        ),
+        (r##"{"map": "thesis-3x3", "runs": 0}"##, "runs", "between 1 and 100"),
+        (r##"{"map": "thesis-3x3", "evaluation_episodes": 0}"##, "evaluation_episodes", "between 1"),
+        (r##"{"map": "thesis-3x3", "max_episode_steps": 0}"##, "max_episode_steps", "between 1"),
+        (r##"{"map": "thesis-3x3", "initial_weight_range": 0}"##, "initial_weight_range", "above 0"),
+        (r##"{"map": "thesis-3x3", "name": "a\u0007b"}"##, "name", "control characters"),
+        (r##"{"map": "thesis-3x3", "colour": "red"}"##, "colour", "unknown field `colour`"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"speed": 1}}"##, "optimizer.speed", "unknown field `speed`"),
+        (r##"{"map": "thesis-3x3", "rewards": {"bonus": 1}}"##, "rewards.bonus", "unknown field `bonus`"),
+        (r##"{"map": "thesis-3x3", "agents": "two"}"##, "agents", "invalid type"),
+        (r##"{"map": "thesis-3x3", "reward": "selfish"}"##, "reward", "unknown variant `selfish`"),
+        (r##"{"map": "thesis-3x3", "baseline": "median"}"##, "baseline", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "episodes": "forever"}"##, "episodes", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "observe_others": "all"}"##, "observe_others", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "runs": 2.5}"##, "runs", "invalid type"),
+        (r##"{"map": "thesis-3x3", "seed": -1}"##, "seed", "invalid value"),
         (r##"{"map": "thesis-3x3""##, "", "not valid JSON"),
         (r##"[1, 2]"##, "", "must be a JSON object"),
     ];
     for (json, field, rule) in cases {
         let e = rejects(json);
         assert_eq!(e.field, *field, "{json}: {e}");
-        assert!(
-            e.to_string().contains(rule),
-            "{json}: message {e:?} lacks {rule:?}"
-        );
+        assert!(e.to_string().contains(rule), "{json}: message {e:?} lacks {rule:?}");
     }
-    let long_name = format!(
-        r##"{{"map": "thesis-3x3", "name": "{}"}}"##,
-        "x".repeat(201)
-    );
+    let long_name = format!(r##"{{"map": "thesis-3x3", "name": "{}"}}"##, "x".repeat(201));
     assert_eq!(rejects(&long_name).field, "name");
 }
 
@@ -244,8 +100,5 @@ fn every_rule_names_field_value_and_rule() {
 fn value_is_reported() {
     let e = rejects(r##"{"map": "thesis-3x3", "beta": 1.5}"##);
     assert_eq!(e.value, "1.5");
-    assert_eq!(
-        e.to_string(),
-        "beta: must be at least 0 and below 1 (got 1.5)"
-    );
+    assert_eq!(e.to_string(), "beta: must be at least 0 and below 1 (got 1.5)");
 }

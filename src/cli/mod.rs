@@ -1,6 +1,8 @@
 //! The `sweep` command line. `--json` prints exactly one JSON document on
 //! stdout; progress and logs go to stderr.
 
+mod client;
+mod serve;
 mod table;
 
 use std::io::{IsTerminal, Write};
@@ -21,11 +23,7 @@ use crate::engine::spec::Experiment;
 use crate::reproduce;
 
 #[derive(Parser, Debug)]
-#[command(
-    name = "sweep",
-    version,
-    about = "Train and serve cooperative search policies for robot teams"
-)]
+#[command(name = "sweep", version, about = "Train and serve cooperative search policies for robot teams")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -40,10 +38,17 @@ struct Compute {
 
 impl Compute {
     fn threads(&self) -> usize {
-        self.threads
-            .filter(|&t| t > 0)
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        self.threads.filter(|&t| t > 0).unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
     }
+}
+
+#[derive(Args, Debug)]
+struct Remote {
+    /// gRPC address of the sweep server.
+    #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
+    server: String,
+    #[arg(long, env = "SWEEP_JSON")]
+    json: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -75,6 +80,44 @@ enum Command {
         #[command(flatten)]
         compute: Compute,
     },
+    /// Run the service: REST + gRPC, durable queue, worker pool.
+    Serve(serve::ServeArgs),
+    /// Submit a spec to a running server.
+    Submit {
+        spec: PathBuf,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// One experiment, or the list (newest first).
+    Status {
+        id: Option<String>,
+        /// Only experiments in this state (queued, running, succeeded, failed, cancelled).
+        #[arg(long)]
+        state: Option<String>,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Follow an experiment to its end with a progress bar.
+    Watch {
+        id: String,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Cancel a queued or running experiment.
+    Cancel {
+        id: String,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Fetch a published policy (channel, channel@VERSION, or latest).
+    Policy {
+        channel: String,
+        /// Write it to a file instead of stdout.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        remote: Remote,
+    },
     /// Run the thesis's experiments (Tables 5.1 and 5.2) beside its numbers.
     Reproduce {
         /// Fewer runs and updates (all 27 rows still present), about a minute.
@@ -100,19 +143,16 @@ pub fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Serve(args) => serve::run(args),
+        Command::Submit { spec, remote } => client::submit(&remote.server, &spec, remote.json),
+        Command::Status { id, state, remote } => client::status(&remote.server, id, state, remote.json),
+        Command::Watch { id, remote } => client::watch(&remote.server, id, remote.json),
+        Command::Cancel { id, remote } => client::cancel(&remote.server, id, remote.json),
+        Command::Policy { channel, out, remote } => client::policy(&remote.server, channel, out),
         Command::Maps { json } => maps(json),
         Command::Optimal { map, agents, json } => optimal_cmd(&map, agents, json),
-        Command::Train {
-            spec,
-            json,
-            curves,
-            compute,
-        } => train(&spec, json, curves, compute.threads()),
-        Command::Reproduce {
-            quick,
-            json,
-            compute,
-        } => reproduce_cmd(quick, json, compute.threads()),
+        Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),
+        Command::Reproduce { quick, json, compute } => reproduce_cmd(quick, json, compute.threads()),
     }
 }
 
@@ -157,21 +197,13 @@ pub fn load_map(arg: &str) -> Result<Map> {
     if let Some(map) = Map::preset(arg) {
         return Ok(map);
     }
-    let text = std::fs::read_to_string(arg).with_context(|| {
-        format!(
-            "{arg:?} is neither a preset ({}) nor a readable file",
-            preset_names()
-        )
-    })?;
+    let text = std::fs::read_to_string(arg)
+        .with_context(|| format!("{arg:?} is neither a preset ({}) nor a readable file", preset_names()))?;
     Map::parse(&text).with_context(|| format!("map file {arg}"))
 }
 
 fn preset_names() -> String {
-    PRESETS
-        .iter()
-        .map(|(n, _)| *n)
-        .collect::<Vec<_>>()
-        .join(", ")
+    PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
 }
 
 fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
@@ -200,11 +232,7 @@ fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
         avg.starts
     );
     if agents == 2 {
-        println!(
-            "  {:.1} % of the optimal single agent's {:.4}",
-            100.0 * avg.value() / single.value(),
-            single.value()
-        );
+        println!("  {:.1} % of the optimal single agent's {:.4}", 100.0 * avg.value() / single.value(), single.value());
     }
     Ok(())
 }
@@ -226,10 +254,7 @@ impl Progress {
                 .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
         bar.set_message(label.to_string());
-        Progress {
-            bar,
-            seen: Mutex::new(0),
-        }
+        Progress { bar, seen: Mutex::new(0) }
     }
 }
 
@@ -250,23 +275,18 @@ fn read_spec(path: &PathBuf) -> Result<Experiment> {
     } else {
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?
     };
-    Experiment::from_json(&text)
-        .map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))
+    Experiment::from_json(&text).map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))
 }
 
 fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()> {
     let experiment = read_spec(path)?;
-    let progress = Progress::new(
-        experiment.runs as u64 * experiment.optimizer.max_updates,
-        &experiment.label(),
-    );
+    let progress = Progress::new(experiment.runs as u64 * experiment.optimizer.max_updates, &experiment.label());
     let report = run_experiment(&experiment, threads, &progress);
     progress.bar.finish_and_clear();
     if json {
         let mut doc = serde_json::to_value(&report)?;
         if curves {
-            doc["curves"] =
-                serde_json::to_value(report.runs.iter().map(|r| &r.curve).collect::<Vec<_>>())?;
+            doc["curves"] = serde_json::to_value(report.runs.iter().map(|r| &r.curve).collect::<Vec<_>>())?;
         }
         return print_json(&doc);
     }
@@ -276,10 +296,7 @@ fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()>
 
 fn reproduce_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
     let plan = reproduce::plan(quick);
-    let total: u64 = plan
-        .iter()
-        .map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates)
-        .sum();
+    let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
     let progress = Progress::new(total, "reproduce");
     let rows = reproduce::run(&plan, threads, &progress);
     progress.bar.finish_and_clear();

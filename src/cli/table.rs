@@ -20,21 +20,13 @@ pub fn report(r: &Report) -> String {
         let _ = write!(out, ", optimal two-agent steps {o:.4}");
     }
     let _ = writeln!(out);
-    let label = if r.experiment.agents == 1 {
-        "% from opt"
-    } else {
-        "% of single"
-    };
+    let label = if r.experiment.agents == 1 { "% from opt" } else { "% of single" };
     let _ = writeln!(
         out,
         "{:>9} {:>11} {:>7} {:>9} {:>4} {:>9} {:>12} {:>9}",
         "s(theta)", label, "sigma", "eta_beta", "bad", "updates", "steps learn", "greedy s"
     );
-    let percent = if r.experiment.agents == 1 {
-        s.percent_from_optimal
-    } else {
-        s.percent_of_single_agent
-    };
+    let percent = if r.experiment.agents == 1 { s.percent_from_optimal } else { s.percent_of_single_agent };
     let _ = writeln!(
         out,
         "{:>9.4} {:>11} {:>7.2} {:>9.4} {:>4} {:>9.0} {:>12.0} {:>9.4}",
@@ -50,10 +42,7 @@ pub fn report(r: &Report) -> String {
     if let Some(p) = s.percent_of_two_agent_optimum {
         let _ = writeln!(out, "{p:.1} % of the exact two-agent optimum");
     }
-    let _ = writeln!(
-        out,
-        "\nrun  seed        s(theta)  sigma  capped  bad  updates  stop               params sha256"
-    );
+    let _ = writeln!(out, "\nrun  seed        s(theta)  sigma  capped  bad  updates  stop               params sha256");
     for run in &r.runs {
         let _ = writeln!(
             out,
@@ -80,32 +69,16 @@ pub fn reproduction(rows: &[ReproducedRow]) -> String {
         let _ = writeln!(
             out,
             "\nTable {table} ({}) — ours | thesis",
-            if two {
-                "two agents, % of single agent"
-            } else {
-                "one agent, % from optimal"
-            }
+            if two { "two agents, % of single agent" } else { "one agent, % from optimal" }
         );
         let _ = writeln!(
             out,
             "{:<26} {:<11} {:>17} {:>13} {:>11} {:>15} {:>7} {:>13} {:>21}",
-            "experiment",
-            "map",
-            "s(theta)",
-            "%",
-            "sigma",
-            "eta_beta",
-            "bad",
-            "updates",
-            "steps during learning"
+            "experiment", "map", "s(theta)", "%", "sigma", "eta_beta", "bad", "updates", "steps during learning"
         );
         for r in rows.iter().filter(|r| r.table == table) {
             let (o, t) = (&r.ours, &r.thesis);
-            let ours_pct = if two {
-                o.percent_of_single_agent
-            } else {
-                o.percent_from_optimal
-            };
+            let ours_pct = if two { o.percent_of_single_agent } else { o.percent_from_optimal };
             let eta = match t.mean_discounted_return {
                 Some(e) => format!("{:.3}|{e:.3}", o.mean_discounted_return),
                 None => format!("{:.3}|-", o.mean_discounted_return),

@@ -101,12 +101,9 @@ impl TrainingState {
 
     pub fn from_bytes(bytes: &[u8]) -> Result<TrainingState, EngineError> {
         match bytes.split_first() {
-            Some((&STATE_VERSION, body)) => postcard::from_bytes(body).map_err(|e| {
-                EngineError::BadCheckpoint(format!("cannot decode training state: {e}"))
-            }),
-            Some((v, _)) => Err(EngineError::BadCheckpoint(format!(
-                "unknown training state version {v}"
-            ))),
+            Some((&STATE_VERSION, body)) => postcard::from_bytes(body)
+                .map_err(|e| EngineError::BadCheckpoint(format!("cannot decode training state: {e}"))),
+            Some((v, _)) => Err(EngineError::BadCheckpoint(format!("unknown training state version {v}"))),
             None => Err(EngineError::BadCheckpoint("empty training state".into())),
         }
     }
@@ -145,28 +142,13 @@ impl<'p> Trainer<'p> {
 
     /// Continues from a saved state; the run then ends exactly as the
     /// uninterrupted run would have.
-    pub fn resume(
-        problem: &'p Problem,
-        settings: ConjSettings,
-        state: TrainingState,
-    ) -> Trainer<'p> {
+    pub fn resume(problem: &'p Problem, settings: ConjSettings, state: TrainingState) -> Trainer<'p> {
         let k = problem.shape.params();
-        Trainer {
-            problem,
-            settings,
-            state,
-            record: Record::default(),
-            trial: vec![0.0; k],
-            delta: vec![0.0; k],
-        }
+        Trainer { problem, settings, state, record: Record::default(), trial: vec![0.0; k], delta: vec![0.0; k] }
     }
 
     /// Resumes from serialised bytes, refusing a state of another shape.
-    pub fn from_bytes(
-        problem: &'p Problem,
-        settings: ConjSettings,
-        bytes: &[u8],
-    ) -> Result<Trainer<'p>, EngineError> {
+    pub fn from_bytes(problem: &'p Problem, settings: ConjSettings, bytes: &[u8]) -> Result<Trainer<'p>, EngineError> {
         let state = TrainingState::from_bytes(bytes)?;
         let k = problem.shape.params();
         let ok = |v: &Vec<f64>, allow_empty: bool| v.len() == k || (allow_empty && v.is_empty());
@@ -191,25 +173,15 @@ impl<'p> Trainer<'p> {
 
     /// GRAD(theta): one fresh simulation; writes Delta into `out`.
     fn grad(&mut self, theta_is_trial: bool, out_is_delta: bool) -> EstimateStats {
-        let theta = if theta_is_trial {
-            &self.trial
-        } else {
-            &self.state.theta
-        };
-        let stats = self
-            .record
-            .simulate(self.problem, theta, &mut self.state.rng);
+        let theta = if theta_is_trial { &self.trial } else { &self.state.theta };
+        let stats = self.record.simulate(self.problem, theta, &mut self.state.rng);
         let b = match self.problem.baseline {
             Baseline::None => 0.0,
             Baseline::Previous => self.state.previous_baseline,
             Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
             Baseline::Current => stats.mean_return_to_go,
         };
-        let out = if out_is_delta {
-            &mut self.delta
-        } else {
-            &mut self.state.gradient
-        };
+        let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
         fast_estimate(self.problem, theta, &mut self.record, b, out);
         self.state.previous_baseline = stats.mean_return_to_go;
         self.state.filtered_baseline = Some(match self.state.filtered_baseline {
@@ -223,12 +195,7 @@ impl<'p> Trainer<'p> {
 
     /// Delta . h at theta0 + s h, with Delta written to `self.delta`.
     fn projection_at(&mut self, step: f64) -> f64 {
-        for ((t, th), h) in self
-            .trial
-            .iter_mut()
-            .zip(&self.state.theta)
-            .zip(&self.state.direction)
-        {
+        for ((t, th), h) in self.trial.iter_mut().zip(&self.state.theta).zip(&self.state.direction) {
             *t = th + step * h;
         }
         self.grad(true, true);
@@ -350,11 +317,7 @@ impl<'p> Trainer<'p> {
 
     /// Runs to the end, handing every curve point to `on_point`; `keep_going`
     /// is asked before each update (cancellation).
-    pub fn run(
-        &mut self,
-        mut on_point: impl FnMut(&CurvePoint),
-        mut keep_going: impl FnMut() -> bool,
-    ) {
+    pub fn run(&mut self, mut on_point: impl FnMut(&CurvePoint), mut keep_going: impl FnMut() -> bool) {
         while keep_going() {
             match self.update() {
                 Some(point) => on_point(&point),

@@ -40,12 +40,7 @@ pub struct Rewards {
 
 impl Default for Rewards {
     fn default() -> Self {
-        Rewards {
-            step: -0.1,
-            off_map: -1.0,
-            search: 0.8,
-            terminal: 5.0,
-        }
+        Rewards { step: -0.1, off_map: -1.0, search: 0.8, terminal: 5.0 }
     }
 }
 
@@ -67,35 +62,13 @@ impl World {
         let mut moves = Vec::with_capacity(4 * w * h);
         for cell in 0..w * h {
             let (x, y) = (cell % w, cell / w);
-            let up = if y > 0 {
-                cell - w
-            } else {
-                usize::from(u16::MAX)
-            };
-            let left = if x > 0 {
-                cell - 1
-            } else {
-                usize::from(u16::MAX)
-            };
-            let down = if y + 1 < h {
-                cell + w
-            } else {
-                usize::from(u16::MAX)
-            };
-            let right = if x + 1 < w {
-                cell + 1
-            } else {
-                usize::from(u16::MAX)
-            };
+            let up = if y > 0 { cell - w } else { usize::from(u16::MAX) };
+            let left = if x > 0 { cell - 1 } else { usize::from(u16::MAX) };
+            let down = if y + 1 < h { cell + w } else { usize::from(u16::MAX) };
+            let right = if x + 1 < w { cell + 1 } else { usize::from(u16::MAX) };
             moves.extend([up, left, down, right].map(|c| c as u16));
         }
-        World {
-            map,
-            agents,
-            rewards,
-            scheme,
-            moves,
-        }
+        World { map, agents, rewards, scheme, moves }
     }
 
     /// Destination of `action` from `cell`, `None` off the grid.
@@ -190,9 +163,7 @@ impl EnvState {
             }
             searchers += 1;
             let cell = self.positions[i];
-            let sharing = (0..n)
-                .filter(|&j| self.searched[j] && self.positions[j] == cell)
-                .count();
+            let sharing = (0..n).filter(|&j| self.searched[j] && self.positions[j] == cell).count();
             rewards[i] += r.search / sharing as f64;
         }
         for i in 0..n {
@@ -223,8 +194,7 @@ impl EnvState {
                 }
             }
             RewardScheme::Global => {
-                let total: f64 =
-                    rewards[..n].iter().sum::<f64>() + if done { r.terminal } else { 0.0 };
+                let total: f64 = rewards[..n].iter().sum::<f64>() + if done { r.terminal } else { 0.0 };
                 rewards[..n].iter_mut().for_each(|x| *x = total);
             }
         }

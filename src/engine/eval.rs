@@ -58,8 +58,7 @@ impl<'p> Evaluator<'p> {
         let p = self.problem;
         let mut probs = [0.0; OUTPUTS];
         for a in 0..p.world.agents {
-            p.sensor
-                .observe(&self.env.values, &self.env.positions, a, &mut self.x);
+            p.sensor.observe(&self.env.values, &self.env.positions, a, &mut self.x);
             net.forward(&self.x, &mut self.hidden, &mut probs);
             self.actions[a] = match choice {
                 ActionChoice::Sampled => policy::sample(&probs, rng),
@@ -99,13 +98,7 @@ impl<'p> Evaluator<'p> {
     }
 
     /// `episodes` episodes from random starts drawn from `rng`.
-    pub fn evaluate(
-        &mut self,
-        theta: &[f64],
-        episodes: usize,
-        choice: ActionChoice,
-        rng: &mut Rng,
-    ) -> EvalStats {
+    pub fn evaluate(&mut self, theta: &[f64], episodes: usize, choice: ActionChoice, rng: &mut Rng) -> EvalStats {
         let net = Policy::new(self.problem.shape, theta);
         let (mut sum, mut sum_sq, mut ret_sum, mut capped) = (0.0, 0.0, 0.0, 0);
         for _ in 0..episodes {
@@ -134,9 +127,7 @@ impl<'p> Evaluator<'p> {
     pub fn evaluate_greedy(&mut self, theta: &[f64], episodes: usize, rng: &mut Rng) -> EvalStats {
         let p = self.problem;
         let (cells, n) = (p.world.map.cells(), p.world.agents);
-        let tuples = cells
-            .checked_pow(n as u32)
-            .filter(|&t| t <= EXHAUSTIVE_STARTS);
+        let tuples = cells.checked_pow(n as u32).filter(|&t| t <= EXHAUSTIVE_STARTS);
         let Some(tuples) = tuples else {
             return self.evaluate(theta, episodes, ActionChoice::Greedy, rng);
         };

@@ -99,28 +99,14 @@ pub fn parameters_sha256(theta: &[f64]) -> String {
     for x in theta {
         hasher.update(x.to_le_bytes());
     }
-    hasher
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Evaluates final parameters the way every run is evaluated.
-pub fn evaluate_policy(
-    problem: &Problem,
-    experiment: &Experiment,
-    seed: u64,
-    theta: &[f64],
-) -> (EvalStats, EvalStats) {
+pub fn evaluate_policy(problem: &Problem, experiment: &Experiment, seed: u64, theta: &[f64]) -> (EvalStats, EvalStats) {
     let mut evaluator = Evaluator::new(problem);
     let episodes = experiment.evaluation_episodes;
-    let sampled = evaluator.evaluate(
-        theta,
-        episodes,
-        ActionChoice::Sampled,
-        &mut Rng::new(seed, 1),
-    );
+    let sampled = evaluator.evaluate(theta, episodes, ActionChoice::Sampled, &mut Rng::new(seed, 1));
     let greedy = evaluator.evaluate_greedy(theta, episodes, &mut Rng::new(seed, 2));
     (sampled, greedy)
 }
@@ -158,12 +144,7 @@ pub fn finish_run(
 }
 
 /// Trains and evaluates run `index` of an experiment from scratch.
-pub fn train_run(
-    problem: &Problem,
-    experiment: &Experiment,
-    index: usize,
-    hooks: &dyn RunHooks,
-) -> RunOutcome {
+pub fn train_run(problem: &Problem, experiment: &Experiment, index: usize, hooks: &dyn RunHooks) -> RunOutcome {
     let mut trainer = Trainer::new(problem, experiment.optimizer, experiment.run_seed(index));
     let mut curve = Vec::new();
     trainer.run(
@@ -183,24 +164,15 @@ pub fn summarise(
     optimal_single: Option<f64>,
     optimal_two: Option<f64>,
 ) -> Summary {
-    let best = runs
-        .iter()
-        .map(|r| r.mean_steps)
-        .fold(f64::INFINITY, f64::min);
+    let best = runs.iter().map(|r| r.mean_steps).fold(f64::INFINITY, f64::min);
     for r in runs.iter_mut() {
         let capped_share = r.capped_episodes as f64 / experiment.evaluation_episodes.max(1) as f64;
         r.bad = r.mean_steps > BAD_RUN_FACTOR * best || capped_share > BAD_RUN_CAPPED_SHARE;
     }
     let good: Vec<&RunOutcome> = runs.iter().filter(|r| !r.bad).collect();
     // If every run is bad, the row still reports them all rather than nothing.
-    let rows: Vec<&RunOutcome> = if good.is_empty() {
-        runs.iter().collect()
-    } else {
-        good
-    };
-    let mean = |f: &dyn Fn(&RunOutcome) -> f64| {
-        rows.iter().map(|r| f(r)).sum::<f64>() / rows.len().max(1) as f64
-    };
+    let rows: Vec<&RunOutcome> = if good.is_empty() { runs.iter().collect() } else { good };
+    let mean = |f: &dyn Fn(&RunOutcome) -> f64| rows.iter().map(|r| f(r)).sum::<f64>() / rows.len().max(1) as f64;
     let s = mean(&|r| r.mean_steps);
     let single = experiment.agents == 1;
     Summary {
@@ -209,13 +181,9 @@ pub fn summarise(
         mean_steps: s,
         std_steps: mean(&|r| r.std_steps),
         mean_discounted_return: mean(&|r| r.mean_discounted_return),
-        percent_from_optimal: optimal_single
-            .filter(|_| single)
-            .map(|o| 100.0 * (s / o - 1.0)),
+        percent_from_optimal: optimal_single.filter(|_| single).map(|o| 100.0 * (s / o - 1.0)),
         percent_of_single_agent: optimal_single.filter(|_| !single).map(|o| 100.0 * s / o),
-        percent_of_two_agent_optimum: optimal_two
-            .filter(|_| experiment.agents == 2)
-            .map(|o| 100.0 * s / o),
+        percent_of_two_agent_optimum: optimal_two.filter(|_| experiment.agents == 2).map(|o| 100.0 * s / o),
         mean_policy_updates: mean(&|r| r.policy_updates as f64),
         mean_steps_during_learning: mean(&|r| r.steps_during_learning as f64),
         greedy_mean_steps: mean(&|r| r.greedy_mean_steps),
@@ -227,11 +195,7 @@ pub fn summarise(
 pub fn optima(experiment: &Experiment) -> (Option<f64>, Option<f64>) {
     let map = experiment.map();
     let single = optimal::single_agent_average(&map).ok().map(|a| a.value());
-    let two = if experiment.agents == 2 {
-        optimal::two_agent_average(&map).ok().map(|a| a.value())
-    } else {
-        None
-    };
+    let two = if experiment.agents == 2 { optimal::two_agent_average(&map).ok().map(|a| a.value()) } else { None };
     (single, two)
 }
 
@@ -239,9 +203,8 @@ pub fn optima(experiment: &Experiment) -> (Option<f64>, Option<f64>) {
 pub fn run_experiment(experiment: &Experiment, threads: usize, hooks: &dyn RunHooks) -> Report {
     let started = Instant::now();
     let problem = experiment.problem();
-    let mut runs = parallel_map((0..experiment.runs).collect(), threads, |_, i| {
-        train_run(&problem, experiment, i, hooks)
-    });
+    let mut runs =
+        parallel_map((0..experiment.runs).collect(), threads, |_, i| train_run(&problem, experiment, i, hooks));
     let (single, two) = optima(experiment);
     let summary = summarise(&mut runs, experiment, single, two);
     Report {
@@ -256,11 +219,7 @@ pub fn run_experiment(experiment: &Experiment, threads: usize, hooks: &dyn RunHo
 
 /// Maps `f` over `items` on `threads` scoped threads, results in item order.
 /// Work is handed out one item at a time, so give the longest items first.
-pub fn parallel_map<T: Send, R: Send>(
-    items: Vec<T>,
-    threads: usize,
-    f: impl Fn(usize, T) -> R + Sync,
-) -> Vec<R> {
+pub fn parallel_map<T: Send, R: Send>(items: Vec<T>, threads: usize, f: impl Fn(usize, T) -> R + Sync) -> Vec<R> {
     let n = items.len();
     let slots: Vec<Mutex<Option<T>>> = items.into_iter().map(|t| Mutex::new(Some(t))).collect();
     let results: Vec<Mutex<Option<R>>> = (0..n).map(|_| Mutex::new(None)).collect();
@@ -286,11 +245,6 @@ pub fn parallel_map<T: Send, R: Send>(
     });
     results
         .into_iter()
-        .map(|m| {
-            m.into_inner()
-                .ok()
-                .flatten()
-                .unwrap_or_else(|| unreachable!("every item was processed"))
-        })
+        .map(|m| m.into_inner().ok().flatten().unwrap_or_else(|| unreachable!("every item was processed")))
         .collect()
 }

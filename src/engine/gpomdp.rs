@@ -70,11 +70,7 @@ pub struct Record {
 
 impl Record {
     fn prepare(&mut self, problem: &Problem) {
-        let (n, i, h) = (
-            problem.world.agents,
-            problem.shape.inputs,
-            problem.shape.hidden,
-        );
+        let (n, i, h) = (problem.world.agents, problem.shape.inputs, problem.shape.hidden);
         let t = problem.steps_per_estimate;
         self.agents = n;
         self.inputs = i;
@@ -89,11 +85,7 @@ impl Record {
         self.episode_end.resize(t, false);
         self.actions_now.resize(n, 0);
         self.rewards_now.resize(n, 0.0);
-        if self
-            .env
-            .as_ref()
-            .is_none_or(|e| e.positions.len() != n || e.values.len() != problem.world.map.cells())
-        {
+        if self.env.as_ref().is_none_or(|e| e.positions.len() != n || e.values.len() != problem.world.map.cells()) {
             self.env = Some(EnvState::new(&problem.world));
         }
     }
@@ -101,9 +93,7 @@ impl Record {
     /// Simulates up to T steps of `theta` and records them.
     pub fn simulate(&mut self, problem: &Problem, theta: &[f64], rng: &mut Rng) -> EstimateStats {
         self.prepare(problem);
-        let Some(mut env) = self.env.take() else {
-            unreachable!("prepared above")
-        };
+        let Some(mut env) = self.env.take() else { unreachable!("prepared above") };
         let net = match self.policy.take() {
             Some(mut p) if p.shape() == problem.shape => {
                 p.set_theta(theta);
@@ -186,13 +176,7 @@ impl Record {
 /// The score is linear in its weight, so each record's weighted output and
 /// hidden deltas are formed first and the weight gradients become two small
 /// matrix products (deltas^T x activations) with register-blocked sums.
-pub fn fast_estimate(
-    problem: &Problem,
-    theta: &[f64],
-    record: &mut Record,
-    baseline: f64,
-    grad: &mut [f64],
-) {
+pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, baseline: f64, grad: &mut [f64]) {
     let shape = problem.shape;
     let (ni, nh) = (record.inputs, record.hidden);
     let rows = record.steps * record.agents;
@@ -225,14 +209,7 @@ pub fn fast_estimate(
             *g += *d;
         }
     }
-    outer_sum(
-        g_w2,
-        &record.dlogits,
-        &record.hs[..rows * nh],
-        rows,
-        OUTPUTS,
-        nh,
-    );
+    outer_sum(g_w2, &record.dlogits, &record.hs[..rows * nh], rows, OUTPUTS, nh);
     outer_sum(g_w1, &record.dhs, &record.xs[..rows * ni], rows, nh, ni);
     let scale = 1.0 / (record.steps.max(1) * record.agents) as f64;
     grad.iter_mut().for_each(|g| *g *= scale);
@@ -265,13 +242,7 @@ fn outer_sum(out: &mut [f64], a: &[f64], b: &[f64], n: usize, rows: usize, cols:
 
 /// Reference form: Algorithm 1 with one trace per agent and eq. 4.12; the
 /// baseline enters as b times the sum of scores (its trace-free equivalent).
-pub fn trace_estimate(
-    problem: &Problem,
-    theta: &[f64],
-    record: &Record,
-    baseline: f64,
-    grad: &mut [f64],
-) {
+pub fn trace_estimate(problem: &Problem, theta: &[f64], record: &Record, baseline: f64, grad: &mut [f64]) {
     let (n, ni, nh) = (record.agents, record.inputs, record.hidden);
     let k_params = problem.shape.params();
     let mut z = vec![0.0; n * k_params];
@@ -287,9 +258,7 @@ pub fn trace_estimate(
             let x = &record.xs[k * ni..(k + 1) * ni];
             let h = &record.hs[k * nh..(k + 1) * nh];
             let u = usize::from(record.actions[k]);
-            problem
-                .shape
-                .add_score(theta, x, h, &record.ps[k], u, 1.0, &mut score);
+            problem.shape.add_score(theta, x, h, &record.ps[k], u, 1.0, &mut score);
             let za = &mut z[a * k_params..(a + 1) * k_params];
             let r = record.rewards[k];
             for p in 0..k_params {

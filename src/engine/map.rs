@@ -30,31 +30,17 @@ pub struct Map {
 /// Why a map's text was refused; `line` and `column` count from 1.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum MapError {
-    #[error(
-        "line {line}, column {column}: unexpected character {found:?} (use '#' for a target, '.' for clear)"
-    )]
-    BadCharacter {
-        line: usize,
-        column: usize,
-        found: char,
-    },
-    #[error(
-        "line {line}: row has {found} cells but row 1 has {expected} (rows must all be the same length)"
-    )]
-    RaggedRow {
-        line: usize,
-        expected: usize,
-        found: usize,
-    },
+    #[error("line {line}, column {column}: unexpected character {found:?} (use '#' for a target, '.' for clear)")]
+    BadCharacter { line: usize, column: usize, found: char },
+    #[error("line {line}: row has {found} cells but row 1 has {expected} (rows must all be the same length)")]
+    RaggedRow { line: usize, expected: usize, found: usize },
     #[error("the map is empty (give at least one row of '#' and '.')")]
     Empty,
     #[error("the map has no target '#' (there would be nothing to search)")]
     NoTarget,
     #[error("the map is {width}x{height}; at most {MAX_SIDE}x{MAX_SIDE} is allowed")]
     TooLarge { width: usize, height: usize },
-    #[error(
-        "the map is a single cell; at least two cells are needed (an agent would finish before moving)"
-    )]
+    #[error("the map is a single cell; at least two cells are needed (an agent would finish before moving)")]
     SingleCell,
 }
 
@@ -62,20 +48,14 @@ impl Map {
     /// Parses the text form. Trailing blank lines and `\r` are ignored.
     pub fn parse(text: &str) -> Result<Map, MapError> {
         let rows: Vec<&str> = text.lines().map(|l| l.trim_end_matches('\r')).collect();
-        let last = rows
-            .iter()
-            .rposition(|r| !r.is_empty())
-            .ok_or(MapError::Empty)?;
+        let last = rows.iter().rposition(|r| !r.is_empty()).ok_or(MapError::Empty)?;
         Self::from_rows(&rows[..=last])
     }
 
     /// Builds a map from its rows (the JSON spec's `{"rows": [...]}` form).
     pub fn from_rows<S: AsRef<str>>(rows: &[S]) -> Result<Map, MapError> {
         let height = rows.len();
-        let width = rows
-            .first()
-            .map(|r| r.as_ref().chars().count())
-            .unwrap_or(0);
+        let width = rows.first().map(|r| r.as_ref().chars().count()).unwrap_or(0);
         if height == 0 || width == 0 {
             return Err(MapError::Empty);
         }
@@ -88,21 +68,13 @@ impl Map {
                     '#' => targets.push(true),
                     '.' => targets.push(false),
                     found => {
-                        return Err(MapError::BadCharacter {
-                            line: i + 1,
-                            column: j + 1,
-                            found,
-                        });
+                        return Err(MapError::BadCharacter { line: i + 1, column: j + 1, found });
                     }
                 }
                 n += 1;
             }
             if n != width {
-                return Err(MapError::RaggedRow {
-                    line: i + 1,
-                    expected: width,
-                    found: n,
-                });
+                return Err(MapError::RaggedRow { line: i + 1, expected: width, found: n });
             }
         }
         if width > MAX_SIDE || height > MAX_SIDE {
@@ -114,19 +86,12 @@ impl Map {
         if !targets.iter().any(|&t| t) {
             return Err(MapError::NoTarget);
         }
-        Ok(Map {
-            width,
-            height,
-            targets,
-        })
+        Ok(Map { width, height, targets })
     }
 
     /// A built-in map by name (`thesis-3x3`, `thesis-6x6`, `thesis-8x8`).
     pub fn preset(name: &str) -> Option<Map> {
-        PRESETS
-            .iter()
-            .find(|(n, _)| *n == name)
-            .and_then(|(_, text)| Map::parse(text).ok())
+        PRESETS.iter().find(|(n, _)| *n == name).and_then(|(_, text)| Map::parse(text).ok())
     }
 
     pub fn width(&self) -> usize {
@@ -154,10 +119,7 @@ impl Map {
     }
     /// The rows in text form (what `from_rows` accepts).
     pub fn rows(&self) -> Vec<String> {
-        self.targets
-            .chunks(self.width)
-            .map(|row| row.iter().map(|&t| if t { '#' } else { '.' }).collect())
-            .collect()
+        self.targets.chunks(self.width).map(|row| row.iter().map(|&t| if t { '#' } else { '.' }).collect()).collect()
     }
     /// (column, row) of a cell index.
     pub fn coords(&self, index: usize) -> (usize, usize) {
@@ -190,33 +152,13 @@ mod tests {
 
     #[test]
     fn errors_name_line_and_column() {
-        assert_eq!(
-            Map::parse("#.\n.x\n"),
-            Err(MapError::BadCharacter {
-                line: 2,
-                column: 2,
-                found: 'x'
-            })
-        );
-        assert_eq!(
-            Map::parse("#..\n.#\n"),
-            Err(MapError::RaggedRow {
-                line: 2,
-                expected: 3,
-                found: 2
-            })
-        );
+        assert_eq!(Map::parse("#.\n.x\n"), Err(MapError::BadCharacter { line: 2, column: 2, found: 'x' }));
+        assert_eq!(Map::parse("#..\n.#\n"), Err(MapError::RaggedRow { line: 2, expected: 3, found: 2 }));
         assert_eq!(Map::parse("\n\n"), Err(MapError::Empty));
         assert_eq!(Map::parse("...\n..."), Err(MapError::NoTarget));
         assert_eq!(Map::parse("#"), Err(MapError::SingleCell));
         let wide = "#".repeat(65);
-        assert_eq!(
-            Map::parse(&wide),
-            Err(MapError::TooLarge {
-                width: 65,
-                height: 1
-            })
-        );
+        assert_eq!(Map::parse(&wide), Err(MapError::TooLarge { width: 65, height: 1 }));
     }
 
     #[test]

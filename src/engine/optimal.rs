@@ -99,18 +99,13 @@ pub fn single_agent_steps(map: &Map) -> Result<Vec<u32>, EngineError> {
     }
     let hk = HeldKarp::new(map, &targets);
     let full = (1usize << targets.len()) - 1;
-    Ok((0..map.cells())
-        .map(|s| hk.steps_from(map, &targets, full, s))
-        .collect())
+    Ok((0..map.cells()).map(|s| hk.steps_from(map, &targets, full, s)).collect())
 }
 
 /// The optimal single agent's average over all W*H start cells.
 pub fn single_agent_average(map: &Map) -> Result<Average, EngineError> {
     let steps = single_agent_steps(map)?;
-    Ok(Average {
-        total_steps: steps.iter().map(|&s| u64::from(s)).sum(),
-        starts: steps.len() as u64,
-    })
+    Ok(Average { total_steps: steps.iter().map(|&s| u64::from(s)).sum(), starts: steps.len() as u64 })
 }
 
 /// The optimal two-agent average over all ordered pairs of start cells.
@@ -136,18 +131,12 @@ pub fn two_agent_average(map: &Map) -> Result<Average, EngineError> {
     let mut total = 0u64;
     for s1 in 0..cells {
         for s2 in s1..cells {
-            let (a, b) = (
-                &per_start[s1 * masks..][..masks],
-                &per_start[s2 * masks..][..masks],
-            );
+            let (a, b) = (&per_start[s1 * masks..][..masks], &per_start[s2 * masks..][..masks]);
             let best = (0..masks).map(|m| a[m].max(b[full ^ m])).min().unwrap_or(0);
             total += u64::from(best) * if s1 == s2 { 1 } else { 2 };
         }
     }
-    Ok(Average {
-        total_steps: total,
-        starts: (cells * cells) as u64,
-    })
+    Ok(Average { total_steps: total, starts: (cells * cells) as u64 })
 }
 
 /// Exhaustive DP over (agent positions, searched set) for 1 or 2 agents:
@@ -156,22 +145,11 @@ pub fn two_agent_average(map: &Map) -> Result<Average, EngineError> {
 pub fn exhaustive_min_steps(map: &Map, agents: usize) -> Vec<u32> {
     let targets = map.target_cells();
     let cells = map.cells();
-    let bit_of: Vec<usize> = (0..cells)
-        .map(|c| targets.iter().position(|&t| t == c).map_or(0, |i| 1 << i))
-        .collect();
+    let bit_of: Vec<usize> = (0..cells).map(|c| targets.iter().position(|&t| t == c).map_or(0, |i| 1 << i)).collect();
     let full = (1usize << targets.len()) - 1;
     let tuples = cells.pow(agents as u32);
-    let decode = |p: usize| -> Vec<usize> {
-        (0..agents)
-            .map(|a| (p / cells.pow(a as u32)) % cells)
-            .collect()
-    };
-    let encode = |pos: &[usize]| -> usize {
-        pos.iter()
-            .enumerate()
-            .map(|(a, &c)| c * cells.pow(a as u32))
-            .sum()
-    };
+    let decode = |p: usize| -> Vec<usize> { (0..agents).map(|a| (p / cells.pow(a as u32)) % cells).collect() };
+    let encode = |pos: &[usize]| -> usize { pos.iter().enumerate().map(|(a, &c)| c * cells.pow(a as u32)).sum() };
     let step = |c: usize, action: usize| -> usize {
         let (x, y) = map.coords(c);
         let (w, h) = (map.width(), map.height());
@@ -191,15 +169,9 @@ pub fn exhaustive_min_steps(map: &Map, agents: usize) -> Vec<u32> {
                 let pos = decode(p);
                 let mut best = u32::MAX;
                 for joint in 0..4usize.pow(agents as u32) {
-                    let next: Vec<usize> = (0..agents)
-                        .map(|a| step(pos[a], (joint >> (2 * a)) & 3))
-                        .collect();
+                    let next: Vec<usize> = (0..agents).map(|a| step(pos[a], (joint >> (2 * a)) & 3)).collect();
                     let m2 = next.iter().fold(mask, |m, &c| m | bit_of[c]);
-                    let cost = if m2 == full {
-                        1
-                    } else {
-                        value[m2 * tuples + encode(&next)].saturating_add(1)
-                    };
+                    let cost = if m2 == full { 1 } else { value[m2 * tuples + encode(&next)].saturating_add(1) };
                     best = best.min(cost);
                 }
                 if best < value[mask * tuples + p] {
@@ -216,11 +188,7 @@ pub fn exhaustive_min_steps(map: &Map, agents: usize) -> Vec<u32> {
         .map(|p| {
             let pos = decode(p);
             let m0 = pos.iter().fold(0, |m, &c| m | bit_of[c]);
-            if m0 == full {
-                0
-            } else {
-                value[m0 * tuples + p]
-            }
+            if m0 == full { 0 } else { value[m0 * tuples + p] }
         })
         .collect()
 }
@@ -228,11 +196,7 @@ pub fn exhaustive_min_steps(map: &Map, agents: usize) -> Vec<u32> {
 /// The optimal expected discounted return of one agent from a uniform start
 /// (SPEC's check of the reward reading: 6.2040 on thesis-3x3, beta 0.95).
 /// Exact value iteration over (cell, searched set), layer by layer.
-pub fn single_agent_optimal_return(
-    map: &Map,
-    rewards: &Rewards,
-    beta: f64,
-) -> Result<f64, EngineError> {
+pub fn single_agent_optimal_return(map: &Map, rewards: &Rewards, beta: f64) -> Result<f64, EngineError> {
     let targets = map.target_cells();
     if targets.len() > 16 {
         return Err(EngineError::OptimumUnavailable(format!(
@@ -241,9 +205,7 @@ pub fn single_agent_optimal_return(
         )));
     }
     let cells = map.cells();
-    let bit_of: Vec<usize> = (0..cells)
-        .map(|c| targets.iter().position(|&t| t == c).map_or(0, |i| 1 << i))
-        .collect();
+    let bit_of: Vec<usize> = (0..cells).map(|c| targets.iter().position(|&t| t == c).map_or(0, |i| 1 << i)).collect();
     let full = (1usize << targets.len()) - 1;
     let (w, h) = (map.width(), map.height());
     let mut value = vec![f64::NEG_INFINITY; (full + 1) * cells];
@@ -270,11 +232,7 @@ pub fn single_agent_optimal_return(
                     if m2 != mask {
                         r += rewards.search;
                     }
-                    let q = if m2 == full {
-                        r + rewards.terminal
-                    } else {
-                        r + beta * value[m2 * cells + to]
-                    };
+                    let q = if m2 == full { r + rewards.terminal } else { r + beta * value[m2 * cells + to] };
                     best = best.max(q);
                 }
                 if best > value[mask * cells + c] {
@@ -290,11 +248,7 @@ pub fn single_agent_optimal_return(
     let total: f64 = (0..cells)
         .map(|c| {
             let m0 = bit_of[c];
-            if m0 == full {
-                0.0
-            } else {
-                value[m0 * cells + c]
-            }
+            if m0 == full { 0.0 } else { value[m0 * cells + c] }
         })
         .sum();
     Ok(total / cells as f64)
@@ -312,11 +266,7 @@ mod tests {
     fn thesis_single_agent_optima() {
         let got: Vec<(u64, u64)> = ["thesis-3x3", "thesis-6x6", "thesis-8x8"]
             .iter()
-            .map(|n| {
-                single_agent_average(&preset(n))
-                    .map(|a| (a.total_steps, a.starts))
-                    .expect("solvable")
-            })
+            .map(|n| single_agent_average(&preset(n)).map(|a| (a.total_steps, a.starts)).expect("solvable"))
             .collect();
         assert_eq!(got, vec![(28, 9), (544, 36), (1288, 64)]);
     }
@@ -325,11 +275,7 @@ mod tests {
     fn thesis_two_agent_optima() {
         let got: Vec<(u64, u64)> = ["thesis-3x3", "thesis-6x6", "thesis-8x8"]
             .iter()
-            .map(|n| {
-                two_agent_average(&preset(n))
-                    .map(|a| (a.total_steps, a.starts))
-                    .expect("solvable")
-            })
+            .map(|n| two_agent_average(&preset(n)).map(|a| (a.total_steps, a.starts)).expect("solvable"))
             .collect();
         // ../shared/maps/README.md: 154/81, 9809/1296, 41589/4096.
         assert_eq!(got, vec![(154, 81), (9809, 1296), (41589, 4096)]);
@@ -339,27 +285,15 @@ mod tests {
     fn held_karp_equals_exhaustive_single_agent() {
         for name in ["thesis-3x3", "thesis-6x6", "thesis-8x8"] {
             let map = preset(name);
-            assert_eq!(
-                single_agent_steps(&map).expect("solvable"),
-                exhaustive_min_steps(&map, 1),
-                "{name}"
-            );
+            assert_eq!(single_agent_steps(&map).expect("solvable"), exhaustive_min_steps(&map, 1), "{name}");
         }
     }
 
     #[test]
     fn split_equals_joint_state_dp_for_two_agents() {
-        for text in [
-            "##.\n.#.\n...",
-            "#..#\n.##.\n#...",
-            "#.#.\n....\n.#.#",
-            "##\n##\n.#",
-        ] {
+        for text in ["##.\n.#.\n...", "#..#\n.##.\n#...", "#.#.\n....\n.#.#", "##\n##\n.#"] {
             let map = Map::parse(text).expect("map");
-            let joint: u64 = exhaustive_min_steps(&map, 2)
-                .iter()
-                .map(|&s| u64::from(s))
-                .sum();
+            let joint: u64 = exhaustive_min_steps(&map, 2).iter().map(|&s| u64::from(s)).sum();
             let split = two_agent_average(&map).expect("solvable");
             assert_eq!(split.total_steps, joint, "{text}");
         }
@@ -367,8 +301,7 @@ mod tests {
 
     #[test]
     fn optimal_return_matches_spec_check() {
-        let r = single_agent_optimal_return(&preset("thesis-3x3"), &Rewards::default(), 0.95)
-            .expect("solvable");
+        let r = single_agent_optimal_return(&preset("thesis-3x3"), &Rewards::default(), 0.95).expect("solvable");
         assert!((r - 6.2040).abs() < 5e-5, "{r}");
     }
 
@@ -376,9 +309,6 @@ mod tests {
     fn too_many_targets_is_unavailable() {
         let rows: Vec<String> = (0..5).map(|_| "#####".to_string()).collect();
         let map = Map::from_rows(&rows).expect("map");
-        assert!(matches!(
-            single_agent_average(&map),
-            Err(EngineError::OptimumUnavailable(_))
-        ));
+        assert!(matches!(single_agent_average(&map), Err(EngineError::OptimumUnavailable(_))));
     }
 }

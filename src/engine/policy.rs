@@ -42,9 +42,7 @@ impl Shape {
 
     /// Initial parameters: every entry uniform in (-scale, scale).
     pub fn init(&self, scale: f64, rng: &mut Rng) -> Vec<f64> {
-        (0..self.params())
-            .map(|_| rng.uniform_in(-scale, scale))
-            .collect()
+        (0..self.params()).map(|_| rng.uniform_in(-scale, scale)).collect()
     }
 
     /// Adds `weight * grad log mu_action(theta, x)` to `grad` (eqs. 4.10 and
@@ -112,11 +110,7 @@ pub struct Policy {
 
 impl Policy {
     pub fn new(shape: Shape, theta: &[f64]) -> Policy {
-        let mut p = Policy {
-            shape,
-            theta: Vec::new(),
-            w1t: vec![0.0; shape.hidden * shape.inputs],
-        };
+        let mut p = Policy { shape, theta: Vec::new(), w1t: vec![0.0; shape.hidden * shape.inputs] };
         p.set_theta(theta);
         p
     }
@@ -183,8 +177,7 @@ impl Policy {
         weight: f64,
         grad: &mut [f64],
     ) {
-        self.shape
-            .add_score(&self.theta, x, hidden, probs, action, weight, grad);
+        self.shape.add_score(&self.theta, x, hidden, probs, action, weight, grad);
     }
 }
 
@@ -246,14 +239,9 @@ mod tests {
     fn score_matches_finite_differences() {
         let mut rng = Rng::new(42, 0);
         for trial in 0..20 {
-            let shape = Shape {
-                inputs: 3 + trial % 5,
-                hidden: 2 + trial % 7,
-            };
+            let shape = Shape { inputs: 3 + trial % 5, hidden: 2 + trial % 7 };
             let theta = shape.init(1.0, &mut rng);
-            let x: Vec<f64> = (0..shape.inputs)
-                .map(|_| rng.uniform_in(-1.0, 1.0))
-                .collect();
+            let x: Vec<f64> = (0..shape.inputs).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
             let action = rng.below(4) as usize;
             let mut h = vec![0.0; shape.hidden];
             let mut p = [0.0; OUTPUTS];
@@ -266,15 +254,10 @@ mod tests {
                 plus[k] += eps;
                 let mut minus = theta.clone();
                 minus[k] -= eps;
-                let fd = (log_mu(&shape, &plus, &x, action) - log_mu(&shape, &minus, &x, action))
-                    / (2.0 * eps);
+                let fd = (log_mu(&shape, &plus, &x, action) - log_mu(&shape, &minus, &x, action)) / (2.0 * eps);
                 let err = (fd - grad[k]).abs();
                 if fd.abs() > 1e-4 {
-                    assert!(
-                        err / fd.abs() < 1e-6,
-                        "trial {trial} param {k}: {} vs {fd}",
-                        grad[k]
-                    );
+                    assert!(err / fd.abs() < 1e-6, "trial {trial} param {k}: {} vs {fd}", grad[k]);
                 } else {
                     assert!(err < 1e-8, "trial {trial} param {k}: {} vs {fd}", grad[k]);
                 }

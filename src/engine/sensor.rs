@@ -67,9 +67,13 @@ pub struct Sensor {
 
 impl Sensor {
     /// `layers` are the ring lengths l_n (all >= 1, validated by the spec).
-    #[allow(clippy::needless_range_loop)] // distances index two tables at once
     pub fn new(map: &Map, layers: &[usize], mode: ObserveOthers, agents: usize) -> Sensor {
-        let (w, h) = (map.width(), map.height());
+        Sensor::for_grid(map.width(), map.height(), layers, mode, agents)
+    }
+
+    /// The tables depend only on the grid's size, not on its cells.
+    #[allow(clippy::needless_range_loop)] // distances index two tables at once
+    pub fn for_grid(w: usize, h: usize, layers: &[usize], mode: ObserveOthers, agents: usize) -> Sensor {
         let max_distance = w.max(h);
         let mut ring_of_distance = vec![usize::MAX; max_distance + 1];
         let mut inner = 0;
@@ -244,15 +248,8 @@ mod tests {
 
     fn observe(map: &Map, layers: &[usize], positions: &[usize], mode: ObserveOthers) -> Vec<f64> {
         let sensor = Sensor::new(map, layers, mode, positions.len());
-        let values: Vec<f64> = (0..map.cells())
-            .map(|c| {
-                if map.is_target(c) {
-                    TARGET_VALUE
-                } else {
-                    CLEAR_VALUE
-                }
-            })
-            .collect();
+        let values: Vec<f64> =
+            (0..map.cells()).map(|c| if map.is_target(c) { TARGET_VALUE } else { CLEAR_VALUE }).collect();
         let mut out = vec![f64::NAN; sensor.input_len()];
         sensor.observe(&values, positions, 0, &mut out);
         out

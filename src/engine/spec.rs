@@ -40,11 +40,7 @@ impl fmt::Display for SpecError {
 }
 
 fn err(field: &str, value: impl fmt::Display, rule: impl Into<String>) -> SpecError {
-    SpecError {
-        field: field.to_string(),
-        value: value.to_string(),
-        rule: rule.into(),
-    }
+    SpecError { field: field.to_string(), value: value.to_string(), rule: rule.into() }
 }
 
 /// What a user writes. Every field but `map` is optional.
@@ -86,9 +82,7 @@ pub struct OptimizerSpec {
 }
 
 /// Distinguishes an explicit `null` (Some(None)) from an absent field (None).
-fn present<'de, D: serde::Deserializer<'de>>(
-    d: D,
-) -> Result<Option<Option<RewardConvergence>>, D::Error> {
+fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<RewardConvergence>>, D::Error> {
     Option::<RewardConvergence>::deserialize(d).map(Some)
 }
 
@@ -141,12 +135,7 @@ fn size_class(map: &Map) -> usize {
     }
 }
 
-fn check_range<T: PartialOrd + fmt::Display + Copy>(
-    field: &str,
-    v: T,
-    lo: T,
-    hi: T,
-) -> Result<T, SpecError> {
+fn check_range<T: PartialOrd + fmt::Display + Copy>(field: &str, v: T, lo: T, hi: T) -> Result<T, SpecError> {
     if v < lo || v > hi {
         return Err(err(field, v, format!("must be between {lo} and {hi}")));
     }
@@ -161,41 +150,23 @@ fn check_finite(field: &str, v: f64) -> Result<f64, SpecError> {
 }
 
 fn resolve_map(value: Option<&Value>) -> Result<(MapSource, Map), SpecError> {
-    let presets = PRESETS
-        .iter()
-        .map(|(n, _)| *n)
-        .collect::<Vec<_>>()
-        .join(", ");
+    let presets = PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ");
     match value {
-        None | Some(Value::Null) => Err(err(
-            "map",
-            "",
-            format!("is required: a preset ({presets}) or {{\"rows\": [...]}}"),
-        )),
+        None | Some(Value::Null) => {
+            Err(err("map", "", format!("is required: a preset ({presets}) or {{\"rows\": [...]}}")))
+        }
         Some(Value::String(name)) => match Map::preset(name) {
             Some(map) => Ok((MapSource::Preset(name.clone()), map)),
-            None => Err(err(
-                "map",
-                format!("{name:?}"),
-                format!("unknown preset; known: {presets}"),
-            )),
+            None => Err(err("map", format!("{name:?}"), format!("unknown preset; known: {presets}"))),
         },
         Some(Value::Object(obj)) => {
             if let Some(key) = obj.keys().find(|k| k.as_str() != "rows") {
-                return Err(err(
-                    &format!("map.{key}"),
-                    "",
-                    "unknown field; a map object has only \"rows\"",
-                ));
+                return Err(err(&format!("map.{key}"), "", "unknown field; a map object has only \"rows\""));
             }
             let rows = match obj.get("rows") {
                 Some(Value::Array(rows)) => rows,
                 _ => {
-                    return Err(err(
-                        "map.rows",
-                        "",
-                        "must be an array of strings such as \"#..#\"",
-                    ));
+                    return Err(err("map.rows", "", "must be an array of strings such as \"#..#\""));
                 }
             };
             let mut text = Vec::with_capacity(rows.len());
@@ -203,22 +174,14 @@ fn resolve_map(value: Option<&Value>) -> Result<(MapSource, Map), SpecError> {
                 match row {
                     Value::String(s) => text.push(s.clone()),
                     other => {
-                        return Err(err(
-                            &format!("map.rows[{i}]"),
-                            other,
-                            "must be a string of '#' and '.'",
-                        ));
+                        return Err(err(&format!("map.rows[{i}]"), other, "must be a string of '#' and '.'"));
                     }
                 }
             }
             let map = Map::from_rows(&text).map_err(|e| err("map.rows", "", e.to_string()))?;
             Ok((MapSource::Rows { rows: text }, map))
         }
-        Some(other) => Err(err(
-            "map",
-            other,
-            format!("must be a preset name ({presets}) or {{\"rows\": [...]}}"),
-        )),
+        Some(other) => Err(err("map", other, format!("must be a preset name ({presets}) or {{\"rows\": [...]}}"))),
     }
 }
 
@@ -227,11 +190,7 @@ impl ExperimentSpec {
     pub fn from_json(text: &str) -> Result<ExperimentSpec, SpecError> {
         // serde would accept a struct written as an array; a spec is an object.
         if !text.trim_start().starts_with('{') {
-            return Err(err(
-                "",
-                "",
-                "the spec must be a JSON object such as {\"map\": \"thesis-6x6\"}",
-            ));
+            return Err(err("", "", "the spec must be a JSON object such as {\"map\": \"thesis-6x6\"}"));
         }
         let de = &mut serde_json::Deserializer::from_str(text);
         serde_path_to_error::deserialize(de).map_err(|e| {
@@ -239,21 +198,13 @@ impl ExperimentSpec {
             let inner = e.into_inner();
             let message = inner.to_string();
             // The path names the offending field itself (unknown ones included).
-            let field = if path == "." || inner.is_syntax() || inner.is_eof() {
-                String::new()
-            } else {
-                path
-            };
+            let field = if path == "." || inner.is_syntax() || inner.is_eof() { String::new() } else { path };
             let rule = if inner.is_syntax() || inner.is_eof() {
                 format!("the body is not valid JSON: {message}")
             } else {
                 message
             };
-            SpecError {
-                field,
-                value: String::new(),
-                rule,
-            }
+            SpecError { field, value: String::new(), rule }
         })
     }
 
@@ -269,45 +220,26 @@ impl ExperimentSpec {
                 ));
             }
             if name.chars().any(char::is_control) {
-                return Err(err(
-                    "name",
-                    format!("{name:?}"),
-                    "must not contain control characters",
-                ));
+                return Err(err("name", format!("{name:?}"), "must not contain control characters"));
             }
         }
         let agents = check_range("agents", self.agents.unwrap_or(1), 1, 8)?;
         let class = size_class(&map);
         let multi = agents > 1;
-        let reward = self.reward.unwrap_or(if multi {
-            RewardScheme::Combined
-        } else {
-            RewardScheme::Local
-        });
-        let observe_others = self.observe_others.unwrap_or(if multi {
-            ObserveOthers::Relative
-        } else {
-            ObserveOthers::None
-        });
+        let reward = self.reward.unwrap_or(if multi { RewardScheme::Combined } else { RewardScheme::Local });
+        let observe_others =
+            self.observe_others.unwrap_or(if multi { ObserveOthers::Relative } else { ObserveOthers::None });
         let beta = check_finite("beta", self.beta.unwrap_or(0.95))?;
         if !(0.0..1.0).contains(&beta) {
             return Err(err("beta", beta, "must be at least 0 and below 1"));
         }
-        let default_hidden = if multi {
-            [16, 32, 64][class]
-        } else {
-            [12, 24, 48][class]
-        };
+        let default_hidden = if multi { [16, 32, 64][class] } else { [12, 24, 48][class] };
         let hidden = check_range("hidden", self.hidden.unwrap_or(default_hidden), 1, 512)?;
         let sensor_layers = match &self.sensor_layers {
             None => default_layers(&map),
             Some(layers) => {
                 if layers.is_empty() || layers.len() > 8 {
-                    return Err(err(
-                        "sensor_layers",
-                        format!("{layers:?}"),
-                        "must hold 1 to 8 layer lengths",
-                    ));
+                    return Err(err("sensor_layers", format!("{layers:?}"), "must hold 1 to 8 layer lengths"));
                 }
                 for (i, &l) in layers.iter().enumerate() {
                     check_range(&format!("sensor_layers[{i}]"), l, 1, 64)?;
@@ -316,12 +248,8 @@ impl ExperimentSpec {
             }
         };
         let default_t = if multi { [100, 200, 400][class] } else { 100 };
-        let steps_per_estimate = check_range(
-            "steps_per_estimate",
-            self.steps_per_estimate.unwrap_or(default_t),
-            1,
-            1_000_000,
-        )?;
+        let steps_per_estimate =
+            check_range("steps_per_estimate", self.steps_per_estimate.unwrap_or(default_t), 1, 1_000_000)?;
         let rewards = self.rewards.unwrap_or_default();
         for (field, v) in [
             ("rewards.step", rewards.step),
@@ -335,79 +263,35 @@ impl ExperimentSpec {
             }
         }
         let opt = self.optimizer.clone().unwrap_or_default();
-        let initial_step =
-            check_finite("optimizer.initial_step", opt.initial_step.unwrap_or(0.01))?;
+        let initial_step = check_finite("optimizer.initial_step", opt.initial_step.unwrap_or(0.01))?;
         if initial_step <= 0.0 || initial_step > 1000.0 {
-            return Err(err(
-                "optimizer.initial_step",
-                initial_step,
-                "must be above 0 and at most 1000",
-            ));
+            return Err(err("optimizer.initial_step", initial_step, "must be above 0 and at most 1000"));
         }
-        let gradient_tolerance = check_finite(
-            "optimizer.gradient_tolerance",
-            opt.gradient_tolerance.unwrap_or(1e-4),
-        )?;
+        let gradient_tolerance = check_finite("optimizer.gradient_tolerance", opt.gradient_tolerance.unwrap_or(1e-4))?;
         if gradient_tolerance < 0.0 {
-            return Err(err(
-                "optimizer.gradient_tolerance",
-                gradient_tolerance,
-                "must be at least 0",
-            ));
+            return Err(err("optimizer.gradient_tolerance", gradient_tolerance, "must be at least 0"));
         }
-        let max_updates = check_range(
-            "optimizer.max_updates",
-            opt.max_updates.unwrap_or(10_000),
-            1,
-            1_000_000,
-        )?;
-        let line_search_tries = check_range(
-            "optimizer.line_search_tries",
-            opt.line_search_tries.unwrap_or(4),
-            1,
-            30,
-        )?;
+        let max_updates = check_range("optimizer.max_updates", opt.max_updates.unwrap_or(10_000), 1, 1_000_000)?;
+        let line_search_tries = check_range("optimizer.line_search_tries", opt.line_search_tries.unwrap_or(4), 1, 30)?;
         let reward_convergence = match opt.reward_convergence {
-            None => multi.then_some(RewardConvergence {
-                window: 500,
-                tolerance: 0.01,
-            }),
+            None => multi.then_some(RewardConvergence { window: 500, tolerance: 0.01 }),
             Some(rc) => rc,
         };
         if let Some(rc) = reward_convergence {
             check_range("optimizer.reward_convergence.window", rc.window, 1, 100_000)?;
             let tol = check_finite("optimizer.reward_convergence.tolerance", rc.tolerance)?;
             if tol < 0.0 {
-                return Err(err(
-                    "optimizer.reward_convergence.tolerance",
-                    tol,
-                    "must be at least 0",
-                ));
+                return Err(err("optimizer.reward_convergence.tolerance", tol, "must be at least 0"));
             }
         }
         let runs = check_range("runs", self.runs.unwrap_or(10), 1, 100)?;
-        let evaluation_episodes = check_range(
-            "evaluation_episodes",
-            self.evaluation_episodes.unwrap_or(1000),
-            1,
-            100_000,
-        )?;
-        let max_episode_steps = check_range(
-            "max_episode_steps",
-            self.max_episode_steps.unwrap_or(32 * map.cells()),
-            1,
-            1_000_000,
-        )?;
-        let initial_weight_range = check_finite(
-            "initial_weight_range",
-            self.initial_weight_range.unwrap_or(0.1),
-        )?;
+        let evaluation_episodes =
+            check_range("evaluation_episodes", self.evaluation_episodes.unwrap_or(1000), 1, 100_000)?;
+        let max_episode_steps =
+            check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * map.cells()), 1, 1_000_000)?;
+        let initial_weight_range = check_finite("initial_weight_range", self.initial_weight_range.unwrap_or(0.1))?;
         if initial_weight_range <= 0.0 || initial_weight_range > 10.0 {
-            return Err(err(
-                "initial_weight_range",
-                initial_weight_range,
-                "must be above 0 and at most 10",
-            ));
+            return Err(err("initial_weight_range", initial_weight_range, "must be above 0 and at most 10"));
         }
         Ok(Experiment {
             name: self.name.clone(),
@@ -469,10 +353,7 @@ impl Experiment {
     pub fn problem(&self) -> Problem {
         let map = self.map();
         let sensor = Sensor::new(&map, &self.sensor_layers, self.observe_others, self.agents);
-        let shape = Shape {
-            inputs: sensor.input_len(),
-            hidden: self.hidden,
-        };
+        let shape = Shape { inputs: sensor.input_len(), hidden: self.hidden };
         Problem {
             world: World::new(map, self.agents, self.rewards, self.reward),
             sensor,

@@ -1,0 +1,166 @@
+//! Client commands talking gRPC to a running `sweep serve`.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use tonic::transport::Channel;
+
+use crate::service::grpc::pb;
+use pb::experiment_service_client::ExperimentServiceClient;
+use pb::policy_service_client::PolicyServiceClient;
+
+async fn connect(server: &str) -> Result<Channel> {
+    Channel::from_shared(server.to_string())
+        .with_context(|| format!("bad --server {server:?}"))?
+        .connect()
+        .await
+        .with_context(|| format!("cannot reach the sweep server at {server} (is `sweep serve` running?)"))
+}
+
+fn status_error(e: tonic::Status) -> anyhow::Error {
+    anyhow::anyhow!("{}: {}", format!("{:?}", e.code()).to_lowercase(), e.message())
+}
+
+fn print_experiment(e: &pb::Experiment, json: bool) -> Result<()> {
+    if json {
+        let mut doc = serde_json::json!({
+            "id": e.id, "state": e.state_name, "name": e.name, "policy_channel": e.policy_channel,
+            "priority": e.priority, "runs_total": e.runs_total, "runs_done": e.runs_done,
+            "updates_done": e.updates_done, "updates_max": e.updates_max, "progress": e.progress,
+            "error": e.error, "created_at": e.created_at, "updated_at": e.updated_at,
+        });
+        if !e.summary_json.is_empty() {
+            doc["summary"] = serde_json::from_str(&e.summary_json)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        println!(
+            "{}  {:<9}  {:>5.1}%  runs {}/{}  {}{}",
+            e.id,
+            e.state_name,
+            100.0 * e.progress,
+            e.runs_done,
+            e.runs_total,
+            e.name,
+            if e.error.is_empty() { String::new() } else { format!("  error: {}", e.error) }
+        );
+    }
+    Ok(())
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
+}
+
+pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
+    let text = if spec.as_os_str() == "-" {
+        std::io::read_to_string(std::io::stdin())?
+    } else {
+        std::fs::read_to_string(spec).with_context(|| format!("cannot read {}", spec.display()))?
+    };
+    runtime()?.block_on(async {
+        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        let e = c
+            .create_experiment(pb::CreateExperimentRequest { spec_json: text })
+            .await
+            .map_err(status_error)?
+            .into_inner();
+        print_experiment(&e, json)
+    })
+}
+
+pub fn status(server: &str, id: Option<String>, state: Option<String>, json: bool) -> Result<()> {
+    runtime()?.block_on(async {
+        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        match id {
+            Some(id) => {
+                let e = c.get_experiment(pb::GetExperimentRequest { id }).await.map_err(status_error)?.into_inner();
+                print_experiment(&e, json)
+            }
+            None => {
+                let req = pb::ListExperimentsRequest { state: state.unwrap_or_default(), page_size: 50, page_token: String::new() };
+                let list = c.list_experiments(req).await.map_err(status_error)?.into_inner();
+                if json {
+                    let ids: Vec<_> = list.experiments.iter().map(|e| serde_json::json!({"id": e.id, "state": e.state_name, "progress": e.progress, "name": e.name})).collect();
+                    println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "experiments": ids, "next_page_token": list.next_page_token }))?);
+                    return Ok(());
+                }
+                for e in &list.experiments {
+                    print_experiment(e, false)?;
+                }
+                Ok(())
+            }
+        }
+    })
+}
+
+pub fn watch(server: &str, id: String, json: bool) -> Result<()> {
+    runtime()?.block_on(async {
+        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        let mut stream =
+            c.watch_experiment(pb::WatchExperimentRequest { id }).await.map_err(status_error)?.into_inner();
+        let bar = ProgressBar::with_draw_target(Some(1000), ProgressDrawTarget::stderr());
+        if !std::io::stderr().is_terminal() {
+            bar.set_draw_target(ProgressDrawTarget::hidden());
+        }
+        bar.set_style(
+            ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        let mut last = None;
+        while let Some(event) = stream.message().await.map_err(status_error)? {
+            if let Some(e) = event.experiment {
+                bar.set_position((e.progress * 1000.0) as u64);
+                let steps = event.point.map(|p| format!(" s={:.2}", p.mean_steps)).unwrap_or_default();
+                bar.set_message(format!("{} {} runs {}/{}{steps}", e.id, e.state_name, e.runs_done, e.runs_total));
+                last = Some(e);
+            }
+        }
+        bar.finish_and_clear();
+        match last {
+            Some(e) => print_experiment(&e, json),
+            None => bail!("the server closed the watch without an event"),
+        }
+    })
+}
+
+pub fn cancel(server: &str, id: String, json: bool) -> Result<()> {
+    runtime()?.block_on(async {
+        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        let e = c.cancel_experiment(pb::CancelExperimentRequest { id }).await.map_err(status_error)?.into_inner();
+        print_experiment(&e, json)
+    })
+}
+
+pub fn policy(server: &str, channel: String, out: Option<PathBuf>) -> Result<()> {
+    runtime()?.block_on(async {
+        let mut c = PolicyServiceClient::new(connect(server).await?);
+        let target = Some(pb::get_policy_request::Target::Channel(channel));
+        let p = c.get_policy(pb::GetPolicyRequest { target, version: 0 }).await.map_err(status_error)?.into_inner();
+        let doc = serde_json::json!({
+            "channel": p.channel, "version": p.version, "experiment_id": p.experiment_id, "run": p.run,
+            "sha256": p.sha256, "inputs": p.inputs, "hidden": p.hidden, "weights": p.weights,
+            "sensor_layers": p.sensor_layers, "observe_others": p.observe_others, "agents": p.agents,
+            "actions": p.actions, "spec": serde_json::from_str::<serde_json::Value>(&p.spec_json)?,
+            "created_at": p.created_at,
+        });
+        let text = serde_json::to_string_pretty(&doc)?;
+        match out {
+            Some(path) => {
+                std::fs::write(&path, text + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+                eprintln!(
+                    "policy {}@{} ({} weights, sha256 {}) written to {}",
+                    p.channel,
+                    p.version,
+                    p.weights.len(),
+                    &p.sha256[..16.min(p.sha256.len())],
+                    path.display()
+                );
+            }
+            None => println!("{text}"),
+        }
+        Ok(())
+    })
+}

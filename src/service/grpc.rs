@@ -1,0 +1,315 @@
+//! gRPC adapter: sweep.v1 services over the shared core. Proto <-> domain
+//! conversion lives here and nowhere else.
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use tokio_stream::Stream;
+use tokio_stream::wrappers::BroadcastStream;
+use tonic::{Request, Response, Status};
+
+use super::app::{ActInput, ActOutput, App, LoadedPolicy};
+use super::error::ServiceError;
+use super::store::{ExperimentRow, State};
+use crate::engine::conj::CurvePoint;
+use crate::engine::env::ACTIONS;
+
+pub mod pb {
+    tonic::include_proto!("sweep.v1");
+}
+
+/// The descriptor set for server reflection (written by build.rs).
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/sweep_descriptor.bin"));
+
+use pb::experiment_service_server::ExperimentService;
+use pb::policy_service_server::PolicyService;
+
+pub struct Api {
+    pub app: Arc<App>,
+}
+
+fn state_pb(s: State) -> pb::ExperimentState {
+    match s {
+        State::Queued => pb::ExperimentState::Queued,
+        State::Running => pb::ExperimentState::Running,
+        State::Succeeded => pb::ExperimentState::Succeeded,
+        State::Failed => pb::ExperimentState::Failed,
+        State::Cancelled => pb::ExperimentState::Cancelled,
+    }
+}
+
+pub fn experiment_pb(r: &ExperimentRow) -> pb::Experiment {
+    pb::Experiment {
+        id: r.id.clone(),
+        state: state_pb(r.state) as i32,
+        state_name: r.state.as_str().into(),
+        name: r.name.clone().unwrap_or_default(),
+        spec_json: r.spec.to_string(),
+        policy_channel: r.policy_channel.clone(),
+        priority: r.priority,
+        runs_total: r.runs_total as u32,
+        runs_done: r.runs_done as u32,
+        updates_done: r.updates_done as u64,
+        updates_max: r.updates_max as u64,
+        progress: r.progress,
+        error: r.error.clone().unwrap_or_default(),
+        created_at: r.created_at.clone(),
+        updated_at: r.updated_at.clone(),
+        summary_json: r.summary.as_ref().map(|s| s.to_string()).unwrap_or_default(),
+    }
+}
+
+fn point_pb(p: &CurvePoint) -> pb::CurvePoint {
+    pb::CurvePoint {
+        update: p.update,
+        mean_steps: p.mean_steps,
+        mean_reward: p.mean_reward,
+        gradient_norm_sq: p.gradient_norm_sq,
+        steps_during_learning: p.steps_during_learning,
+        step_size: p.step_size,
+    }
+}
+
+pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
+    let (row, exp) = (&p.row, &p.row.experiment);
+    let shape = p.net.shape();
+    pb::Policy {
+        channel: row.channel.clone(),
+        version: row.version as u64,
+        experiment_id: row.experiment_id.clone(),
+        run: row.run_index as u32,
+        sha256: row.sha256.clone(),
+        inputs: shape.inputs as u32,
+        hidden: shape.hidden as u32,
+        weights: row.theta.clone(),
+        sensor_layers: exp.sensor_layers.iter().map(|&l| l as u32).collect(),
+        observe_others: serde_json::to_value(exp.observe_others)
+            .ok()
+            .and_then(|v| v.as_str().map(String::from))
+            .unwrap_or_default(),
+        agents: exp.agents as u32,
+        max_width: crate::engine::map::MAX_SIDE as u32,
+        max_height: crate::engine::map::MAX_SIDE as u32,
+        actions: ACTIONS.iter().map(|a| a.to_string()).collect(),
+        spec_json: serde_json::to_string(exp).unwrap_or_default(),
+        created_at: row.created_at.clone(),
+    }
+}
+
+fn act_input(r: &pb::ActRequest) -> ActInput {
+    ActInput {
+        channel: r.channel.clone(),
+        version: r.version as i64,
+        rows: r.rows.clone(),
+        positions: r.positions.iter().map(|p| (p.x as usize, p.y as usize)).collect(),
+        agent: r.agent as usize,
+        greedy: r.greedy,
+        seed: r.seed,
+    }
+}
+
+fn act_pb(o: ActOutput) -> pb::ActResponse {
+    pb::ActResponse {
+        action: o.action as u32,
+        action_name: o.action_name.into(),
+        probabilities: o.probabilities.to_vec(),
+        version: o.version as u64,
+        sha256: o.sha256,
+    }
+}
+
+type EventStream = Pin<Box<dyn Stream<Item = Result<pb::ExperimentEvent, Status>> + Send>>;
+type PolicyStream = Pin<Box<dyn Stream<Item = Result<pb::Policy, Status>> + Send>>;
+type ActStream = Pin<Box<dyn Stream<Item = Result<pb::ActResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl ExperimentService for Api {
+    async fn create_experiment(
+        &self,
+        req: Request<pb::CreateExperimentRequest>,
+    ) -> Result<Response<pb::Experiment>, Status> {
+        let row = self.app.submit(&req.into_inner().spec_json).await?;
+        Ok(Response::new(experiment_pb(&row)))
+    }
+
+    async fn get_experiment(&self, req: Request<pb::GetExperimentRequest>) -> Result<Response<pb::Experiment>, Status> {
+        Ok(Response::new(experiment_pb(&self.app.store.get_experiment(&req.into_inner().id).await?)))
+    }
+
+    async fn list_experiments(
+        &self,
+        req: Request<pb::ListExperimentsRequest>,
+    ) -> Result<Response<pb::ListExperimentsResponse>, Status> {
+        let r = req.into_inner();
+        let (rows, next) = self.app.list(&r.state, r.page_size, &r.page_token).await?;
+        Ok(Response::new(pb::ListExperimentsResponse {
+            experiments: rows.iter().map(experiment_pb).collect(),
+            next_page_token: next,
+        }))
+    }
+
+    async fn cancel_experiment(
+        &self,
+        req: Request<pb::CancelExperimentRequest>,
+    ) -> Result<Response<pb::Experiment>, Status> {
+        Ok(Response::new(experiment_pb(&self.app.cancel(&req.into_inner().id).await?)))
+    }
+
+    type WatchExperimentStream = EventStream;
+
+    async fn watch_experiment(
+        &self,
+        req: Request<pb::WatchExperimentRequest>,
+    ) -> Result<Response<EventStream>, Status> {
+        let id = req.into_inner().id;
+        // Subscribe before reading, so no change between the two is missed.
+        let mut events = self.app.events.subscribe();
+        let first = self.app.store.get_experiment(&id).await?;
+        let app = self.app.clone();
+        let stream = async_stream(move |tx| async move {
+            let mut done = first.state.is_final();
+            if tx
+                .send(Ok(pb::ExperimentEvent { experiment: Some(experiment_pb(&first)), run: 0, point: None }))
+                .await
+                .is_err()
+            {
+                return;
+            }
+            while !done {
+                let event = match events.recv().await {
+                    Ok(e) if e.experiment_id == id => e,
+                    Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(_) => break,
+                };
+                let row = match app.store.get_experiment(&id).await {
+                    Ok(r) => r,
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into())).await;
+                        break;
+                    }
+                };
+                done = row.state.is_final();
+                let msg = pb::ExperimentEvent {
+                    experiment: Some(experiment_pb(&row)),
+                    run: event.run.unwrap_or(0) as u32,
+                    point: event.point.as_ref().map(point_pb),
+                };
+                if tx.send(Ok(msg)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+
+    async fn get_learning_curve(
+        &self,
+        req: Request<pb::GetLearningCurveRequest>,
+    ) -> Result<Response<pb::LearningCurve>, Status> {
+        let r = req.into_inner();
+        let max = if r.max_points == 0 { 1000 } else { r.max_points as usize };
+        let runs = self.app.store.curve(&r.id, max).await?;
+        Ok(Response::new(pb::LearningCurve {
+            id: r.id,
+            runs: runs
+                .iter()
+                .map(|(run, pts)| pb::RunCurve { run: *run as u32, points: pts.iter().map(point_pb).collect() })
+                .collect(),
+        }))
+    }
+
+    async fn get_evaluation(&self, req: Request<pb::GetEvaluationRequest>) -> Result<Response<pb::Evaluation>, Status> {
+        let id = req.into_inner().id;
+        let eval = self.app.store.evaluation(&id).await?;
+        Ok(Response::new(pb::Evaluation { id, evaluation_json: eval.to_string() }))
+    }
+}
+
+#[tonic::async_trait]
+impl PolicyService for Api {
+    async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
+        let r = req.into_inner();
+        let policy = match r.target {
+            Some(pb::get_policy_request::Target::Channel(ch)) => self.app.policy(&ch, "", r.version as i64).await?,
+            Some(pb::get_policy_request::Target::ExperimentId(id)) => self.app.policy("", &id, 0).await?,
+            None => return Err(ServiceError::invalid("target", "target: give a channel or an experiment_id").into()),
+        };
+        Ok(Response::new(policy_pb(&policy)))
+    }
+
+    type WatchPolicyStream = PolicyStream;
+
+    async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<PolicyStream>, Status> {
+        let channel = req.into_inner().channel;
+        let mut published = BroadcastStream::new(self.app.published.subscribe());
+        let app = self.app.clone();
+        let stream = async_stream(move |tx| async move {
+            use tokio_stream::StreamExt;
+            let mut last = 0;
+            if let Ok(p) = app.policy(&channel, "", 0).await {
+                last = p.row.version;
+                if tx.send(Ok(policy_pb(&p))).await.is_err() {
+                    return;
+                }
+            }
+            while let Some(item) = published.next().await {
+                let Ok((ch, version)) = item else { continue };
+                if (channel != "latest" && ch != channel) || (ch == channel && version <= last) {
+                    continue;
+                }
+                let target =
+                    if channel == "latest" { format!("{ch}@{version}") } else { format!("{channel}@{version}") };
+                match app.policy(&target, "", 0).await {
+                    Ok(p) => {
+                        last = version;
+                        if tx.send(Ok(policy_pb(&p))).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => tracing::warn!(error = %e, "loading a published policy failed"),
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+
+    async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
+        Ok(Response::new(act_pb(self.app.act(&act_input(&req.into_inner())).await?)))
+    }
+
+    async fn act_batch(&self, req: Request<pb::ActBatchRequest>) -> Result<Response<pb::ActBatchResponse>, Status> {
+        let mut responses = Vec::new();
+        for r in req.into_inner().requests {
+            responses.push(act_pb(self.app.act(&act_input(&r)).await?));
+        }
+        Ok(Response::new(pb::ActBatchResponse { responses }))
+    }
+
+    type ActStreamStream = ActStream;
+
+    async fn act_stream(&self, req: Request<tonic::Streaming<pb::ActRequest>>) -> Result<Response<ActStream>, Status> {
+        let mut incoming = req.into_inner();
+        let app = self.app.clone();
+        let stream = async_stream(move |tx| async move {
+            while let Ok(Some(r)) = incoming.message().await {
+                let out = app.act(&act_input(&r)).await.map(act_pb).map_err(Status::from);
+                if tx.send(out).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+}
+
+/// A stream fed by a task through a channel (no macro crate needed).
+fn async_stream<T, F, Fut>(body: F) -> Pin<Box<dyn Stream<Item = T> + Send>>
+where
+    T: Send + 'static,
+    F: FnOnce(tokio::sync::mpsc::Sender<T>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
+    tokio::spawn(body(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}

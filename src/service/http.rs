@@ -1,0 +1,167 @@
+//! REST adapter under /v1 (mirrors the gRPC API), plus health, metrics and
+//! the OpenAPI document.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use axum::Json;
+use axum::Router;
+use axum::body::{Body, to_bytes};
+use axum::extract::{Path, Query, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+use super::app::{ActInput, App, MAX_BODY_BYTES};
+use super::error::{Result, ServiceError};
+
+const OPENAPI: &str = include_str!("openapi.json");
+
+pub fn router(app: Arc<App>) -> Router {
+    Router::new()
+        .route("/v1/experiments", post(create).get(list))
+        .route("/v1/experiments/{id}", get(get_one))
+        .route("/v1/experiments/{id}/cancel", post(cancel))
+        .route("/v1/experiments/{id}/curve", get(curve))
+        .route("/v1/experiments/{id}/evaluation", get(evaluation))
+        .route("/v1/policies/{channel}", get(policy))
+        .route("/v1/policies/{channel}/act", post(act))
+        .route("/healthz", get(|| async { "ok" }))
+        .route("/readyz", get(ready))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }))
+        .fallback(|| async { ServiceError::NotFound { what: "route", id: String::new() } })
+        .with_state(app)
+}
+
+/// Reads the body with a size limit, answering 413 in the JSON error form.
+async fn body_text(body: Body) -> Result<String> {
+    let bytes =
+        to_bytes(body, MAX_BODY_BYTES).await.map_err(|_| ServiceError::PayloadTooLarge { limit: MAX_BODY_BYTES })?;
+    String::from_utf8(bytes.to_vec()).map_err(|_| ServiceError::invalid("", "the body must be UTF-8 JSON"))
+}
+
+async fn create(State(app): State<Arc<App>>, req: Request) -> Result<Response> {
+    let text = body_text(req.into_body()).await?;
+    let row = app.submit(&text).await?;
+    Ok((StatusCode::CREATED, Json(row)).into_response())
+}
+
+fn param<'a>(q: &'a HashMap<String, String>, name: &str) -> &'a str {
+    q.get(name).map_or("", String::as_str)
+}
+
+fn number(q: &HashMap<String, String>, name: &str) -> Result<u32> {
+    match param(q, name) {
+        "" => Ok(0),
+        v => v
+            .parse()
+            .map_err(|_| ServiceError::invalid(name, format!("{name}: must be a non-negative integer (got {v:?})"))),
+    }
+}
+
+async fn list(State(app): State<Arc<App>>, Query(q): Query<HashMap<String, String>>) -> Result<Json<Value>> {
+    let (rows, next) = app.list(param(&q, "state"), number(&q, "page_size")?, param(&q, "page_token")).await?;
+    Ok(Json(json!({ "experiments": rows, "next_page_token": next })))
+}
+
+async fn get_one(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
+    Ok(Json(serde_json::to_value(app.store.get_experiment(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+}
+
+async fn cancel(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
+    Ok(Json(serde_json::to_value(app.cancel(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+}
+
+async fn curve(
+    State(app): State<Arc<App>>,
+    Path(id): Path<String>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Json<Value>> {
+    let max = match number(&q, "max_points")? {
+        0 => 1000,
+        n => n as usize,
+    };
+    let runs = app.store.curve(&id, max).await?;
+    let runs: Vec<Value> = runs.into_iter().map(|(run, points)| json!({ "run": run, "points": points })).collect();
+    Ok(Json(json!({ "id": id, "runs": runs })))
+}
+
+async fn evaluation(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
+    Ok(Json(app.store.evaluation(&id).await?))
+}
+
+async fn policy(State(app): State<Arc<App>>, Path(channel): Path<String>, headers: HeaderMap) -> Result<Response> {
+    let p = app.policy(&channel, "", 0).await?;
+    let etag = format!("\"{}-{}\"", p.row.version, &p.row.sha256[..16.min(p.row.sha256.len())]);
+    let matches = headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag));
+    let etag_value = HeaderValue::from_str(&etag).map_err(|e| ServiceError::Internal(e.into()))?;
+    if matches {
+        return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response());
+    }
+    let pb = super::grpc::policy_pb(&p);
+    let body = json!({
+        "channel": pb.channel, "version": pb.version, "experiment_id": pb.experiment_id, "run": pb.run,
+        "sha256": pb.sha256, "inputs": pb.inputs, "hidden": pb.hidden, "weights": pb.weights,
+        "sensor_layers": pb.sensor_layers, "observe_others": pb.observe_others, "agents": pb.agents,
+        "max_width": pb.max_width, "max_height": pb.max_height, "actions": pb.actions,
+        "spec": serde_json::from_str::<Value>(&pb.spec_json).unwrap_or(Value::Null), "created_at": pb.created_at,
+    });
+    Ok(([(header::ETAG, etag_value)], Json(body)).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ActBody {
+    rows: Vec<String>,
+    /// Each agent's [x, y] (column, row).
+    positions: Vec<[usize; 2]>,
+    #[serde(default)]
+    agent: usize,
+    #[serde(default)]
+    greedy: bool,
+    #[serde(default)]
+    seed: u64,
+    #[serde(default)]
+    version: i64,
+}
+
+async fn act(State(app): State<Arc<App>>, Path(channel): Path<String>, req: Request) -> Result<Json<Value>> {
+    let text = body_text(req.into_body()).await?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    let body: ActBody = serde_path_to_error::deserialize(de).map_err(|e| {
+        let field = e.path().to_string();
+        ServiceError::invalid(if field == "." { String::new() } else { field }, e.inner().to_string())
+    })?;
+    let input = ActInput {
+        channel,
+        version: body.version,
+        rows: body.rows,
+        positions: body.positions.iter().map(|p| (p[0], p[1])).collect(),
+        agent: body.agent,
+        greedy: body.greedy,
+        seed: body.seed,
+    };
+    Ok(Json(serde_json::to_value(app.act(&input).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+}
+
+async fn ready(State(app): State<Arc<App>>) -> Result<&'static str> {
+    if app.shutting_down.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(ServiceError::Unavailable);
+    }
+    app.store.ping().await?;
+    Ok("ready")
+}
+
+async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
+    let states = app.store.counts_by_state().await?;
+    let states: Vec<(&str, i64)> = states.iter().map(|(s, n)| (s.as_str(), *n)).collect();
+    let running = app.running.lock().map(|m| m.values().map(Vec::len).sum()).unwrap_or(0);
+    let text = app.metrics.render(&states, app.store.queued_runs().await?, running);
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
+}

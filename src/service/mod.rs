@@ -1,0 +1,99 @@
+//! The long-running service: REST (axum) and gRPC (tonic) on two ports over
+//! one shared [`App`], a durable SQLite queue, and the worker pool.
+//!
+//! [`serve`] takes its listeners and its shutdown signal from the caller, so
+//! tests bind 127.0.0.1:0 and drive the very entry point the binary uses.
+
+pub mod app;
+pub mod clock;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod store;
+pub mod worker;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::TcpListenerStream;
+use tracing::info;
+
+pub use app::{App, JobSettings};
+use grpc::pb::experiment_service_server::ExperimentServiceServer;
+use grpc::pb::policy_service_server::PolicyServiceServer;
+
+/// Runs the service until `shutdown` resolves, then stops claiming work,
+/// checkpoints running runs, drains both servers and returns within `grace`.
+pub async fn serve(
+    app: Arc<App>,
+    http_listener: TcpListener,
+    grpc_listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    grace: Duration,
+) -> anyhow::Result<()> {
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let mut workers = Vec::new();
+    for i in 0..app.settings.workers {
+        let worker_id = format!("{}-{}-w{i}", hostname(), std::process::id());
+        workers.push(tokio::spawn(worker::worker_loop(app.clone(), worker_id, stop_rx.clone())));
+    }
+
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<ExperimentServiceServer<grpc::Api>>().await;
+    health_reporter.set_serving::<PolicyServiceServer<grpc::Api>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(grpc::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .context("building gRPC reflection")?;
+
+    let mut http_stop = stop_rx.clone();
+    let http =
+        axum::serve(http_listener, http::router(app.clone()).layer(tower_http::trace::TraceLayer::new_for_http()))
+            .with_graceful_shutdown(async move {
+                let _ = http_stop.wait_for(|s| *s).await;
+            });
+    let mut grpc_stop = stop_rx.clone();
+    let grpc = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(ExperimentServiceServer::new(grpc::Api { app: app.clone() }))
+        .add_service(PolicyServiceServer::new(grpc::Api { app: app.clone() }))
+        .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
+            let _ = grpc_stop.wait_for(|s| *s).await;
+        });
+    let http_task = tokio::spawn(async move { http.await });
+    let grpc_task = tokio::spawn(grpc);
+
+    shutdown.await;
+    info!("shutting down: no new claims, checkpointing running runs");
+    app.shutting_down.store(true, Ordering::Relaxed);
+    if let Ok(running) = app.running.lock() {
+        running.values().flatten().for_each(|f| f.store(true, Ordering::Relaxed));
+    }
+    let drain = async {
+        for w in workers {
+            let _ = w.await;
+        }
+        let _ = stop_tx.send(true);
+        let _ = http_task.await;
+        let _ = grpc_task.await;
+    };
+    if tokio::time::timeout(grace, drain).await.is_err() {
+        tracing::warn!(
+            ?grace,
+            "grace period over; exiting with work still open (leases will expire and runs resume elsewhere)"
+        );
+    }
+    info!("stopped");
+    Ok(())
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into())
+}
