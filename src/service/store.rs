@@ -70,6 +70,8 @@ pub struct ExperimentRow {
     pub updates_done: i64,
     pub updates_max: i64,
     pub progress: f64,
+    /// Checkpoints stored for its runs (the last few per run plus finals).
+    pub checkpoints: i64,
     pub error: Option<String>,
     pub created_at: String,
     pub updated_at: String,
@@ -129,7 +131,8 @@ fn parse_experiment(spec_json: &str) -> Result<Experiment> {
 const EXPERIMENT_COLUMNS: &str = "e.id, e.seq, e.name, e.state, e.policy_channel, e.priority, e.runs_total, e.updates_max, \
     e.error, e.created_at, e.updated_at, e.spec_json, e.summary_json, \
     (SELECT COUNT(*) FROM runs r WHERE r.experiment_id = e.id AND r.state = 'succeeded') AS runs_done, \
-    (SELECT COALESCE(SUM(r.updates_done), 0) FROM runs r WHERE r.experiment_id = e.id) AS updates_done";
+    (SELECT COALESCE(SUM(r.updates_done), 0) FROM runs r WHERE r.experiment_id = e.id) AS updates_done, \
+    (SELECT COUNT(*) FROM checkpoints c WHERE c.experiment_id = e.id) AS checkpoints";
 
 fn experiment_row(row: &SqliteRow) -> Result<ExperimentRow> {
     let state: String = row.try_get("state")?;
@@ -155,6 +158,7 @@ fn experiment_row(row: &SqliteRow) -> Result<ExperimentRow> {
         updates_done,
         updates_max,
         progress,
+        checkpoints: row.try_get("checkpoints")?,
         error: row.try_get("error")?,
         created_at: row.try_get("created_at")?,
         updated_at: row.try_get("updated_at")?,

@@ -1,0 +1,73 @@
+//! Starts the real server in process on ephemeral ports.
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use sweep::service::grpc::pb;
+use sweep::service::store::Store;
+use sweep::service::{App, JobSettings, serve};
+use tokio::sync::oneshot;
+use tonic::transport::Channel;
+
+pub struct TestServer {
+    pub http: String,
+    pub grpc: String,
+    pub app: Arc<App>,
+    pub db: PathBuf,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+}
+
+pub fn temp_db(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sweep-test-{tag}-{}-{}", std::process::id(), sweep::service::clock::now_ms()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join("sweep.db")
+}
+
+pub async fn start(tag: &str, workers: usize) -> TestServer {
+    let db = temp_db(tag);
+    let store = Store::open(db.to_str().unwrap()).await.unwrap();
+    let settings = JobSettings { workers, lease: Duration::from_secs(5), checkpoint_every: 10, checkpoints_kept: 3, max_attempts: 3 };
+    let app = App::new(store, settings);
+    let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let (http_addr, grpc_addr) = (http.local_addr().unwrap(), grpc.local_addr().unwrap());
+    let (tx, rx) = oneshot::channel();
+    let task = tokio::spawn(serve(app.clone(), http, grpc, async move { let _ = rx.await; }, Duration::from_secs(10)));
+    TestServer { http: format!("http://{http_addr}"), grpc: format!("http://{grpc_addr}"), app, db, stop: Some(tx), task: Some(task) }
+}
+
+impl TestServer {
+    pub async fn experiments(&self) -> pb::experiment_service_client::ExperimentServiceClient<Channel> {
+        pb::experiment_service_client::ExperimentServiceClient::connect(self.grpc.clone()).await.unwrap()
+    }
+    pub async fn policies(&self) -> pb::policy_service_client::PolicyServiceClient<Channel> {
+        pb::policy_service_client::PolicyServiceClient::connect(self.grpc.clone()).await.unwrap()
+    }
+    pub async fn stop(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(task) = self.task.take() {
+            task.await.unwrap().unwrap();
+        }
+    }
+}
+
+/// Waits on WatchExperiment until the experiment's final state.
+pub async fn watch_to_end(server: &TestServer, id: &str) -> pb::Experiment {
+    let mut client = server.experiments().await;
+    let mut stream = client.watch_experiment(pb::WatchExperimentRequest { id: id.into() }).await.unwrap().into_inner();
+    let mut last = None;
+    let watch = async {
+        while let Some(event) = stream.message().await.unwrap() {
+            last = event.experiment;
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(120), watch).await.expect("experiment finished in time");
+    last.expect("at least one event")
+}
+
+pub const SMALL_SPEC: &str = r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 100, "optimizer": {"max_updates": 60}}"#;
