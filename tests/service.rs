@@ -31,7 +31,11 @@ async fn rest_and_grpc_submissions_give_the_same_answers() {
     assert_eq!(created["state"], "queued");
     let rest_id = created["id"].as_str().unwrap().to_string();
     let mut grpc = server.experiments().await;
-    let grpc_exp = grpc.create_experiment(pb::CreateExperimentRequest { spec_json: SMALL_SPEC.into() }).await.unwrap().into_inner();
+    let grpc_exp = grpc
+        .create_experiment(pb::CreateExperimentRequest { spec_json: SMALL_SPEC.into() })
+        .await
+        .unwrap()
+        .into_inner();
     for id in [&rest_id, &grpc_exp.id] {
         let done = watch_to_end(&server, id).await;
         assert_eq!(done.state_name, "succeeded", "{done:?}");
@@ -56,8 +60,11 @@ async fn rest_and_grpc_submissions_give_the_same_answers() {
     assert_eq!(rest_eval["summary"]["mean_steps"].as_f64(), Some(local.summary.mean_steps));
     // Curves: every update stored, same over both transports, downsampled on request.
     let (_, rest_curve) = get(&format!("{}/v1/experiments/{rest_id}/curve", server.http)).await;
-    let grpc_curve =
-        grpc.get_learning_curve(pb::GetLearningCurveRequest { id: rest_id.clone(), max_points: 0 }).await.unwrap().into_inner();
+    let grpc_curve = grpc
+        .get_learning_curve(pb::GetLearningCurveRequest { id: rest_id.clone(), max_points: 0 })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(rest_curve["runs"].as_array().unwrap().len(), 2);
     let rest_points = rest_curve["runs"][0]["points"].as_array().unwrap();
     assert_eq!(rest_points.len() as u64, local.runs[0].policy_updates);
@@ -73,9 +80,14 @@ async fn rest_and_grpc_submissions_give_the_same_answers() {
     let (_, list) = get(&format!("{}/v1/experiments?state=succeeded&page_size=1", server.http)).await;
     assert_eq!(list["experiments"].as_array().unwrap().len(), 1);
     let token = list["next_page_token"].as_str().unwrap();
-    let (_, page2) = get(&format!("{}/v1/experiments?state=succeeded&page_size=1&page_token={token}", server.http)).await;
+    let (_, page2) =
+        get(&format!("{}/v1/experiments?state=succeeded&page_size=1&page_token={token}", server.http)).await;
     assert_ne!(page2["experiments"][0]["id"], list["experiments"][0]["id"]);
-    let listed = grpc.list_experiments(pb::ListExperimentsRequest { state: "running".into(), page_size: 10, page_token: String::new() });
+    let listed = grpc.list_experiments(pb::ListExperimentsRequest {
+        state: "running".into(),
+        page_size: 10,
+        page_token: String::new(),
+    });
     assert!(listed.await.unwrap().into_inner().experiments.is_empty());
     server.stop().await;
 }
@@ -114,7 +126,10 @@ async fn policy_fetch_and_act_equal_the_engine() {
     assert_eq!(p.weights.len(), (p.hidden * p.inputs + p.hidden + 4 * p.hidden + 4) as usize);
     assert_eq!(p.sha256, sweep::engine::experiment::parameters_sha256(&p.weights));
     let by_exp = Some(pb::get_policy_request::Target::ExperimentId(id.into()));
-    assert_eq!(policies.get_policy(pb::GetPolicyRequest { target: by_exp, version: 0 }).await.unwrap().into_inner().sha256, p.sha256);
+    assert_eq!(
+        policies.get_policy(pb::GetPolicyRequest { target: by_exp, version: 0 }).await.unwrap().into_inner().sha256,
+        p.sha256
+    );
 
     let rows = ["....#.", "#...#.", "#####.", ".####.", "..#...", "......"];
     let positions = [(1, 1), (4, 4)];
@@ -142,7 +157,8 @@ async fn policy_fetch_and_act_equal_the_engine() {
     let client = reqwest::Client::new();
     let first = client.get(format!("{}/v1/policies/field-a", server.http)).send().await.unwrap();
     let etag = first.headers()["etag"].to_str().unwrap().to_string();
-    let again = client.get(format!("{}/v1/policies/field-a", server.http)).header("If-None-Match", &etag).send().await.unwrap();
+    let again =
+        client.get(format!("{}/v1/policies/field-a", server.http)).header("If-None-Match", &etag).send().await.unwrap();
     assert_eq!(again.status().as_u16(), 304);
     // Bad observations are INVALID_ARGUMENT naming the field.
     let mut bad = req.clone();
@@ -215,7 +231,9 @@ async fn every_class_of_bad_input_gets_its_error() {
     let (status, e) = post(&url, &huge).await;
     assert_eq!((status, e["error"]["code"].as_str()), (413, Some("payload_too_large")));
     // Cancelling a finished experiment is a conflict.
-    let (_, created) = post(&url, r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 5, "optimizer": {"max_updates": 2}}"#).await;
+    let (_, created) =
+        post(&url, r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 5, "optimizer": {"max_updates": 2}}"#)
+            .await;
     let id = created["id"].as_str().unwrap();
     assert_eq!(watch_to_end(&server, id).await.state_name, "succeeded");
     let (status, e) = post(&format!("{}/v1/experiments/{id}/cancel", server.http), "").await;

@@ -21,7 +21,11 @@ pub struct TestServer {
 }
 
 pub fn temp_db(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sweep-test-{tag}-{}-{}", std::process::id(), sweep::service::clock::now_ms()));
+    let dir = std::env::temp_dir().join(format!(
+        "sweep-test-{tag}-{}-{}",
+        std::process::id(),
+        sweep::service::clock::now_ms()
+    ));
     std::fs::create_dir_all(&dir).unwrap();
     dir.join("sweep.db")
 }
@@ -29,14 +33,35 @@ pub fn temp_db(tag: &str) -> PathBuf {
 pub async fn start(tag: &str, workers: usize) -> TestServer {
     let db = temp_db(tag);
     let store = Store::open(db.to_str().unwrap()).await.unwrap();
-    let settings = JobSettings { workers, lease: Duration::from_secs(5), checkpoint_every: 10, checkpoints_kept: 3, max_attempts: 3 };
+    let settings = JobSettings {
+        workers,
+        lease: Duration::from_secs(5),
+        checkpoint_every: 10,
+        checkpoints_kept: 3,
+        max_attempts: 3,
+    };
     let app = App::new(store, settings);
     let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let (http_addr, grpc_addr) = (http.local_addr().unwrap(), grpc.local_addr().unwrap());
     let (tx, rx) = oneshot::channel();
-    let task = tokio::spawn(serve(app.clone(), http, grpc, async move { let _ = rx.await; }, Duration::from_secs(10)));
-    TestServer { http: format!("http://{http_addr}"), grpc: format!("http://{grpc_addr}"), app, db, stop: Some(tx), task: Some(task) }
+    let task = tokio::spawn(serve(
+        app.clone(),
+        http,
+        grpc,
+        async move {
+            let _ = rx.await;
+        },
+        Duration::from_secs(10),
+    ));
+    TestServer {
+        http: format!("http://{http_addr}"),
+        grpc: format!("http://{grpc_addr}"),
+        app,
+        db,
+        stop: Some(tx),
+        task: Some(task),
+    }
 }
 
 impl TestServer {
@@ -70,4 +95,5 @@ pub async fn watch_to_end(server: &TestServer, id: &str) -> pb::Experiment {
     last.expect("at least one event")
 }
 
-pub const SMALL_SPEC: &str = r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 100, "optimizer": {"max_updates": 60}}"#;
+pub const SMALL_SPEC: &str =
+    r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 100, "optimizer": {"max_updates": 60}}"#;
