@@ -130,3 +130,20 @@ fn training_improves_on_the_small_map() {
     let pct = report.summary.percent_from_optimal.unwrap_or(f64::MAX);
     assert!(pct < 6.0, "{pct}");
 }
+
+/// A greedy policy that always moves up loops at the top edge: every start
+/// that does not finish at once is detected as looping and counted capped,
+/// without playing to the cap.
+#[test]
+fn greedy_loops_are_detected_and_capped() {
+    let exp = experiment(r#"{"map": "thesis-3x3", "max_episode_steps": 1000000}"#);
+    let problem = exp.problem();
+    let mut theta = vec![0.0; problem.shape.params()];
+    let b2 = problem.shape.b2();
+    theta[b2.start] = 10.0; // "up" dominates everywhere
+    let mut evaluator = sweep::engine::eval::Evaluator::new(&problem);
+    let stats = evaluator.evaluate_greedy(&theta, 10, &mut Rng::new(1, 2));
+    assert_eq!(stats.episodes, 9);
+    // Every start leaves at least one target below it.
+    assert_eq!(stats.capped_episodes, 9);
+}

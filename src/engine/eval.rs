@@ -39,6 +39,8 @@ pub struct Evaluator<'p> {
     hidden: Vec<f64>,
     actions: Vec<usize>,
     rewards: Vec<f64>,
+    /// Joint positions visited since the last search (greedy loop check).
+    seen: Vec<u64>,
 }
 
 impl<'p> Evaluator<'p> {
@@ -50,6 +52,7 @@ impl<'p> Evaluator<'p> {
             hidden: vec![0.0; problem.shape.hidden],
             actions: vec![0; problem.world.agents],
             rewards: vec![0.0; problem.world.agents],
+            seen: Vec::new(),
         }
     }
 
@@ -74,20 +77,33 @@ impl<'p> Evaluator<'p> {
         let n = p.world.agents;
         let mut ret = 0.0;
         let mut discount = 1.0;
-        // A greedy policy is deterministic: once it goes more steps without
-        // searching anything than there are position tuples, a state has
-        // repeated and it loops forever. Stop there and count it as capped.
-        let stall_limit = p.world.map.cells().saturating_pow(n as u32);
-        let (mut last_progress, mut remaining) = (0, self.env.remaining);
+        // A greedy policy is deterministic: if the agents' joint position
+        // repeats before another target is searched, it loops forever. Stop
+        // there and count the episode as capped (joint positions are tracked
+        // in a bitset when there are few enough of them).
+        let cells = p.world.map.cells();
+        let tuples = cells.checked_pow(n as u32).filter(|&t| t <= 1 << 16);
+        let track = choice == ActionChoice::Greedy && tuples.is_some();
+        if track {
+            self.seen.clear();
+            self.seen.resize(tuples.unwrap_or(0).div_ceil(64), 0);
+        }
+        let mut remaining = self.env.remaining;
         while !self.env.done() {
             if self.env.steps >= p.max_episode_steps {
                 return (self.env.steps, ret, true);
             }
-            if self.env.remaining < remaining {
-                (last_progress, remaining) = (self.env.steps, self.env.remaining);
-            }
-            if choice == ActionChoice::Greedy && self.env.steps - last_progress > stall_limit {
-                return (p.max_episode_steps, ret, true);
+            if track {
+                if self.env.remaining < remaining {
+                    remaining = self.env.remaining;
+                    self.seen.iter_mut().for_each(|w| *w = 0);
+                }
+                let joint = self.env.positions.iter().rev().fold(0, |acc, &c| acc * cells + c);
+                let (word, bit) = (joint / 64, 1u64 << (joint % 64));
+                if self.seen[word] & bit != 0 {
+                    return (p.max_episode_steps, ret, true);
+                }
+                self.seen[word] |= bit;
             }
             self.choose_actions(net, choice, rng);
             self.env.step(&p.world, &self.actions, &mut self.rewards);
