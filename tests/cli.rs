@@ -98,7 +98,11 @@ fn train_json_has_the_documented_fields() {
 fn examples_match_the_reproduce_plan() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
     let mut examples = Vec::new();
-    for entry in std::fs::read_dir(&dir).expect("examples dir").flatten() {
+    for entry in std::fs::read_dir(&dir)
+        .expect("examples dir")
+        .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
+    {
         let text = std::fs::read_to_string(entry.path()).expect("read example");
         let exp = Experiment::from_json(&text).unwrap_or_else(|e| panic!("{}: {e}", entry.path().display()));
         examples.push(exp);

@@ -22,6 +22,7 @@ struct Server {
     log: mpsc::Receiver<String>,
 }
 
+#[allow(clippy::zombie_processes)] // waited for by the caller, or by Drop
 fn start(db: &str) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_sweep"))
         .args(["serve", "--db", db, "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0", "--workers", "1"])
@@ -48,6 +49,14 @@ fn start(db: &str) -> Server {
         }
     }
     panic!("server did not start");
+}
+
+impl Drop for Server {
+    /// A failing test must not leave a server running.
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
 
 fn get(url: &str) -> Value {

@@ -1,6 +1,7 @@
 //! The `sweep` command line. `--json` prints exactly one JSON document on
 //! stdout; progress and logs go to stderr.
 
+mod bench;
 mod client;
 mod serve;
 mod table;
@@ -49,6 +50,31 @@ struct Remote {
     server: String,
     #[arg(long, env = "SWEEP_JSON")]
     json: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Act requests from N concurrent gRPC clients: requests/s, p50/p99/p999.
+    Act {
+        /// Policy channel to act with.
+        #[arg(long, default_value = "latest")]
+        channel: String,
+        #[arg(long, default_value_t = 8)]
+        clients: usize,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
+        server: String,
+    },
+    /// Submission throughput: N clients submitting COUNT tiny specs.
+    Submit {
+        #[arg(long, default_value_t = 8)]
+        clients: usize,
+        #[arg(long, default_value_t = 500)]
+        count: usize,
+        #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
+        server: String,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -118,6 +144,11 @@ enum Command {
         #[command(flatten)]
         remote: Remote,
     },
+    /// Load generators against a running server (prints one JSON document).
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Run the thesis's experiments (Tables 5.1 and 5.2) beside its numbers.
     Reproduce {
         /// Fewer runs and updates (all 27 rows still present), about a minute.
@@ -143,6 +174,12 @@ pub fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Bench { what } => print_json(&match what {
+            BenchCommand::Act { channel, clients, seconds, server } => {
+                bench::act(&server, &channel, clients.max(1), seconds)?
+            }
+            BenchCommand::Submit { clients, count, server } => bench::submit(&server, clients.max(1), count)?,
+        }),
         Command::Serve(args) => serve::run(args),
         Command::Submit { spec, remote } => client::submit(&remote.server, &spec, remote.json),
         Command::Status { id, state, remote } => client::status(&remote.server, id, state, remote.json),

@@ -60,6 +60,7 @@ pub async fn serve(
             });
     let mut grpc_stop = stop_rx.clone();
     let grpc = tonic::transport::Server::builder()
+        .trace_fn(|req| tracing::info_span!("grpc", path = %req.uri().path()))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(ExperimentServiceServer::new(grpc::Api { app: app.clone() }))
