@@ -20,7 +20,15 @@ async fn connect(server: &str) -> Result<Channel> {
 }
 
 fn status_error(e: tonic::Status) -> anyhow::Error {
-    anyhow::anyhow!("{}: {}", format!("{:?}", e.code()).to_lowercase(), e.message())
+    // FailedPrecondition -> failed_precondition, as in the REST error codes.
+    let mut code = String::new();
+    for (i, ch) in format!("{:?}", e.code()).chars().enumerate() {
+        if ch.is_uppercase() && i > 0 {
+            code.push('_');
+        }
+        code.push(ch.to_ascii_lowercase());
+    }
+    anyhow::anyhow!("{code}: {}", e.message())
 }
 
 fn print_experiment(e: &pb::Experiment, json: bool) -> Result<()> {
