@@ -74,6 +74,26 @@ fn every_rule_names_field_value_and_rule() {
         (r##"{"map": "thesis-3x3", "max_episode_steps": 0}"##, "max_episode_steps", "between 1"),
         (r##"{"map": "thesis-3x3", "initial_weight_range": 0}"##, "initial_weight_range", "above 0"),
         (r##"{"map": "thesis-3x3", "name": "a\u0007b"}"##, "name", "control characters"),
+        (
+            r##"{"map": "thesis-8x8", "agents": 8, "hidden": 512, "steps_per_estimate": 1000000}"##,
+            "steps_per_estimate",
+            "MiB",
+        ),
+        (
+            r##"{"map": "thesis-8x8", "evaluation_episodes": 100000, "max_episode_steps": 1000000}"##,
+            "max_episode_steps",
+            "agent-steps",
+        ),
+        (
+            r##"{"map": "thesis-8x8", "agents": 8, "hidden": 512, "steps_per_estimate": 1000000}"##,
+            "steps_per_estimate",
+            "MiB",
+        ),
+        (
+            r##"{"map": "thesis-8x8", "evaluation_episodes": 100000, "max_episode_steps": 1000000}"##,
+            "max_episode_steps",
+            "agent-steps",
+        ),
         (r##"{"map": "thesis-3x3", "colour": "red"}"##, "colour", "unknown field `colour`"),
         (r##"{"map": "thesis-3x3", "optimizer": {"speed": 1}}"##, "optimizer.speed", "unknown field `speed`"),
         (r##"{"map": "thesis-3x3", "rewards": {"bonus": 1}}"##, "rewards.bonus", "unknown field `bonus`"),

@@ -125,12 +125,17 @@ pub fn run(args: ServeArgs) -> Result<()> {
     }
     init_logging(args.log_format);
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    runtime.block_on(async {
+    let grace = Duration::from_secs_f64(args.grace_seconds);
+    let result = runtime.block_on(async {
         let store = Store::open(&args.db).await?;
         let app = App::new(store, settings);
         let http = tokio::net::TcpListener::bind(args.http).await.with_context(|| format!("binding REST to {}", args.http))?;
         let grpc = tokio::net::TcpListener::bind(args.grpc).await.with_context(|| format!("binding gRPC to {}", args.grpc))?;
         tracing::info!(http = %http.local_addr()?, grpc = %grpc.local_addr()?, db = %args.db, workers = app.settings.workers, "sweep serving");
-        serve(app, http, grpc, signals(), Duration::from_secs_f64(args.grace_seconds)).await
-    })
+        serve(app, http, grpc, signals(), grace).await
+    });
+    // Dropping a runtime waits for blocking tasks forever; a training thread
+    // still evaluating after the grace period must not keep the process up.
+    runtime.shutdown_timeout(Duration::from_millis(500));
+    result
 }

@@ -127,6 +127,24 @@ pub struct Experiment {
     pub initial_weight_range: f64,
 }
 
+/// The most agents a spec (and an Act request) may have.
+pub const MAX_AGENTS: usize = 8;
+/// Upper bound on one gradient estimate's record (keeps a spec from asking
+/// the server for tens of GB).
+pub const MAX_RECORD_BYTES: usize = 1 << 30;
+/// Upper bound on the agent-steps one run's evaluation may take.
+pub const MAX_EVALUATION_AGENT_STEPS: usize = 2_000_000_000;
+
+/// Network inputs for a sensor layout (what `Sensor::input_len` gives,
+/// without building the tables).
+fn input_len(layers: usize, mode: ObserveOthers, agents: usize) -> usize {
+    match mode {
+        ObserveOthers::None => 4 * layers,
+        ObserveOthers::Relative => 4 * layers + 2 * (agents - 1),
+        ObserveOthers::Density => 8 * layers,
+    }
+}
+
 fn size_class(map: &Map) -> usize {
     match map.width().max(map.height()) {
         0..=3 => 0,
@@ -223,7 +241,7 @@ impl ExperimentSpec {
                 return Err(err("name", format!("{name:?}"), "must not contain control characters"));
             }
         }
-        let agents = check_range("agents", self.agents.unwrap_or(1), 1, 8)?;
+        let agents = check_range("agents", self.agents.unwrap_or(1), 1, MAX_AGENTS)?;
         let class = size_class(&map);
         let multi = agents > 1;
         let reward = self.reward.unwrap_or(if multi { RewardScheme::Combined } else { RewardScheme::Local });
@@ -289,6 +307,31 @@ impl ExperimentSpec {
             check_range("evaluation_episodes", self.evaluation_episodes.unwrap_or(1000), 1, 100_000)?;
         let max_episode_steps =
             check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * map.cells()), 1, 1_000_000)?;
+        let record_bytes = steps_per_estimate
+            .saturating_mul(agents)
+            .saturating_mul(input_len(sensor_layers.len(), observe_others, agents) + 2 * hidden + 10)
+            .saturating_mul(8);
+        if record_bytes > MAX_RECORD_BYTES {
+            return Err(err(
+                "steps_per_estimate",
+                steps_per_estimate,
+                format!(
+                    "with {agents} agent(s) and {hidden} hidden nodes one estimate would hold {} MiB; at most {} MiB is allowed",
+                    record_bytes >> 20,
+                    MAX_RECORD_BYTES >> 20
+                ),
+            ));
+        }
+        let evaluation_steps = evaluation_episodes.saturating_mul(max_episode_steps).saturating_mul(agents);
+        if evaluation_steps > MAX_EVALUATION_AGENT_STEPS {
+            return Err(err(
+                "max_episode_steps",
+                max_episode_steps,
+                format!(
+                    "evaluation_episodes x max_episode_steps x agents may reach {evaluation_steps} agent-steps; at most {MAX_EVALUATION_AGENT_STEPS}"
+                ),
+            ));
+        }
         let initial_weight_range = check_finite("initial_weight_range", self.initial_weight_range.unwrap_or(0.1))?;
         if initial_weight_range <= 0.0 || initial_weight_range > 10.0 {
             return Err(err("initial_weight_range", initial_weight_range, "must be above 0 and at most 10"));
@@ -347,6 +390,11 @@ impl Experiment {
             };
             format!("{map}, {} agent(s), {:?} reward", self.agents, self.reward).to_lowercase()
         })
+    }
+
+    /// The network's shape (cheap: no sensor tables are built).
+    pub fn shape(&self) -> Shape {
+        Shape { inputs: input_len(self.sensor_layers.len(), self.observe_others, self.agents), hidden: self.hidden }
     }
 
     /// Builds the immutable problem (sensor tables etc.).

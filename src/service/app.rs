@@ -81,7 +81,17 @@ pub struct App {
     /// Stop flags of the runs training in this process, by experiment.
     pub running: Mutex<HashMap<String, Vec<Arc<AtomicBool>>>>,
     policies: Mutex<HashMap<(String, i64), Arc<LoadedPolicy>>>,
+    /// What a (channel, experiment, version) request resolved to, and when:
+    /// Act must not query the database per request. Cleared on every publish
+    /// in this process; entries expire after RESOLVE_TTL in any case.
+    resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Arc<LoadedPolicy>)>>,
 }
+
+/// (channel, experiment id, version) as asked.
+type ResolveKey = (String, String, i64);
+
+/// How long a resolved channel name is trusted without asking the store.
+const RESOLVE_TTL: Duration = Duration::from_secs(1);
 
 pub const MAX_BODY_BYTES: usize = 1 << 20;
 
@@ -104,6 +114,7 @@ impl App {
             shutting_down: AtomicBool::new(false),
             running: Mutex::new(HashMap::new()),
             policies: Mutex::new(HashMap::new()),
+            resolved: Mutex::new(HashMap::new()),
         })
     }
 
@@ -199,6 +210,28 @@ impl App {
     /// Resolves `channel` ("name", "name@7", or "latest" for the newest
     /// version of any channel) to a loaded policy.
     pub async fn policy(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
+        let key = (channel.to_string(), experiment_id.to_string(), version);
+        if let Some((at, p)) = self.resolved.lock().ok().and_then(|m| m.get(&key).cloned())
+            && at.elapsed() < RESOLVE_TTL
+        {
+            return Ok(p);
+        }
+        let loaded = self.resolve_policy(channel, experiment_id, version).await?;
+        if let Ok(mut m) = self.resolved.lock() {
+            m.insert(key, (std::time::Instant::now(), loaded.clone()));
+        }
+        Ok(loaded)
+    }
+
+    /// A new version was published here: forget every resolution.
+    pub fn on_published(&self, channel: String, version: i64) {
+        if let Ok(mut m) = self.resolved.lock() {
+            m.clear();
+        }
+        let _ = self.published.send((channel, version));
+    }
+
+    async fn resolve_policy(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
         let row = if !experiment_id.is_empty() {
             self.store.policy(None, Some(experiment_id), 0).await?
         } else {
@@ -276,6 +309,12 @@ impl App {
             }
         }
         let agents = input.positions.len();
+        if agents > crate::engine::spec::MAX_AGENTS {
+            return Err(ServiceError::invalid(
+                "positions",
+                format!("positions: at most {} agents (got {agents})", crate::engine::spec::MAX_AGENTS),
+            ));
+        }
         if agents == 0 {
             return Err(ServiceError::invalid(
                 "positions",

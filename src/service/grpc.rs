@@ -99,7 +99,7 @@ pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
 fn act_input(r: &pb::ActRequest) -> ActInput {
     ActInput {
         channel: r.channel.clone(),
-        version: r.version as i64,
+        version: i64::try_from(r.version).unwrap_or(i64::MAX),
         rows: r.rows.clone(),
         positions: r.positions.iter().map(|p| (p.x as usize, p.y as usize)).collect(),
         agent: r.agent as usize,
@@ -176,10 +176,15 @@ impl ExperimentService for Api {
                 return;
             }
             while !done {
-                let event = match events.recv().await {
-                    Ok(e) if e.experiment_id == id => e,
-                    Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
-                    Err(_) => break,
+                // Re-read at least every 2 s, so a change that sent no event
+                // (another process, a failure path) still ends the watch.
+                let event = match tokio::time::timeout(std::time::Duration::from_secs(2), events.recv()).await {
+                    Ok(Ok(e)) if e.experiment_id == id => e,
+                    Ok(Ok(_)) => continue,
+                    Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) | Err(_) => {
+                        super::app::Event { experiment_id: id.clone(), run: None, point: None }
+                    }
+                    Ok(Err(_)) => break,
                 };
                 let row = match app.store.get_experiment(&id).await {
                     Ok(r) => r,
@@ -230,7 +235,9 @@ impl PolicyService for Api {
     async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
         let r = req.into_inner();
         let policy = match r.target {
-            Some(pb::get_policy_request::Target::Channel(ch)) => self.app.policy(&ch, "", r.version as i64).await?,
+            Some(pb::get_policy_request::Target::Channel(ch)) => {
+                self.app.policy(&ch, "", i64::try_from(r.version).unwrap_or(i64::MAX)).await?
+            }
             Some(pb::get_policy_request::Target::ExperimentId(id)) => self.app.policy("", &id, 0).await?,
             None => return Err(ServiceError::invalid("target", "target: give a channel or an experiment_id").into()),
         };

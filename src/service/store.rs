@@ -271,11 +271,17 @@ impl Store {
             )));
         }
         let mut tx = self.writer.begin().await?;
-        sqlx::query("UPDATE experiments SET state = 'cancelled', updated_at = ? WHERE id = ? AND state IN ('queued', 'running')")
+        let done = sqlx::query("UPDATE experiments SET state = 'cancelled', updated_at = ? WHERE id = ? AND state IN ('queued', 'running')")
             .bind(now_rfc3339())
             .bind(id)
             .execute(&mut *tx)
             .await?;
+        if done.rows_affected() != 1 {
+            // It finished between the check above and this transaction.
+            return Err(ServiceError::FailedPrecondition(format!(
+                "experiment {id} has already finished; nothing to cancel"
+            )));
+        }
         sqlx::query("UPDATE runs SET state = 'cancelled', lock_by = NULL WHERE experiment_id = ? AND state IN ('queued', 'running')")
             .bind(id)
             .execute(&mut *tx)
@@ -307,16 +313,20 @@ impl Store {
                 .bind(&experiment_id)
                 .fetch_one(&self.writer)
                 .await?;
-            let claim = Claim {
-                experiment: parse_experiment(&spec_json)?,
-                experiment_id,
-                run_index: run_index as usize,
-                owner: owner.into(),
-                attempts,
+            let experiment = match parse_experiment(&spec_json) {
+                Ok(e) => e,
+                Err(e) => {
+                    // Never leave it claimed and unreadable: it would come back forever.
+                    let why = format!("run {run_index}: the stored spec cannot be read by this version ({e})");
+                    self.fail_run(&experiment_id, run_index as usize, owner, &why).await?;
+                    continue;
+                }
             };
+            let claim =
+                Claim { experiment, experiment_id, run_index: run_index as usize, owner: owner.into(), attempts };
             if attempts > max_attempts {
                 let why = format!("run {run_index} did not finish after {max_attempts} attempts");
-                self.fail_run(&claim, &why).await?;
+                self.fail_run(&claim.experiment_id, claim.run_index, owner, &why).await?;
                 continue;
             }
             sqlx::query("UPDATE experiments SET state = 'running', updated_at = ? WHERE id = ? AND state = 'queued'")
@@ -452,34 +462,43 @@ impl Store {
         Ok(None)
     }
 
-    pub async fn fail_run(&self, claim: &Claim, why: &str) -> Result<()> {
+    /// Fails a run held by `owner` (fenced) and with it the experiment; the
+    /// other runs are cancelled. `Ok(false)` when the lease was not held.
+    pub async fn fail_run(&self, experiment_id: &str, run_index: usize, owner: &str, why: &str) -> Result<bool> {
         let mut tx = self.writer.begin().await?;
-        sqlx::query(
-            "UPDATE runs SET state = 'failed', error = ?, lock_by = NULL WHERE experiment_id = ? AND run_index = ?",
+        let done = sqlx::query(
+            "UPDATE runs SET state = 'failed', error = ?, lock_by = NULL \
+             WHERE experiment_id = ? AND run_index = ? AND lock_by = ? AND state = 'running'",
         )
         .bind(why)
-        .bind(&claim.experiment_id)
-        .bind(claim.run_index as i64)
+        .bind(experiment_id)
+        .bind(run_index as i64)
+        .bind(owner)
         .execute(&mut *tx)
         .await?;
+        if done.rows_affected() != 1 {
+            return Ok(false);
+        }
         sqlx::query("UPDATE runs SET state = 'cancelled', lock_by = NULL WHERE experiment_id = ? AND state IN ('queued', 'running')")
-            .bind(&claim.experiment_id)
+            .bind(experiment_id)
             .execute(&mut *tx)
             .await?;
         sqlx::query("UPDATE experiments SET state = 'failed', error = ?, updated_at = ? WHERE id = ? AND state IN ('queued', 'running')")
             .bind(why)
             .bind(now_rfc3339())
-            .bind(&claim.experiment_id)
+            .bind(experiment_id)
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
-        Ok(())
+        Ok(true)
     }
 
     /// Stores a finished run; when it is the experiment's last, summarises
     /// the experiment and publishes its best policy in the same transaction.
     /// Returns the published (channel, version) if any; `Ok(None)` also when
-    /// the lease was lost.
+    /// the lease was lost. `optima` (single, two agents) are computed by the
+    /// caller off the async runtime, not inside the write transaction.
+    #[allow(clippy::too_many_arguments)]
     pub async fn finish_run(
         &self,
         claim: &Claim,
@@ -487,6 +506,7 @@ impl Store {
         final_state: &[u8],
         points: &[CurvePoint],
         keep: i64,
+        optima: (Option<f64>, Option<f64>),
     ) -> Result<Option<(String, i64)>> {
         let mut tx = self.writer.begin().await?;
         if !Self::fence(&mut tx, claim, now_ms(), outcome.policy_updates).await? {
@@ -506,12 +526,16 @@ impl Store {
                 .bind(&claim.experiment_id)
                 .fetch_one(&mut *tx)
                 .await?;
-        let published = if open == 0 { Some(Self::finish_experiment(&mut tx, claim).await?) } else { None };
+        let published = if open == 0 { Some(Self::finish_experiment(&mut tx, claim, optima).await?) } else { None };
         tx.commit().await?;
         Ok(published)
     }
 
-    async fn finish_experiment(tx: &mut Transaction<'_, Sqlite>, claim: &Claim) -> Result<(String, i64)> {
+    async fn finish_experiment(
+        tx: &mut Transaction<'_, Sqlite>,
+        claim: &Claim,
+        optima: (Option<f64>, Option<f64>),
+    ) -> Result<(String, i64)> {
         let exp = &claim.experiment;
         let rows = sqlx::query("SELECT outcome_json, theta FROM runs WHERE experiment_id = ? ORDER BY run_index")
             .bind(&claim.experiment_id)
@@ -524,7 +548,7 @@ impl Store {
             outcome.theta = theta_from(&theta);
             runs.push(outcome);
         }
-        let (single, two) = experiment::optima(exp);
+        let (single, two) = optima;
         let summary = experiment::summarise(&mut runs, exp, single, two);
         let best = runs
             .iter()

@@ -20,7 +20,8 @@ enum Report {
     Checkpoint(u64, Vec<u8>),
     /// Stopped before the end (shutdown, cancel, lost lease): state to keep.
     Stopped(u64, Vec<u8>),
-    Finished(Box<RunOutcome>, Vec<u8>),
+    /// The outcome, the final state, and the exact optima (single, two).
+    Finished(Box<RunOutcome>, Vec<u8>, (Option<f64>, Option<f64>)),
     Failed(String),
 }
 
@@ -88,7 +89,9 @@ fn train_blocking(
     }
     let final_state = trainer.state().to_bytes();
     let outcome = finish_run(&problem, exp, claim.run_index, trainer, Vec::new());
-    let _ = tx.blocking_send(Report::Finished(Box::new(outcome), final_state));
+    // Computed here, on the blocking thread: the two-agent solver can take a while.
+    let optima = crate::engine::experiment::optima(exp);
+    let _ = tx.blocking_send(Report::Finished(Box::new(outcome), final_state, optima));
 }
 
 async fn run_claim(app: &Arc<App>, claim: Claim) {
@@ -98,6 +101,7 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
         Err(e) => {
             warn!(error = %e, "reading checkpoint failed; releasing the run");
             let _ = app.store.release(&claim).await;
+            tokio::time::sleep(Duration::from_secs(1)).await;
             return;
         }
     };
@@ -105,6 +109,11 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
         Some((updates, _)) => info!(updates, attempt = claim.attempts, "resuming from checkpoint"),
         None => info!(attempt = claim.attempts, "starting"),
     }
+    // Steps already counted before this resume, so the metric counts each step once.
+    let resumed_steps = checkpoint
+        .as_ref()
+        .and_then(|(_, b)| crate::engine::conj::TrainingState::from_bytes(b).ok())
+        .map_or(0, |s| s.steps_during_learning);
     let stop = Arc::new(AtomicBool::new(false));
     if let Ok(mut running) = app.running.lock() {
         running.entry(claim.experiment_id.clone()).or_default().push(stop.clone());
@@ -118,7 +127,7 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
     let agents = claim.experiment.agents as u64;
     let mut pending: Vec<CurvePoint> = Vec::new();
     let mut last_flush = Instant::now();
-    let mut last_steps = 0u64;
+    let mut last_steps = resumed_steps;
     let mut heartbeat = tokio::time::interval(settings.lease / 3);
     loop {
         let report = tokio::select! {
@@ -168,11 +177,12 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
                 }
                 break;
             }
-            Report::Finished(outcome, state) => {
-                match app.store.finish_run(&claim, &outcome, &state, &pending, settings.checkpoints_kept).await {
+            Report::Finished(outcome, state, optima) => {
+                match app.store.finish_run(&claim, &outcome, &state, &pending, settings.checkpoints_kept, optima).await
+                {
                     Ok(Some((channel, version))) => {
                         info!(%channel, version, "experiment succeeded; policy published");
-                        let _ = app.published.send((channel, version));
+                        app.on_published(channel, version);
                     }
                     Ok(None) => info!(mean_steps = outcome.mean_steps, "run finished"),
                     Err(e) => warn!(error = %e, "storing the finished run failed"),
@@ -183,7 +193,7 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
             }
             Report::Failed(why) => {
                 warn!(%why, "run failed");
-                let _ = app.store.fail_run(&claim, &why).await;
+                let _ = app.store.fail_run(&claim.experiment_id, claim.run_index, &claim.owner, &why).await;
                 app.notify(&claim.experiment_id, Some(claim.run_index), None);
                 break;
             }
@@ -191,7 +201,11 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
     }
     if thread.await.is_err() {
         warn!("training thread panicked");
-        let _ = app.store.fail_run(&claim, "training stopped unexpectedly").await;
+        let _ = app
+            .store
+            .fail_run(&claim.experiment_id, claim.run_index, &claim.owner, "training stopped unexpectedly")
+            .await;
+        app.notify(&claim.experiment_id, Some(claim.run_index), None);
     }
     if let Ok(mut running) = app.running.lock()
         && let Some(flags) = running.get_mut(&claim.experiment_id)
