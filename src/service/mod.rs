@@ -6,6 +6,7 @@
 
 pub mod app;
 pub mod clock;
+pub mod dashboard;
 pub mod error;
 pub mod grpc;
 pub mod http;

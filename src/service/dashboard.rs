@@ -1,0 +1,249 @@
+//! The results dashboard: server-rendered pages that work without
+//! JavaScript (tables, SVG curves) and refresh themselves while anything
+//! runs. Every user-supplied text is escaped.
+
+use std::fmt::Write;
+use std::sync::Arc;
+
+use axum::extract::{Path, Query, State as AxState};
+use axum::response::{Html, IntoResponse, Redirect, Response};
+use serde_json::Value;
+
+use super::app::App;
+use super::error::{Result, ServiceError};
+use super::store::{ExperimentRow, State};
+use crate::engine::conj::CurvePoint;
+use crate::engine::optimal;
+use crate::engine::spec::Experiment;
+
+/// Escapes text for HTML element content and attribute values.
+pub fn escape(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&#39;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+const STYLE: &str = "body{font:14px system-ui,sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse}\
+td,th{padding:3px 8px;border-bottom:1px solid #ddd;text-align:right}td.l,th.l{text-align:left}\
+.bar{display:inline-block;width:80px;height:8px;background:#eee}.bar span{display:block;height:8px;background:#3a7}\
+pre{background:#f6f6f6;padding:8px;overflow:auto}a{color:#246}nav a{margin-right:1em}";
+
+fn page(title: &str, refresh: bool, body: &str) -> Html<String> {
+    let meta = if refresh { "<meta http-equiv=\"refresh\" content=\"3\">" } else { "" };
+    Html(format!(
+        "<!doctype html><html><head><meta charset=\"utf-8\">{meta}<title>{} · sweep</title><style>{STYLE}</style></head>\
+         <body><nav><a href=\"/\">experiments</a><a href=\"/openapi.json\">API</a></nav>{body}</body></html>",
+        escape(title)
+    ))
+}
+
+fn map_label(spec: &Value) -> String {
+    match &spec["map"] {
+        Value::String(s) => s.clone(),
+        Value::Object(o) => {
+            let rows = o.get("rows").and_then(Value::as_array).map_or(0, Vec::len);
+            let cols = o.get("rows").and_then(|r| r[0].as_str()).map_or(0, str::len);
+            format!("{cols}x{rows} map")
+        }
+        _ => "?".into(),
+    }
+}
+
+fn num(v: &Value, digits: usize) -> String {
+    v.as_f64().map_or("–".into(), |x| format!("{x:.digits$}"))
+}
+
+fn age(created: &str) -> String {
+    created.get(..16).unwrap_or(created).replace('T', " ")
+}
+
+/// `/`: every experiment, newest first, filter by state, paged.
+pub async fn list(
+    AxState(app): AxState<Arc<App>>,
+    Query(q): Query<std::collections::HashMap<String, String>>,
+) -> Result<Html<String>> {
+    let state = q.get("state").map_or("", String::as_str);
+    let (rows, next) = app.list(state, 50, q.get("page_token").map_or("", String::as_str)).await?;
+    let mut body = String::from("<h1>Experiments</h1><p>");
+    for s in std::iter::once("").chain(State::ALL.iter().map(|s| s.as_str())) {
+        let label = if s.is_empty() { "all" } else { s };
+        let _ = write!(
+            body,
+            "<a href=\"/?state={s}\">{}</a> ",
+            if s == state { format!("<b>{label}</b>") } else { label.into() }
+        );
+    }
+    body.push_str("</p><table><tr><th class=l>experiment</th><th class=l>state</th><th>progress</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>bad</th><th class=l>submitted</th></tr>");
+    let mut active = false;
+    for r in &rows {
+        active |= !r.state.is_final();
+        let s = r.summary.as_ref();
+        let pct = s.map(|s| {
+            if s["percent_from_optimal"].is_number() {
+                &s["percent_from_optimal"]
+            } else {
+                &s["percent_of_single_agent"]
+            }
+        });
+        let _ = write!(
+            body,
+            "<tr><td class=l><a href=\"/experiments/{id}\">{name}</a></td><td class=l>{state}</td>\
+             <td><span class=bar><span style=\"width:{w:.0}%\"></span></span></td><td class=l>{map}</td><td>{agents}</td>\
+             <td class=l>{reward}</td><td>{steps}</td><td>{pct}</td><td>{bad}</td><td class=l>{age}</td></tr>",
+            id = escape(&r.id),
+            name = escape(r.name.as_deref().unwrap_or(&r.id)),
+            state = r.state.as_str(),
+            w = 100.0 * r.progress,
+            map = escape(&map_label(&r.spec)),
+            agents = r.spec["agents"],
+            reward = escape(r.spec["reward"].as_str().unwrap_or("")),
+            steps = s.map_or("–".into(), |s| num(&s["mean_steps"], 3)),
+            pct = pct.map_or("–".into(), |p| num(p, 1)),
+            bad = s.map_or("–".into(), |s| s["bad_runs"].to_string()),
+            age = escape(&age(&r.created_at)),
+        );
+    }
+    body.push_str("</table>");
+    if !next.is_empty() {
+        let _ = write!(body, "<p><a href=\"/?state={}&page_token={}\">older →</a></p>", escape(state), escape(&next));
+    }
+    Ok(page("experiments", active, &body))
+}
+
+/// The curve as an inline SVG: every run's mean steps per episode,
+/// normalised as in thesis 5.1 (1 = optimal, 0 = random) or 5.2 (1 = half
+/// the single-agent optimum, 0 = the single-agent optimum).
+fn curve_svg(runs: &[(usize, Vec<CurvePoint>)], optimal_single: Option<f64>, agents: usize) -> String {
+    let Some(opt) = optimal_single else { return String::from("<p>(no exact optimum for this map)</p>") };
+    let first: Vec<f64> = runs.iter().filter_map(|(_, p)| p.first().map(|q| q.mean_steps)).collect();
+    if first.is_empty() {
+        return String::from("<p>(no policy updates yet)</p>");
+    }
+    let random = first.iter().sum::<f64>() / first.len() as f64;
+    let norm = |s: f64| {
+        if agents == 1 { (opt - s) / (random - opt).max(1e-9) + 1.0 } else { (0.5 * opt - s) / (0.5 * opt) + 1.0 }
+    };
+    let max_update = runs.iter().filter_map(|(_, p)| p.last().map(|q| q.update)).max().unwrap_or(1).max(1) as f64;
+    let (w, h) = (640.0, 240.0);
+    let y = |v: f64| h - (v.clamp(-0.2, 1.1) + 0.2) / 1.3 * h;
+    let mut svg = format!("<svg width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\" style=\"background:#fafafa\">");
+    for level in [0.0, 1.0] {
+        let _ = write!(
+            svg,
+            "<line x1=\"0\" x2=\"{w}\" y1=\"{0:.1}\" y2=\"{0:.1}\" stroke=\"#bbb\" stroke-dasharray=\"4\"/>",
+            y(level)
+        );
+    }
+    for (_, points) in runs {
+        let path: Vec<String> = points
+            .iter()
+            .map(|p| format!("{:.1},{:.1}", p.update as f64 / max_update * w, y(norm(p.mean_steps))))
+            .collect();
+        let _ = write!(
+            svg,
+            "<polyline fill=\"none\" stroke=\"#3a7\" stroke-opacity=\"0.6\" points=\"{}\"/>",
+            path.join(" ")
+        );
+    }
+    svg.push_str(
+        "</svg><p>normalised average steps per episode (dashed: 0 and 1) against policy updates, one line per run</p>",
+    );
+    svg
+}
+
+/// `/experiments/{id}`: spec, progress, the thesis-style tables, curves.
+pub async fn experiment(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> Result<Html<String>> {
+    let r: ExperimentRow = app.store.get_experiment(&id).await?;
+    let exp = Experiment::from_json(&r.spec.to_string()).map_err(|e| ServiceError::Internal(anyhow::anyhow!("{e}")))?;
+    let map = exp.map();
+    let optimal_single =
+        tokio::task::spawn_blocking(move || optimal::single_agent_average(&map).ok().map(|a| a.value()))
+            .await
+            .ok()
+            .flatten();
+    let curve = app.store.curve(&id, 300).await?;
+    let title = r.name.clone().unwrap_or_else(|| r.id.clone());
+    let mut b = format!(
+        "<h1>{}</h1><p><b>{}</b> · {} · {}/{} runs · {:.1} % · checkpoints {} · channel <code>{}</code></p>",
+        escape(&title),
+        r.state.as_str(),
+        escape(&r.id),
+        r.runs_done,
+        r.runs_total,
+        100.0 * r.progress,
+        r.checkpoints,
+        escape(&r.policy_channel)
+    );
+    if let Some(e) = &r.error {
+        let _ = write!(b, "<p>error: {}</p>", escape(e));
+    }
+    if !r.state.is_final() {
+        let _ = write!(
+            b,
+            "<form method=post action=\"/experiments/{}/cancel\"><button>cancel</button></form>",
+            escape(&r.id)
+        );
+    }
+    if let Ok(eval) = app.store.evaluation(&id).await {
+        let s = &eval["summary"];
+        let (label, pct) = if exp.agents == 1 {
+            ("% from optimal", &s["percent_from_optimal"])
+        } else {
+            ("% of single agent", &s["percent_of_single_agent"])
+        };
+        let _ = write!(
+            b,
+            "<h2>Evaluation</h2><table id=summary><tr><th>s(θ)</th><th>{label}</th><th>σ(θ)</th><th>η_β</th><th>bad policies</th><th>policy updates</th><th>steps during learning</th><th>greedy s</th></tr>\
+             <tr><td id=s>{}</td><td id=pct>{}</td><td>{}</td><td>{}</td><td id=bad>{}</td><td>{}</td><td>{}</td><td>{}</td></tr></table>",
+            num(&s["mean_steps"], 4),
+            num(pct, 1),
+            num(&s["std_steps"], 2),
+            num(&s["mean_discounted_return"], 4),
+            s["bad_runs"],
+            num(&s["mean_policy_updates"], 0),
+            num(&s["mean_steps_during_learning"], 0),
+            num(&s["greedy_mean_steps"], 3),
+        );
+        b.push_str("<h3>Runs</h3><table><tr><th>run</th><th>seed</th><th>s(θ)</th><th>σ(θ)</th><th>capped</th><th>bad</th><th>updates</th><th>steps during learning</th><th class=l>stop</th></tr>");
+        for run in eval["runs"].as_array().into_iter().flatten() {
+            let _ = write!(
+                b,
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=l>{}</td></tr>",
+                run["index"],
+                run["seed"],
+                num(&run["mean_steps"], 4),
+                num(&run["std_steps"], 2),
+                run["capped_episodes"],
+                if run["bad"] == true { "yes" } else { "" },
+                run["policy_updates"],
+                run["steps_during_learning"],
+                escape(run["stop_reason"].as_str().unwrap_or("")),
+            );
+        }
+        b.push_str("</table>");
+    }
+    b.push_str("<h2>Learning curve</h2>");
+    b.push_str(&curve_svg(&curve, optimal_single, exp.agents));
+    let spec = serde_json::to_string_pretty(&r.spec).unwrap_or_default();
+    let _ = write!(b, "<h2>Spec</h2><pre>{}</pre>", escape(&spec));
+    Ok(page(&title, !r.state.is_final(), &b))
+}
+
+/// The cancel button (a form, so it works without JavaScript).
+pub async fn cancel(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> Response {
+    match app.cancel(&id).await {
+        Ok(_) | Err(ServiceError::FailedPrecondition(_)) => {
+            Redirect::to(&format!("/experiments/{}", escape(&id))).into_response()
+        }
+        Err(e) => e.into_response(),
+    }
+}

@@ -1,0 +1,54 @@
+//! The server-rendered dashboard over real HTTP: numbers equal the API's,
+//! user text stays inert, pages are light and self-contained.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::{start, watch_to_end};
+use serde_json::Value;
+
+async fn text(url: &str) -> (u16, String) {
+    let r = reqwest::get(url).await.unwrap();
+    (r.status().as_u16(), r.text().await.unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pages_show_the_api_numbers_and_escape_user_text() {
+    let server = start("dash", 2).await;
+    let spec = r#"{"name": "<script>alert(1)</script>", "map": "thesis-3x3", "runs": 2, "evaluation_episodes": 50, "optimizer": {"max_updates": 40}}"#;
+    let created: Value = reqwest::Client::new()
+        .post(format!("{}/v1/experiments", server.http))
+        .body(spec)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = created["id"].as_str().unwrap().to_string();
+    assert_eq!(watch_to_end(&server, &id).await.state_name, "succeeded");
+    let summary: Value =
+        reqwest::get(format!("{}/v1/experiments/{id}/evaluation", server.http)).await.unwrap().json().await.unwrap();
+
+    let (status, list) = text(&format!("{}/", server.http)).await;
+    assert_eq!(status, 200);
+    assert!(list.contains("&lt;script&gt;alert(1)&lt;/script&gt;"), "{list}");
+    assert!(!list.contains("<script>alert(1)"));
+    assert!(list.len() < 200_000, "list page is {} bytes", list.len());
+    assert!(!list.contains("http://") && !list.contains("https://"), "external reference in the list page");
+    // Nothing runs: the page does not refresh itself.
+    assert!(!list.contains("http-equiv=\"refresh\""));
+
+    let (status, page) = text(&format!("{}/experiments/{id}", server.http)).await;
+    assert_eq!(status, 200);
+    let s = format!("<td id=s>{:.4}</td>", summary["summary"]["mean_steps"].as_f64().unwrap());
+    assert!(page.contains(&s), "experiment page lacks {s}");
+    let pct = format!("<td id=pct>{:.1}</td>", summary["summary"]["percent_from_optimal"].as_f64().unwrap());
+    assert!(page.contains(&pct), "experiment page lacks {pct}");
+    assert!(page.contains("<svg"), "no learning curve");
+    assert!(!page.contains("<script>alert(1)"));
+    let (status, _) = text(&format!("{}/experiments/exp_missing", server.http)).await;
+    assert_eq!(status, 404);
+    server.stop().await;
+}
