@@ -52,3 +52,42 @@ async fn pages_show_the_api_numbers_and_escape_user_text() {
     assert_eq!(status, 404);
     server.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submit_form_shows_field_errors_and_compare_lists_both() {
+    let server = start("form", 2).await;
+    let client = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
+    let (status, form) = text(&format!("{}/submit", server.http)).await;
+    assert_eq!(status, 200);
+    assert!(form.contains("<textarea name=spec"));
+    let bad = client
+        .post(format!("{}/submit", server.http))
+        .form(&[("spec", r#"{"map": "thesis-3x3", "beta": 7}"#)])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(bad.status().as_u16(), 400);
+    let page = bad.text().await.unwrap();
+    assert!(page.contains("data-field=\"beta\""), "{page}");
+    assert!(page.contains("beta: must be at least 0 and below 1 (got 7"), "{page}");
+    let mut ids = Vec::new();
+    for name in ["first <b>", "second"] {
+        let spec = format!(
+            r#"{{"name": "{name}", "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {{"max_updates": 20}}}}"#
+        );
+        let ok = client.post(format!("{}/submit", server.http)).form(&[("spec", spec.as_str())]).send().await.unwrap();
+        assert_eq!(ok.status().as_u16(), 303);
+        let location = ok.headers()["location"].to_str().unwrap().to_string();
+        ids.push(location.trim_start_matches("/experiments/").to_string());
+    }
+    for id in &ids {
+        assert_eq!(watch_to_end(&server, id).await.state_name, "succeeded");
+    }
+    let (status, page) = text(&format!("{}/compare?id={}&id={}", server.http, ids[0], ids[1])).await;
+    assert_eq!(status, 200);
+    assert!(page.contains("first &lt;b&gt;") && page.contains("second"), "{page}");
+    assert_eq!(page.matches("<polyline").count(), 2);
+    let (status, _) = text(&format!("{}/compare", server.http)).await;
+    assert_eq!(status, 400);
+    server.stop().await;
+}

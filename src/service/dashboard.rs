@@ -41,7 +41,7 @@ fn page(title: &str, refresh: bool, body: &str) -> Html<String> {
     let meta = if refresh { "<meta http-equiv=\"refresh\" content=\"3\">" } else { "" };
     Html(format!(
         "<!doctype html><html><head><meta charset=\"utf-8\">{meta}<title>{} · sweep</title><style>{STYLE}</style></head>\
-         <body><nav><a href=\"/\">experiments</a><a href=\"/openapi.json\">API</a></nav>{body}</body></html>",
+         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/openapi.json\">API</a></nav>{body}</body></html>",
         escape(title)
     ))
 }
@@ -82,7 +82,7 @@ pub async fn list(
             if s == state { format!("<b>{label}</b>") } else { label.into() }
         );
     }
-    body.push_str("</p><table><tr><th class=l>experiment</th><th class=l>state</th><th>progress</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>bad</th><th class=l>submitted</th></tr>");
+    body.push_str("</p><form action=\"/compare\"><table><tr><th></th><th class=l>experiment</th><th class=l>state</th><th>progress</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>bad</th><th class=l>submitted</th></tr>");
     let mut active = false;
     for r in &rows {
         active |= !r.state.is_final();
@@ -96,7 +96,7 @@ pub async fn list(
         });
         let _ = write!(
             body,
-            "<tr><td class=l><a href=\"/experiments/{id}\">{name}</a></td><td class=l>{state}</td>\
+            "<tr><td><input type=checkbox name=id value=\"{id}\"></td><td class=l><a href=\"/experiments/{id}\">{name}</a></td><td class=l>{state}</td>\
              <td><span class=bar><span style=\"width:{w:.0}%\"></span></span></td><td class=l>{map}</td><td>{agents}</td>\
              <td class=l>{reward}</td><td>{steps}</td><td>{pct}</td><td>{bad}</td><td class=l>{age}</td></tr>",
             id = escape(&r.id),
@@ -112,7 +112,7 @@ pub async fn list(
             age = escape(&age(&r.created_at)),
         );
     }
-    body.push_str("</table>");
+    body.push_str("</table><p><button>compare selected</button></p></form>");
     if !next.is_empty() {
         let _ = write!(body, "<p><a href=\"/?state={}&page_token={}\">older →</a></p>", escape(state), escape(&next));
     }
@@ -246,4 +246,134 @@ pub async fn cancel(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> 
         }
         Err(e) => e.into_response(),
     }
+}
+
+#[derive(serde::Deserialize)]
+pub struct SubmitForm {
+    spec: String,
+}
+
+const DEFAULT_SPEC: &str =
+    "{\n  \"name\": \"my experiment\",\n  \"map\": \"thesis-6x6\",\n  \"agents\": 1,\n  \"runs\": 4\n}";
+
+fn submit_page(spec: &str, error: Option<&ServiceError>) -> String {
+    let mut b = String::from("<h1>Submit an experiment</h1><form method=post action=\"/submit\">");
+    let _ = write!(
+        b,
+        "<p>Presets: thesis-3x3, thesis-6x6, thesis-8x8, or {{\"rows\": [\"#..\", ...]}}. Fields: see the README or <a href=\"/openapi.json\">the API</a>.</p>\
+         <textarea name=spec rows=16 cols=70>{}</textarea>",
+        escape(spec)
+    );
+    if let Some(e) = error {
+        let field = match e {
+            ServiceError::InvalidArgument { field, .. } => field.as_str(),
+            _ => "",
+        };
+        let _ = write!(
+            b,
+            "<p class=error id=error data-field=\"{}\" style=\"color:#b00\">{}</p>",
+            escape(field),
+            escape(&e.to_string())
+        );
+    }
+    b.push_str("<p><button>submit</button></p></form>");
+    b
+}
+
+/// `GET /submit`: the form (a JSON spec; works without JavaScript).
+pub async fn submit_form() -> Html<String> {
+    page("submit", false, &submit_page(DEFAULT_SPEC, None))
+}
+
+/// `POST /submit`: on success to the new experiment's page; on a bad spec
+/// the form again with the server's error next to it (400).
+pub async fn submit(AxState(app): AxState<Arc<App>>, axum::Form(form): axum::Form<SubmitForm>) -> Response {
+    match app.submit(&form.spec).await {
+        Ok(row) => Redirect::to(&format!("/experiments/{}", row.id)).into_response(),
+        Err(e @ ServiceError::InvalidArgument { .. }) => {
+            (axum::http::StatusCode::BAD_REQUEST, page("submit", false, &submit_page(&form.spec, Some(&e))))
+                .into_response()
+        }
+        Err(e) => e.into_response(),
+    }
+}
+
+/// `/compare?ids=a,b,...`: a Table 5.2-like comparison and overlaid curves.
+pub async fn compare(
+    AxState(app): AxState<Arc<App>>,
+    axum::extract::RawQuery(raw): axum::extract::RawQuery,
+) -> Result<Html<String>> {
+    // `ids=a,b` or repeated `id=a&id=b` (the list page's checkboxes).
+    let raw = raw.unwrap_or_default();
+    let mut wanted: Vec<String> = Vec::new();
+    for pair in raw.split('&') {
+        if let Some(v) = pair.strip_prefix("ids=").or_else(|| pair.strip_prefix("id=")) {
+            wanted.extend(v.split("%2C").flat_map(|x| x.split(',')).map(|x| x.trim().to_string()));
+        }
+    }
+    let ids: Vec<&str> = wanted.iter().map(String::as_str).filter(|s| !s.is_empty()).take(20).collect();
+    if ids.is_empty() {
+        return Err(ServiceError::invalid(
+            "ids",
+            "ids: give experiment ids separated by commas, e.g. /compare?ids=exp_a,exp_b",
+        ));
+    }
+    let mut b = String::from(
+        "<h1>Comparison</h1><table><tr><th class=l>experiment</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>σ(θ)</th><th>bad</th><th>policy updates</th><th>steps during learning</th></tr>",
+    );
+    let colours = ["#3a7", "#37a", "#a37", "#a73", "#7a3", "#73a"];
+    let mut svg =
+        String::from("<svg width=\"640\" height=\"240\" viewBox=\"0 0 640 240\" style=\"background:#fafafa\">");
+    for (k, id) in ids.iter().enumerate() {
+        let r = app.store.get_experiment(id).await?;
+        let s = r.summary.clone().unwrap_or(Value::Null);
+        let pct = if s["percent_from_optimal"].is_number() {
+            &s["percent_from_optimal"]
+        } else {
+            &s["percent_of_single_agent"]
+        };
+        let colour = colours[k % colours.len()];
+        let _ = write!(
+            b,
+            "<tr><td class=l><a href=\"/experiments/{id}\" style=\"color:{colour}\">{name}</a></td><td class=l>{map}</td><td>{agents}</td><td class=l>{reward}</td>\
+             <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            num(&s["mean_steps"], 4),
+            num(pct, 1),
+            num(&s["std_steps"], 2),
+            if s["bad_runs"].is_null() { "–".into() } else { s["bad_runs"].to_string() },
+            num(&s["mean_policy_updates"], 0),
+            num(&s["mean_steps_during_learning"], 0),
+            id = escape(&r.id),
+            name = escape(r.name.as_deref().unwrap_or(&r.id)),
+            map = escape(&map_label(&r.spec)),
+            agents = r.spec["agents"],
+            reward = escape(r.spec["reward"].as_str().unwrap_or("")),
+        );
+        // Mean over runs of raw steps per episode, on a shared log scale.
+        let curve = app.store.curve(id, 200).await?;
+        let max_update = curve.iter().filter_map(|(_, p)| p.last().map(|q| q.update)).max().unwrap_or(1).max(1) as f64;
+        for (_, points) in &curve {
+            let path: Vec<String> = points
+                .iter()
+                .map(|p| {
+                    format!(
+                        "{:.1},{:.1}",
+                        p.update as f64 / max_update * 640.0,
+                        240.0 - (p.mean_steps.max(1.0).log10() / 3.0).min(1.0) * 240.0
+                    )
+                })
+                .collect();
+            let _ = write!(
+                svg,
+                "<polyline fill=\"none\" stroke=\"{colour}\" stroke-opacity=\"0.7\" points=\"{}\"/>",
+                path.join(" ")
+            );
+        }
+    }
+    b.push_str("</table><h2>Learning curves</h2>");
+    b.push_str(&svg);
+    b.push_str(
+        "</svg><p>steps per episode (log scale, 1 to 1000) against the share of each experiment's policy updates</p>",
+    );
+    Ok(page("compare", false, &b))
 }

@@ -31,6 +31,8 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/", get(super::dashboard::list))
         .route("/experiments/{id}", get(super::dashboard::experiment))
         .route("/experiments/{id}/cancel", post(super::dashboard::cancel))
+        .route("/submit", get(super::dashboard::submit_form).post(super::dashboard::submit))
+        .route("/compare", get(super::dashboard::compare))
         .route("/healthz", get(|| async { "ok" }))
         .route("/readyz", get(ready))
         .route("/metrics", get(metrics))
