@@ -48,6 +48,16 @@ async fn pages_show_the_api_numbers_and_escape_user_text() {
     assert!(page.contains(&pct), "experiment page lacks {pct}");
     assert!(page.contains("<svg"), "no learning curve");
     assert!(!page.contains("<script>alert(1)"));
+    assert!(page.contains("id=replay-play"));
+    // The replay feed: an episode of the published policy, start to finish.
+    let (status, body) = text(&format!("{}/v1/experiments/{id}/replay?starts=0,0&greedy=true", server.http)).await;
+    assert_eq!(status, 200, "{body}");
+    let replay: Value = serde_json::from_str(&body).unwrap();
+    let steps = replay["steps"].as_array().unwrap();
+    assert_eq!(steps[0][0], serde_json::json!([0, 0]));
+    assert!(steps.len() >= 2);
+    let (status, _) = text(&format!("{}/v1/experiments/{id}/replay?starts=9,9", server.http)).await;
+    assert_eq!(status, 400);
     let (status, _) = text(&format!("{}/experiments/exp_missing", server.http)).await;
     assert_eq!(status, 404);
     server.stop().await;

@@ -26,6 +26,7 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/v1/experiments/{id}/cancel", post(cancel))
         .route("/v1/experiments/{id}/curve", get(curve))
         .route("/v1/experiments/{id}/evaluation", get(evaluation))
+        .route("/v1/experiments/{id}/replay", get(super::dashboard::replay))
         .route("/v1/policies/{channel}", get(policy))
         .route("/v1/policies/{channel}/act", post(act))
         .route("/", get(super::dashboard::list))
