@@ -87,7 +87,7 @@ fn wait_for(server: &Server, id: &str, what: &str, ok: impl Fn(&Value) -> bool) 
 fn sigkill_after_a_checkpoint_then_restart_resumes_exactly() {
     let db = common::temp_db("crash");
     let db = db.to_str().unwrap();
-    let spec = r#"{"map": "thesis-6x6", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 400, "gradient_tolerance": 0}}"#;
+    let spec = r#"{"map": "thesis-6x6", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 1500, "gradient_tolerance": 0}}"#;
     let small = r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 20, "optimizer": {"max_updates": 30}}"#;
 
     let mut first = start(db);
