@@ -28,6 +28,19 @@ fn report(kind: &str, clients: usize, elapsed: Duration, mut lat: Vec<Duration>,
     })
 }
 
+type ClientResult = (Vec<Duration>, usize);
+
+/// Every client's latencies and error count, merged.
+async fn gather(tasks: Vec<tokio::task::JoinHandle<ClientResult>>) -> Result<ClientResult> {
+    let (mut all, mut errors) = (Vec::new(), 0);
+    for t in tasks {
+        let (lat, e) = t.await?;
+        all.extend(lat);
+        errors += e;
+    }
+    Ok((all, errors))
+}
+
 /// N concurrent gRPC clients (one HTTP/2 connection each) calling Act with
 /// the policy's own training map for `seconds`.
 pub fn act(server: &str, channel: &str, clients: usize, seconds: f64) -> Result<serde_json::Value> {
@@ -71,12 +84,7 @@ pub fn act(server: &str, channel: &str, clients: usize, seconds: f64) -> Result<
                 (lat, errors)
             }));
         }
-        let (mut all, mut errors) = (Vec::new(), 0);
-        for t in tasks {
-            let (lat, e) = t.await?;
-            all.extend(lat);
-            errors += e;
-        }
+        let (all, errors) = gather(tasks).await?;
         Ok(report("act", clients, started.elapsed(), all, errors))
     })
 }
@@ -105,12 +113,7 @@ pub fn submit(server: &str, clients: usize, count: usize) -> Result<serde_json::
                 (lat, errors)
             }));
         }
-        let (mut all, mut errors) = (Vec::new(), 0);
-        for t in tasks {
-            let (lat, e) = t.await?;
-            all.extend(lat);
-            errors += e;
-        }
+        let (all, errors) = gather(tasks).await?;
         Ok(report("submit", clients, started.elapsed(), all, errors))
     })
 }
