@@ -57,20 +57,20 @@ enum BenchCommand {
     /// Act requests from N concurrent gRPC clients: requests/s, p50/p99/p999.
     Act {
         /// Policy channel to act with.
-        #[arg(long, default_value = "latest")]
+        #[arg(long, env = "SWEEP_BENCH_CHANNEL", default_value = "latest")]
         channel: String,
-        #[arg(long, default_value_t = 8)]
+        #[arg(long, env = "SWEEP_BENCH_CLIENTS", default_value_t = 8)]
         clients: usize,
-        #[arg(long, default_value_t = 10.0)]
+        #[arg(long, env = "SWEEP_BENCH_SECONDS", default_value_t = 10.0)]
         seconds: f64,
         #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
         server: String,
     },
     /// Submission throughput: N clients submitting COUNT tiny specs.
     Submit {
-        #[arg(long, default_value_t = 8)]
+        #[arg(long, env = "SWEEP_BENCH_CLIENTS", default_value_t = 8)]
         clients: usize,
-        #[arg(long, default_value_t = 500)]
+        #[arg(long, env = "SWEEP_BENCH_COUNT", default_value_t = 500)]
         count: usize,
         #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
         server: String,
@@ -101,7 +101,7 @@ enum Command {
         #[arg(long, env = "SWEEP_JSON")]
         json: bool,
         /// Include every run's learning curve in the JSON.
-        #[arg(long)]
+        #[arg(long, env = "SWEEP_CURVES")]
         curves: bool,
         #[command(flatten)]
         compute: Compute,
@@ -118,7 +118,7 @@ enum Command {
     Status {
         id: Option<String>,
         /// Only experiments in this state (queued, running, succeeded, failed, cancelled).
-        #[arg(long)]
+        #[arg(long, env = "SWEEP_STATE")]
         state: Option<String>,
         #[command(flatten)]
         remote: Remote,
@@ -139,7 +139,7 @@ enum Command {
     Policy {
         channel: String,
         /// Write it to a file instead of stdout.
-        #[arg(long)]
+        #[arg(long, env = "SWEEP_POLICY_OUT")]
         out: Option<PathBuf>,
         #[command(flatten)]
         remote: Remote,
@@ -152,7 +152,7 @@ enum Command {
     /// Run the thesis's experiments (Tables 5.1 and 5.2) beside its numbers.
     Reproduce {
         /// Fewer runs and updates (all 27 rows still present), about a minute.
-        #[arg(long)]
+        #[arg(long, env = "SWEEP_QUICK")]
         quick: bool,
         #[arg(long, env = "SWEEP_JSON")]
         json: bool,

@@ -49,7 +49,7 @@ pub struct ServeArgs {
     #[arg(long, env = "SWEEP_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
     /// Print the effective configuration as JSON and exit.
-    #[arg(long)]
+    #[arg(long, env = "SWEEP_PRINT_CONFIG")]
     pub print_config: bool,
 }
 
