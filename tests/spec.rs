@@ -123,23 +123,21 @@ fn value_is_reported() {
     assert_eq!(e.to_string(), "beta: must be at least 0 and below 1 (got 1.5)");
 }
 
+fn sorted_keys(v: &serde_json::Value) -> Vec<String> {
+    let mut keys: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+    keys.sort();
+    keys
+}
+
 /// The JSON Schema in schema/ lists exactly the spec's fields.
 #[test]
 fn json_schema_matches_the_spec() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/experiment-spec.schema.json");
     let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let mut documented: Vec<String> = schema["properties"].as_object().unwrap().keys().cloned().collect();
     let exp = Experiment::from_json(r#"{"map": "thesis-3x3"}"#).unwrap();
-    let mut actual: Vec<String> = serde_json::to_value(&exp).unwrap().as_object().unwrap().keys().cloned().collect();
-    documented.sort();
-    actual.sort();
-    assert_eq!(documented, actual);
-    let opt: Vec<String> =
-        schema["properties"]["optimizer"]["properties"].as_object().unwrap().keys().cloned().collect();
-    let mut opt_actual: Vec<String> =
-        serde_json::to_value(exp.optimizer).unwrap().as_object().unwrap().keys().cloned().collect();
-    let mut opt = opt;
-    opt.sort();
-    opt_actual.sort();
-    assert_eq!(opt, opt_actual);
+    assert_eq!(sorted_keys(&schema["properties"]), sorted_keys(&serde_json::to_value(&exp).unwrap()));
+    assert_eq!(
+        sorted_keys(&schema["properties"]["optimizer"]["properties"]),
+        sorted_keys(&serde_json::to_value(exp.optimizer).unwrap())
+    );
 }

@@ -147,13 +147,7 @@ pub fn policy(server: &str, channel: String, out: Option<PathBuf>) -> Result<()>
         let mut c = PolicyServiceClient::new(connect(server).await?);
         let target = Some(pb::get_policy_request::Target::Channel(channel));
         let p = c.get_policy(pb::GetPolicyRequest { target, version: 0 }).await.map_err(status_error)?.into_inner();
-        let doc = serde_json::json!({
-            "channel": p.channel, "version": p.version, "experiment_id": p.experiment_id, "run": p.run,
-            "sha256": p.sha256, "inputs": p.inputs, "hidden": p.hidden, "weights": p.weights,
-            "sensor_layers": p.sensor_layers, "observe_others": p.observe_others, "agents": p.agents,
-            "actions": p.actions, "spec": serde_json::from_str::<serde_json::Value>(&p.spec_json)?,
-            "created_at": p.created_at,
-        });
+        let doc = crate::service::grpc::policy_json(&p);
         let text = serde_json::to_string_pretty(&doc)?;
         match out {
             Some(path) => {

@@ -31,6 +31,37 @@ pub enum ActionChoice {
     Greedy,
 }
 
+/// Running sums of a batch of episodes.
+#[derive(Default)]
+struct Tally {
+    sum: f64,
+    sum_sq: f64,
+    ret_sum: f64,
+    capped: usize,
+}
+
+impl Tally {
+    fn add(&mut self, steps: usize, ret: f64, capped: bool) {
+        let s = steps as f64;
+        self.sum += s;
+        self.sum_sq += s * s;
+        self.ret_sum += ret;
+        self.capped += usize::from(capped);
+    }
+
+    fn finish(&self, episodes: usize) -> EvalStats {
+        let n = episodes.max(1) as f64;
+        let mean = self.sum / n;
+        EvalStats {
+            episodes,
+            mean_steps: mean,
+            std_steps: (self.sum_sq / n - mean * mean).max(0.0).sqrt(),
+            mean_discounted_return: self.ret_sum / n,
+            capped_episodes: self.capped,
+        }
+    }
+}
+
 /// Reusable buffers so that an evaluation step allocates nothing.
 pub struct Evaluator<'p> {
     problem: &'p Problem,
@@ -116,25 +147,13 @@ impl<'p> Evaluator<'p> {
     /// `episodes` episodes from random starts drawn from `rng`.
     pub fn evaluate(&mut self, theta: &[f64], episodes: usize, choice: ActionChoice, rng: &mut Rng) -> EvalStats {
         let net = Policy::new(self.problem.shape, theta);
-        let (mut sum, mut sum_sq, mut ret_sum, mut capped) = (0.0, 0.0, 0.0, 0);
+        let mut tally = Tally::default();
         for _ in 0..episodes {
             self.env.reset_random(&self.problem.world, rng);
             let (steps, ret, cap) = self.play(&net, choice, rng);
-            let s = steps as f64;
-            sum += s;
-            sum_sq += s * s;
-            ret_sum += ret;
-            capped += usize::from(cap);
+            tally.add(steps, ret, cap);
         }
-        let n = episodes.max(1) as f64;
-        let mean = sum / n;
-        EvalStats {
-            episodes,
-            mean_steps: mean,
-            std_steps: (sum_sq / n - mean * mean).max(0.0).sqrt(),
-            mean_discounted_return: ret_sum / n,
-            capped_episodes: capped,
-        }
+        tally.finish(episodes)
     }
 
     /// Greedy evaluation: from every start tuple when there are at most
@@ -148,7 +167,7 @@ impl<'p> Evaluator<'p> {
             return self.evaluate(theta, episodes, ActionChoice::Greedy, rng);
         };
         let net = Policy::new(p.shape, theta);
-        let (mut sum, mut sum_sq, mut ret_sum, mut capped) = (0.0, 0.0, 0.0, 0);
+        let mut tally = Tally::default();
         let mut starts = vec![0; n];
         for t in 0..tuples {
             for (a, s) in starts.iter_mut().enumerate() {
@@ -156,21 +175,9 @@ impl<'p> Evaluator<'p> {
             }
             self.env.reset_at(&p.world, &starts);
             let (steps, ret, cap) = self.play(&net, ActionChoice::Greedy, rng);
-            let s = steps as f64;
-            sum += s;
-            sum_sq += s * s;
-            ret_sum += ret;
-            capped += usize::from(cap);
+            tally.add(steps, ret, cap);
         }
-        let count = tuples as f64;
-        let mean = sum / count;
-        EvalStats {
-            episodes: tuples,
-            mean_steps: mean,
-            std_steps: (sum_sq / count - mean * mean).max(0.0).sqrt(),
-            mean_discounted_return: ret_sum / count,
-            capped_episodes: capped,
-        }
+        tally.finish(tuples)
     }
 
     /// One episode from given start cells; the cells visited step by step

@@ -96,6 +96,18 @@ pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
     }
 }
 
+/// The policy as JSON (REST `GET /v1/policies/{channel}`, `sweep policy`).
+pub fn policy_json(p: &pb::Policy) -> serde_json::Value {
+    serde_json::json!({
+        "channel": p.channel, "version": p.version, "experiment_id": p.experiment_id, "run": p.run,
+        "sha256": p.sha256, "inputs": p.inputs, "hidden": p.hidden, "weights": p.weights,
+        "sensor_layers": p.sensor_layers, "observe_others": p.observe_others, "agents": p.agents,
+        "max_width": p.max_width, "max_height": p.max_height, "actions": p.actions,
+        "spec": serde_json::from_str::<serde_json::Value>(&p.spec_json).unwrap_or(serde_json::Value::Null),
+        "created_at": p.created_at,
+    })
+}
+
 fn act_input(r: &pb::ActRequest) -> ActInput {
     ActInput {
         channel: r.channel.clone(),

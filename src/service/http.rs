@@ -110,14 +110,7 @@ async fn policy(State(app): State<Arc<App>>, Path(channel): Path<String>, header
     if matches {
         return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response());
     }
-    let pb = super::grpc::policy_pb(&p);
-    let body = json!({
-        "channel": pb.channel, "version": pb.version, "experiment_id": pb.experiment_id, "run": pb.run,
-        "sha256": pb.sha256, "inputs": pb.inputs, "hidden": pb.hidden, "weights": pb.weights,
-        "sensor_layers": pb.sensor_layers, "observe_others": pb.observe_others, "agents": pb.agents,
-        "max_width": pb.max_width, "max_height": pb.max_height, "actions": pb.actions,
-        "spec": serde_json::from_str::<Value>(&pb.spec_json).unwrap_or(Value::Null), "created_at": pb.created_at,
-    });
+    let body = super::grpc::policy_json(&super::grpc::policy_pb(&p));
     Ok(([(header::ETAG, etag_value)], Json(body)).into_response())
 }
 
