@@ -101,3 +101,51 @@ async fn submit_form_shows_field_errors_and_compare_lists_both() {
     assert_eq!(status, 400);
     server.stop().await;
 }
+
+/// The SSE feed sends the row at once, then changes, and ends with the
+/// final state; the curve fragment and the checkpoint/version tables exist.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn events_stream_progress_until_the_end() {
+    let server = start("sse", 1).await;
+    let spec = r#"{"name": "live", "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 300, "gradient_tolerance": 0}}"#;
+    let created: Value = reqwest::Client::new()
+        .post(format!("{}/v1/experiments", server.http))
+        .body(spec)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = created["id"].as_str().unwrap().to_string();
+    let mut feed = reqwest::get(format!("{}/v1/experiments/{id}/events", server.http)).await.unwrap();
+    assert_eq!(feed.status(), 200);
+    assert_eq!(feed.headers()["content-type"], "text/event-stream");
+    let mut buffer = String::new();
+    let mut rows: Vec<Value> = Vec::new();
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(120);
+    while let Ok(Some(chunk)) = tokio::time::timeout_at(deadline, feed.chunk()).await.unwrap() {
+        buffer.push_str(std::str::from_utf8(&chunk).unwrap());
+        while let Some(end) = buffer.find("\n\n") {
+            let message: String = buffer.drain(..end + 2).collect();
+            if let Some(data) = message.lines().find_map(|l| l.strip_prefix("data: ")) {
+                assert!(message.contains("event: experiment"), "{message}");
+                rows.push(serde_json::from_str(data).unwrap());
+            }
+        }
+    }
+    assert!(rows.len() >= 2, "only {} events", rows.len());
+    assert_eq!(rows.last().unwrap()["state"], "succeeded");
+    let progress: Vec<f64> = rows.iter().map(|r| r["progress"].as_f64().unwrap()).collect();
+    assert!(progress.windows(2).all(|w| w[0] <= w[1]), "progress went backwards: {progress:?}");
+
+    let (status, svg) = text(&format!("{}/experiments/{id}/curve", server.http)).await;
+    assert_eq!(status, 200);
+    assert!(svg.contains("class=band") && svg.contains("class=mean"), "{svg}");
+    let (_, page) = text(&format!("{}/experiments/{id}", server.http)).await;
+    assert!(page.contains("id=checkpoints-table") && page.contains("final"), "no checkpoint table");
+    assert!(page.contains("id=versions") && page.contains("(this experiment)"), "no version table");
+    let (status, _) = text(&format!("{}/v1/experiments/exp_missing/events", server.http)).await;
+    assert_eq!(status, 404);
+    server.stop().await;
+}

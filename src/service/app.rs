@@ -85,6 +85,9 @@ pub struct App {
     /// Act must not query the database per request. Cleared on every publish
     /// in this process; entries expire after RESOLVE_TTL in any case.
     resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Arc<LoadedPolicy>)>>,
+    /// Exact single-agent optima by map rows, for the dashboard's curves
+    /// (Held-Karp on 8x8 takes a fraction of a second: not per page view).
+    optima: Mutex<HashMap<Vec<String>, Option<f64>>>,
 }
 
 /// (channel, experiment id, version) as asked.
@@ -115,7 +118,30 @@ impl App {
             running: Mutex::new(HashMap::new()),
             policies: Mutex::new(HashMap::new()),
             resolved: Mutex::new(HashMap::new()),
+            optima: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// The exact optimal average steps of one agent on `map`, if the exact
+    /// solver can handle it; computed on a blocking thread, then cached.
+    pub async fn single_agent_optimum(&self, map: crate::engine::map::Map) -> Option<f64> {
+        let key = map.rows();
+        if let Some(v) = self.optima.lock().ok().and_then(|c| c.get(&key).copied()) {
+            return v;
+        }
+        let value = tokio::task::spawn_blocking(move || {
+            crate::engine::optimal::single_agent_average(&map).ok().map(|a| a.value())
+        })
+        .await
+        .ok()
+        .flatten();
+        if let Ok(mut cache) = self.optima.lock() {
+            if cache.len() >= 256 {
+                cache.clear();
+            }
+            cache.insert(key, value);
+        }
+        value
     }
 
     pub fn notify(&self, experiment_id: &str, run: Option<usize>, point: Option<CurvePoint>) {

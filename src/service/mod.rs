@@ -10,6 +10,7 @@ pub mod dashboard;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod live;
 pub mod metrics;
 pub mod store;
 pub mod worker;

@@ -79,6 +79,26 @@ pub struct ExperimentRow {
     pub summary: Option<serde_json::Value>,
 }
 
+/// One stored checkpoint (without its bytes).
+#[derive(Clone, Debug, Serialize)]
+pub struct CheckpointInfo {
+    pub run_index: i64,
+    pub updates: i64,
+    pub sha256: String,
+    pub is_final: bool,
+    pub created_at: String,
+}
+
+/// One published version of a policy channel (without its parameters).
+#[derive(Clone, Debug, Serialize)]
+pub struct PolicyVersion {
+    pub version: i64,
+    pub experiment_id: String,
+    pub run_index: i64,
+    pub sha256: String,
+    pub created_at: String,
+}
+
 /// A run claimed by a worker, with its lease.
 #[derive(Clone, Debug)]
 pub struct Claim {
@@ -593,22 +613,30 @@ impl Store {
     }
 
     /// Every run's curve, each downsampled to at most `max_points` by
-    /// averaging consecutive buckets (thesis 5.1's plotting).
+    /// averaging consecutive buckets (thesis 5.1's plotting). Rows are
+    /// streamed into the buckets, so memory stays O(max_points) per run.
     pub async fn curve(&self, id: &str, max_points: usize) -> Result<Vec<(usize, Vec<CurvePoint>)>> {
+        use tokio_stream::StreamExt;
         let exp = self.get_experiment(id).await?;
         let mut out = Vec::new();
         for run in 0..exp.runs_total {
-            let rows = sqlx::query(
+            let count: i64 =
+                sqlx::query_scalar("SELECT COUNT(*) FROM curve_points WHERE experiment_id = ? AND run_index = ?")
+                    .bind(id)
+                    .bind(run)
+                    .fetch_one(&self.reader)
+                    .await?;
+            let mut buckets = Downsampler::new(count as usize, max_points);
+            let mut rows = sqlx::query(
                 "SELECT update_index, mean_steps, mean_reward, gradient_norm_sq, steps_during_learning, step_size \
                  FROM curve_points WHERE experiment_id = ? AND run_index = ? ORDER BY update_index",
             )
             .bind(id)
             .bind(run)
-            .fetch_all(&self.reader)
-            .await?;
-            let mut points = Vec::with_capacity(rows.len());
-            for r in rows {
-                points.push(CurvePoint {
+            .fetch(&self.reader);
+            while let Some(r) = rows.next().await {
+                let r = r?;
+                buckets.push(CurvePoint {
                     update: r.try_get::<i64, _>(0)? as u64,
                     mean_steps: r.try_get(1)?,
                     mean_reward: r.try_get(2)?,
@@ -617,7 +645,7 @@ impl Store {
                     step_size: r.try_get(5)?,
                 });
             }
-            out.push((run as usize, downsample(&points, max_points)));
+            out.push((run as usize, buckets.finish()));
         }
         Ok(out)
     }
@@ -706,6 +734,51 @@ impl Store {
         Ok(sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE state = 'queued'").fetch_one(&self.reader).await?)
     }
 
+    /// The checkpoints kept for an experiment's runs, newest first per run.
+    pub async fn checkpoints(&self, id: &str) -> Result<Vec<CheckpointInfo>> {
+        let rows = sqlx::query(
+            "SELECT run_index, updates, sha256, is_final, created_at FROM checkpoints \
+             WHERE experiment_id = ? ORDER BY run_index, updates DESC",
+        )
+        .bind(id)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(CheckpointInfo {
+                    run_index: r.try_get(0)?,
+                    updates: r.try_get(1)?,
+                    sha256: r.try_get(2)?,
+                    is_final: r.try_get::<i64, _>(3)? != 0,
+                    created_at: r.try_get(4)?,
+                })
+            })
+            .collect()
+    }
+
+    /// A channel's newest published versions (the dashboard's history).
+    pub async fn policy_versions(&self, channel: &str, limit: i64) -> Result<Vec<PolicyVersion>> {
+        let rows = sqlx::query(
+            "SELECT version, experiment_id, run_index, sha256, created_at FROM policies \
+             WHERE channel = ? ORDER BY version DESC LIMIT ?",
+        )
+        .bind(channel)
+        .bind(limit)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(PolicyVersion {
+                    version: r.try_get(0)?,
+                    experiment_id: r.try_get(1)?,
+                    run_index: r.try_get(2)?,
+                    sha256: r.try_get(3)?,
+                    created_at: r.try_get(4)?,
+                })
+            })
+            .collect()
+    }
+
     pub async fn checkpoint_count(&self, id: &str) -> Result<i64> {
         Ok(sqlx::query_scalar("SELECT COUNT(*) FROM checkpoints WHERE experiment_id = ?")
             .bind(id)
@@ -717,25 +790,66 @@ impl Store {
 /// Averages consecutive buckets so that at most `max_points` remain; each
 /// bucket reports its last update index and cumulative step count.
 pub fn downsample(points: &[CurvePoint], max_points: usize) -> Vec<CurvePoint> {
-    if max_points == 0 || points.len() <= max_points {
-        return points.to_vec();
+    let mut buckets = Downsampler::new(points.len(), max_points);
+    for p in points {
+        buckets.push(*p);
     }
-    let bucket = points.len().div_ceil(max_points);
-    points
-        .chunks(bucket)
-        .map(|c| {
-            let n = c.len() as f64;
-            let last = c[c.len() - 1];
+    buckets.finish()
+}
+
+/// `downsample` fed one point at a time, for a known number of points.
+pub struct Downsampler {
+    bucket: usize,
+    sums: [f64; 4],
+    in_bucket: usize,
+    last: Option<CurvePoint>,
+    out: Vec<CurvePoint>,
+}
+
+impl Downsampler {
+    pub fn new(total: usize, max_points: usize) -> Downsampler {
+        let bucket = if max_points == 0 || total <= max_points { 1 } else { total.div_ceil(max_points) };
+        Downsampler { bucket, sums: [0.0; 4], in_bucket: 0, last: None, out: Vec::with_capacity(total.min(max_points)) }
+    }
+
+    pub fn push(&mut self, p: CurvePoint) {
+        for (sum, v) in self.sums.iter_mut().zip([p.mean_steps, p.mean_reward, p.gradient_norm_sq, p.step_size]) {
+            *sum += v;
+        }
+        self.in_bucket += 1;
+        self.last = Some(p);
+        if self.in_bucket == self.bucket {
+            self.flush();
+        }
+    }
+
+    fn flush(&mut self) {
+        let Some(last) = self.last else { return };
+        if self.in_bucket == 0 {
+            return;
+        }
+        let n = self.in_bucket as f64;
+        let point = if self.in_bucket == 1 {
+            last
+        } else {
             CurvePoint {
                 update: last.update,
-                mean_steps: c.iter().map(|p| p.mean_steps).sum::<f64>() / n,
-                mean_reward: c.iter().map(|p| p.mean_reward).sum::<f64>() / n,
-                gradient_norm_sq: c.iter().map(|p| p.gradient_norm_sq).sum::<f64>() / n,
+                mean_steps: self.sums[0] / n,
+                mean_reward: self.sums[1] / n,
+                gradient_norm_sq: self.sums[2] / n,
                 steps_during_learning: last.steps_during_learning,
-                step_size: c.iter().map(|p| p.step_size).sum::<f64>() / n,
+                step_size: self.sums[3] / n,
             }
-        })
-        .collect()
+        };
+        self.out.push(point);
+        self.sums = [0.0; 4];
+        self.in_bucket = 0;
+    }
+
+    pub fn finish(mut self) -> Vec<CurvePoint> {
+        self.flush();
+        self.out
+    }
 }
 
 /// Id bits: the submission number mixed with the clock, so ids are unique

@@ -1,0 +1,80 @@
+//! `/compare?ids=a,b`: experiments side by side, as a Table 5.2-like table
+//! and overlaid curves.
+
+use std::fmt::Write;
+use std::sync::Arc;
+
+use axum::extract::State as AxState;
+use axum::response::Html;
+use serde_json::Value;
+
+use super::{Live, curve, escape, map_label, num, page};
+use crate::service::app::App;
+use crate::service::error::{Result, ServiceError};
+
+/// `/compare?ids=a,b,...`: a Table 5.2-like comparison and overlaid curves.
+pub async fn compare(
+    AxState(app): AxState<Arc<App>>,
+    axum::extract::RawQuery(raw): axum::extract::RawQuery,
+) -> Result<Html<String>> {
+    // `ids=a,b` or repeated `id=a&id=b` (the list page's checkboxes).
+    let raw = raw.unwrap_or_default();
+    let mut wanted: Vec<String> = Vec::new();
+    for pair in raw.split('&') {
+        if let Some(v) = pair.strip_prefix("ids=").or_else(|| pair.strip_prefix("id=")) {
+            wanted.extend(v.split("%2C").flat_map(|x| x.split(',')).map(|x| x.trim().to_string()));
+        }
+    }
+    let ids: Vec<&str> = wanted.iter().map(String::as_str).filter(|s| !s.is_empty()).take(20).collect();
+    if ids.is_empty() {
+        return Err(ServiceError::invalid(
+            "ids",
+            "ids: give experiment ids separated by commas, e.g. /compare?ids=exp_a,exp_b",
+        ));
+    }
+    let mut b = String::from(
+        "<h1>Comparison</h1><table><tr><th class=l>experiment</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>σ(θ)</th><th>bad</th><th>policy updates</th><th>steps during learning</th></tr>",
+    );
+    let colours = ["#3a7", "#37a", "#a37", "#a73", "#7a3", "#73a"];
+    let mut svg =
+        String::from("<svg width=\"640\" height=\"240\" viewBox=\"0 0 640 240\" style=\"background:#fafafa\">");
+    for (k, id) in ids.iter().enumerate() {
+        let r = app.store.get_experiment(id).await?;
+        let s = r.summary.clone().unwrap_or(Value::Null);
+        let pct = if s["percent_from_optimal"].is_number() {
+            &s["percent_from_optimal"]
+        } else {
+            &s["percent_of_single_agent"]
+        };
+        let colour = colours[k % colours.len()];
+        let _ = write!(
+            b,
+            "<tr><td class=l><a href=\"/experiments/{id}\" style=\"color:{colour}\">{name}</a></td><td class=l>{map}</td><td>{agents}</td><td class=l>{reward}</td>\
+             <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            num(&s["mean_steps"], 4),
+            num(pct, 1),
+            num(&s["std_steps"], 2),
+            if s["bad_runs"].is_null() { "–".into() } else { s["bad_runs"].to_string() },
+            num(&s["mean_policy_updates"], 0),
+            num(&s["mean_steps_during_learning"], 0),
+            id = escape(&r.id),
+            name = escape(r.name.as_deref().unwrap_or(&r.id)),
+            map = escape(&map_label(&r.spec)),
+            agents = r.spec["agents"],
+            reward = escape(r.spec["reward"].as_str().unwrap_or("")),
+        );
+        // Each experiment's mean over runs and band, against the share of its
+        // own policy updates, on a shared log scale of raw steps per episode.
+        let runs = app.store.curve(id, curve::points_per_run(r.runs_total)).await?;
+        let max_update = runs.iter().filter_map(|(_, p)| p.last().map(|q| q.update)).max().unwrap_or(1) as f64;
+        let y = |v: f64| curve::HEIGHT - (v.max(1.0).log10() / 3.0).min(1.0) * curve::HEIGHT;
+        svg.push_str(&curve::band_svg(&curve::band(&runs, |p| p.mean_steps), max_update, &y, colour));
+    }
+    b.push_str("</table><h2>Learning curves</h2>");
+    b.push_str(&svg);
+    b.push_str(
+        "</svg><p>steps per episode (log scale, 1 to 1000) against the share of each experiment's policy updates: \
+         each experiment's mean over its runs, with the band from their min to max</p>",
+    );
+    Ok(page("compare", Live::No, &b))
+}

@@ -1,0 +1,178 @@
+//! `/submit`: a spec as fields (a preset map and the common knobs) or as
+//! raw JSON. A bad spec comes back with the server's validation error next
+//! to the field it names. Works without JavaScript.
+
+use std::collections::HashMap;
+use std::fmt::Write;
+use std::sync::Arc;
+
+use axum::extract::State as AxState;
+use axum::response::{Html, IntoResponse, Redirect, Response};
+use serde_json::{Map, Value};
+
+use super::{Live, escape, page};
+use crate::service::app::App;
+use crate::service::error::ServiceError;
+
+const DEFAULT_SPEC: &str =
+    "{\n  \"name\": \"my experiment\",\n  \"map\": \"thesis-6x6\",\n  \"agents\": 1,\n  \"runs\": 4\n}";
+
+/// Form inputs, named by their JSON path in the spec. `choices` makes a select.
+struct Field {
+    path: &'static str,
+    label: &'static str,
+    choices: &'static [&'static str],
+    number: bool,
+}
+
+const FIELDS: &[Field] = &[
+    Field { path: "name", label: "name", choices: &[], number: false },
+    Field { path: "map", label: "map", choices: &["thesis-3x3", "thesis-6x6", "thesis-8x8"], number: false },
+    Field { path: "agents", label: "agents", choices: &[], number: true },
+    Field { path: "reward", label: "reward scheme", choices: &["", "local", "global", "combined"], number: false },
+    Field { path: "beta", label: "β (discount)", choices: &[], number: true },
+    Field { path: "hidden", label: "hidden nodes", choices: &[], number: true },
+    Field { path: "steps_per_estimate", label: "steps per estimate", choices: &[], number: true },
+    Field { path: "runs", label: "runs", choices: &[], number: true },
+    Field { path: "seed", label: "seed", choices: &[], number: true },
+    Field { path: "optimizer.max_updates", label: "max policy updates", choices: &[], number: true },
+    Field { path: "policy_channel", label: "policy channel", choices: &[], number: false },
+];
+
+/// The spec the fields describe: blank fields are left to the defaults; a
+/// number that does not parse is passed on as text, so the validator names it.
+fn spec_from_fields(form: &HashMap<String, String>) -> String {
+    let mut spec = Map::new();
+    for f in FIELDS {
+        let Some(raw) = form.get(f.path).map(|v| v.trim()).filter(|v| !v.is_empty()) else { continue };
+        let value = if f.number {
+            serde_json::from_str::<serde_json::Number>(raw).map_or_else(|_| Value::String(raw.into()), Value::Number)
+        } else {
+            Value::String(raw.into())
+        };
+        match f.path.split_once('.') {
+            Some((outer, inner)) => {
+                if let Value::Object(o) = spec.entry(outer).or_insert_with(|| Value::Object(Map::new())) {
+                    o.insert(inner.into(), value);
+                }
+            }
+            None => {
+                spec.insert(f.path.into(), value);
+            }
+        }
+    }
+    Value::Object(spec).to_string()
+}
+
+fn error_text(error: &ServiceError) -> (String, String) {
+    let field = match error {
+        ServiceError::InvalidArgument { field, .. } => field.clone(),
+        _ => String::new(),
+    };
+    (field, error.to_string())
+}
+
+fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>) -> String {
+    let (bad_field, message) = error.map(error_text).unwrap_or_default();
+    let from_json = form.contains_key("spec");
+    let mut b = String::from("<h1>Submit an experiment</h1>");
+    if error.is_some() {
+        let _ = write!(b, "<p class=error id=error data-field=\"{}\">{}</p>", escape(&bad_field), escape(&message));
+    }
+    b.push_str("<h2>With fields</h2><form method=post action=\"/submit\" id=fields-form><table>");
+    let mut placed = false;
+    for f in FIELDS {
+        let value = if from_json { "" } else { form.get(f.path).map_or("", String::as_str) };
+        let input = if f.choices.is_empty() {
+            format!("<input name=\"{}\" value=\"{}\" size=24>", f.path, escape(value))
+        } else {
+            let options: String = f
+                .choices
+                .iter()
+                .map(|c| {
+                    let selected = if *c == value { " selected" } else { "" };
+                    let label = if c.is_empty() { "default" } else { c };
+                    format!("<option value=\"{c}\"{selected}>{label}</option>")
+                })
+                .collect();
+            format!("<select name=\"{}\">{options}</select>", f.path)
+        };
+        let note = if !from_json && error.is_some() && bad_field == f.path {
+            placed = true;
+            format!("<span class=error id=\"error-{}\">{}</span>", f.path, escape(&message))
+        } else {
+            String::new()
+        };
+        let _ = write!(
+            b,
+            "<tr><td class=l><label>{}</label></td><td class=l>{input}</td><td class=l>{note}</td></tr>",
+            f.label
+        );
+    }
+    b.push_str("</table><p><button id=submit-fields>submit</button> (blank fields take the defaults)</p></form>");
+    let json = form.get("spec").map_or(DEFAULT_SPEC, String::as_str);
+    let _ = write!(
+        b,
+        "<h2>As JSON</h2><form method=post action=\"/submit\" id=json-form>\
+         <p>Every field of the spec: see the README or <a href=\"/openapi.json\">the API</a>. \
+         Maps: thesis-3x3, thesis-6x6, thesis-8x8, or {{\"rows\": [\"#..\", ...]}}.</p>\
+         <textarea name=spec rows=14 cols=70>{}</textarea>",
+        escape(json)
+    );
+    if error.is_some() && (from_json || !placed) {
+        let _ =
+            write!(b, "<p class=error id=error-json data-field=\"{}\">{}</p>", escape(&bad_field), escape(&message));
+    }
+    b.push_str("<p><button id=submit-json>submit</button></p></form>");
+    b
+}
+
+/// `GET /submit`.
+pub async fn submit_form() -> Html<String> {
+    page("submit", Live::No, &submit_page(&HashMap::new(), None))
+}
+
+/// `POST /submit`: a `spec` (JSON) or the fields. On success to the new
+/// experiment's page; on a bad spec the form again with the error (400).
+pub async fn submit(
+    AxState(app): AxState<Arc<App>>,
+    axum::Form(form): axum::Form<HashMap<String, String>>,
+) -> Response {
+    let body = match form.get("spec") {
+        Some(spec) => spec.clone(),
+        None => spec_from_fields(&form),
+    };
+    match app.submit(&body).await {
+        Ok(row) => Redirect::to(&format!("/experiments/{}", row.id)).into_response(),
+        Err(e @ ServiceError::InvalidArgument { .. }) => {
+            (axum::http::StatusCode::BAD_REQUEST, page("submit", Live::No, &submit_page(&form, Some(&e))))
+                .into_response()
+        }
+        Err(e) => e.into_response(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fields_become_a_spec_with_blank_ones_left_out() {
+        let form: HashMap<String, String> = [
+            ("name", "a"),
+            ("map", "thesis-3x3"),
+            ("agents", "2"),
+            ("beta", ""),
+            ("runs", "x"),
+            ("optimizer.max_updates", "50"),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+        let spec: Value = serde_json::from_str(&spec_from_fields(&form)).unwrap();
+        assert_eq!(
+            spec,
+            serde_json::json!({"name": "a", "map": "thesis-3x3", "agents": 2, "runs": "x", "optimizer": {"max_updates": 50}})
+        );
+    }
+}
