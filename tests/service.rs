@@ -75,7 +75,14 @@ async fn rest_and_grpc_submissions_give_the_same_answers() {
     }
     assert_eq!(local.runs[0].curve[5].mean_steps, grpc_curve.runs[0].points[5].mean_steps);
     let (_, small) = get(&format!("{}/v1/experiments/{rest_id}/curve?max_points=7", server.http)).await;
-    assert!(small["runs"][0]["points"].as_array().unwrap().len() <= 7);
+    let small = small["runs"][0]["points"].as_array().unwrap();
+    let reference = sweep::service::store::downsample(&local.runs[0].curve, 7);
+    assert_eq!(small.len(), reference.len());
+    for (s, r) in small.iter().zip(&reference) {
+        assert_eq!(s["update"].as_u64(), Some(r.update));
+        assert_eq!(s["steps_during_learning"].as_u64(), Some(r.steps_during_learning));
+        assert!((s["mean_steps"].as_f64().unwrap() - r.mean_steps).abs() <= 1e-9 * r.mean_steps.abs());
+    }
     // Listing and filtering.
     let (_, list) = get(&format!("{}/v1/experiments?state=succeeded&page_size=1", server.http)).await;
     assert_eq!(list["experiments"].as_array().unwrap().len(), 1);

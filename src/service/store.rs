@@ -613,30 +613,42 @@ impl Store {
     }
 
     /// Every run's curve, each downsampled to at most `max_points` by
-    /// averaging consecutive buckets (thesis 5.1's plotting). Rows are
-    /// streamed into the buckets, so memory stays O(max_points) per run.
+    /// averaging buckets of equal update ranges (thesis 5.1's plotting;
+    /// 0 = every point). Runs store one point per update, so this equals
+    /// [`downsample`]. SQLite does the bucketing: a long curve never crosses
+    /// into Rust point by point.
     pub async fn curve(&self, id: &str, max_points: usize) -> Result<Vec<(usize, Vec<CurvePoint>)>> {
-        use tokio_stream::StreamExt;
         let exp = self.get_experiment(id).await?;
         let mut out = Vec::new();
         for run in 0..exp.runs_total {
-            let count: i64 =
-                sqlx::query_scalar("SELECT COUNT(*) FROM curve_points WHERE experiment_id = ? AND run_index = ?")
-                    .bind(id)
-                    .bind(run)
-                    .fetch_one(&self.reader)
-                    .await?;
-            let mut buckets = Downsampler::new(count as usize, max_points);
-            let mut rows = sqlx::query(
-                "SELECT update_index, mean_steps, mean_reward, gradient_norm_sq, steps_during_learning, step_size \
-                 FROM curve_points WHERE experiment_id = ? AND run_index = ? ORDER BY update_index",
+            let (first, last): (Option<i64>, Option<i64>) = sqlx::query_as(
+                "SELECT MIN(update_index), MAX(update_index) FROM curve_points WHERE experiment_id = ? AND run_index = ?",
             )
             .bind(id)
             .bind(run)
-            .fetch(&self.reader);
-            while let Some(r) = rows.next().await {
-                let r = r?;
-                buckets.push(CurvePoint {
+            .fetch_one(&self.reader)
+            .await?;
+            let (Some(first), Some(last)) = (first, last) else {
+                out.push((run as usize, Vec::new()));
+                continue;
+            };
+            let span = last - first + 1;
+            let bucket = if max_points == 0 { 1 } else { (span + max_points as i64 - 1) / max_points as i64 };
+            let rows = sqlx::query(
+                "SELECT MAX(update_index), AVG(mean_steps), AVG(mean_reward), AVG(gradient_norm_sq), \
+                        MAX(steps_during_learning), AVG(step_size) \
+                 FROM curve_points WHERE experiment_id = ? AND run_index = ? \
+                 GROUP BY (update_index - ?) / ? ORDER BY 1",
+            )
+            .bind(id)
+            .bind(run)
+            .bind(first)
+            .bind(bucket.max(1))
+            .fetch_all(&self.reader)
+            .await?;
+            let mut points = Vec::with_capacity(rows.len());
+            for r in rows {
+                points.push(CurvePoint {
                     update: r.try_get::<i64, _>(0)? as u64,
                     mean_steps: r.try_get(1)?,
                     mean_reward: r.try_get(2)?,
@@ -645,7 +657,7 @@ impl Store {
                     step_size: r.try_get(5)?,
                 });
             }
-            out.push((run as usize, buckets.finish()));
+            out.push((run as usize, points));
         }
         Ok(out)
     }
@@ -788,68 +800,28 @@ impl Store {
 }
 
 /// Averages consecutive buckets so that at most `max_points` remain; each
-/// bucket reports its last update index and cumulative step count.
+/// bucket reports its last update index and cumulative step count. The
+/// reference for the SQL in [`Store::curve`] (equal up to rounding).
 pub fn downsample(points: &[CurvePoint], max_points: usize) -> Vec<CurvePoint> {
-    let mut buckets = Downsampler::new(points.len(), max_points);
-    for p in points {
-        buckets.push(*p);
+    if max_points == 0 || points.len() <= max_points {
+        return points.to_vec();
     }
-    buckets.finish()
-}
-
-/// `downsample` fed one point at a time, for a known number of points.
-pub struct Downsampler {
-    bucket: usize,
-    sums: [f64; 4],
-    in_bucket: usize,
-    last: Option<CurvePoint>,
-    out: Vec<CurvePoint>,
-}
-
-impl Downsampler {
-    pub fn new(total: usize, max_points: usize) -> Downsampler {
-        let bucket = if max_points == 0 || total <= max_points { 1 } else { total.div_ceil(max_points) };
-        Downsampler { bucket, sums: [0.0; 4], in_bucket: 0, last: None, out: Vec::with_capacity(total.min(max_points)) }
-    }
-
-    pub fn push(&mut self, p: CurvePoint) {
-        for (sum, v) in self.sums.iter_mut().zip([p.mean_steps, p.mean_reward, p.gradient_norm_sq, p.step_size]) {
-            *sum += v;
-        }
-        self.in_bucket += 1;
-        self.last = Some(p);
-        if self.in_bucket == self.bucket {
-            self.flush();
-        }
-    }
-
-    fn flush(&mut self) {
-        let Some(last) = self.last else { return };
-        if self.in_bucket == 0 {
-            return;
-        }
-        let n = self.in_bucket as f64;
-        let point = if self.in_bucket == 1 {
-            last
-        } else {
+    let bucket = points.len().div_ceil(max_points);
+    points
+        .chunks(bucket)
+        .map(|c| {
+            let n = c.len() as f64;
+            let last = c[c.len() - 1];
             CurvePoint {
                 update: last.update,
-                mean_steps: self.sums[0] / n,
-                mean_reward: self.sums[1] / n,
-                gradient_norm_sq: self.sums[2] / n,
+                mean_steps: c.iter().map(|p| p.mean_steps).sum::<f64>() / n,
+                mean_reward: c.iter().map(|p| p.mean_reward).sum::<f64>() / n,
+                gradient_norm_sq: c.iter().map(|p| p.gradient_norm_sq).sum::<f64>() / n,
                 steps_during_learning: last.steps_during_learning,
-                step_size: self.sums[3] / n,
+                step_size: c.iter().map(|p| p.step_size).sum::<f64>() / n,
             }
-        };
-        self.out.push(point);
-        self.sums = [0.0; 4];
-        self.in_bucket = 0;
-    }
-
-    pub fn finish(mut self) -> Vec<CurvePoint> {
-        self.flush();
-        self.out
-    }
+        })
+        .collect()
 }
 
 /// Id bits: the submission number mixed with the clock, so ids are unique

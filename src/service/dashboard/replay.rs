@@ -83,7 +83,7 @@ window.sweepReplay = function () {
   const svg = document.getElementById('replay-svg'), info = document.getElementById('replay-info');
   function draw() {
     if (!data) return;
-    const s = 24, searched = new Set();
+    const s = Math.max(24, Math.min(56, Math.floor(420 / data.width))), searched = new Set();
     for (let k = 0; k <= t; k++) for (const [x, y] of data.steps[k]) searched.add(x + ',' + y);
     let out = '';
     data.rows.forEach((row, y) => [...row].forEach((c, x) => {
