@@ -23,6 +23,13 @@ pub enum RewardScheme {
     Global,
     /// Own rewards, and every agent receives the terminal reward.
     Combined,
+    /// Difference rewards (Wolpert & Tumer): the team's reward minus what
+    /// the team would have got had this agent not moved this step, computed
+    /// exactly from the reward function. That is the agent's own move cost,
+    /// plus the search reward and (if the episode ends) the terminal reward
+    /// when it alone searched a target; a target others searched too would
+    /// have been searched anyway.
+    Difference,
 }
 
 /// The four reward values (all spec fields).
@@ -193,6 +200,21 @@ impl EnvState {
                     rewards[..n].iter_mut().for_each(|x| *x += r.terminal);
                 }
             }
+            RewardScheme::Difference => {
+                for i in 0..n {
+                    let cell = self.positions[i];
+                    let sole =
+                        self.searched[i] && (0..n).all(|j| j == i || !(self.searched[j] && self.positions[j] == cell));
+                    // Undo the shared search reward added above, then credit only sole searches.
+                    if self.searched[i] {
+                        let sharing = (0..n).filter(|&j| self.searched[j] && self.positions[j] == cell).count();
+                        rewards[i] -= r.search / sharing as f64;
+                    }
+                    if sole {
+                        rewards[i] += r.search + if done { r.terminal } else { 0.0 };
+                    }
+                }
+            }
             RewardScheme::Global => {
                 let total: f64 = rewards[..n].iter().sum::<f64>() + if done { r.terminal } else { 0.0 };
                 rewards[..n].iter_mut().for_each(|x| *x = total);
@@ -244,6 +266,47 @@ mod tests {
             assert!(s.step(&w, &[3, 1], &mut r));
             for (g, e) in r.iter().zip(expected) {
                 assert!((g - e).abs() < 1e-12, "{scheme:?}: {r:?}");
+            }
+        }
+    }
+
+    /// D_i = G(all moves) - G(all but agent i's), by brute force: the
+    /// global reward of the step once with every agent and once with agent i
+    /// left out (its start cell stays searched, as it was before the step).
+    #[test]
+    fn difference_rewards_are_the_team_reward_minus_the_counterfactual() {
+        let team = |map: &Map, starts: &[usize], actions: &[usize], skip: Option<usize>| -> f64 {
+            let full = World::new(map.clone(), starts.len(), Rewards::default(), RewardScheme::Global);
+            let mut before = EnvState::new(&full);
+            before.reset_at(&full, starts);
+            let keep: Vec<usize> = (0..starts.len()).filter(|&i| Some(i) != skip).collect();
+            let w = World::new(map.clone(), keep.len(), Rewards::default(), RewardScheme::Global);
+            let mut s = EnvState::new(&w);
+            s.reset_at(&w, &keep.iter().map(|&i| starts[i]).collect::<Vec<_>>());
+            s.values.clone_from(&before.values);
+            s.remaining = before.remaining;
+            let mut r = vec![0.0; keep.len()];
+            s.step(&w, &keep.iter().map(|&i| actions[i]).collect::<Vec<_>>(), &mut r);
+            r[0]
+        };
+        for (rows, starts, actions) in [
+            ("##.\n.#.\n..#", [3usize, 5], [3usize, 1]), // both onto target 4: a shared search
+            ("##.\n.#.\n..#", [2, 7], [2, 3]),           // agent 1 alone searches 8
+            ("##.\n.#.\n..#", [0, 8], [3, 0]),           // agent 0 alone searches 1
+            ("#..\n...\n..#", [1, 7], [1, 3]),           // each searches one of the last two: the end
+            ("#..\n...\n...", [1, 3], [1, 0]),           // both onto the last target: the end, shared
+            ("#..\n...\n...", [2, 6], [0, 3]),           // agent 0 off the grid
+        ] {
+            let map = Map::parse(rows).expect("map");
+            let w = World::new(map.clone(), 2, Rewards::default(), RewardScheme::Difference);
+            let mut s = EnvState::new(&w);
+            s.reset_at(&w, &starts);
+            let mut r = [0.0; 2];
+            s.step(&w, &actions, &mut r);
+            let g = team(&map, &starts, &actions, None);
+            for i in 0..2 {
+                let expected = g - team(&map, &starts, &actions, Some(i));
+                assert!((r[i] - expected).abs() < 1e-12, "{rows:?} agent {i}: {} vs {expected}", r[i]);
             }
         }
     }

@@ -29,7 +29,12 @@ const FIELDS: &[Field] = &[
     Field { path: "name", label: "name", choices: &[], number: false },
     Field { path: "map", label: "map", choices: &["thesis-3x3", "thesis-6x6", "thesis-8x8"], number: false },
     Field { path: "agents", label: "agents", choices: &[], number: true },
-    Field { path: "reward", label: "reward scheme", choices: &["", "local", "global", "combined"], number: false },
+    Field {
+        path: "reward",
+        label: "reward scheme",
+        choices: &["", "local", "global", "combined", "difference"],
+        number: false,
+    },
     Field { path: "beta", label: "β (discount)", choices: &[], number: true },
     Field { path: "hidden", label: "hidden nodes", choices: &[], number: true },
     Field { path: "steps_per_estimate", label: "steps per estimate", choices: &[], number: true },
