@@ -7,7 +7,7 @@ use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
 use sweep::engine::conj::Trainer;
 use sweep::engine::env::EnvState;
-use sweep::engine::gpomdp::{Record, fast_estimate, trace_estimate};
+use sweep::engine::gpomdp::{Offset, Record, fast_estimate, trace_estimate};
 use sweep::engine::policy::{OUTPUTS, Policy};
 use sweep::engine::rng::Rng;
 use sweep::engine::spec::Experiment;
@@ -48,7 +48,7 @@ fn benches(c: &mut Criterion) {
     g.bench_function("GPOMDP estimate, T=100, fast form", |b| {
         b.iter(|| {
             record.simulate(&problem, &theta, &mut rng);
-            fast_estimate(&problem, &theta, &mut record, 0.0, &mut grad);
+            fast_estimate(&problem, &theta, &mut record, Offset::Constant(0.0), &mut grad);
         })
     });
     g.bench_function("GPOMDP estimate, T=100, trace form", |b| {
@@ -68,7 +68,7 @@ fn benches(c: &mut Criterion) {
     g.bench_function("GPOMDP estimate, T=400, fast form", |b| {
         b.iter(|| {
             record.simulate(&problem2, &theta2, &mut rng);
-            fast_estimate(&problem2, &theta2, &mut record, 0.0, &mut grad2);
+            fast_estimate(&problem2, &theta2, &mut record, Offset::Constant(0.0), &mut grad2);
         })
     });
     g.finish();

@@ -5,7 +5,7 @@
 
 use sweep::engine::conj::{CurvePoint, Trainer, TrainingState};
 use sweep::engine::experiment::{Quiet, run_experiment};
-use sweep::engine::gpomdp::{Record, fast_estimate, trace_estimate};
+use sweep::engine::gpomdp::{Offset, Record, fast_estimate, trace_estimate};
 use sweep::engine::rng::Rng;
 use sweep::engine::spec::Experiment;
 
@@ -34,7 +34,7 @@ fn fast_form_equals_trace_form() {
             record.simulate(&problem, &theta, &mut rng);
             let mut fast = vec![0.0; problem.shape.params()];
             let mut trace = vec![0.0; problem.shape.params()];
-            fast_estimate(&problem, &theta, &mut record, baseline, &mut fast);
+            fast_estimate(&problem, &theta, &mut record, Offset::Constant(baseline), &mut fast);
             trace_estimate(&problem, &theta, &record, baseline, &mut trace);
             let size = trace.iter().fold(0.0f64, |m, x| m.max(x.abs()));
             let diff = fast.iter().zip(&trace).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
@@ -80,6 +80,8 @@ fn resume_from_bytes_equals_uninterrupted_run() {
     for spec in [
         r#"{"map": "thesis-3x3", "baseline": "filtered", "optimizer": {"max_updates": 150}}"#,
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "previous", "optimizer": {"max_updates": 80, "reward_convergence": {"window": 10, "tolerance": 0.5}}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 60}}"#,
+        r#"{"map": "thesis-3x3", "agents": 2, "reward": "difference", "optimizer": {"rollouts": 2, "max_updates": 50}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();
@@ -101,6 +103,58 @@ fn resume_from_bytes_equals_uninterrupted_run() {
             assert_eq!(resumed.state(), whole.state(), "{spec}: resumed after {k}");
         }
     }
+}
+
+/// A batch's rollouts spread over threads give the very same run.
+#[test]
+fn batched_rollouts_do_not_depend_on_threads() {
+    for spec in [
+        r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 5, "max_updates": 30}}"#,
+        r#"{"map": "thesis-6x6", "agents": 2, "baseline": "current", "optimizer": {"rollouts": 4, "max_updates": 10}}"#,
+    ] {
+        let exp = experiment(spec);
+        let problem = exp.problem();
+        let mut one = Trainer::new(&problem, exp.optimizer, 5);
+        let mut three = Trainer::new(&problem, exp.optimizer, 5).with_threads(3);
+        let (a, b) = (run_to_end(&mut one), run_to_end(&mut three));
+        assert_eq!(a.len(), b.len());
+        assert_eq!(a, b, "{spec}");
+        assert_eq!(one.state(), three.state(), "{spec}");
+    }
+}
+
+/// The per-episode-step baseline removes variance the constant one leaves:
+/// the spread of 40 estimates at one theta, same seeds for both.
+#[test]
+fn per_step_baseline_lowers_the_estimate_variance() {
+    let spread = |baseline: &str| -> f64 {
+        let exp =
+            experiment(&format!(r#"{{"map": "thesis-6x6", "baseline": "{baseline}", "steps_per_estimate": 200}}"#));
+        let problem = exp.problem();
+        let theta = problem.shape.init(0.5, &mut Rng::new(3, 0));
+        let mut rng = Rng::new(11, 0);
+        let k = problem.shape.params();
+        let (mut sum, mut sum_sq) = (vec![0.0; k], vec![0.0; k]);
+        let mut record = Record::default();
+        let mut g = vec![0.0; k];
+        for _ in 0..40 {
+            let stats = record.simulate(&problem, &theta, &mut rng);
+            let per_step = sweep::engine::gpomdp::per_step_baseline([&record]);
+            let offset = if baseline == "per_step" {
+                Offset::ByEpisodeStep(&per_step)
+            } else {
+                Offset::Constant(stats.mean_return_to_go)
+            };
+            fast_estimate(&problem, &theta, &mut record, offset, &mut g);
+            for ((s, q), x) in sum.iter_mut().zip(sum_sq.iter_mut()).zip(&g) {
+                *s += x;
+                *q += x * x;
+            }
+        }
+        sum.iter().zip(&sum_sq).map(|(s, q)| q / 40.0 - (s / 40.0).powi(2)).sum()
+    };
+    let (constant, per_step) = (spread("current"), spread("per_step"));
+    assert!(per_step < 0.8 * constant, "per-step variance {per_step:e} vs constant {constant:e}");
 }
 
 #[test]

@@ -13,13 +13,44 @@ use std::collections::VecDeque;
 use serde::{Deserialize, Serialize};
 
 use super::EngineError;
-use super::gpomdp::{EstimateStats, Record, fast_estimate};
+use super::batch::Batch;
+use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate, per_step_baseline};
 use super::problem::{BASELINE_FILTER_ALPHA, Baseline, Problem};
 use super::rng::Rng;
 
+/// How a run turns gradient estimates into policy updates.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The thesis's: conjugate directions with a GSEARCH line search.
+    #[default]
+    Conjpomdp,
+    /// Adam (Kingma & Ba) ascent on each GPOMDP estimate: one estimate per
+    /// update, no line search.
+    Adam,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn default_learning_rate() -> f64 {
+    0.01
+}
+
 /// Settings of the search (spec field `optimizer`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ConjSettings {
+pub struct OptimizerSettings {
+    #[serde(default)]
+    pub method: Method,
+    /// Independent simulations of T steps averaged into every gradient
+    /// estimate, each from its own seed (drawn in order from the run's
+    /// generator, so the result does not depend on the thread count).
+    #[serde(default = "one")]
+    pub rollouts: usize,
+    /// Adam's step size (ignored by `conjpomdp`).
+    #[serde(default = "default_learning_rate")]
+    pub learning_rate: f64,
     /// s0: the first trial step of every line search.
     pub initial_step: f64,
     /// epsilon: stop when ||Delta||^2 < epsilon; also GSEARCH's resolution.
@@ -86,10 +117,29 @@ pub struct TrainingState {
     /// Per-update average rewards kept for the convergence test (2 windows).
     pub reward_history: VecDeque<f64>,
     pub stopped: Option<StopReason>,
+    /// Adam's first then second moment estimates (empty for CONJPOMDP).
+    pub moments: Vec<f64>,
+}
+
+/// Version 1 states (before `moments`), still read so that checkpoints
+/// written by an older server resume.
+#[derive(Deserialize)]
+struct TrainingStateV1 {
+    theta: Vec<f64>,
+    gradient: Vec<f64>,
+    direction: Vec<f64>,
+    rng: Rng,
+    updates: u64,
+    steps_during_learning: u64,
+    gradient_evaluations: u64,
+    previous_baseline: f64,
+    filtered_baseline: Option<f64>,
+    reward_history: VecDeque<f64>,
+    stopped: Option<StopReason>,
 }
 
 /// Version tag in front of serialised states; bump on any layout change.
-const STATE_VERSION: u8 = 1;
+const STATE_VERSION: u8 = 2;
 
 impl TrainingState {
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -100,9 +150,26 @@ impl TrainingState {
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<TrainingState, EngineError> {
+        let bad = |e: postcard::Error| EngineError::BadCheckpoint(format!("cannot decode training state: {e}"));
         match bytes.split_first() {
-            Some((&STATE_VERSION, body)) => postcard::from_bytes(body)
-                .map_err(|e| EngineError::BadCheckpoint(format!("cannot decode training state: {e}"))),
+            Some((&STATE_VERSION, body)) => postcard::from_bytes(body).map_err(bad),
+            Some((1, body)) => {
+                let v1: TrainingStateV1 = postcard::from_bytes(body).map_err(bad)?;
+                Ok(TrainingState {
+                    theta: v1.theta,
+                    gradient: v1.gradient,
+                    direction: v1.direction,
+                    rng: v1.rng,
+                    updates: v1.updates,
+                    steps_during_learning: v1.steps_during_learning,
+                    gradient_evaluations: v1.gradient_evaluations,
+                    previous_baseline: v1.previous_baseline,
+                    filtered_baseline: v1.filtered_baseline,
+                    reward_history: v1.reward_history,
+                    stopped: v1.stopped,
+                    moments: Vec::new(),
+                })
+            }
             Some((v, _)) => Err(EngineError::BadCheckpoint(format!("unknown training state version {v}"))),
             None => Err(EngineError::BadCheckpoint("empty training state".into())),
         }
@@ -112,16 +179,19 @@ impl TrainingState {
 /// One training run: problem, settings, state and reusable scratch space.
 pub struct Trainer<'p> {
     problem: &'p Problem,
-    settings: ConjSettings,
+    settings: OptimizerSettings,
     state: TrainingState,
     record: Record,
+    batch: Batch,
+    /// Threads for a batch's rollouts (results do not depend on it).
+    threads: usize,
     trial: Vec<f64>,
     delta: Vec<f64>,
 }
 
 impl<'p> Trainer<'p> {
     /// A fresh run: weights U(-scale, scale) drawn from the run's generator.
-    pub fn new(problem: &'p Problem, settings: ConjSettings, seed: u64) -> Trainer<'p> {
+    pub fn new(problem: &'p Problem, settings: OptimizerSettings, seed: u64) -> Trainer<'p> {
         let mut rng = Rng::new(seed, 0);
         let theta = problem.shape.init(problem.init_scale, &mut rng);
         let state = TrainingState {
@@ -136,23 +206,44 @@ impl<'p> Trainer<'p> {
             filtered_baseline: None,
             reward_history: VecDeque::new(),
             stopped: None,
+            moments: Vec::new(),
         };
         Trainer::resume(problem, settings, state)
     }
 
     /// Continues from a saved state; the run then ends exactly as the
     /// uninterrupted run would have.
-    pub fn resume(problem: &'p Problem, settings: ConjSettings, state: TrainingState) -> Trainer<'p> {
+    pub fn resume(problem: &'p Problem, settings: OptimizerSettings, state: TrainingState) -> Trainer<'p> {
         let k = problem.shape.params();
-        Trainer { problem, settings, state, record: Record::default(), trial: vec![0.0; k], delta: vec![0.0; k] }
+        Trainer {
+            problem,
+            settings,
+            state,
+            record: Record::default(),
+            batch: Batch::default(),
+            threads: 1,
+            trial: vec![0.0; k],
+            delta: vec![0.0; k],
+        }
+    }
+
+    /// Spreads each batch of rollouts over `threads` threads.
+    pub fn with_threads(mut self, threads: usize) -> Trainer<'p> {
+        self.threads = threads.max(1);
+        self
     }
 
     /// Resumes from serialised bytes, refusing a state of another shape.
-    pub fn from_bytes(problem: &'p Problem, settings: ConjSettings, bytes: &[u8]) -> Result<Trainer<'p>, EngineError> {
+    pub fn from_bytes(
+        problem: &'p Problem,
+        settings: OptimizerSettings,
+        bytes: &[u8],
+    ) -> Result<Trainer<'p>, EngineError> {
         let state = TrainingState::from_bytes(bytes)?;
         let k = problem.shape.params();
         let ok = |v: &Vec<f64>, allow_empty: bool| v.len() == k || (allow_empty && v.is_empty());
-        if !ok(&state.theta, false) || !ok(&state.gradient, true) || !ok(&state.direction, true) {
+        let moments_ok = state.moments.is_empty() || state.moments.len() == 2 * k;
+        if !ok(&state.theta, false) || !ok(&state.gradient, true) || !ok(&state.direction, true) || !moments_ok {
             return Err(EngineError::BadCheckpoint(format!(
                 "state has {} parameters, this experiment's network has {k}",
                 state.theta.len()
@@ -174,15 +265,30 @@ impl<'p> Trainer<'p> {
     /// GRAD(theta): one fresh simulation; writes Delta into `out`.
     fn grad(&mut self, theta_is_trial: bool, out_is_delta: bool) -> EstimateStats {
         let theta = if theta_is_trial { &self.trial } else { &self.state.theta };
-        let stats = self.record.simulate(self.problem, theta, &mut self.state.rng);
-        let b = match self.problem.baseline {
-            Baseline::None => 0.0,
+        let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
+        let tracked = match self.problem.baseline {
             Baseline::Previous => self.state.previous_baseline,
             Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
-            Baseline::Current => stats.mean_return_to_go,
+            Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
         };
-        let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
-        fast_estimate(self.problem, theta, &mut self.record, b, out);
+        let stats = if self.settings.rollouts <= 1 {
+            // One simulation on the run's own generator (the thesis's setting).
+            let stats = self.record.simulate(self.problem, theta, &mut self.state.rng);
+            let per_step;
+            let offset = match self.problem.baseline {
+                Baseline::Current => Offset::Constant(stats.mean_return_to_go),
+                Baseline::PerStep => {
+                    per_step = per_step_baseline([&self.record]);
+                    Offset::ByEpisodeStep(&per_step)
+                }
+                Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(tracked),
+            };
+            fast_estimate(self.problem, theta, &mut self.record, offset, out);
+            stats
+        } else {
+            let seeds: Vec<u64> = (0..self.settings.rollouts).map(|_| self.state.rng.next_u64()).collect();
+            self.batch.estimate(self.problem, theta, &seeds, tracked, self.threads, out)
+        };
         self.state.previous_baseline = stats.mean_return_to_go;
         self.state.filtered_baseline = Some(match self.state.filtered_baseline {
             None => stats.mean_return_to_go,
@@ -251,11 +357,61 @@ impl<'p> Trainer<'p> {
         }
     }
 
-    /// One CONJPOMDP iteration; `None` once the run has stopped.
+    /// One policy update; `None` once the run has stopped.
     pub fn update(&mut self) -> Option<CurvePoint> {
         if self.state.stopped.is_some() {
             return None;
         }
+        match self.settings.method {
+            Method::Conjpomdp => self.conjpomdp_update(),
+            Method::Adam => self.adam_update(),
+        }
+    }
+
+    /// Adam ascent: one fresh estimate at theta, then
+    /// theta += lr m_hat / (sqrt(v_hat) + eps). The curve point reports that
+    /// estimate's simulation (at theta before the step).
+    fn adam_update(&mut self) -> Option<CurvePoint> {
+        const BETA1: f64 = 0.9;
+        const BETA2: f64 = 0.999;
+        const EPS: f64 = 1e-8;
+        if self.state.updates >= self.settings.max_updates {
+            self.state.stopped = Some(StopReason::MaxUpdates);
+            return None;
+        }
+        let k = self.problem.shape.params();
+        if self.state.moments.len() != 2 * k {
+            self.state.moments = vec![0.0; 2 * k];
+        }
+        let stats = self.grad(false, true);
+        let delta_norm = dot(&self.delta, &self.delta);
+        if delta_norm < self.settings.gradient_tolerance {
+            self.state.stopped = Some(StopReason::GradientTolerance);
+            return None;
+        }
+        let t = (self.state.updates + 1) as i32;
+        let (c1, c2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
+        let lr = self.settings.learning_rate;
+        let (m, v) = self.state.moments.split_at_mut(k);
+        for (((th, g), m), v) in self.state.theta.iter_mut().zip(&self.delta).zip(m).zip(v) {
+            *m = BETA1 * *m + (1.0 - BETA1) * g;
+            *v = BETA2 * *v + (1.0 - BETA2) * g * g;
+            *th += lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
+        }
+        self.state.updates += 1;
+        self.note_reward(stats.mean_reward);
+        Some(CurvePoint {
+            update: self.state.updates,
+            mean_steps: stats.mean_episode_steps(),
+            mean_reward: stats.mean_reward,
+            gradient_norm_sq: delta_norm,
+            steps_during_learning: self.state.steps_during_learning,
+            step_size: lr,
+        })
+    }
+
+    /// One CONJPOMDP iteration.
+    fn conjpomdp_update(&mut self) -> Option<CurvePoint> {
         if self.state.gradient.is_empty() {
             self.state.gradient = vec![0.0; self.problem.shape.params()];
             self.grad(false, false);
@@ -330,4 +486,36 @@ impl<'p> Trainer<'p> {
 #[inline]
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A version-1 checkpoint (written before Adam's moments existed) still
+    /// resumes: its bytes are version 2's without the trailing empty vector.
+    #[test]
+    fn version_1_states_are_read() {
+        let mut rng = Rng::new(4, 0);
+        let state = TrainingState {
+            theta: vec![0.5, -1.0],
+            gradient: vec![0.1, 0.2],
+            direction: vec![0.3, 0.4],
+            rng: rng.clone(),
+            updates: 7,
+            steps_during_learning: 700,
+            gradient_evaluations: 30,
+            previous_baseline: -0.5,
+            filtered_baseline: Some(-0.4),
+            reward_history: VecDeque::from(vec![0.1, 0.2]),
+            stopped: None,
+            moments: Vec::new(),
+        };
+        let mut v1 = state.to_bytes();
+        assert_eq!(v1.pop(), Some(0), "an empty moments vector is one zero byte");
+        v1[0] = 1;
+        assert_eq!(TrainingState::from_bytes(&v1).ok(), Some(state.clone()));
+        rng.next_u64();
+        assert_eq!(TrainingState::from_bytes(&state.to_bytes()).ok(), Some(state));
+    }
 }

@@ -59,6 +59,8 @@ pub struct Record {
     returns: Vec<f64>,
     /// `true` at the last step of an episode (terminal or cut at T).
     episode_end: Vec<bool>,
+    /// Each time step's index within its episode (0 = the first move).
+    episode_step: Vec<u32>,
     env: Option<EnvState>,
     policy: Option<Policy>,
     actions_now: Vec<usize>,
@@ -83,6 +85,7 @@ impl Record {
         self.rewards.resize(t * n, 0.0);
         self.returns.resize(t * n, 0.0);
         self.episode_end.resize(t, false);
+        self.episode_step.resize(t, 0);
         self.actions_now.resize(n, 0);
         self.rewards_now.resize(n, 0.0);
         if self.env.as_ref().is_none_or(|e| e.positions.len() != n || e.values.len() != problem.world.map.cells()) {
@@ -127,6 +130,7 @@ impl Record {
             }
             let done = env.step(&problem.world, &self.actions_now, &mut self.rewards_now);
             self.rewards[t * n..(t + 1) * n].copy_from_slice(&self.rewards_now);
+            self.episode_step[t] = (t - episode_start) as u32;
             reward_sum += self.rewards_now.iter().sum::<f64>();
             t += 1;
             let cut = t == t_max;
@@ -169,6 +173,44 @@ impl Record {
     pub fn steps(&self) -> usize {
         self.steps
     }
+
+    /// Adds every (step, agent)'s J(t+1) into `sums[i]` and 1 into
+    /// `counts[i]`, i its step's index within the episode.
+    pub fn add_returns_by_episode_step(&self, sums: &mut Vec<f64>, counts: &mut Vec<f64>) {
+        let n = self.agents;
+        for t in 0..self.steps {
+            let i = self.episode_step[t] as usize;
+            if sums.len() <= i {
+                sums.resize(i + 1, 0.0);
+                counts.resize(i + 1, 0.0);
+            }
+            sums[i] += self.returns[t * n..(t + 1) * n].iter().sum::<f64>();
+            counts[i] += n as f64;
+        }
+    }
+
+    /// Rows (agent-steps) in the record.
+    pub fn rows(&self) -> usize {
+        self.steps * self.agents
+    }
+}
+
+/// What is subtracted from each step's reward-to-go in the estimate.
+#[derive(Clone, Copy, Debug)]
+pub enum Offset<'a> {
+    Constant(f64),
+    /// b[i] for a step i moves into its episode (the last entry beyond).
+    ByEpisodeStep(&'a [f64]),
+}
+
+/// The per-episode-step baseline: mean J(t+1) at each step index over the
+/// records given (every agent and episode in them).
+pub fn per_step_baseline<'r>(records: impl IntoIterator<Item = &'r Record>) -> Vec<f64> {
+    let (mut sums, mut counts) = (Vec::new(), Vec::new());
+    for r in records {
+        r.add_returns_by_episode_step(&mut sums, &mut counts);
+    }
+    sums.iter().zip(&counts).map(|(s, c)| if *c > 0.0 { s / c } else { 0.0 }).collect()
 }
 
 /// Fast form: Delta = 1/(T N) sum_{t,n} score_{t,n} (J_n(t+1) - b).
@@ -176,7 +218,7 @@ impl Record {
 /// The score is linear in its weight, so each record's weighted output and
 /// hidden deltas are formed first and the weight gradients become two small
 /// matrix products (deltas^T x activations) with register-blocked sums.
-pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, baseline: f64, grad: &mut [f64]) {
+pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, baseline: Offset, grad: &mut [f64]) {
     let shape = problem.shape;
     let (ni, nh) = (record.inputs, record.hidden);
     let rows = record.steps * record.agents;
@@ -189,7 +231,14 @@ pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, base
     g_b1.fill(0.0);
     g_b2.fill(0.0);
     for k in 0..rows {
-        let weight = record.returns[k] - baseline;
+        let b = match baseline {
+            Offset::Constant(b) => b,
+            Offset::ByEpisodeStep(bs) => {
+                let i = record.episode_step[k / record.agents] as usize;
+                bs.get(i).or(bs.last()).copied().unwrap_or(0.0)
+            }
+        };
+        let weight = record.returns[k] - b;
         let u = usize::from(record.actions[k]);
         let dl = &mut record.dlogits[k * OUTPUTS..(k + 1) * OUTPUTS];
         for o in 0..OUTPUTS {

@@ -14,6 +14,7 @@
 //! - [`spec`]: the experiment spec and its validation;
 //! - [`experiment`]: runs in parallel and the thesis-style summary.
 
+pub mod batch;
 pub mod conj;
 pub mod env;
 pub mod eval;

@@ -36,6 +36,13 @@ pub enum Baseline {
     Current,
     /// Low-pass filter (alpha 0.1) of the previous estimates' b.
     Filtered,
+    /// Beyond the thesis: b depends on how many moves into its episode a
+    /// step is, b_i = mean J over the estimate's steps with that index (all
+    /// rollouts and agents). J's mean falls steeply through an episode (the
+    /// terminal reward comes closer), so this removes far more variance than
+    /// one constant. It includes the step's own J, a bias of order 1/(steps
+    /// with that index) that vanishes with larger batches.
+    PerStep,
 }
 
 /// Low-pass constant of the `filtered` baseline (thesis 5.1.3).

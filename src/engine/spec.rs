@@ -10,7 +10,7 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use super::conj::{ConjSettings, RewardConvergence};
+use super::conj::{Method, OptimizerSettings, RewardConvergence};
 use super::env::{RewardScheme, Rewards, World};
 use super::map::{Map, PRESETS};
 use super::policy::Shape;
@@ -72,6 +72,12 @@ pub struct ExperimentSpec {
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OptimizerSpec {
+    /// `conjpomdp` (default, the thesis's) or `adam`.
+    pub method: Option<Method>,
+    /// Simulations of T steps averaged into each gradient estimate (default 1).
+    pub rollouts: Option<usize>,
+    /// Adam's step size (default 0.01).
+    pub learning_rate: Option<f64>,
     pub initial_step: Option<f64>,
     pub gradient_tolerance: Option<f64>,
     pub max_updates: Option<u64>,
@@ -118,7 +124,7 @@ pub struct Experiment {
     pub episodes: EpisodeMode,
     pub baseline: Baseline,
     pub rewards: Rewards,
-    pub optimizer: ConjSettings,
+    pub optimizer: OptimizerSettings,
     pub runs: usize,
     pub seed: u64,
     pub evaluation_episodes: usize,
@@ -291,6 +297,11 @@ impl ExperimentSpec {
         }
         let max_updates = check_range("optimizer.max_updates", opt.max_updates.unwrap_or(10_000), 1, 1_000_000)?;
         let line_search_tries = check_range("optimizer.line_search_tries", opt.line_search_tries.unwrap_or(4), 1, 30)?;
+        let rollouts = check_range("optimizer.rollouts", opt.rollouts.unwrap_or(1), 1, 256)?;
+        let learning_rate = check_finite("optimizer.learning_rate", opt.learning_rate.unwrap_or(0.01))?;
+        if learning_rate <= 0.0 || learning_rate > 10.0 {
+            return Err(err("optimizer.learning_rate", learning_rate, "must be above 0 and at most 10"));
+        }
         let reward_convergence = match opt.reward_convergence {
             None => multi.then_some(RewardConvergence { window: 500, tolerance: 0.01 }),
             Some(rc) => rc,
@@ -310,13 +321,14 @@ impl ExperimentSpec {
         let record_bytes = steps_per_estimate
             .saturating_mul(agents)
             .saturating_mul(input_len(sensor_layers.len(), observe_others, agents) + 2 * hidden + 10)
-            .saturating_mul(8);
+            .saturating_mul(8)
+            .saturating_mul(rollouts);
         if record_bytes > MAX_RECORD_BYTES {
             return Err(err(
                 "steps_per_estimate",
                 steps_per_estimate,
                 format!(
-                    "with {agents} agent(s) and {hidden} hidden nodes one estimate would hold {} MiB; at most {} MiB is allowed",
+                    "with {agents} agent(s), {hidden} hidden nodes and {rollouts} rollout(s) one estimate would hold {} MiB; at most {} MiB is allowed",
                     record_bytes >> 20,
                     MAX_RECORD_BYTES >> 20
                 ),
@@ -349,7 +361,10 @@ impl ExperimentSpec {
             episodes: self.episodes.unwrap_or(EpisodeMode::Repeating),
             baseline: self.baseline.unwrap_or(Baseline::None),
             rewards,
-            optimizer: ConjSettings {
+            optimizer: OptimizerSettings {
+                method: opt.method.unwrap_or_default(),
+                rollouts,
+                learning_rate,
                 initial_step,
                 gradient_tolerance,
                 max_updates,

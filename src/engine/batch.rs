@@ -1,0 +1,98 @@
+//! Batched gradient estimates: R independent simulations of T steps each,
+//! averaged into one estimate. Each rollout's generator is seeded from a
+//! seed the run's own generator drew in order, and the pooled sums run in
+//! rollout order, so the estimate is the same whatever the thread count.
+
+use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate, per_step_baseline};
+use super::problem::{Baseline, Problem};
+use super::rng::Rng;
+
+/// Stream of the rollout generators (training runs use 0, evaluation 1-2).
+const ROLLOUT_STREAM: u64 = 5;
+
+#[derive(Default)]
+struct Rollout {
+    record: Record,
+    grad: Vec<f64>,
+    stats: EstimateStats,
+}
+
+/// Scratch space of batched estimates, reused between updates.
+#[derive(Default)]
+pub struct Batch {
+    rollouts: Vec<Rollout>,
+}
+
+/// Runs `f` on every item, on up to `threads` scoped threads, in fixed
+/// contiguous chunks (results land in the items, never in a shared sum).
+fn for_each<T: Send>(items: &mut [T], threads: usize, f: impl Fn(&mut T) + Sync) {
+    let threads = threads.clamp(1, items.len().max(1));
+    if threads == 1 {
+        items.iter_mut().for_each(f);
+        return;
+    }
+    let chunk = items.len().div_ceil(threads);
+    std::thread::scope(|scope| {
+        for part in items.chunks_mut(chunk) {
+            let f = &f;
+            scope.spawn(move || part.iter_mut().for_each(f));
+        }
+    });
+}
+
+impl Batch {
+    /// Simulates one rollout per seed at `theta` and writes the pooled
+    /// estimate into `out`. `constant` is the baseline value for the
+    /// baselines the caller tracks (none, previous, filtered); `current` and
+    /// `per_step` are measured here over the whole batch.
+    pub fn estimate(
+        &mut self,
+        problem: &Problem,
+        theta: &[f64],
+        seeds: &[u64],
+        constant: f64,
+        threads: usize,
+        out: &mut [f64],
+    ) -> EstimateStats {
+        self.rollouts.resize_with(seeds.len(), Rollout::default);
+        let mut work: Vec<(&mut Rollout, u64)> = self.rollouts.iter_mut().zip(seeds.iter().copied()).collect();
+        for_each(&mut work, threads, |(r, seed)| {
+            r.stats = r.record.simulate(problem, theta, &mut Rng::new(*seed, ROLLOUT_STREAM));
+        });
+        let rows: usize = self.rollouts.iter().map(|r| r.record.rows()).sum();
+        let mut pooled = EstimateStats::default();
+        let (mut reward, mut to_go) = (0.0, 0.0);
+        for r in &self.rollouts {
+            pooled.steps += r.stats.steps;
+            pooled.episodes_completed += r.stats.episodes_completed;
+            pooled.completed_steps += r.stats.completed_steps;
+            let w = r.record.rows() as f64;
+            reward += r.stats.mean_reward * w;
+            to_go += r.stats.mean_return_to_go * w;
+        }
+        pooled.mean_reward = reward / rows.max(1) as f64;
+        pooled.mean_return_to_go = to_go / rows.max(1) as f64;
+        let per_step;
+        let offset = match problem.baseline {
+            Baseline::Current => Offset::Constant(pooled.mean_return_to_go),
+            Baseline::PerStep => {
+                per_step = per_step_baseline(self.rollouts.iter().map(|r| &r.record));
+                Offset::ByEpisodeStep(&per_step)
+            }
+            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(constant),
+        };
+        let k = out.len();
+        for_each(&mut self.rollouts, threads, |r| {
+            r.grad.resize(k, 0.0);
+            fast_estimate(problem, theta, &mut r.record, offset, &mut r.grad);
+        });
+        out.fill(0.0);
+        for r in &self.rollouts {
+            let w = r.record.rows() as f64 / rows.max(1) as f64;
+            for (o, g) in out.iter_mut().zip(&r.grad) {
+                *o += w * g;
+            }
+        }
+        pooled
+    }
+}
