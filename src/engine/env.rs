@@ -304,9 +304,9 @@ mod tests {
             let mut r = [0.0; 2];
             s.step(&w, &actions, &mut r);
             let g = team(&map, &starts, &actions, None);
-            for i in 0..2 {
+            for (i, got) in r.iter().enumerate() {
                 let expected = g - team(&map, &starts, &actions, Some(i));
-                assert!((r[i] - expected).abs() < 1e-12, "{rows:?} agent {i}: {} vs {expected}", r[i]);
+                assert!((got - expected).abs() < 1e-12, "{rows:?} agent {i}: {got} vs {expected}");
             }
         }
     }
