@@ -84,7 +84,7 @@ async fn main() {
             };
             let exp = &board.experiment;
             let world = World::new(exp.map(), exp.agents, exp.rewards, exp.reward);
-            let sensor = Sensor::new(&world.map, &exp.sensor_layers, exp.observe_others, exp.agents);
+            let sensor = exp.sensor_for_grid(world.map.width(), world.map.height(), exp.agents);
             let mut env = EnvState::new(&world);
             env.reset_random(&world, &mut rng);
             let (mut x, mut hidden, mut probs) = (vec![0.0; sensor.input_len()], vec![0.0; exp.hidden], [0.0; OUTPUTS]);

@@ -7,6 +7,7 @@
 //! - [`reproduce`]: the thesis's tables;
 //! - [`cli`]: the `sweep` command line.
 
+pub mod beyond;
 pub mod cli;
 pub mod engine;
 pub mod reproduce;

@@ -234,16 +234,16 @@ pub fn run(plan: &[PlannedRow], threads: usize, hooks: &dyn RunHooks) -> Vec<Rep
             let mut runs: Vec<RunOutcome> = outcomes.iter().filter(|o| o.0 == i).map(|o| o.1.clone()).collect();
             runs.sort_by_key(|r| r.index);
             let cpu_seconds = outcomes.iter().filter(|o| o.0 == i).map(|o| o.2).sum();
-            let (single, two) = experiment::optima(&row.experiment);
-            let ours = experiment::summarise(&mut runs, &row.experiment, single, two);
+            let optima = experiment::optima(&row.experiment);
+            let ours = experiment::summarise(&mut runs, &row.experiment, &optima);
             ReproducedRow {
                 table: row.table,
                 experiment: row.experiment_name,
                 map: row.map,
                 ours,
                 thesis: row.thesis.clone(),
-                optimal_average_steps: single,
-                optimal_two_agent_average_steps: two,
+                optimal_average_steps: optima.single,
+                optimal_two_agent_average_steps: optima.two,
                 cpu_seconds,
                 spec: row.experiment.clone(),
             }

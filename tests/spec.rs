@@ -38,6 +38,15 @@ fn every_rule_names_field_value_and_rule() {
         (r##"{"map": {"rows": ["..", ".."]}}"##, "map.rows", "no target"),
         (r##"{"map": {"rows": [1]}}"##, "map.rows[0]", "must be a string"),
         (r##"{"map": {"rows": ["#."], "cols": 2}}"##, "map.cols", "unknown field"),
+        (r##"{"map": {"generate": {"width": 40, "height": 8}}}"##, "map.generate.width", "between 2 and 32"),
+        (r##"{"map": {"generate": {"width": 8}}}"##, "map.generate.height", "is required"),
+        (r##"{"map": {"generate": {"width": 8, "height": 8, "holes": 1}}}"##, "map.generate.holes", "unknown field"),
+        (r##"{"map": {"generate": {"width": 8, "height": 8, "seed": -1}}}"##, "map.generate.seed", "non-negative"),
+        (r##"{"map": {"generate": 3}}"##, "map.generate", "must be an object"),
+        (r##"{"map": "thesis-3x3", "sensor_window": 16}"##, "sensor_window", "between 0 and 15"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"method": "sgd"}}"##, "optimizer.method", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"rollouts": 0}}"##, "optimizer.rollouts", "between 1 and 256"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"learning_rate": 0}}"##, "optimizer.learning_rate", "above 0"),
         (r##"{"map": "thesis-3x3", "agents": 0}"##, "agents", "between 1 and 8"),
         (r##"{"map": "thesis-3x3", "agents": 9}"##, "agents", "between 1 and 8"),
         (r##"{"map": "thesis-3x3", "beta": 1.0}"##, "beta", "below 1"),
@@ -140,4 +149,29 @@ fn json_schema_matches_the_spec() {
         sorted_keys(&schema["properties"]["optimizer"]["properties"]),
         sorted_keys(&serde_json::to_value(exp.optimizer).unwrap())
     );
+}
+
+/// Generated maps and windows resolve, round-trip, and regenerate the same map.
+#[test]
+fn generated_maps_and_beyond_specs_resolve() {
+    let e = Experiment::from_json(
+        r#"{"map": {"generate": {"width": 32, "height": 32, "seed": 4}}, "sensor_window": 3, "optimizer": {"method": "adam", "rollouts": 4}}"#,
+    )
+    .unwrap();
+    let again = Experiment::from_json(&serde_json::to_string(&e).unwrap()).unwrap();
+    assert_eq!(e, again);
+    assert_eq!(e.map(), again.map());
+    assert_eq!((e.map().width(), e.map().height()), (32, 32));
+    assert_eq!(e.shape().inputs, 4 * e.sensor_layers.len() + 48);
+    assert_eq!(e.problem().sensor.input_len(), e.shape().inputs);
+    // The recommended specs of `sweep reproduce --beyond` are full experiments.
+    for p in sweep::beyond::plan(false) {
+        assert_eq!(p.experiment.runs, 10, "{}", p.map);
+        assert_eq!(p.experiment.agents, p.agents);
+    }
+    // A relative-observation policy cannot change its team size.
+    let rel = Experiment::from_json(r#"{"map": "thesis-3x3", "agents": 2}"#).unwrap();
+    let theta = vec![0.0; rel.shape().params()];
+    let e = sweep::engine::experiment::evaluate_with_agents(&rel, &theta, 3, 1).unwrap_err();
+    assert!(e.to_string().contains("observe_others"), "{e}");
 }

@@ -154,6 +154,10 @@ enum Command {
         /// Fewer runs and updates (all 27 rows still present), about a minute.
         #[arg(long, env = "SWEEP_QUICK")]
         quick: bool,
+        /// sweep's recommended settings beside the thesis's best row per map
+        /// and team size, and the two-robot policy with 1, 2, 4, 8 robots.
+        #[arg(long, env = "SWEEP_BEYOND")]
+        beyond: bool,
         #[arg(long, env = "SWEEP_JSON")]
         json: bool,
         #[command(flatten)]
@@ -189,7 +193,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Maps { json } => maps(json),
         Command::Optimal { map, agents, json } => optimal_cmd(&map, agents, json),
         Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),
-        Command::Reproduce { quick, json, compute } => reproduce_cmd(quick, json, compute.threads()),
+        Command::Reproduce { quick, json, beyond: true, compute } => beyond_cmd(quick, json, compute.threads()),
+        Command::Reproduce { quick, json, beyond: false, compute } => reproduce_cmd(quick, json, compute.threads()),
     }
 }
 
@@ -328,6 +333,19 @@ fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()>
         return print_json(&doc);
     }
     println!("{}", table::report(&report));
+    Ok(())
+}
+
+fn beyond_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
+    let plan = crate::beyond::plan(quick);
+    let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
+    let progress = Progress::new(total, "beyond");
+    let report = crate::beyond::run(&plan, threads, &progress);
+    progress.bar.finish_and_clear();
+    if json {
+        return print_json(&serde_json::to_value(&report)?);
+    }
+    println!("{}", table::beyond(&report));
     Ok(())
 }
 

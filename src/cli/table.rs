@@ -104,3 +104,65 @@ pub fn reproduction(rows: &[ReproducedRow]) -> String {
     }
     out
 }
+
+/// `sweep reproduce --beyond`: the thesis's best row and sweep's recommended
+/// one per map and team size, then the generalisation table.
+pub fn beyond(report: &crate::beyond::BeyondReport) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:<11} {:>6} {:<26} {:>8} {:>8} {:>9} {:>7} {:>8} {:>10} {:>8}",
+        "map", "robots", "row", "s(theta)", "%", "% 2-opt", "bad", "updates", "steps", "wall s"
+    );
+    for r in &report.rows {
+        let two = r.agents > 1;
+        let (o, t) = (&r.ours, &r.thesis);
+        let ours_pct = if two { o.percent_of_single_agent } else { o.percent_from_optimal };
+        let thesis_steps = t.steps_during_learning.map_or("-".into(), |s| format!("{:.2}M", s / 1e6));
+        let _ = writeln!(
+            out,
+            "{:<11} {:>6} {:<26} {:>8.4} {:>8} {:>9} {:>7} {:>8.0} {:>10} {:>8}",
+            r.map,
+            r.agents,
+            format!("thesis: {}", r.thesis_variant),
+            t.mean_steps,
+            format!("{:.1}", t.percent),
+            "-",
+            t.bad_runs,
+            t.policy_updates,
+            thesis_steps,
+            "-"
+        );
+        let _ = writeln!(
+            out,
+            "{:<11} {:>6} {:<26} {:>8.4} {:>8} {:>9} {:>7} {:>8.0} {:>10} {:>8.1}",
+            "",
+            "",
+            "sweep recommended",
+            o.mean_steps,
+            pct(ours_pct),
+            pct(o.percent_of_two_agent_optimum),
+            format!("{}/{}", o.bad_runs, o.runs),
+            o.mean_policy_updates,
+            format!("{:.2}M", o.mean_steps_during_learning / 1e6),
+            r.wall_seconds
+        );
+    }
+    let _ = writeln!(
+        out,
+        "\n% is from optimal for one robot and of the optimal single robot's steps for two; \
+         % 2-opt is of the exact two-robot optimum."
+    );
+    if !report.generalisation.is_empty() {
+        let _ = writeln!(out, "\nThe two-robot {} policy with other team sizes:", report.generalisation_map);
+        let _ = writeln!(out, "{:>6} {:>9} {:>15} {:>8}", "robots", "s(theta)", "% of single", "capped");
+        for g in &report.generalisation {
+            let _ = writeln!(
+                out,
+                "{:>6} {:>9.4} {:>15.1} {:>8}",
+                g.agents, g.mean_steps, g.percent_of_single_agent, g.capped_episodes
+            );
+        }
+    }
+    out
+}

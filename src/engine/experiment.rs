@@ -13,10 +13,10 @@ use sha2::{Digest, Sha256};
 
 use super::conj::{CurvePoint, StopReason, Trainer};
 use super::eval::{ActionChoice, EvalStats, Evaluator};
-use super::optimal;
 use super::problem::Problem;
 use super::rng::Rng;
 use super::spec::Experiment;
+use super::{generate, optimal};
 
 /// A run is *bad* when its s is more than this times the best run's s...
 pub const BAD_RUN_FACTOR: f64 = 1.5;
@@ -65,6 +65,13 @@ pub struct Summary {
     /// Two agents: s / exact two-agent optimum, in percent.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub percent_of_two_agent_optimum: Option<f64>,
+    /// One agent beyond the exact solver: s / the lower bound - 1, in percent
+    /// (an upper bound on the distance from optimal).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub percent_above_lower_bound: Option<f64>,
+    /// Several agents beyond the solver: s / the single-agent lower bound.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub percent_of_single_agent_lower_bound: Option<f64>,
     pub mean_policy_updates: f64,
     pub mean_steps_during_learning: f64,
     pub greedy_mean_steps: f64,
@@ -77,6 +84,8 @@ pub struct Report {
     pub experiment: Experiment,
     pub optimal_average_steps: Option<f64>,
     pub optimal_two_agent_average_steps: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lower_bound_average_steps: Option<f64>,
     pub summary: Summary,
     pub runs: Vec<RunOutcome>,
     pub wall_seconds: f64,
@@ -158,12 +167,8 @@ pub fn train_run(problem: &Problem, experiment: &Experiment, index: usize, hooks
 }
 
 /// Marks bad runs (documented rule) and computes the summary row.
-pub fn summarise(
-    runs: &mut [RunOutcome],
-    experiment: &Experiment,
-    optimal_single: Option<f64>,
-    optimal_two: Option<f64>,
-) -> Summary {
+pub fn summarise(runs: &mut [RunOutcome], experiment: &Experiment, optima: &Optima) -> Summary {
+    let (optimal_single, optimal_two) = (optima.single, optima.two);
     let best = runs.iter().map(|r| r.mean_steps).fold(f64::INFINITY, f64::min);
     for r in runs.iter_mut() {
         let capped_share = r.capped_episodes as f64 / experiment.evaluation_episodes.max(1) as f64;
@@ -184,6 +189,8 @@ pub fn summarise(
         percent_from_optimal: optimal_single.filter(|_| single).map(|o| 100.0 * (s / o - 1.0)),
         percent_of_single_agent: optimal_single.filter(|_| !single).map(|o| 100.0 * s / o),
         percent_of_two_agent_optimum: optimal_two.filter(|_| experiment.agents == 2).map(|o| 100.0 * s / o),
+        percent_above_lower_bound: optima.single_lower_bound.filter(|_| single).map(|b| 100.0 * (s / b - 1.0)),
+        percent_of_single_agent_lower_bound: optima.single_lower_bound.filter(|_| !single).map(|b| 100.0 * s / b),
         mean_policy_updates: mean(&|r| r.policy_updates as f64),
         mean_steps_during_learning: mean(&|r| r.steps_during_learning as f64),
         greedy_mean_steps: mean(&|r| r.greedy_mean_steps),
@@ -191,12 +198,48 @@ pub fn summarise(
     }
 }
 
-/// The exact optima an experiment is compared with (None beyond the solvers).
-pub fn optima(experiment: &Experiment) -> (Option<f64>, Option<f64>) {
+/// What an experiment's steps are compared with.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Optima {
+    /// The exact optimal single agent's average steps (None beyond the solver).
+    pub single: Option<f64>,
+    /// The exact two-agent optimum (two-agent experiments within the solver).
+    pub two: Option<f64>,
+    /// Where the exact single-agent solver cannot go: the average of the
+    /// minimum-spanning-tree lower bound ([`generate::single_agent_lower_bound`]).
+    pub single_lower_bound: Option<f64>,
+}
+
+/// The optima an experiment is compared with (exact where the solvers can).
+pub fn optima(experiment: &Experiment) -> Optima {
     let map = experiment.map();
     let single = optimal::single_agent_average(&map).ok().map(|a| a.value());
     let two = if experiment.agents == 2 { optimal::two_agent_average(&map).ok().map(|a| a.value()) } else { None };
-    (single, two)
+    let single_lower_bound = single.is_none().then(|| generate::single_agent_lower_bound_average(&map));
+    Optima { single, two, single_lower_bound }
+}
+
+/// Evaluates a policy trained in `experiment` with `agents` robots instead,
+/// on the same map with the same evaluation. The observation must not depend
+/// on the agent count (`observe_others` `density` or `none`).
+pub fn evaluate_with_agents(
+    experiment: &Experiment,
+    theta: &[f64],
+    agents: usize,
+    seed: u64,
+) -> Result<(EvalStats, EvalStats), crate::engine::EngineError> {
+    let mut other = experiment.clone();
+    other.agents = agents;
+    if other.shape() != experiment.shape() || theta.len() != experiment.shape().params() {
+        return Err(crate::engine::EngineError::Spec(crate::engine::spec::SpecError {
+            field: "observe_others".into(),
+            value: format!("{:?}", experiment.observe_others).to_lowercase(),
+            rule: format!(
+                "a policy evaluated with {agents} agent(s) must observe the others by density (or not at all): its inputs would change"
+            ),
+        }));
+    }
+    Ok(evaluate_policy(&other.problem(), &other, seed, theta))
 }
 
 /// Runs a whole experiment on `threads` threads.
@@ -205,12 +248,13 @@ pub fn run_experiment(experiment: &Experiment, threads: usize, hooks: &dyn RunHo
     let problem = experiment.problem();
     let mut runs =
         parallel_map((0..experiment.runs).collect(), threads, |_, i| train_run(&problem, experiment, i, hooks));
-    let (single, two) = optima(experiment);
-    let summary = summarise(&mut runs, experiment, single, two);
+    let optima = optima(experiment);
+    let summary = summarise(&mut runs, experiment, &optima);
     Report {
         experiment: experiment.clone(),
-        optimal_average_steps: single,
-        optimal_two_agent_average_steps: two,
+        optimal_average_steps: optima.single,
+        optimal_two_agent_average_steps: optima.two,
+        lower_bound_average_steps: optima.single_lower_bound,
         summary,
         runs,
         wall_seconds: started.elapsed().as_secs_f64(),

@@ -20,6 +20,7 @@ pub mod env;
 pub mod eval;
 pub mod experiment;
 pub mod fastmath;
+pub mod generate;
 pub mod gpomdp;
 pub mod map;
 pub mod optimal;

@@ -63,6 +63,20 @@ pub struct Sensor {
     entry_weight: Vec<f64>,
     mode: ObserveOthers,
     agents: usize,
+    /// Beyond the thesis: the radius r of an egocentric window of raw cell
+    /// values (target 1.0, clear 0.2, off the grid 0.0), (2r+1)^2 - 1
+    /// features after everything else; 0 = none. With r = max(W,H) - 1 the
+    /// single agent's state is fully observed.
+    window: usize,
+    /// Per agent cell: range into `window_cell`/`window_feature`.
+    window_offsets: Vec<u32>,
+    window_cell: Vec<u16>,
+    window_feature: Vec<u16>,
+}
+
+/// Features of a window of radius r (every cell but the agent's own).
+pub fn window_features(radius: usize) -> usize {
+    (2 * radius + 1).pow(2) - 1
 }
 
 impl Sensor {
@@ -132,7 +146,42 @@ impl Sensor {
             entry_weight,
             mode,
             agents,
+            window: 0,
+            window_offsets: vec![0; w * h + 1],
+            window_cell: Vec::new(),
+            window_feature: Vec::new(),
         }
+    }
+
+    /// Adds the egocentric window of radius `radius` (0 removes it).
+    pub fn with_window(mut self, radius: usize) -> Sensor {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let r = radius as i64;
+        let side = 2 * r + 1;
+        self.window = radius;
+        self.window_offsets = Vec::with_capacity((w * h + 1) as usize);
+        self.window_offsets.push(0);
+        self.window_cell.clear();
+        self.window_feature.clear();
+        for pos in 0..w * h {
+            let (px, py) = (pos % w, pos / w);
+            if radius > 0 {
+                for dy in -r..=r {
+                    for dx in -r..=r {
+                        let (x, y) = (px + dx, py + dy);
+                        if (dx, dy) == (0, 0) || x < 0 || y < 0 || x >= w || y >= h {
+                            continue;
+                        }
+                        let slot = (dy + r) * side + (dx + r);
+                        let centre = r * side + r;
+                        self.window_cell.push((y * w + x) as u16);
+                        self.window_feature.push((slot - i64::from(slot > centre)) as u16);
+                    }
+                }
+            }
+            self.window_offsets.push(self.window_cell.len() as u32);
+        }
+        self
     }
 
     /// Number of map features (4 per ring).
@@ -142,6 +191,10 @@ impl Sensor {
 
     /// Length of the whole observation vector.
     pub fn input_len(&self) -> usize {
+        self.ring_input_len() + if self.window > 0 { window_features(self.window) } else { 0 }
+    }
+
+    fn ring_input_len(&self) -> usize {
         match self.mode {
             ObserveOthers::None => self.map_features(),
             ObserveOthers::Relative => self.map_features() + 2 * (self.agents - 1),
@@ -171,10 +224,18 @@ impl Sensor {
             let inv = 1.0 / norm;
             map_part.iter_mut().for_each(|x| *x *= inv);
         }
+        let (others, window) = rest.split_at_mut(self.ring_input_len() - nf);
         match self.mode {
             ObserveOthers::None => {}
-            ObserveOthers::Relative => self.relative(positions, me, rest),
-            ObserveOthers::Density => self.density(positions, me, rest),
+            ObserveOthers::Relative => self.relative(positions, me, others),
+            ObserveOthers::Density => self.density(positions, me, others),
+        }
+        if self.window > 0 {
+            window.fill(0.0);
+            let (lo, hi) = (self.window_offsets[pos] as usize, self.window_offsets[pos + 1] as usize);
+            for k in lo..hi {
+                window[self.window_feature[k] as usize] = values[self.window_cell[k] as usize];
+            }
         }
     }
 
@@ -217,6 +278,33 @@ impl Sensor {
 
     fn xy(&self, cell: usize) -> (i64, i64) {
         ((cell % self.width) as i64, (cell / self.width) as i64)
+    }
+}
+
+#[cfg(test)]
+mod window_tests {
+    use super::*;
+
+    /// The window holds raw cell values around the agent, row by row, with
+    /// 0.0 beyond the grid and the agent's own cell left out.
+    #[test]
+    fn window_reads_the_cells_around_the_agent() {
+        let map = Map::parse("#..\n.#.\n..#").expect("map");
+        let sensor = Sensor::new(&map, &[1, 1], ObserveOthers::None, 1).with_window(1);
+        assert_eq!(sensor.input_len(), 8 + 8);
+        let values: Vec<f64> =
+            (0..9).map(|c| if [0, 4, 8].contains(&c) { TARGET_VALUE } else { CLEAR_VALUE }).collect();
+        let mut x = vec![0.0; sensor.input_len()];
+        sensor.observe(&values, &[0], 0, &mut x);
+        // Around (0,0): up-left, up, up-right, left are off the grid.
+        assert_eq!(&x[8..], &[0.0, 0.0, 0.0, 0.0, CLEAR_VALUE, 0.0, CLEAR_VALUE, TARGET_VALUE]);
+        sensor.observe(&values, &[4], 0, &mut x);
+        assert_eq!(&x[8..], &[TARGET_VALUE, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, TARGET_VALUE]);
+        // The ring part is the same with or without the window.
+        let plain = Sensor::new(&map, &[1, 1], ObserveOthers::None, 1);
+        let mut y = vec![0.0; plain.input_len()];
+        plain.observe(&values, &[4], 0, &mut y);
+        assert_eq!(&x[..8], &y[..]);
     }
 }
 

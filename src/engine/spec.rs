@@ -12,10 +12,11 @@ use serde_json::Value;
 
 use super::conj::{Method, OptimizerSettings, RewardConvergence};
 use super::env::{RewardScheme, Rewards, World};
+use super::generate::{Bombarded, MAX_GENERATED_SIDE};
 use super::map::{Map, PRESETS};
 use super::policy::Shape;
 use super::problem::{Baseline, EpisodeMode, Problem};
-use super::sensor::{ObserveOthers, Sensor, default_layers};
+use super::sensor::{ObserveOthers, Sensor, default_layers, window_features};
 
 /// A rejected spec: which field, what value, which rule.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, thiserror::Error)]
@@ -56,6 +57,8 @@ pub struct ExperimentSpec {
     pub beta: Option<f64>,
     pub hidden: Option<usize>,
     pub sensor_layers: Option<Vec<usize>>,
+    /// Radius of the egocentric window of raw cells (0 = none, the thesis's).
+    pub sensor_window: Option<usize>,
     pub steps_per_estimate: Option<usize>,
     pub episodes: Option<EpisodeMode>,
     pub baseline: Option<Baseline>,
@@ -97,7 +100,13 @@ fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<Rewar
 #[serde(untagged)]
 pub enum MapSource {
     Preset(String),
-    Rows { rows: Vec<String> },
+    Rows {
+        rows: Vec<String>,
+    },
+    /// A seeded bombarded-area map, regenerated (bit for bit) when needed.
+    Generated {
+        generate: Bombarded,
+    },
 }
 
 /// A validated experiment: every field concrete. Serialises to a spec that
@@ -119,6 +128,10 @@ pub struct Experiment {
     /// Default: 3x3 [1,1], 6x6 [1,2,2], 8x8 [1,1,2,3]; elsewhere the same
     /// prefix by size, the last layer making the sum max(W,H)-1.
     pub sensor_layers: Vec<usize>,
+    /// Beyond the thesis: radius of an egocentric window of raw cell values
+    /// appended to the observation; 0 (the default) = none.
+    #[serde(default)]
+    pub sensor_window: usize,
     /// Default: 100 for one agent; 100/200/400 by size for more.
     pub steps_per_estimate: usize,
     pub episodes: EpisodeMode,
@@ -143,12 +156,13 @@ pub const MAX_EVALUATION_AGENT_STEPS: usize = 2_000_000_000;
 
 /// Network inputs for a sensor layout (what `Sensor::input_len` gives,
 /// without building the tables).
-fn input_len(layers: usize, mode: ObserveOthers, agents: usize) -> usize {
-    match mode {
+fn input_len(layers: usize, mode: ObserveOthers, agents: usize, window: usize) -> usize {
+    let rings = match mode {
         ObserveOthers::None => 4 * layers,
         ObserveOthers::Relative => 4 * layers + 2 * (agents - 1),
         ObserveOthers::Density => 8 * layers,
-    }
+    };
+    rings + if window > 0 { window_features(window) } else { 0 }
 }
 
 fn size_class(map: &Map) -> usize {
@@ -183,9 +197,10 @@ fn resolve_map(value: Option<&Value>) -> Result<(MapSource, Map), SpecError> {
             Some(map) => Ok((MapSource::Preset(name.clone()), map)),
             None => Err(err("map", format!("{name:?}"), format!("unknown preset; known: {presets}"))),
         },
+        Some(Value::Object(obj)) if obj.contains_key("generate") => resolve_generated(obj),
         Some(Value::Object(obj)) => {
             if let Some(key) = obj.keys().find(|k| k.as_str() != "rows") {
-                return Err(err(&format!("map.{key}"), "", "unknown field; a map object has only \"rows\""));
+                return Err(err(&format!("map.{key}"), "", "unknown field; a map object has \"rows\" or \"generate\""));
             }
             let rows = match obj.get("rows") {
                 Some(Value::Array(rows)) => rows,
@@ -207,6 +222,41 @@ fn resolve_map(value: Option<&Value>) -> Result<(MapSource, Map), SpecError> {
         }
         Some(other) => Err(err("map", other, format!("must be a preset name ({presets}) or {{\"rows\": [...]}}"))),
     }
+}
+
+/// `{"generate": {"width", "height", "blobs"?, "blob_radius"?, "seed"?}}`.
+fn resolve_generated(obj: &serde_json::Map<String, Value>) -> Result<(MapSource, Map), SpecError> {
+    if let Some(key) = obj.keys().find(|k| k.as_str() != "generate") {
+        return Err(err(&format!("map.{key}"), "", "unknown field next to \"generate\""));
+    }
+    let Some(Value::Object(g)) = obj.get("generate") else {
+        return Err(err("map.generate", "", "must be an object such as {\"width\": 32, \"height\": 32}"));
+    };
+    if let Some(key) = g.keys().find(|k| !["width", "height", "blobs", "blob_radius", "seed"].contains(&k.as_str())) {
+        return Err(err(
+            &format!("map.generate.{key}"),
+            "",
+            "unknown field; known: width, height, blobs, blob_radius, seed",
+        ));
+    }
+    let int = |name: &str| -> Result<Option<u64>, SpecError> {
+        match g.get(name) {
+            None | Some(Value::Null) => Ok(None),
+            Some(v) => v
+                .as_u64()
+                .map(Some)
+                .ok_or_else(|| err(&format!("map.generate.{name}"), v, "must be a non-negative integer")),
+        }
+    };
+    let side = |name: &str| -> Result<usize, SpecError> {
+        let v = int(name)?.ok_or_else(|| err(&format!("map.generate.{name}"), "", "is required"))?;
+        check_range(&format!("map.generate.{name}"), v as usize, 2, MAX_GENERATED_SIDE)
+    };
+    let (width, height) = (side("width")?, side("height")?);
+    let blobs = int("blobs")?.map(|b| check_range("map.generate.blobs", b as usize, 1, 200)).transpose()?;
+    let radius = int("blob_radius")?.map(|r| check_range("map.generate.blob_radius", r as usize, 1, 16)).transpose()?;
+    let spec = Bombarded::with_defaults(width, height, blobs, radius, int("seed")?);
+    Ok((MapSource::Generated { generate: spec }, spec.generate()))
 }
 
 impl ExperimentSpec {
@@ -271,6 +321,7 @@ impl ExperimentSpec {
                 layers.clone()
             }
         };
+        let sensor_window = check_range("sensor_window", self.sensor_window.unwrap_or(0), 0, 15)?;
         let default_t = if multi { [100, 200, 400][class] } else { 100 };
         let steps_per_estimate =
             check_range("steps_per_estimate", self.steps_per_estimate.unwrap_or(default_t), 1, 1_000_000)?;
@@ -320,7 +371,7 @@ impl ExperimentSpec {
             check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * map.cells()), 1, 1_000_000)?;
         let record_bytes = steps_per_estimate
             .saturating_mul(agents)
-            .saturating_mul(input_len(sensor_layers.len(), observe_others, agents) + 2 * hidden + 10)
+            .saturating_mul(input_len(sensor_layers.len(), observe_others, agents, sensor_window) + 2 * hidden + 10)
             .saturating_mul(8)
             .saturating_mul(rollouts);
         if record_bytes > MAX_RECORD_BYTES {
@@ -357,6 +408,7 @@ impl ExperimentSpec {
             beta,
             hidden,
             sensor_layers,
+            sensor_window,
             steps_per_estimate,
             episodes: self.episodes.unwrap_or(EpisodeMode::Repeating),
             baseline: self.baseline.unwrap_or(Baseline::None),
@@ -390,6 +442,7 @@ impl Experiment {
         match &self.map {
             MapSource::Preset(name) => Map::preset(name),
             MapSource::Rows { rows } => Map::from_rows(rows).ok(),
+            MapSource::Generated { generate } => Some(generate.generate()),
         }
         .unwrap_or_else(|| unreachable!("validated at resolve"))
     }
@@ -402,6 +455,7 @@ impl Experiment {
                 MapSource::Rows { rows } => {
                     format!("{}x{} map", rows.first().map_or(0, |r| r.len()), rows.len())
                 }
+                MapSource::Generated { generate: g } => format!("bombarded {}x{} seed {}", g.width, g.height, g.seed),
             };
             format!("{map}, {} agent(s), {:?} reward", self.agents, self.reward).to_lowercase()
         })
@@ -409,13 +463,23 @@ impl Experiment {
 
     /// The network's shape (cheap: no sensor tables are built).
     pub fn shape(&self) -> Shape {
-        Shape { inputs: input_len(self.sensor_layers.len(), self.observe_others, self.agents), hidden: self.hidden }
+        Shape {
+            inputs: input_len(self.sensor_layers.len(), self.observe_others, self.agents, self.sensor_window),
+            hidden: self.hidden,
+        }
+    }
+
+    /// The sensor this experiment's policy reads, for a grid of `w` x `h`
+    /// with `agents` agents (training uses its own map and count; Act and
+    /// robots may ask for others).
+    pub fn sensor_for_grid(&self, w: usize, h: usize, agents: usize) -> Sensor {
+        Sensor::for_grid(w, h, &self.sensor_layers, self.observe_others, agents).with_window(self.sensor_window)
     }
 
     /// Builds the immutable problem (sensor tables etc.).
     pub fn problem(&self) -> Problem {
         let map = self.map();
-        let sensor = Sensor::new(&map, &self.sensor_layers, self.observe_others, self.agents);
+        let sensor = self.sensor_for_grid(map.width(), map.height(), self.agents);
         let shape = Shape { inputs: sensor.input_len(), hidden: self.hidden };
         Problem {
             world: World::new(map, self.agents, self.rewards, self.reward),

@@ -377,9 +377,7 @@ impl App {
                 policy.sensors.lock().map_err(|_| ServiceError::Internal(anyhow::anyhow!("sensor cache poisoned")))?;
             cache
                 .entry((width, height, agents))
-                .or_insert_with(|| {
-                    Arc::new(Sensor::for_grid(width, height, &exp.sensor_layers, exp.observe_others, agents))
-                })
+                .or_insert_with(|| Arc::new(exp.sensor_for_grid(width, height, agents)))
                 .clone()
         };
         let mut x = vec![0.0; sensor.input_len()];

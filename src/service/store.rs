@@ -526,7 +526,7 @@ impl Store {
         final_state: &[u8],
         points: &[CurvePoint],
         keep: i64,
-        optima: (Option<f64>, Option<f64>),
+        optima: experiment::Optima,
     ) -> Result<Option<(String, i64)>> {
         let mut tx = self.writer.begin().await?;
         if !Self::fence(&mut tx, claim, now_ms(), outcome.policy_updates).await? {
@@ -554,7 +554,7 @@ impl Store {
     async fn finish_experiment(
         tx: &mut Transaction<'_, Sqlite>,
         claim: &Claim,
-        optima: (Option<f64>, Option<f64>),
+        optima: experiment::Optima,
     ) -> Result<(String, i64)> {
         let exp = &claim.experiment;
         let rows = sqlx::query("SELECT outcome_json, theta FROM runs WHERE experiment_id = ? ORDER BY run_index")
@@ -568,8 +568,7 @@ impl Store {
             outcome.theta = theta_from(&theta);
             runs.push(outcome);
         }
-        let (single, two) = optima;
-        let summary = experiment::summarise(&mut runs, exp, single, two);
+        let summary = experiment::summarise(&mut runs, exp, &optima);
         let best = runs
             .iter()
             .filter(|r| !r.bad)
@@ -578,7 +577,8 @@ impl Store {
             .ok_or_else(|| internal(anyhow::anyhow!("experiment without runs")))?;
         let evaluation = serde_json::json!({
             "summary": summary, "runs": runs,
-            "optimal_average_steps": single, "optimal_two_agent_average_steps": two,
+            "optimal_average_steps": optima.single, "optimal_two_agent_average_steps": optima.two,
+            "lower_bound_average_steps": optima.single_lower_bound,
             "best_run": best.index,
         });
         let now = now_rfc3339();

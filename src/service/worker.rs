@@ -21,7 +21,7 @@ enum Report {
     /// Stopped before the end (shutdown, cancel, lost lease): state to keep.
     Stopped(u64, Vec<u8>),
     /// The outcome, the final state, and the exact optima (single, two).
-    Finished(Box<RunOutcome>, Vec<u8>, (Option<f64>, Option<f64>)),
+    Finished(Box<RunOutcome>, Vec<u8>, crate::engine::experiment::Optima),
     Failed(String),
 }
 

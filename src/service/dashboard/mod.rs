@@ -72,6 +72,10 @@ fn page(title: &str, live: Live, body: &str) -> Html<String> {
 fn map_label(spec: &Value) -> String {
     match &spec["map"] {
         Value::String(s) => s.clone(),
+        Value::Object(o) if o.contains_key("generate") => {
+            let g = &o["generate"];
+            format!("bombarded {}x{}", g["width"], g["height"])
+        }
         Value::Object(o) => {
             let rows = o.get("rows").and_then(Value::as_array).map_or(0, Vec::len);
             let cols = o.get("rows").and_then(|r| r[0].as_str()).map_or(0, str::len);
