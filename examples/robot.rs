@@ -11,7 +11,6 @@ use std::time::Duration;
 use sweep::engine::env::{ACTIONS, EnvState, World};
 use sweep::engine::policy::{self, OUTPUTS, Policy, Shape};
 use sweep::engine::rng::Rng;
-use sweep::engine::sensor::Sensor;
 use sweep::engine::spec::Experiment;
 use sweep::service::grpc::pb;
 use sweep::service::grpc::pb::policy_service_client::PolicyServiceClient;
