@@ -279,3 +279,56 @@ async fn cancel_stops_a_running_experiment() {
     assert!(health.is_null()); // text, not JSON
     server.stop().await;
 }
+
+/// A sweep becomes its children in one go, over REST and gRPC alike; a bad
+/// child names the swept field; a sweep sent as an experiment is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sweeps_create_their_children_over_both_transports() {
+    let server = start("sweep", 2).await;
+    let spec = r#"{"name": "grid", "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {"max_updates": 10},
+                   "sweep": {"grid": {"beta": [0.9, 0.95], "optimizer.method": ["conjpomdp", "adam"]}}}"#;
+    let (status, sweep) = post(&format!("{}/v1/sweeps", server.http), spec).await;
+    assert_eq!(status, 201, "{sweep}");
+    let children = sweep["experiments"].as_array().unwrap();
+    assert_eq!(children.len(), 4);
+    assert_eq!(children[1]["name"], "grid [beta=0.9, optimizer.method=\"adam\"]");
+    assert_eq!(children[1]["spec"]["optimizer"]["method"], "adam");
+    let id = sweep["id"].as_str().unwrap().to_string();
+    for child in children {
+        assert_eq!(child["sweep_id"], id.as_str());
+        assert_eq!(watch_to_end(&server, child["id"].as_str().unwrap()).await.state_name, "succeeded");
+    }
+    let (status, again) = get(&format!("{}/v1/sweeps/{id}", server.http)).await;
+    assert_eq!(status, 200);
+    assert!(again["experiments"].as_array().unwrap().iter().all(|e| e["state"] == "succeeded"));
+    let page = reqwest::get(format!("{}/sweeps/{id}", server.http)).await.unwrap().text().await.unwrap();
+    assert!(page.contains("id=comparison") && page.contains("4/4 experiments finished"), "{page}");
+
+    let mut grpc = server.experiments().await;
+    let via_grpc = grpc
+        .create_sweep(pb::CreateSweepRequest {
+            spec_json: r#"{"map": "thesis-3x3", "sweep": {"random": {"samples": 3, "fields": {"hidden": [4, 8]}}}}"#
+                .into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(via_grpc.experiments.len(), 3);
+    assert_eq!(
+        grpc.get_sweep(pb::GetSweepRequest { id: via_grpc.id.clone() }).await.unwrap().into_inner().id,
+        via_grpc.id
+    );
+
+    let bad = r#"{"map": "thesis-3x3", "sweep": {"grid": {"beta": [0.9, 2.0]}}}"#;
+    let (status, body) = post(&format!("{}/v1/sweeps", server.http), bad).await;
+    assert_eq!(status, 400);
+    assert_eq!(body["error"]["field"], "sweep (beta)");
+    let status = grpc.create_sweep(pb::CreateSweepRequest { spec_json: bad.into() }).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    let (status, body) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    assert_eq!(status, 400);
+    assert_eq!(body["error"]["field"], "sweep");
+    let (status, _) = get(&format!("{}/v1/sweeps/swp_missing", server.http)).await;
+    assert_eq!(status, 404);
+    server.stop().await;
+}

@@ -68,8 +68,21 @@ pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
     } else {
         std::fs::read_to_string(spec).with_context(|| format!("cannot read {}", spec.display()))?
     };
+    // A spec with a `sweep` field becomes a sweep: one line per child.
+    let is_sweep = serde_json::from_str::<serde_json::Value>(&text).is_ok_and(|v| v.get("sweep").is_some());
     runtime()?.block_on(async {
         let mut c = ExperimentServiceClient::new(connect(server).await?);
+        if is_sweep {
+            let s =
+                c.create_sweep(pb::CreateSweepRequest { spec_json: text }).await.map_err(status_error)?.into_inner();
+            if !json {
+                println!("sweep {} ({} experiments)", s.id, s.experiments.len());
+            }
+            for e in &s.experiments {
+                print_experiment(e, json)?;
+            }
+            return Ok(());
+        }
         let e = c
             .create_experiment(pb::CreateExperimentRequest { spec_json: text })
             .await

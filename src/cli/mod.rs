@@ -311,17 +311,48 @@ impl RunHooks for Progress {
     }
 }
 
-fn read_spec(path: &PathBuf) -> Result<Experiment> {
-    let text = if path.as_os_str() == "-" {
-        std::io::read_to_string(std::io::stdin())?
+fn read_text(path: &PathBuf) -> Result<String> {
+    if path.as_os_str() == "-" {
+        Ok(std::io::read_to_string(std::io::stdin())?)
     } else {
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?
-    };
-    Experiment::from_json(&text).map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))
+    }
+}
+
+/// A sweep trained locally: every child in turn, then one comparison table.
+fn train_sweep(
+    path: &std::path::Path,
+    children: Vec<crate::engine::sweep::Child>,
+    json: bool,
+    threads: usize,
+) -> Result<()> {
+    let mut reports = Vec::with_capacity(children.len());
+    for child in &children {
+        let e = &child.experiment;
+        let progress = Progress::new(e.runs as u64 * e.optimizer.max_updates, &child.label);
+        reports.push(run_experiment(e, threads, &progress));
+        progress.bar.finish_and_clear();
+    }
+    if json {
+        let docs: Vec<_> =
+            children.iter().zip(&reports).map(|(c, r)| json!({ "label": c.label, "report": r })).collect();
+        return print_json(&json!({ "sweep": path.display().to_string(), "children": docs }));
+    }
+    println!("{}", table::sweep(&children, &reports));
+    Ok(())
 }
 
 fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()> {
-    let experiment = read_spec(path)?;
+    let text = read_text(path)?;
+    if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&text) {
+        let children =
+            crate::engine::sweep::expand(&doc).map_err(|e| anyhow::anyhow!("invalid sweep {}: {e}", path.display()))?;
+        if let Some(children) = children {
+            return train_sweep(path, children, json, threads);
+        }
+    }
+    let experiment =
+        Experiment::from_json(&text).map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))?;
     let progress = Progress::new(experiment.runs as u64 * experiment.optimizer.max_updates, &experiment.label());
     let report = run_experiment(&experiment, threads, &progress);
     progress.bar.finish_and_clear();

@@ -166,3 +166,29 @@ pub fn beyond(report: &crate::beyond::BeyondReport) -> String {
     }
     out
 }
+
+/// A sweep trained locally: one row per child.
+pub fn sweep(children: &[crate::engine::sweep::Child], reports: &[Report]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:<48} {:>9} {:>8} {:>7} {:>8} {:>12} {:>8}",
+        "child", "s(theta)", "%", "bad", "updates", "steps learn", "wall s"
+    );
+    for (c, r) in children.iter().zip(reports) {
+        let s = &r.summary;
+        let p = s.percent_from_optimal.or(s.percent_of_single_agent).or(s.percent_above_lower_bound);
+        let _ = writeln!(
+            out,
+            "{:<48} {:>9.4} {:>8} {:>7} {:>8.0} {:>12.0} {:>8.1}",
+            c.label,
+            s.mean_steps,
+            pct(p),
+            format!("{}/{}", s.bad_runs, s.runs),
+            s.mean_policy_updates,
+            s.mean_steps_during_learning,
+            r.wall_seconds
+        );
+    }
+    out
+}

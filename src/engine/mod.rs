@@ -29,6 +29,7 @@ pub mod problem;
 pub mod rng;
 pub mod sensor;
 pub mod spec;
+pub mod sweep;
 
 pub use spec::SpecError;
 

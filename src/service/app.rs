@@ -11,7 +11,7 @@ use tokio::sync::{Notify, broadcast};
 
 use super::error::{Result, ServiceError};
 use super::metrics::Metrics;
-use super::store::{ExperimentRow, PolicyRow, State, Store};
+use super::store::{ExperimentRow, PolicyRow, State, Store, SweepRow};
 use crate::engine::conj::CurvePoint;
 use crate::engine::env::ACTIONS;
 use crate::engine::policy::{self, OUTPUTS, Policy};
@@ -185,11 +185,49 @@ impl App {
                 ));
             }
         };
+        if obj.contains_key("sweep") {
+            return Err(ServiceError::invalid(
+                "sweep",
+                "sweep: a spec with a sweep becomes several experiments; submit it to POST /v1/sweeps (gRPC CreateSweep)",
+            ));
+        }
         let experiment = Experiment::from_json(&doc.to_string())?;
         let row = self.store.create_experiment(&experiment, channel.as_deref(), priority).await?;
         self.metrics.submissions.fetch_add(1, Ordering::Relaxed);
         self.work_available.notify_waiters();
         self.notify(&row.id, None, None);
+        Ok(row)
+    }
+
+    /// Validates a sweep (every child) and commits it with all its children.
+    pub async fn submit_sweep(&self, body: &str) -> Result<SweepRow> {
+        if self.shutting_down.load(Ordering::Relaxed) {
+            return Err(ServiceError::Unavailable);
+        }
+        let doc: Value = serde_json::from_str(body)
+            .map_err(|e| ServiceError::invalid("", format!("the body is not valid JSON: {e}")))?;
+        if !doc.is_object() {
+            return Err(ServiceError::invalid("", "the body must be a JSON object with a \"sweep\" field"));
+        }
+        for field in ["policy_channel", "priority"] {
+            if doc.get(field).is_some() {
+                return Err(ServiceError::invalid(
+                    field,
+                    format!("{field}: not available for sweeps (each child publishes to its own channel)"),
+                ));
+            }
+        }
+        let children = crate::engine::sweep::expand(&doc)?.ok_or_else(|| {
+            ServiceError::invalid("sweep", "sweep: is required here, e.g. {\"grid\": {\"beta\": [0.9, 0.95]}}")
+        })?;
+        let experiments: Vec<Experiment> = children.into_iter().map(|c| c.experiment).collect();
+        let name = doc.get("name").and_then(Value::as_str);
+        let row = self.store.create_sweep(name, &doc.to_string(), &experiments).await?;
+        self.metrics.submissions.fetch_add(row.experiments.len() as u64, Ordering::Relaxed);
+        self.work_available.notify_waiters();
+        for e in &row.experiments {
+            self.notify(&e.id, None, None);
+        }
         Ok(row)
     }
 

@@ -56,6 +56,17 @@ pub fn experiment_pb(r: &ExperimentRow) -> pb::Experiment {
         created_at: r.created_at.clone(),
         updated_at: r.updated_at.clone(),
         summary_json: r.summary.as_ref().map(|s| s.to_string()).unwrap_or_default(),
+        sweep_id: r.sweep_id.clone().unwrap_or_default(),
+    }
+}
+
+fn sweep_pb(s: &super::store::SweepRow) -> pb::Sweep {
+    pb::Sweep {
+        id: s.id.clone(),
+        name: s.name.clone().unwrap_or_default(),
+        spec_json: s.spec.to_string(),
+        created_at: s.created_at.clone(),
+        experiments: s.experiments.iter().map(experiment_pb).collect(),
     }
 }
 
@@ -143,6 +154,14 @@ impl ExperimentService for Api {
     ) -> Result<Response<pb::Experiment>, Status> {
         let row = self.app.submit(&req.into_inner().spec_json).await?;
         Ok(Response::new(experiment_pb(&row)))
+    }
+
+    async fn create_sweep(&self, req: Request<pb::CreateSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+        Ok(Response::new(sweep_pb(&self.app.submit_sweep(&req.into_inner().spec_json).await?)))
+    }
+
+    async fn get_sweep(&self, req: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+        Ok(Response::new(sweep_pb(&self.app.store.get_sweep(&req.into_inner().id).await?)))
     }
 
     async fn get_experiment(&self, req: Request<pb::GetExperimentRequest>) -> Result<Response<pb::Experiment>, Status> {

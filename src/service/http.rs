@@ -28,6 +28,9 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/v1/experiments/{id}/evaluation", get(evaluation))
         .route("/v1/experiments/{id}/replay", get(super::dashboard::replay))
         .route("/v1/experiments/{id}/events", get(super::live::experiment_events))
+        .route("/v1/sweeps", post(create_sweep))
+        .route("/v1/sweeps/{id}", get(get_sweep))
+        .route("/sweeps/{id}", get(super::dashboard::sweep))
         .route("/v1/policies/{channel}", get(policy))
         .route("/v1/policies/{channel}/act", post(act))
         .route("/", get(super::dashboard::list))
@@ -55,6 +58,16 @@ async fn create(State(app): State<Arc<App>>, req: Request) -> Result<Response> {
     let text = body_text(req.into_body()).await?;
     let row = app.submit(&text).await?;
     Ok((StatusCode::CREATED, Json(row)).into_response())
+}
+
+async fn create_sweep(State(app): State<Arc<App>>, req: Request) -> Result<Response> {
+    let text = body_text(req.into_body()).await?;
+    let row = app.submit_sweep(&text).await?;
+    Ok((StatusCode::CREATED, Json(row)).into_response())
+}
+
+async fn get_sweep(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
+    Ok(Json(serde_json::to_value(app.store.get_sweep(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
 }
 
 fn param<'a>(q: &'a HashMap<String, String>, name: &str) -> &'a str {

@@ -77,6 +77,19 @@ pub struct ExperimentRow {
     pub updated_at: String,
     pub spec: serde_json::Value,
     pub summary: Option<serde_json::Value>,
+    /// The sweep this experiment is a child of.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sweep_id: Option<String>,
+}
+
+/// A sweep and its children.
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepRow {
+    pub id: String,
+    pub name: Option<String>,
+    pub spec: serde_json::Value,
+    pub created_at: String,
+    pub experiments: Vec<ExperimentRow>,
 }
 
 /// One stored checkpoint (without its bytes).
@@ -149,7 +162,7 @@ fn parse_experiment(spec_json: &str) -> Result<Experiment> {
 }
 
 const EXPERIMENT_COLUMNS: &str = "e.id, e.seq, e.name, e.state, e.policy_channel, e.priority, e.runs_total, e.updates_max, \
-    e.error, e.created_at, e.updated_at, e.spec_json, e.summary_json, \
+    e.error, e.created_at, e.updated_at, e.spec_json, e.summary_json, e.sweep_id, \
     (SELECT COUNT(*) FROM runs r WHERE r.experiment_id = e.id AND r.state = 'succeeded') AS runs_done, \
     (SELECT COALESCE(SUM(r.updates_done), 0) FROM runs r WHERE r.experiment_id = e.id) AS updates_done, \
     (SELECT COUNT(*) FROM checkpoints c WHERE c.experiment_id = e.id) AS checkpoints";
@@ -184,6 +197,7 @@ fn experiment_row(row: &SqliteRow) -> Result<ExperimentRow> {
         updated_at: row.try_get("updated_at")?,
         spec: serde_json::from_str(&spec_json).map_err(internal)?,
         summary: summary_json.map(|s| serde_json::from_str(&s)).transpose().map_err(internal)?,
+        sweep_id: row.try_get("sweep_id")?,
     })
 }
 
@@ -215,17 +229,70 @@ impl Store {
         channel: Option<&str>,
         priority: i64,
     ) -> Result<ExperimentRow> {
+        let mut tx = self.writer.begin().await?;
+        let id = Self::insert_experiment(&mut tx, exp, channel, priority, None).await?;
+        tx.commit().await?;
+        self.get_experiment(&id).await
+    }
+
+    /// A sweep and all its children in one transaction: either every child
+    /// is accepted or none is.
+    pub async fn create_sweep(&self, name: Option<&str>, doc: &str, children: &[Experiment]) -> Result<SweepRow> {
+        let mut tx = self.writer.begin().await?;
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM sweeps").fetch_one(&mut *tx).await?;
+        let id = format!("swp_{:016x}", new_id_bits(n + 1));
+        sqlx::query("INSERT INTO sweeps (id, name, spec_json, created_at) VALUES (?, ?, ?, ?)")
+            .bind(&id)
+            .bind(name)
+            .bind(doc)
+            .bind(now_rfc3339())
+            .execute(&mut *tx)
+            .await?;
+        for child in children {
+            Self::insert_experiment(&mut tx, child, None, 0, Some(&id)).await?;
+        }
+        tx.commit().await?;
+        self.get_sweep(&id).await
+    }
+
+    pub async fn get_sweep(&self, id: &str) -> Result<SweepRow> {
+        let row = sqlx::query("SELECT id, name, spec_json, created_at FROM sweeps WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.writer)
+            .await?
+            .ok_or_else(|| ServiceError::NotFound { what: "sweep", id: id.to_string() })?;
+        let spec_json: String = row.try_get(2)?;
+        let children =
+            sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.sweep_id = ? ORDER BY e.seq"))
+                .bind(id)
+                .fetch_all(&self.writer)
+                .await?;
+        Ok(SweepRow {
+            id: row.try_get(0)?,
+            name: row.try_get(1)?,
+            spec: serde_json::from_str(&spec_json).map_err(internal)?,
+            created_at: row.try_get(3)?,
+            experiments: children.iter().map(experiment_row).collect::<Result<_>>()?,
+        })
+    }
+
+    async fn insert_experiment(
+        tx: &mut Transaction<'_, Sqlite>,
+        exp: &Experiment,
+        channel: Option<&str>,
+        priority: i64,
+        sweep_id: Option<&str>,
+    ) -> Result<String> {
         let spec_json = serde_json::to_string(exp).map_err(internal)?;
         let now = now_rfc3339();
-        let mut tx = self.writer.begin().await?;
         let seq: i64 =
-            sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) + 1 FROM experiments").fetch_one(&mut *tx).await?;
+            sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) + 1 FROM experiments").fetch_one(&mut **tx).await?;
         let id = format!("exp_{:016x}", new_id_bits(seq));
         let channel = channel.map_or_else(|| id.clone(), str::to_string);
         let updates_max = (exp.runs as i64).saturating_mul(exp.optimizer.max_updates as i64);
         sqlx::query(
-            "INSERT INTO experiments (id, seq, name, spec_json, policy_channel, priority, state, runs_total, updates_max, created_at, updated_at) \
-             VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?)",
+            "INSERT INTO experiments (id, seq, name, spec_json, policy_channel, priority, state, runs_total, updates_max, created_at, updated_at, sweep_id) \
+             VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?, ?)",
         )
         .bind(&id)
         .bind(seq)
@@ -237,7 +304,8 @@ impl Store {
         .bind(updates_max)
         .bind(&now)
         .bind(&now)
-        .execute(&mut *tx)
+        .bind(sweep_id)
+        .execute(&mut **tx)
         .await?;
         for run in 0..exp.runs {
             sqlx::query(
@@ -247,11 +315,10 @@ impl Store {
             .bind(run as i64)
             .bind(priority)
             .bind(seq)
-            .execute(&mut *tx)
+            .execute(&mut **tx)
             .await?;
         }
-        tx.commit().await?;
-        self.get_experiment(&id).await
+        Ok(id)
     }
 
     pub async fn get_experiment(&self, id: &str) -> Result<ExperimentRow> {

@@ -32,8 +32,37 @@ pub async fn compare(
             "ids: give experiment ids separated by commas, e.g. /compare?ids=exp_a,exp_b",
         ));
     }
-    let mut b = String::from(
-        "<h1>Comparison</h1><table><tr><th class=l>experiment</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>σ(θ)</th><th>bad</th><th>policy updates</th><th>steps during learning</th></tr>",
+    Ok(page("compare", Live::No, &render(&app, "<h1>Comparison</h1>", &ids).await?))
+}
+
+/// `/sweeps/{id}`: a sweep's children side by side.
+pub async fn sweep(
+    AxState(app): AxState<Arc<App>>,
+    axum::extract::Path(id): axum::extract::Path<String>,
+) -> Result<Html<String>> {
+    let sweep = app.store.get_sweep(&id).await?;
+    let ids: Vec<&str> = sweep.experiments.iter().map(|e| e.id.as_str()).collect();
+    let done = sweep.experiments.iter().filter(|e| e.state.is_final()).count();
+    let heading = format!(
+        "<h1>Sweep {}</h1><p>{} · {done}/{} experiments finished · <a href=\"/v1/sweeps/{}\">JSON</a></p>",
+        escape(sweep.name.as_deref().unwrap_or(&sweep.id)),
+        escape(&sweep.id),
+        ids.len(),
+        escape(&sweep.id)
+    );
+    let live = if done < ids.len() { Live::WhileRunning } else { Live::No };
+    Ok(page(
+        &format!("sweep {}", sweep.name.as_deref().unwrap_or(&sweep.id)),
+        live,
+        &render(&app, &heading, &ids).await?,
+    ))
+}
+
+/// The comparison table and overlaid curves of `ids`, under `heading`.
+async fn render(app: &App, heading: &str, ids: &[&str]) -> Result<String> {
+    let mut b = String::from(heading);
+    b.push_str(
+        "<table id=comparison><tr><th class=l>experiment</th><th class=l>state</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>σ(θ)</th><th>bad</th><th>policy updates</th><th>steps during learning</th></tr>",
     );
     let colours = ["#3a7", "#37a", "#a37", "#a73", "#7a3", "#73a"];
     let mut svg =
@@ -49,7 +78,7 @@ pub async fn compare(
         let colour = colours[k % colours.len()];
         let _ = write!(
             b,
-            "<tr><td class=l><a href=\"/experiments/{id}\" style=\"color:{colour}\">{name}</a></td><td class=l>{map}</td><td>{agents}</td><td class=l>{reward}</td>\
+            "<tr><td class=l><a href=\"/experiments/{id}\" style=\"color:{colour}\">{name}</a></td><td class=l>{state}</td><td class=l>{map}</td><td>{agents}</td><td class=l>{reward}</td>\
              <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             num(&s["mean_steps"], 4),
             num(pct, 1),
@@ -59,6 +88,7 @@ pub async fn compare(
             num(&s["mean_steps_during_learning"], 0),
             id = escape(&r.id),
             name = escape(r.name.as_deref().unwrap_or(&r.id)),
+            state = r.state.as_str(),
             map = escape(&map_label(&r.spec)),
             agents = r.spec["agents"],
             reward = escape(r.spec["reward"].as_str().unwrap_or("")),
@@ -76,5 +106,5 @@ pub async fn compare(
         "</svg><p>steps per episode (log scale, 1 to 1000) against the share of each experiment's policy updates: \
          each experiment's mean over its runs, with the band from their min to max</p>",
     );
-    Ok(page("compare", Live::No, &b))
+    Ok(b)
 }

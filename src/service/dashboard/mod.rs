@@ -9,7 +9,7 @@ mod experiment;
 mod replay;
 mod submit;
 
-pub use compare::compare;
+pub use compare::{compare, sweep};
 pub use experiment::{cancel, curve_fragment, experiment};
 pub use replay::replay;
 pub use submit::{submit, submit_form};
@@ -131,12 +131,16 @@ pub async fn list(
         let _ = write!(
             body,
             "<tr id=\"row-{id}\"><td><input type=checkbox name=id value=\"{id}\"></td>\
-             <td class=l><a href=\"/experiments/{id}\">{name}</a></td><td class=l>{state}</td>\
+             <td class=l><a href=\"/experiments/{id}\">{name}</a>{sweep}</td><td class=l>{state}</td>\
              <td data-value=\"{p:.4}\"><span class=bar title=\"{w:.1} %\"><span style=\"width:{w:.0}%\"></span></span></td>\
              <td class=l>{map}</td><td>{agents}</td><td class=l>{reward}</td><td>{steps}</td><td>{pct}</td>\
              <td>{bad}</td><td class=l>{age}</td></tr>",
             id = escape(&r.id),
             name = escape(r.name.as_deref().unwrap_or(&r.id)),
+            sweep = r.sweep_id.as_deref().map_or(String::new(), |s| format!(
+                " <a href=\"/sweeps/{0}\" title=\"its sweep\">(sweep)</a>",
+                escape(s)
+            )),
             state = r.state.as_str(),
             p = r.progress,
             w = 100.0 * r.progress,
