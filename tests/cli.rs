@@ -104,6 +104,11 @@ fn examples_match_the_reproduce_plan() {
         .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
     {
         let text = std::fs::read_to_string(entry.path()).expect("read example");
+        let doc: serde_json::Value = serde_json::from_str(&text).expect("example JSON");
+        if let Some(children) = sweep::engine::sweep::expand(&doc).expect("example sweep") {
+            assert!(children.len() > 1, "{}", entry.path().display());
+            continue;
+        }
         let exp = Experiment::from_json(&text).unwrap_or_else(|e| panic!("{}: {e}", entry.path().display()));
         examples.push(exp);
     }
@@ -111,4 +116,38 @@ fn examples_match_the_reproduce_plan() {
         let found = examples.iter().find(|e| e.name == row.experiment.name);
         assert_eq!(found, Some(&row.experiment), "example for {:?}", row.experiment.name);
     }
+}
+
+/// `sweep train` on a sweep trains every child and reports each, and a
+/// generated map beyond the exact solver is reported against its lower bound.
+#[test]
+fn train_runs_sweeps_and_bounds_generated_maps() {
+    let dir = std::env::temp_dir().join(format!("sweep-cli-sweep-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("sweep.json");
+    std::fs::write(
+        &path,
+        r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {"method": "adam", "max_updates": 20},
+            "sweep": {"grid": {"sensor_window": [0, 1], "reward": ["local"]}}}"#,
+    )
+    .unwrap();
+    let doc = json(&["train", path.to_str().unwrap(), "--json"]);
+    let children = doc["children"].as_array().unwrap();
+    assert_eq!(children.len(), 2);
+    assert_eq!(children[1]["label"], "reward=\"local\", sensor_window=1");
+    assert_eq!(children[1]["report"]["experiment"]["sensor_window"], 1);
+
+    let big = dir.join("big.json");
+    std::fs::write(
+        &big,
+        r#"{"map": {"generate": {"width": 20, "height": 20, "blobs": 6, "seed": 3}}, "runs": 1, "evaluation_episodes": 5,
+            "max_episode_steps": 400, "optimizer": {"method": "adam", "max_updates": 3}}"#,
+    )
+    .unwrap();
+    let doc = json(&["train", big.to_str().unwrap(), "--json"]);
+    assert!(doc["optimal_average_steps"].is_null());
+    let bound = doc["lower_bound_average_steps"].as_f64().unwrap();
+    assert!(bound > 10.0, "{bound}");
+    assert!(doc["summary"]["percent_above_lower_bound"].is_number(), "{}", doc["summary"]);
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,8 +1,8 @@
 //! Sweeps: one spec with a `sweep` field becomes several experiments.
 //!
 //! `"sweep": {"grid": {"beta": [0.9, 0.95], "optimizer.learning_rate": [0.01, 0.03]}}`
-//! takes every combination (in the order the fields are written, the last
-//! varying fastest); `"sweep": {"random": {"samples": 6, "seed": 1, "fields":
+//! takes every combination (fields in alphabetical order of their paths, the
+//! last varying fastest); `"sweep": {"random": {"samples": 6, "seed": 1, "fields":
 //! {...}}}` draws each field's value uniformly from its list, per child. Any
 //! spec field can be swept, by its dotted path; each child is validated like
 //! any spec and named `<name> [field=value, ...]`.
@@ -26,7 +26,7 @@ pub struct Child {
     pub experiment: Experiment,
 }
 
-/// The fields and their value lists, in the order written.
+/// The fields and their value lists, by path (JSON objects are sorted).
 fn fields(obj: &Map<String, Value>, at: &str) -> Result<Vec<(String, Vec<Value>)>, SpecError> {
     if obj.is_empty() {
         return Err(err(at, "{}", "must name at least one field to sweep"));

@@ -40,6 +40,16 @@ const FIELDS: &[Field] = &[
     Field { path: "steps_per_estimate", label: "steps per estimate", choices: &[], number: true },
     Field { path: "runs", label: "runs", choices: &[], number: true },
     Field { path: "seed", label: "seed", choices: &[], number: true },
+    Field {
+        path: "baseline",
+        label: "baseline",
+        choices: &["", "none", "previous", "current", "filtered", "per_step"],
+        number: false,
+    },
+    Field { path: "sensor_window", label: "sensor window radius", choices: &[], number: true },
+    Field { path: "optimizer.method", label: "optimizer", choices: &["", "conjpomdp", "adam"], number: false },
+    Field { path: "optimizer.learning_rate", label: "Adam learning rate", choices: &[], number: true },
+    Field { path: "optimizer.rollouts", label: "rollouts per estimate", choices: &[], number: true },
     Field { path: "optimizer.max_updates", label: "max policy updates", choices: &[], number: true },
     Field { path: "policy_channel", label: "policy channel", choices: &[], number: false },
 ];
