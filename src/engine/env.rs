@@ -43,11 +43,14 @@ pub struct Rewards {
     pub search: f64,
     /// The end of the episode.
     pub terminal: f64,
+    /// Beyond the thesis: added to each agent that ends a step on the same
+    /// cell as another (0 = off, the thesis's).
+    pub collision: f64,
 }
 
 impl Default for Rewards {
     fn default() -> Self {
-        Rewards { step: -0.1, off_map: -1.0, search: 0.8, terminal: 5.0 }
+        Rewards { step: -0.1, off_map: -1.0, search: 0.8, terminal: 5.0, collision: 0.0 }
     }
 }
 
@@ -182,6 +185,13 @@ impl EnvState {
                 }
             }
         }
+        if r.collision != 0.0 {
+            for i in 0..n {
+                if (0..n).any(|j| j != i && self.positions[j] == self.positions[i]) {
+                    rewards[i] += r.collision;
+                }
+            }
+        }
         self.steps += 1;
         let done = self.remaining == 0;
         match world.scheme {
@@ -309,6 +319,20 @@ mod tests {
                 assert!((got - expected).abs() < 1e-12, "{rows:?} agent {i}: {got} vs {expected}");
             }
         }
+    }
+
+    #[test]
+    fn collisions_cost_both_agents_when_asked() {
+        let map = Map::parse("...\n...\n..#").expect("map");
+        let rewards = Rewards { collision: -0.5, ..Rewards::default() };
+        let w = World::new(map, 2, rewards, RewardScheme::Local);
+        let mut s = EnvState::new(&w);
+        s.reset_at(&w, &[0, 2]);
+        let mut r = [0.0; 2];
+        s.step(&w, &[3, 1], &mut r); // both onto cell 1
+        assert_eq!(r, [-0.6, -0.6]);
+        s.step(&w, &[1, 3], &mut r); // apart again
+        assert_eq!(r, [-0.1, -0.1]);
     }
 
     #[test]

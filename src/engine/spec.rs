@@ -331,6 +331,7 @@ impl ExperimentSpec {
             ("rewards.off_map", rewards.off_map),
             ("rewards.search", rewards.search),
             ("rewards.terminal", rewards.terminal),
+            ("rewards.collision", rewards.collision),
         ] {
             check_finite(field, v)?;
             if v.abs() > 1e6 {
