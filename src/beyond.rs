@@ -22,6 +22,9 @@ pub const RECOMMENDED: [(&str, usize, &str); 6] = [
     ("thesis-8x8", 2, include_str!("../examples/beyond/8x8-2.json")),
 ];
 
+/// A policy trained with mixed team sizes, for the generalisation table.
+pub const MIXED: &str = include_str!("../examples/beyond/8x8-mixed.json");
+
 /// Team sizes the two-robot 8x8 policy is evaluated with.
 pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
 
@@ -57,13 +60,21 @@ pub struct GeneraliseRow {
     pub capped_episodes: usize,
 }
 
+/// One trained policy evaluated with several team sizes.
+#[derive(Clone, Debug, Serialize)]
+pub struct GeneraliseSet {
+    pub trained_with: Vec<usize>,
+    pub wall_seconds: f64,
+    pub rows: Vec<GeneraliseRow>,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct BeyondReport {
     pub quick: bool,
     pub threads: usize,
     pub rows: Vec<BeyondRow>,
     pub generalisation_map: &'static str,
-    pub generalisation: Vec<GeneraliseRow>,
+    pub generalisation: Vec<GeneraliseSet>,
 }
 
 fn recommended(map: &str, agents: usize, text: &str, quick: bool) -> Experiment {
@@ -126,14 +137,30 @@ pub fn run(plan: &[BeyondPlan], threads: usize, hooks: &dyn RunHooks) -> BeyondR
             two_robot_8x8 = Some((p.experiment.clone(), runs));
         }
     }
-    let generalisation = two_robot_8x8.map(|(e, runs)| generalise(&e, &runs, threads)).unwrap_or_default();
-    BeyondReport {
-        quick: plan.first().is_some_and(|p| p.experiment.runs < 10),
-        threads,
-        rows,
-        generalisation_map: "thesis-8x8",
-        generalisation,
+    let quick = plan.first().is_some_and(|p| p.experiment.runs < 10);
+    let mut generalisation = Vec::new();
+    if let Some((e, runs)) = two_robot_8x8 {
+        let wall = rows.iter().find(|r| r.map == "thesis-8x8" && r.agents == 2).map_or(0.0, |r| r.wall_seconds);
+        generalisation.push(GeneraliseSet {
+            trained_with: vec![2],
+            wall_seconds: wall,
+            rows: generalise(&e, &runs, threads),
+        });
     }
+    // The same task trained with teams of 1, 2 and 4, one per rollout.
+    let started = Instant::now();
+    let mixed = recommended("thesis-8x8", 2, MIXED, quick);
+    let problem = mixed.problem();
+    let mut runs: Vec<RunOutcome> =
+        parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, &mixed, i, hooks));
+    experiment::summarise(&mut runs, &mixed, &experiment::optima(&mixed));
+    let wall_seconds = started.elapsed().as_secs_f64();
+    generalisation.push(GeneraliseSet {
+        trained_with: mixed.train_agents.clone(),
+        wall_seconds,
+        rows: generalise(&mixed, &runs, threads),
+    });
+    BeyondReport { quick, threads, rows, generalisation_map: "thesis-8x8", generalisation }
 }
 
 /// Each good run's policy with 1, 2, 4 and 8 robots, same evaluation seeds.

@@ -123,6 +123,25 @@ fn batched_rollouts_do_not_depend_on_threads() {
     }
 }
 
+/// Mixed team sizes in training: the same run whatever the thread count,
+/// and different from training with one size only.
+#[test]
+fn mixed_teams_train_deterministically() {
+    let exp = experiment(
+        r#"{"map": "thesis-3x3", "agents": 2, "observe_others": "density", "train_agents": [1, 2, 3], "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 15}}"#,
+    );
+    let problem = exp.problem();
+    let teams = exp.team_problems();
+    assert_eq!(teams.iter().map(|p| p.world.agents).collect::<Vec<_>>(), vec![1, 2, 3]);
+    let mut one = Trainer::new(&problem, exp.optimizer, 2).with_teams(&teams);
+    let mut three = Trainer::new(&problem, exp.optimizer, 2).with_teams(&teams).with_threads(3);
+    assert_eq!(run_to_end(&mut one), run_to_end(&mut three));
+    assert_eq!(one.state(), three.state());
+    let mut plain = Trainer::new(&problem, exp.optimizer, 2);
+    run_to_end(&mut plain);
+    assert_ne!(plain.state().theta, one.state().theta);
+}
+
 /// The per-episode-step baseline removes variance the constant one leaves:
 /// the spread of 40 estimates at one theta, same seeds for both.
 #[test]

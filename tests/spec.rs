@@ -44,6 +44,17 @@ fn every_rule_names_field_value_and_rule() {
         (r##"{"map": {"generate": {"width": 8, "height": 8, "seed": -1}}}"##, "map.generate.seed", "non-negative"),
         (r##"{"map": {"generate": 3}}"##, "map.generate", "must be an object"),
         (r##"{"map": "thesis-3x3", "sensor_window": 16}"##, "sensor_window", "between 0 and 15"),
+        (r##"{"map": "thesis-3x3", "agents": 2, "train_agents": [1, 2]}"##, "train_agents", "needs observe_others"),
+        (
+            r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [1, 2]}"##,
+            "optimizer.rollouts",
+            "at least the number of train_agents",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [9]}"##,
+            "train_agents[0]",
+            "between 1 and 8",
+        ),
         (r##"{"map": "thesis-3x3", "optimizer": {"method": "sgd"}}"##, "optimizer.method", "unknown variant"),
         (r##"{"map": "thesis-3x3", "optimizer": {"rollouts": 0}}"##, "optimizer.rollouts", "between 1 and 256"),
         (r##"{"map": "thesis-3x3", "optimizer": {"learning_rate": 0}}"##, "optimizer.learning_rate", "above 0"),

@@ -153,10 +153,14 @@ pub fn beyond(report: &crate::beyond::BeyondReport) -> String {
         "\n% is from optimal for one robot and of the optimal single robot's steps for two; \
          % 2-opt is of the exact two-robot optimum."
     );
-    if !report.generalisation.is_empty() {
-        let _ = writeln!(out, "\nThe two-robot {} policy with other team sizes:", report.generalisation_map);
+    for set in &report.generalisation {
+        let _ = writeln!(
+            out,
+            "\nThe {} policy trained with {:?} robots ({:.0} s), with other team sizes:",
+            report.generalisation_map, set.trained_with, set.wall_seconds
+        );
         let _ = writeln!(out, "{:>6} {:>9} {:>15} {:>8}", "robots", "s(theta)", "% of single", "capped");
-        for g in &report.generalisation {
+        for g in &set.rows {
             let _ = writeln!(
                 out,
                 "{:>6} {:>9.4} {:>15.1} {:>8}",

@@ -45,9 +45,13 @@ impl Batch {
     /// estimate into `out`. `constant` is the baseline value for the
     /// baselines the caller tracks (none, previous, filtered); `current` and
     /// `per_step` are measured here over the whole batch.
+    /// Rollout r simulates `teams[r % teams.len()]` (team sizes that share
+    /// the network's shape), or `problem` when `teams` is empty.
+    #[allow(clippy::too_many_arguments)] // one estimate's inputs; no natural grouping
     pub fn estimate(
         &mut self,
         problem: &Problem,
+        teams: &[Problem],
         theta: &[f64],
         seeds: &[u64],
         constant: f64,
@@ -55,9 +59,16 @@ impl Batch {
         out: &mut [f64],
     ) -> EstimateStats {
         self.rollouts.resize_with(seeds.len(), Rollout::default);
-        let mut work: Vec<(&mut Rollout, u64)> = self.rollouts.iter_mut().zip(seeds.iter().copied()).collect();
-        for_each(&mut work, threads, |(r, seed)| {
-            r.stats = r.record.simulate(problem, theta, &mut Rng::new(*seed, ROLLOUT_STREAM));
+        let problem_of = |r: usize| if teams.is_empty() { problem } else { &teams[r % teams.len()] };
+        let mut work: Vec<(&mut Rollout, u64, &Problem)> = self
+            .rollouts
+            .iter_mut()
+            .zip(seeds.iter().copied())
+            .enumerate()
+            .map(|(i, (r, s))| (r, s, problem_of(i)))
+            .collect();
+        for_each(&mut work, threads, |(r, seed, p)| {
+            r.stats = r.record.simulate(p, theta, &mut Rng::new(*seed, ROLLOUT_STREAM));
         });
         let rows: usize = self.rollouts.iter().map(|r| r.record.rows()).sum();
         let mut pooled = EstimateStats::default();
@@ -82,9 +93,11 @@ impl Batch {
             Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(constant),
         };
         let k = out.len();
-        for_each(&mut self.rollouts, threads, |r| {
+        let mut work: Vec<(&mut Rollout, &Problem)> =
+            self.rollouts.iter_mut().enumerate().map(|(i, r)| (r, problem_of(i))).collect();
+        for_each(&mut work, threads, |(r, p)| {
             r.grad.resize(k, 0.0);
-            fast_estimate(problem, theta, &mut r.record, offset, &mut r.grad);
+            fast_estimate(p, theta, &mut r.record, offset, &mut r.grad);
         });
         out.fill(0.0);
         for r in &self.rollouts {

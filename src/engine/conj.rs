@@ -183,6 +183,8 @@ pub struct Trainer<'p> {
     state: TrainingState,
     record: Record,
     batch: Batch,
+    /// Team sizes trained on, one per rollout in turn (empty: `problem`'s).
+    teams: &'p [Problem],
     /// Threads for a batch's rollouts (results do not depend on it).
     threads: usize,
     trial: Vec<f64>,
@@ -221,10 +223,18 @@ impl<'p> Trainer<'p> {
             state,
             record: Record::default(),
             batch: Batch::default(),
+            teams: &[],
             threads: 1,
             trial: vec![0.0; k],
             delta: vec![0.0; k],
         }
+    }
+
+    /// Trains on these team sizes (problems of one shape), rollout r on
+    /// `teams[r % len]`; evaluation stays with the problem's own team.
+    pub fn with_teams(mut self, teams: &'p [Problem]) -> Trainer<'p> {
+        self.teams = teams;
+        self
     }
 
     /// Spreads each batch of rollouts over `threads` threads.
@@ -287,7 +297,7 @@ impl<'p> Trainer<'p> {
             stats
         } else {
             let seeds: Vec<u64> = (0..self.settings.rollouts).map(|_| self.state.rng.next_u64()).collect();
-            self.batch.estimate(self.problem, theta, &seeds, tracked, self.threads, out)
+            self.batch.estimate(self.problem, self.teams, theta, &seeds, tracked, self.threads, out)
         };
         self.state.previous_baseline = stats.mean_return_to_go;
         self.state.filtered_baseline = Some(match self.state.filtered_baseline {

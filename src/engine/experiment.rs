@@ -154,7 +154,8 @@ pub fn finish_run(
 
 /// Trains and evaluates run `index` of an experiment from scratch.
 pub fn train_run(problem: &Problem, experiment: &Experiment, index: usize, hooks: &dyn RunHooks) -> RunOutcome {
-    let mut trainer = Trainer::new(problem, experiment.optimizer, experiment.run_seed(index));
+    let teams = experiment.team_problems();
+    let mut trainer = Trainer::new(problem, experiment.optimizer, experiment.run_seed(index)).with_teams(&teams);
     let mut curve = Vec::new();
     trainer.run(
         |p| {

@@ -59,6 +59,8 @@ pub struct ExperimentSpec {
     pub sensor_layers: Option<Vec<usize>>,
     /// Radius of the egocentric window of raw cells (0 = none, the thesis's).
     pub sensor_window: Option<usize>,
+    /// Team sizes to train on, one per rollout in turn (default: `agents`).
+    pub train_agents: Option<Vec<usize>>,
     pub steps_per_estimate: Option<usize>,
     pub episodes: Option<EpisodeMode>,
     pub baseline: Option<Baseline>,
@@ -132,6 +134,10 @@ pub struct Experiment {
     /// appended to the observation; 0 (the default) = none.
     #[serde(default)]
     pub sensor_window: usize,
+    /// Beyond the thesis: team sizes trained on, rollout r on entry
+    /// r % len; empty = `agents` only. Evaluation uses `agents`.
+    #[serde(default)]
+    pub train_agents: Vec<usize>,
     /// Default: 100 for one agent; 100/200/400 by size for more.
     pub steps_per_estimate: usize,
     pub episodes: EpisodeMode,
@@ -350,6 +356,32 @@ impl ExperimentSpec {
         let max_updates = check_range("optimizer.max_updates", opt.max_updates.unwrap_or(10_000), 1, 1_000_000)?;
         let line_search_tries = check_range("optimizer.line_search_tries", opt.line_search_tries.unwrap_or(4), 1, 30)?;
         let rollouts = check_range("optimizer.rollouts", opt.rollouts.unwrap_or(1), 1, 256)?;
+        let train_agents = self.train_agents.clone().unwrap_or_default();
+        if !train_agents.is_empty() {
+            if train_agents.len() > 8 {
+                return Err(err("train_agents", format!("{train_agents:?}"), "must hold at most 8 team sizes"));
+            }
+            for (i, &n) in train_agents.iter().enumerate() {
+                check_range(&format!("train_agents[{i}]"), n, 1, MAX_AGENTS)?;
+            }
+            if observe_others == ObserveOthers::Relative {
+                return Err(err(
+                    "train_agents",
+                    format!("{train_agents:?}"),
+                    "needs observe_others \"density\" or \"none\": with \"relative\" the inputs change with the team size",
+                ));
+            }
+            if rollouts < train_agents.len() {
+                return Err(err(
+                    "optimizer.rollouts",
+                    rollouts,
+                    format!(
+                        "must be at least the number of train_agents ({}): one rollout per team size",
+                        train_agents.len()
+                    ),
+                ));
+            }
+        }
         let learning_rate = check_finite("optimizer.learning_rate", opt.learning_rate.unwrap_or(0.01))?;
         if learning_rate <= 0.0 || learning_rate > 10.0 {
             return Err(err("optimizer.learning_rate", learning_rate, "must be above 0 and at most 10"));
@@ -410,6 +442,7 @@ impl ExperimentSpec {
             hidden,
             sensor_layers,
             sensor_window,
+            train_agents,
             steps_per_estimate,
             episodes: self.episodes.unwrap_or(EpisodeMode::Repeating),
             baseline: self.baseline.unwrap_or(Baseline::None),
@@ -475,6 +508,19 @@ impl Experiment {
     /// robots may ask for others).
     pub fn sensor_for_grid(&self, w: usize, h: usize, agents: usize) -> Sensor {
         Sensor::for_grid(w, h, &self.sensor_layers, self.observe_others, agents).with_window(self.sensor_window)
+    }
+
+    /// The problems of `train_agents` (empty when training uses `agents` only).
+    pub fn team_problems(&self) -> Vec<Problem> {
+        self.train_agents
+            .iter()
+            .map(|&n| {
+                let mut other = self.clone();
+                other.agents = n;
+                other.train_agents.clear();
+                other.problem()
+            })
+            .collect()
     }
 
     /// Builds the immutable problem (sensor tables etc.).

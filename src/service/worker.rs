@@ -63,15 +63,16 @@ fn train_blocking(
 ) {
     let exp = &claim.experiment;
     let problem = exp.problem();
+    let teams = exp.team_problems();
     let mut trainer = match checkpoint {
         Some(bytes) => match Trainer::from_bytes(&problem, exp.optimizer, &bytes) {
-            Ok(t) => t,
+            Ok(t) => t.with_teams(&teams),
             Err(e) => {
                 let _ = tx.blocking_send(Report::Failed(format!("cannot resume run {}: {e}", claim.run_index)));
                 return;
             }
         },
-        None => Trainer::new(&problem, exp.optimizer, exp.run_seed(claim.run_index)),
+        None => Trainer::new(&problem, exp.optimizer, exp.run_seed(claim.run_index)).with_teams(&teams),
     };
     loop {
         if stop.load(Ordering::Relaxed) {
