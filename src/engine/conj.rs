@@ -281,7 +281,7 @@ impl<'p> Trainer<'p> {
             Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
             Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
         };
-        let stats = if self.settings.rollouts <= 1 {
+        let stats = if self.settings.rollouts <= 1 && self.teams.is_empty() {
             // One simulation on the run's own generator (the thesis's setting).
             let stats = self.record.simulate(self.problem, theta, &mut self.state.rng);
             let per_step;
@@ -296,7 +296,8 @@ impl<'p> Trainer<'p> {
             fast_estimate(self.problem, theta, &mut self.record, offset, out);
             stats
         } else {
-            let seeds: Vec<u64> = (0..self.settings.rollouts).map(|_| self.state.rng.next_u64()).collect();
+            let rollouts = self.settings.rollouts.max(self.teams.len());
+            let seeds: Vec<u64> = (0..rollouts).map(|_| self.state.rng.next_u64()).collect();
             self.batch.estimate(self.problem, self.teams, theta, &seeds, tracked, self.threads, out)
         };
         self.state.previous_baseline = stats.mean_return_to_go;

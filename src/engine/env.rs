@@ -223,6 +223,11 @@ impl EnvState {
                     if sole {
                         rewards[i] += r.search + if done { r.terminal } else { 0.0 };
                     }
+                    // Sharing a cell with exactly one other: without i, that
+                    // other would not have paid its collision penalty either.
+                    if r.collision != 0.0 && (0..n).filter(|&j| self.positions[j] == cell).count() == 2 {
+                        rewards[i] += r.collision;
+                    }
                 }
             }
             RewardScheme::Global => {
@@ -285,12 +290,13 @@ mod tests {
     /// left out (its start cell stays searched, as it was before the step).
     #[test]
     fn difference_rewards_are_the_team_reward_minus_the_counterfactual() {
+        let rewards = Rewards { collision: -0.5, ..Rewards::default() };
         let team = |map: &Map, starts: &[usize], actions: &[usize], skip: Option<usize>| -> f64 {
-            let full = World::new(map.clone(), starts.len(), Rewards::default(), RewardScheme::Global);
+            let full = World::new(map.clone(), starts.len(), rewards, RewardScheme::Global);
             let mut before = EnvState::new(&full);
             before.reset_at(&full, starts);
             let keep: Vec<usize> = (0..starts.len()).filter(|&i| Some(i) != skip).collect();
-            let w = World::new(map.clone(), keep.len(), Rewards::default(), RewardScheme::Global);
+            let w = World::new(map.clone(), keep.len(), rewards, RewardScheme::Global);
             let mut s = EnvState::new(&w);
             s.reset_at(&w, &keep.iter().map(|&i| starts[i]).collect::<Vec<_>>());
             s.values.clone_from(&before.values);
@@ -308,7 +314,7 @@ mod tests {
             ("#..\n...\n...", [2, 6], [0, 3]),           // agent 0 off the grid
         ] {
             let map = Map::parse(rows).expect("map");
-            let w = World::new(map.clone(), 2, Rewards::default(), RewardScheme::Difference);
+            let w = World::new(map.clone(), 2, rewards, RewardScheme::Difference);
             let mut s = EnvState::new(&w);
             s.reset_at(&w, &starts);
             let mut r = [0.0; 2];

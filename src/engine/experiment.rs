@@ -216,7 +216,10 @@ pub fn optima(experiment: &Experiment) -> Optima {
     let map = experiment.map();
     let single = optimal::single_agent_average(&map).ok().map(|a| a.value());
     let two = if experiment.agents == 2 { optimal::two_agent_average(&map).ok().map(|a| a.value()) } else { None };
-    let single_lower_bound = single.is_none().then(|| generate::single_agent_lower_bound_average(&map));
+    // Prim's O(targets^2) per start cell: skipped beyond a budget of about a second.
+    let targets = map.target_count() as u64 + 1;
+    let affordable = (map.cells() as u64).saturating_mul(targets * targets) <= generate::LOWER_BOUND_BUDGET;
+    let single_lower_bound = (single.is_none() && affordable).then(|| generate::single_agent_lower_bound_average(&map));
     Optima { single, two, single_lower_bound }
 }
 

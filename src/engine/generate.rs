@@ -7,6 +7,10 @@ use serde::{Deserialize, Serialize};
 use super::map::Map;
 use super::rng::Rng;
 
+/// Work (cells x targets^2) up to which the lower bound is computed: about
+/// a second on one core; every generated map (32x32) fits.
+pub const LOWER_BOUND_BUDGET: u64 = 1 << 30;
+
 /// The largest generated side.
 pub const MAX_GENERATED_SIDE: usize = 32;
 

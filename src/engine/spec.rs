@@ -152,6 +152,10 @@ pub struct Experiment {
     pub initial_weight_range: f64,
 }
 
+/// Mixed-team training builds one problem per team size; its sensor tables
+/// grow with cells squared, so it is limited to maps up to 32x32.
+pub const MAX_TRAIN_AGENTS_CELLS: usize = 1024;
+
 /// The most agents a spec (and an Act request) may have.
 pub const MAX_AGENTS: usize = 8;
 /// Upper bound on one gradient estimate's record (keeps a spec from asking
@@ -371,6 +375,15 @@ impl ExperimentSpec {
                     "needs observe_others \"density\" or \"none\": with \"relative\" the inputs change with the team size",
                 ));
             }
+            if map.cells() > MAX_TRAIN_AGENTS_CELLS {
+                return Err(err(
+                    "train_agents",
+                    format!("{train_agents:?}"),
+                    format!(
+                        "is available on maps of at most {MAX_TRAIN_AGENTS_CELLS} cells (each team size builds its own sensor tables)"
+                    ),
+                ));
+            }
             if rollouts < train_agents.len() {
                 return Err(err(
                     "optimizer.rollouts",
@@ -402,8 +415,10 @@ impl ExperimentSpec {
             check_range("evaluation_episodes", self.evaluation_episodes.unwrap_or(1000), 1, 100_000)?;
         let max_episode_steps =
             check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * map.cells()), 1, 1_000_000)?;
+        // Every rollout may hold the largest team trained on.
+        let largest_team = train_agents.iter().copied().max().unwrap_or(agents).max(agents);
         let record_bytes = steps_per_estimate
-            .saturating_mul(agents)
+            .saturating_mul(largest_team)
             .saturating_mul(input_len(sensor_layers.len(), observe_others, agents, sensor_window) + 2 * hidden + 10)
             .saturating_mul(8)
             .saturating_mul(rollouts);

@@ -12,6 +12,9 @@ use super::{Live, curve, escape, map_label, num, page};
 use crate::service::app::App;
 use crate::service::error::{Result, ServiceError};
 
+/// Experiments whose curves a comparison draws (the table lists all).
+const MAX_CURVES: usize = 12;
+
 /// `/compare?ids=a,b,...`: a Table 5.2-like comparison and overlaid curves.
 pub async fn compare(
     AxState(app): AxState<Arc<App>>,
@@ -95,6 +98,10 @@ async fn render(app: &App, heading: &str, ids: &[&str]) -> Result<String> {
         );
         // Each experiment's mean over runs and band, against the share of its
         // own policy updates, on a shared log scale of raw steps per episode.
+        // Curves only for the first few: a big sweep's table stays cheap.
+        if k >= MAX_CURVES {
+            continue;
+        }
         let runs = app.store.curve(id, curve::points_per_run(r.runs_total)).await?;
         let max_update = runs.iter().filter_map(|(_, p)| p.last().map(|q| q.update)).max().unwrap_or(1) as f64;
         let y = |v: f64| curve::HEIGHT - (v.max(1.0).log10() / 3.0).min(1.0) * curve::HEIGHT;
