@@ -8,6 +8,20 @@ mod common;
 use common::{start, watch_to_end};
 use serde_json::Value;
 
+/// Submits a spec over REST and returns the new experiment's id.
+async fn submit(http: &str, spec: &str) -> String {
+    let created: Value = reqwest::Client::new()
+        .post(format!("{http}/v1/experiments"))
+        .body(spec.to_string())
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    created["id"].as_str().unwrap().to_string()
+}
+
 async fn text(url: &str) -> (u16, String) {
     let r = reqwest::get(url).await.unwrap();
     (r.status().as_u16(), r.text().await.unwrap())
@@ -17,16 +31,7 @@ async fn text(url: &str) -> (u16, String) {
 async fn pages_show_the_api_numbers_and_escape_user_text() {
     let server = start("dash", 2).await;
     let spec = r#"{"name": "<script>alert(1)</script>", "map": "thesis-3x3", "runs": 2, "evaluation_episodes": 50, "optimizer": {"max_updates": 40}}"#;
-    let created: Value = reqwest::Client::new()
-        .post(format!("{}/v1/experiments", server.http))
-        .body(spec)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = created["id"].as_str().unwrap().to_string();
+    let id = submit(&server.http, spec).await;
     assert_eq!(watch_to_end(&server, &id).await.state_name, "succeeded");
     let summary: Value =
         reqwest::get(format!("{}/v1/experiments/{id}/evaluation", server.http)).await.unwrap().json().await.unwrap();
@@ -108,16 +113,7 @@ async fn submit_form_shows_field_errors_and_compare_lists_both() {
 async fn events_stream_progress_until_the_end() {
     let server = start("sse", 1).await;
     let spec = r#"{"name": "live", "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 300, "gradient_tolerance": 0}}"#;
-    let created: Value = reqwest::Client::new()
-        .post(format!("{}/v1/experiments", server.http))
-        .body(spec)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = created["id"].as_str().unwrap().to_string();
+    let id = submit(&server.http, spec).await;
     let mut feed = reqwest::get(format!("{}/v1/experiments/{id}/events", server.http)).await.unwrap();
     assert_eq!(feed.status(), 200);
     assert_eq!(feed.headers()["content-type"], "text/event-stream");

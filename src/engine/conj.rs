@@ -409,16 +409,7 @@ impl<'p> Trainer<'p> {
             *v = BETA2 * *v + (1.0 - BETA2) * g * g;
             *th += lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
         }
-        self.state.updates += 1;
-        self.note_reward(stats.mean_reward);
-        Some(CurvePoint {
-            update: self.state.updates,
-            mean_steps: stats.mean_episode_steps(),
-            mean_reward: stats.mean_reward,
-            gradient_norm_sq: delta_norm,
-            steps_during_learning: self.state.steps_during_learning,
-            step_size: lr,
-        })
+        Some(self.finish_update(&stats, delta_norm, lr))
     }
 
     /// One CONJPOMDP iteration.
@@ -452,16 +443,21 @@ impl<'p> Trainer<'p> {
             self.state.direction.copy_from_slice(&self.delta);
         }
         self.state.gradient.copy_from_slice(&self.delta);
+        Some(self.finish_update(&stats, delta_norm, step))
+    }
+
+    /// Counts the update, feeds the convergence test, and reports it.
+    fn finish_update(&mut self, stats: &EstimateStats, gradient_norm_sq: f64, step_size: f64) -> CurvePoint {
         self.state.updates += 1;
         self.note_reward(stats.mean_reward);
-        Some(CurvePoint {
+        CurvePoint {
             update: self.state.updates,
             mean_steps: stats.mean_episode_steps(),
             mean_reward: stats.mean_reward,
-            gradient_norm_sq: delta_norm,
+            gradient_norm_sq,
             steps_during_learning: self.state.steps_during_learning,
-            step_size: step,
-        })
+            step_size,
+        }
     }
 
     fn note_reward(&mut self, reward: f64) {
