@@ -48,7 +48,7 @@ fn benches(c: &mut Criterion) {
     g.bench_function("GPOMDP estimate, T=100, fast form", |b| {
         b.iter(|| {
             record.simulate(&problem, &theta, &mut rng);
-            fast_estimate(&problem, &theta, &mut record, Offset::Constant(0.0), &mut grad);
+            fast_estimate(&problem, &theta, &mut record, Offset::Constant(0.0), 0.0, &mut grad);
         })
     });
     g.bench_function("GPOMDP estimate, T=100, trace form", |b| {
@@ -68,7 +68,7 @@ fn benches(c: &mut Criterion) {
     g.bench_function("GPOMDP estimate, T=400, fast form", |b| {
         b.iter(|| {
             record.simulate(&problem2, &theta2, &mut rng);
-            fast_estimate(&problem2, &theta2, &mut record, Offset::Constant(0.0), &mut grad2);
+            fast_estimate(&problem2, &theta2, &mut record, Offset::Constant(0.0), 0.0, &mut grad2);
         })
     });
     g.finish();

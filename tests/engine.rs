@@ -34,7 +34,7 @@ fn fast_form_equals_trace_form() {
             record.simulate(&problem, &theta, &mut rng);
             let mut fast = vec![0.0; problem.shape.params()];
             let mut trace = vec![0.0; problem.shape.params()];
-            fast_estimate(&problem, &theta, &mut record, Offset::Constant(baseline), &mut fast);
+            fast_estimate(&problem, &theta, &mut record, Offset::Constant(baseline), 0.0, &mut fast);
             trace_estimate(&problem, &theta, &record, baseline, &mut trace);
             let size = trace.iter().fold(0.0f64, |m, x| m.max(x.abs()));
             let diff = fast.iter().zip(&trace).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
@@ -82,6 +82,8 @@ fn resume_from_bytes_equals_uninterrupted_run() {
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "previous", "optimizer": {"max_updates": 80, "reward_convergence": {"window": 10, "tolerance": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 60}}"#,
         r#"{"map": "thesis-3x3", "agents": 2, "reward": "difference", "optimizer": {"rollouts": 2, "max_updates": 50}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "filtered", "optimizer": {"method": "olpomdp", "max_updates": 60}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 60, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();
@@ -164,7 +166,7 @@ fn per_step_baseline_lowers_the_estimate_variance() {
             } else {
                 Offset::Constant(stats.mean_return_to_go)
             };
-            fast_estimate(&problem, &theta, &mut record, offset, &mut g);
+            fast_estimate(&problem, &theta, &mut record, offset, 0.0, &mut g);
             for ((s, q), x) in sum.iter_mut().zip(sum_sq.iter_mut()).zip(&g) {
                 *s += x;
                 *q += x * x;
@@ -219,4 +221,76 @@ fn greedy_loops_are_detected_and_capped() {
     assert_eq!(stats.episodes, 9);
     // Every start leaves at least one target below it.
     assert_eq!(stats.capped_episodes, 9);
+}
+
+/// The entropy term of the estimate is the gradient of the mean policy
+/// entropy over the recorded observations: checked against central finite
+/// differences, parameter by parameter.
+#[test]
+fn entropy_bonus_gradient_matches_finite_differences() {
+    for spec in [r#"{"map": "thesis-6x6", "sensor_window": 1}"#, r#"{"map": "thesis-8x8", "agents": 2, "hidden": 5}"#] {
+        let problem = experiment(spec).problem();
+        let mut rng = Rng::new(4, 0);
+        let theta = problem.shape.init(1.0, &mut rng);
+        let mut record = Record::default();
+        record.simulate(&problem, &theta, &mut rng);
+        let k = problem.shape.params();
+        let (mut plain, mut with_bonus) = (vec![0.0; k], vec![0.0; k]);
+        let c = 0.5;
+        fast_estimate(&problem, &theta, &mut record, Offset::Constant(0.3), 0.0, &mut plain);
+        fast_estimate(&problem, &theta, &mut record, Offset::Constant(0.3), c, &mut with_bonus);
+        let h = 1e-6;
+        let mut worst = 0.0f64;
+        let mut size = 0.0f64;
+        for i in 0..k {
+            let analytic = (with_bonus[i] - plain[i]) / c;
+            let (mut up, mut down) = (theta.clone(), theta.clone());
+            up[i] += h;
+            down[i] -= h;
+            let numeric = (record.mean_entropy(&problem, &up) - record.mean_entropy(&problem, &down)) / (2.0 * h);
+            worst = worst.max((analytic - numeric).abs());
+            size = size.max(numeric.abs());
+        }
+        assert!(size > 1e-4, "{spec}: entropy gradient vanished");
+        assert!(worst <= 1e-6 * size.max(1.0), "{spec}: max diff {worst:e} vs size {size:e}");
+    }
+}
+
+/// At learning rate 0 an OLPOMDP segment walks the very trajectory GPOMDP
+/// records from the same generator, and its accumulated (1/T) sum r z is
+/// Algorithm 1's estimate (baseline 0), one or several agents.
+#[test]
+fn olpomdp_at_rate_zero_is_gpomdp() {
+    for spec in [
+        r#"{"map": "thesis-6x6"}"#,
+        r#"{"map": "thesis-8x8", "agents": 2, "reward": "global", "steps_per_estimate": 300}"#,
+    ] {
+        let problem = experiment(spec).problem();
+        let theta = problem.shape.init(1.0, &mut Rng::new(3, 0));
+        let mut record = Record::default();
+        record.simulate(&problem, &theta, &mut Rng::new(11, 0));
+        let mut reference = vec![0.0; problem.shape.params()];
+        trace_estimate(&problem, &theta, &record, 0.0, &mut reference);
+        let mut online = sweep::engine::olpomdp::Online::default();
+        let mut moved = theta.clone();
+        let (stats, _) = online.segment(&problem, &mut moved, 0.0, 0.0, &mut Rng::new(11, 0));
+        assert_eq!(moved, theta);
+        assert_eq!(stats.steps, record.steps());
+        let size = reference.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let diff = online.implied_estimate().zip(&reference).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(size > 0.0 && diff <= 1e-9 * size, "{spec}: max diff {diff:e} vs size {size:e}");
+    }
+}
+
+/// OLPOMDP learns the small map from a random start.
+#[test]
+fn olpomdp_improves_on_the_small_map() {
+    let exp = experiment(
+        r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 300, "baseline": "filtered", "optimizer": {"method": "olpomdp", "learning_rate": 0.02, "max_updates": 1500, "gradient_tolerance": 0}}"#,
+    );
+    let report = run_experiment(&exp, 1, &Quiet);
+    let first = report.runs[0].curve.first().map(|p| p.mean_steps).unwrap_or(0.0);
+    assert!(first > 5.0, "random start policy should need many steps, got {first}");
+    let pct = report.summary.percent_from_optimal.unwrap_or(f64::MAX);
+    assert!(pct < 15.0, "OLPOMDP ended {pct} % above optimal");
 }

@@ -58,6 +58,41 @@ fn every_rule_names_field_value_and_rule() {
         (r##"{"map": "thesis-3x3", "optimizer": {"method": "sgd"}}"##, "optimizer.method", "unknown variant"),
         (r##"{"map": "thesis-3x3", "optimizer": {"rollouts": 0}}"##, "optimizer.rollouts", "between 1 and 256"),
         (r##"{"map": "thesis-3x3", "optimizer": {"learning_rate": 0}}"##, "optimizer.learning_rate", "above 0"),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"method": "olpomdp", "rollouts": 2}}"##,
+            "optimizer.rollouts",
+            "must be 1 with optimizer.method \"olpomdp\"",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "baseline": "per_step", "optimizer": {"method": "olpomdp"}}"##,
+            "baseline",
+            "none, previous or filtered",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "episodes": "non_repeating", "optimizer": {"method": "olpomdp"}}"##,
+            "episodes",
+            "must be repeating",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [1], "optimizer": {"method": "olpomdp"}}"##,
+            "train_agents",
+            "not available",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": -1}}}"##,
+            "optimizer.entropy.coefficient",
+            "at least 0 and at most 10",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "anneal_updates": 0}}}"##,
+            "optimizer.entropy.anneal_updates",
+            "between 1",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "decay": 2}}}"##,
+            "optimizer.entropy.decay",
+            "unknown field",
+        ),
         (r##"{"map": "thesis-3x3", "agents": 0}"##, "agents", "between 1 and 8"),
         (r##"{"map": "thesis-3x3", "agents": 9}"##, "agents", "between 1 and 8"),
         (r##"{"map": "thesis-3x3", "beta": 1.0}"##, "beta", "below 1"),
@@ -154,7 +189,8 @@ fn sorted_keys(v: &serde_json::Value) -> Vec<String> {
 fn json_schema_matches_the_spec() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/experiment-spec.schema.json");
     let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let exp = Experiment::from_json(r#"{"map": "thesis-3x3"}"#).unwrap();
+    // Optional fields that serialise only when set are set here.
+    let exp = Experiment::from_json(r#"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1}}}"#).unwrap();
     assert_eq!(sorted_keys(&schema["properties"]), sorted_keys(&serde_json::to_value(&exp).unwrap()));
     assert_eq!(
         sorted_keys(&schema["properties"]["optimizer"]["properties"]),

@@ -17,6 +17,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
 
 use crate::engine::conj::CurvePoint;
+use crate::engine::env::Rewards;
 use crate::engine::experiment::{RunHooks, run_experiment};
 use crate::engine::map::{Map, PRESETS};
 use crate::engine::optimal;
@@ -91,6 +92,10 @@ enum Command {
         map: String,
         #[arg(long, default_value_t = 1, env = "SWEEP_AGENTS")]
         agents: usize,
+        /// Also solve the discounted objective (one agent, default rewards)
+        /// and report the steps of the policy that maximises it.
+        #[arg(long, env = "SWEEP_BETA")]
+        beta: Option<f64>,
         #[arg(long, env = "SWEEP_JSON")]
         json: bool,
     },
@@ -191,7 +196,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Cancel { id, remote } => client::cancel(&remote.server, id, remote.json),
         Command::Policy { channel, out, remote } => client::policy(&remote.server, channel, out),
         Command::Maps { json } => maps(json),
-        Command::Optimal { map, agents, json } => optimal_cmd(&map, agents, json),
+        Command::Optimal { map, agents, beta, json } => optimal_cmd(&map, agents, beta, json),
         Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),
         Command::Reproduce { quick, json, beyond: true, compute } => beyond_cmd(quick, json, compute.threads()),
         Command::Reproduce { quick, json, beyond: false, compute } => reproduce_cmd(quick, json, compute.threads()),
@@ -248,7 +253,7 @@ fn preset_names() -> String {
     PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
 }
 
-fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
+fn optimal_cmd(map_arg: &str, agents: usize, beta: Option<f64>, json: bool) -> Result<()> {
     let map = load_map(map_arg)?;
     let avg = match agents {
         1 => optimal::single_agent_average(&map)?,
@@ -264,6 +269,19 @@ fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
     if agents == 2 {
         doc["percent_of_single_agent"] = json!(100.0 * avg.value() / single.value());
     }
+    let discounted = match beta {
+        Some(b) if agents != 1 => bail!("--beta {b}: the discounted solver handles one agent"),
+        Some(b) if !(b > 0.0 && b <= 1.0) => bail!("--beta {b}: must be in (0, 1]"),
+        Some(b) => Some((b, optimal::discounted_optimum(&map, &Rewards::default(), b)?)),
+        None => None,
+    };
+    if let Some((b, d)) = discounted {
+        doc["discounted"] = json!({
+            "beta": b, "optimal_average_return": d.average_return,
+            "average_steps_of_that_policy": d.average_steps,
+            "percent_above_optimal_steps": 100.0 * (d.average_steps / single.value() - 1.0),
+        });
+    }
     if json {
         return print_json(&doc);
     }
@@ -275,6 +293,14 @@ fn optimal_cmd(map_arg: &str, agents: usize, json: bool) -> Result<()> {
     );
     if agents == 2 {
         println!("  {:.1} % of the optimal single agent's {:.4}", 100.0 * avg.value() / single.value(), single.value());
+    }
+    if let Some((b, d)) = discounted {
+        println!(
+            "  beta {b}: optimal eta_beta {:.4}; the policy attaining it takes {:.4} steps ({:+.2} % above optimal)",
+            d.average_return,
+            d.average_steps,
+            100.0 * (d.average_steps / single.value() - 1.0)
+        );
     }
     Ok(())
 }

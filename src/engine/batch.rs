@@ -10,6 +10,16 @@ use super::rng::Rng;
 /// Stream of the rollout generators (training runs use 0, evaluation 1-2).
 const ROLLOUT_STREAM: u64 = 5;
 
+/// What an estimate adds beyond the plain score-weighted returns.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct EstimateWeights {
+    /// The baseline value for the baselines the caller tracks (none,
+    /// previous, filtered); `current` and `per_step` are measured per batch.
+    pub constant_baseline: f64,
+    /// Weight of the entropy bonus's gradient (0 = none).
+    pub entropy: f64,
+}
+
 #[derive(Default)]
 struct Rollout {
     record: Record,
@@ -42,9 +52,7 @@ fn for_each<T: Send>(items: &mut [T], threads: usize, f: impl Fn(&mut T) + Sync)
 
 impl Batch {
     /// Simulates one rollout per seed at `theta` and writes the pooled
-    /// estimate into `out`. `constant` is the baseline value for the
-    /// baselines the caller tracks (none, previous, filtered); `current` and
-    /// `per_step` are measured here over the whole batch.
+    /// estimate into `out`.
     /// Rollout r simulates `teams[r % teams.len()]` (team sizes that share
     /// the network's shape), or `problem` when `teams` is empty.
     #[allow(clippy::too_many_arguments)] // one estimate's inputs; no natural grouping
@@ -54,7 +62,7 @@ impl Batch {
         teams: &[Problem],
         theta: &[f64],
         seeds: &[u64],
-        constant: f64,
+        weights: EstimateWeights,
         threads: usize,
         out: &mut [f64],
     ) -> EstimateStats {
@@ -90,14 +98,14 @@ impl Batch {
                 per_step = per_step_baseline(self.rollouts.iter().map(|r| &r.record));
                 Offset::ByEpisodeStep(&per_step)
             }
-            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(constant),
+            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(weights.constant_baseline),
         };
         let k = out.len();
         let mut work: Vec<(&mut Rollout, &Problem)> =
             self.rollouts.iter_mut().enumerate().map(|(i, r)| (r, problem_of(i))).collect();
         for_each(&mut work, threads, |(r, p)| {
             r.grad.resize(k, 0.0);
-            fast_estimate(p, theta, &mut r.record, offset, &mut r.grad);
+            fast_estimate(p, theta, &mut r.record, offset, weights.entropy, &mut r.grad);
         });
         out.fill(0.0);
         for r in &self.rollouts {

@@ -13,8 +13,9 @@ use std::collections::VecDeque;
 use serde::{Deserialize, Serialize};
 
 use super::EngineError;
-use super::batch::Batch;
+use super::batch::{Batch, EstimateWeights};
 use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate, per_step_baseline};
+use super::olpomdp::Online;
 use super::problem::{BASELINE_FILTER_ALPHA, Baseline, Problem};
 use super::rng::Rng;
 
@@ -28,6 +29,9 @@ pub enum Method {
     /// Adam (Kingma & Ba) ascent on each GPOMDP estimate: one estimate per
     /// update, no line search.
     Adam,
+    /// OLPOMDP: GPOMDP's online form, theta moves after every time step by
+    /// `learning_rate` (r - b) z; one policy update is T such steps.
+    Olpomdp,
 }
 
 fn one() -> usize {
@@ -48,7 +52,7 @@ pub struct OptimizerSettings {
     /// generator, so the result does not depend on the thread count).
     #[serde(default = "one")]
     pub rollouts: usize,
-    /// Adam's step size (ignored by `conjpomdp`).
+    /// Adam's step size, or OLPOMDP's per-step one (ignored by `conjpomdp`).
     #[serde(default = "default_learning_rate")]
     pub learning_rate: f64,
     /// s0: the first trial step of every line search.
@@ -60,6 +64,31 @@ pub struct OptimizerSettings {
     pub line_search_tries: u32,
     /// Stop when the average reward has stopped improving (thesis 5.2.1).
     pub reward_convergence: Option<RewardConvergence>,
+    /// Beyond the thesis: an entropy bonus added to every estimate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub entropy: Option<EntropyBonus>,
+}
+
+/// c_t * grad of the mean policy entropy over the estimate's observations is
+/// added to each estimate, c_t = coefficient * (1 - t / anneal_updates)
+/// falling to 0 (constant when `anneal_updates` is absent), so that the
+/// policy explores early and still ends near-deterministic.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EntropyBonus {
+    pub coefficient: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anneal_updates: Option<u64>,
+}
+
+impl EntropyBonus {
+    /// The coefficient at policy update `t` (0-based).
+    pub fn at(&self, t: u64) -> f64 {
+        match self.anneal_updates {
+            None => self.coefficient,
+            Some(n) => self.coefficient * (1.0 - t as f64 / n.max(1) as f64).max(0.0),
+        }
+    }
 }
 
 /// Thesis 5.2.1's third criterion, made precise: with m1 the mean of the
@@ -183,6 +212,7 @@ pub struct Trainer<'p> {
     state: TrainingState,
     record: Record,
     batch: Batch,
+    online: Online,
     /// Team sizes trained on, one per rollout in turn (empty: `problem`'s).
     teams: &'p [Problem],
     /// Threads for a batch's rollouts (results do not depend on it).
@@ -223,6 +253,7 @@ impl<'p> Trainer<'p> {
             state,
             record: Record::default(),
             batch: Batch::default(),
+            online: Online::default(),
             teams: &[],
             threads: 1,
             trial: vec![0.0; k],
@@ -281,6 +312,7 @@ impl<'p> Trainer<'p> {
             Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
             Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
         };
+        let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
         let stats = if self.settings.rollouts <= 1 && self.teams.is_empty() {
             // One simulation on the run's own generator (the thesis's setting).
             let stats = self.record.simulate(self.problem, theta, &mut self.state.rng);
@@ -293,12 +325,13 @@ impl<'p> Trainer<'p> {
                 }
                 Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(tracked),
             };
-            fast_estimate(self.problem, theta, &mut self.record, offset, out);
+            fast_estimate(self.problem, theta, &mut self.record, offset, entropy, out);
             stats
         } else {
             let rollouts = self.settings.rollouts.max(self.teams.len());
             let seeds: Vec<u64> = (0..rollouts).map(|_| self.state.rng.next_u64()).collect();
-            self.batch.estimate(self.problem, self.teams, theta, &seeds, tracked, self.threads, out)
+            let weights = EstimateWeights { constant_baseline: tracked, entropy };
+            self.batch.estimate(self.problem, self.teams, theta, &seeds, weights, self.threads, out)
         };
         self.state.previous_baseline = stats.mean_return_to_go;
         self.state.filtered_baseline = Some(match self.state.filtered_baseline {
@@ -376,6 +409,7 @@ impl<'p> Trainer<'p> {
         match self.settings.method {
             Method::Conjpomdp => self.conjpomdp_update(),
             Method::Adam => self.adam_update(),
+            Method::Olpomdp => self.olpomdp_update(),
         }
     }
 
@@ -410,6 +444,36 @@ impl<'p> Trainer<'p> {
             *th += lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
         }
         Some(self.finish_update(&stats, delta_norm, lr))
+    }
+
+    /// One OLPOMDP segment of T online steps. The baseline b is on the
+    /// reward scale: the previous segment's mean reward per agent-step
+    /// (`previous`) or its low-pass filter (`filtered`); the spec refuses the
+    /// after-the-fact baselines (`current`, `per_step`).
+    fn olpomdp_update(&mut self) -> Option<CurvePoint> {
+        if self.state.updates >= self.settings.max_updates {
+            self.state.stopped = Some(StopReason::MaxUpdates);
+            return None;
+        }
+        let b = match self.problem.baseline {
+            Baseline::Previous => self.state.previous_baseline,
+            Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
+            Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
+        };
+        let lr = self.settings.learning_rate;
+        let (stats, norm_sq) = self.online.segment(self.problem, &mut self.state.theta, lr, b, &mut self.state.rng);
+        self.state.previous_baseline = stats.mean_reward;
+        self.state.filtered_baseline = Some(match self.state.filtered_baseline {
+            None => stats.mean_reward,
+            Some(f) => f + BASELINE_FILTER_ALPHA * (stats.mean_reward - f),
+        });
+        self.state.steps_during_learning += stats.steps as u64;
+        self.state.gradient_evaluations += 1;
+        let point = self.finish_update(&stats, norm_sq, lr);
+        if norm_sq < self.settings.gradient_tolerance {
+            self.state.stopped = Some(StopReason::GradientTolerance);
+        }
+        Some(point)
     }
 
     /// One CONJPOMDP iteration.

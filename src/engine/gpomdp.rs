@@ -189,6 +189,23 @@ impl Record {
         }
     }
 
+    /// Mean entropy of the policy `theta` over the recorded observations
+    /// (the quantity whose gradient `fast_estimate`'s entropy term adds).
+    pub fn mean_entropy(&self, problem: &Problem, theta: &[f64]) -> f64 {
+        let net = Policy::new(problem.shape, theta);
+        let (ni, nh) = (self.inputs, self.hidden);
+        let mut hidden = vec![0.0; nh];
+        let mut probs = [0.0; OUTPUTS];
+        let rows = self.rows();
+        let total: f64 = (0..rows)
+            .map(|k| {
+                net.forward(&self.xs[k * ni..(k + 1) * ni], &mut hidden, &mut probs);
+                entropy(&probs)
+            })
+            .sum();
+        total / rows.max(1) as f64
+    }
+
     /// Rows (agent-steps) in the record.
     pub fn rows(&self) -> usize {
         self.steps * self.agents
@@ -213,12 +230,23 @@ pub fn per_step_baseline<'r>(records: impl IntoIterator<Item = &'r Record>) -> V
     sums.iter().zip(&counts).map(|(s, c)| if *c > 0.0 { s / c } else { 0.0 }).collect()
 }
 
-/// Fast form: Delta = 1/(T N) sum_{t,n} score_{t,n} (J_n(t+1) - b).
+/// Fast form: Delta = 1/(T N) sum_{t,n} score_{t,n} (J_n(t+1) - b), plus
+/// `entropy` times the gradient of the mean policy entropy over the recorded
+/// observations (the A3C-style bonus: it keeps actions stochastic, so that
+/// the search does not freeze into a deterministic local optimum early; its
+/// effect on which states are visited is ignored).
 ///
 /// The score is linear in its weight, so each record's weighted output and
 /// hidden deltas are formed first and the weight gradients become two small
 /// matrix products (deltas^T x activations) with register-blocked sums.
-pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, baseline: Offset, grad: &mut [f64]) {
+pub fn fast_estimate(
+    problem: &Problem,
+    theta: &[f64],
+    record: &mut Record,
+    baseline: Offset,
+    entropy: f64,
+    grad: &mut [f64],
+) {
     let shape = problem.shape;
     let (ni, nh) = (record.inputs, record.hidden);
     let rows = record.steps * record.agents;
@@ -241,9 +269,14 @@ pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, base
         let weight = record.returns[k] - b;
         let u = usize::from(record.actions[k]);
         let dl = &mut record.dlogits[k * OUTPUTS..(k + 1) * OUTPUTS];
-        for o in 0..OUTPUTS {
-            dl[o] = weight * (f64::from(u8::from(o == u)) - record.ps[k][o]);
-            g_b2[o] += dl[o];
+        for (o, (d, p)) in dl.iter_mut().zip(&record.ps[k]).enumerate() {
+            *d = weight * (f64::from(u8::from(o == u)) - p);
+        }
+        if entropy != 0.0 {
+            add_entropy_logit_gradient(&record.ps[k], entropy, dl);
+        }
+        for (g, d) in g_b2.iter_mut().zip(dl.iter()) {
+            *g += d;
         }
         let dh = &mut record.dhs[k * nh..(k + 1) * nh];
         dh.fill(0.0);
@@ -262,6 +295,25 @@ pub fn fast_estimate(problem: &Problem, theta: &[f64], record: &mut Record, base
     outer_sum(g_w1, &record.dhs, &record.xs[..rows * ni], rows, nh, ni);
     let scale = 1.0 / (record.steps.max(1) * record.agents) as f64;
     grad.iter_mut().for_each(|g| *g *= scale);
+}
+
+/// p ln p, taken as 0 at p = 0 (its limit).
+fn p_ln_p(p: f64) -> f64 {
+    if p > 0.0 { p * p.ln() } else { 0.0 }
+}
+
+/// Entropy of one action distribution.
+pub fn entropy(probs: &[f64; OUTPUTS]) -> f64 {
+    -probs.iter().map(|&p| p_ln_p(p)).sum::<f64>()
+}
+
+/// dl += c dH/dlogit, with dH/dlogit_o = -p_o (ln p_o + H) for a softmax.
+fn add_entropy_logit_gradient(probs: &[f64; OUTPUTS], c: f64, dl: &mut [f64]) {
+    let h = entropy(probs);
+    for (d, &p) in dl.iter_mut().zip(probs) {
+        let ln_p = if p > 0.0 { p.ln() } else { 0.0 };
+        *d -= c * p * (ln_p + h);
+    }
 }
 
 /// out[r][c] = sum_k a[k][r] b[k][c] for a (n x rows), b (n x cols); the

@@ -8,7 +8,8 @@
 //! - [`sensor`]: the ring sensor, precomputed per map;
 //! - [`policy`]: the tanh/softmax network and its score;
 //! - [`gpomdp`]: gradient estimates (trace reference and fast form);
-//! - [`conj`]: CONJPOMDP + GSEARCH as a resumable state machine;
+//! - [`conj`]: CONJPOMDP + GSEARCH (and Adam, OLPOMDP) as a resumable state machine;
+//! - [`olpomdp`]: the online form, theta moving every step;
 //! - [`optimal`]: exact single- and two-agent optima;
 //! - [`eval`]: evaluation of final policies;
 //! - [`spec`]: the experiment spec and its validation;
@@ -23,6 +24,7 @@ pub mod fastmath;
 pub mod generate;
 pub mod gpomdp;
 pub mod map;
+pub mod olpomdp;
 pub mod optimal;
 pub mod policy;
 pub mod problem;

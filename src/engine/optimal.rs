@@ -195,8 +195,24 @@ pub fn exhaustive_min_steps(map: &Map, agents: usize) -> Vec<u32> {
 
 /// The optimal expected discounted return of one agent from a uniform start
 /// (SPEC's check of the reward reading: 6.2040 on thesis-3x3, beta 0.95).
-/// Exact value iteration over (cell, searched set), layer by layer.
 pub fn single_agent_optimal_return(map: &Map, rewards: &Rewards, beta: f64) -> Result<f64, EngineError> {
+    Ok(discounted_optimum(map, rewards, beta)?.average_return)
+}
+
+/// What the best policy for the discounted objective achieves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DiscountedOptimum {
+    /// Optimal expected discounted return from a uniform start.
+    pub average_return: f64,
+    /// Average steps of the policy that attains it (ties broken towards fewer
+    /// steps). Above the step optimum when beta < 1 values early searches over
+    /// an early finish: the ceiling of any learner that optimises eta_beta.
+    pub average_steps: f64,
+}
+
+/// Exact value iteration over (cell, searched set), layer by layer, then a
+/// walk of the greedy policy from every start.
+pub fn discounted_optimum(map: &Map, rewards: &Rewards, beta: f64) -> Result<DiscountedOptimum, EngineError> {
     let targets = map.target_cells();
     if targets.len() > 16 {
         return Err(EngineError::OptimumUnavailable(format!(
@@ -208,23 +224,28 @@ pub fn single_agent_optimal_return(map: &Map, rewards: &Rewards, beta: f64) -> R
     let bit_of: Vec<usize> = (0..cells).map(|c| targets.iter().position(|&t| t == c).map_or(0, |i| 1 << i)).collect();
     let full = (1usize << targets.len()) - 1;
     let (w, h) = (map.width(), map.height());
+    let mv = |c: usize, action: usize| -> Option<usize> {
+        let (x, y) = map.coords(c);
+        match action {
+            0 if y > 0 => Some(c - w),
+            1 if x > 0 => Some(c - 1),
+            2 if y + 1 < h => Some(c + w),
+            3 if x + 1 < w => Some(c + 1),
+            _ => None,
+        }
+    };
+    // value and steps-to-go of the greedy policy, per (mask, cell).
     let mut value = vec![f64::NEG_INFINITY; (full + 1) * cells];
+    let mut steps = vec![u32::MAX; (full + 1) * cells];
     value[full * cells..].fill(0.0);
+    steps[full * cells..].fill(0);
     for mask in (0..full).rev() {
         loop {
             let mut changed = false;
             for c in 0..cells {
-                let (x, y) = map.coords(c);
-                let mut best = f64::NEG_INFINITY;
+                let mut best = (f64::NEG_INFINITY, u32::MAX);
                 for action in 0..4 {
-                    let dest = match action {
-                        0 if y > 0 => Some(c - w),
-                        1 if x > 0 => Some(c - 1),
-                        2 if y + 1 < h => Some(c + w),
-                        3 if x + 1 < w => Some(c + 1),
-                        _ => None,
-                    };
-                    let (to, mut r) = match dest {
+                    let (to, mut r) = match mv(c, action) {
                         Some(to) => (to, rewards.step),
                         None => (c, rewards.off_map),
                     };
@@ -232,11 +253,17 @@ pub fn single_agent_optimal_return(map: &Map, rewards: &Rewards, beta: f64) -> R
                     if m2 != mask {
                         r += rewards.search;
                     }
-                    let q = if m2 == full { r + rewards.terminal } else { r + beta * value[m2 * cells + to] };
-                    best = best.max(q);
+                    let i = m2 * cells + to;
+                    let q = if m2 == full { r + rewards.terminal } else { r + beta * value[i] };
+                    let s = steps[i].saturating_add(1);
+                    if q > best.0 + 1e-12 || (q >= best.0 - 1e-12 && s < best.1) {
+                        best = (q, s);
+                    }
                 }
-                if best > value[mask * cells + c] {
-                    value[mask * cells + c] = best;
+                let i = mask * cells + c;
+                if best.0 > value[i] + 1e-12 || (best.0 >= value[i] - 1e-12 && best.1 < steps[i]) {
+                    value[i] = best.0;
+                    steps[i] = best.1;
                     changed = true;
                 }
             }
@@ -245,13 +272,15 @@ pub fn single_agent_optimal_return(map: &Map, rewards: &Rewards, beta: f64) -> R
             }
         }
     }
-    let total: f64 = (0..cells)
-        .map(|c| {
-            let m0 = bit_of[c];
-            if m0 == full { 0.0 } else { value[m0 * cells + c] }
-        })
-        .sum();
-    Ok(total / cells as f64)
+    let (mut total_return, mut total_steps) = (0.0, 0.0);
+    for c in 0..cells {
+        let m0 = bit_of[c];
+        if m0 != full {
+            total_return += value[m0 * cells + c];
+            total_steps += f64::from(steps[m0 * cells + c]);
+        }
+    }
+    Ok(DiscountedOptimum { average_return: total_return / cells as f64, average_steps: total_steps / cells as f64 })
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use super::conj::{Method, OptimizerSettings, RewardConvergence};
+use super::conj::{EntropyBonus, Method, OptimizerSettings, RewardConvergence};
 use super::env::{RewardScheme, Rewards, World};
 use super::generate::{Bombarded, MAX_GENERATED_SIDE};
 use super::map::{Map, PRESETS};
@@ -90,6 +90,8 @@ pub struct OptimizerSpec {
     /// `null` disables the test; absent takes the default (on for 2+ agents).
     #[serde(default, deserialize_with = "present")]
     pub reward_convergence: Option<Option<RewardConvergence>>,
+    /// Entropy bonus `{"coefficient": c, "anneal_updates": n}` (default none).
+    pub entropy: Option<EntropyBonus>,
 }
 
 /// Distinguishes an explicit `null` (Some(None)) from an absent field (None).
@@ -395,9 +397,43 @@ impl ExperimentSpec {
                 ));
             }
         }
+        let method = opt.method.unwrap_or_default();
+        if method == Method::Olpomdp {
+            // The online form has no batch to pool and no estimate to subtract
+            // an after-the-fact baseline from.
+            if rollouts > 1 {
+                return Err(err("optimizer.rollouts", rollouts, "must be 1 with optimizer.method \"olpomdp\""));
+            }
+            if !train_agents.is_empty() {
+                return Err(err(
+                    "train_agents",
+                    format!("{train_agents:?}"),
+                    "is not available with optimizer.method \"olpomdp\"",
+                ));
+            }
+            if let Some(b @ (Baseline::Current | Baseline::PerStep)) = self.baseline {
+                return Err(err(
+                    "baseline",
+                    format!("{b:?}").to_lowercase(),
+                    "must be none, previous or filtered with optimizer.method \"olpomdp\"",
+                ));
+            }
+            if self.episodes == Some(EpisodeMode::NonRepeating) {
+                return Err(err("episodes", "non_repeating", "must be repeating with optimizer.method \"olpomdp\""));
+            }
+        }
         let learning_rate = check_finite("optimizer.learning_rate", opt.learning_rate.unwrap_or(0.01))?;
         if learning_rate <= 0.0 || learning_rate > 10.0 {
             return Err(err("optimizer.learning_rate", learning_rate, "must be above 0 and at most 10"));
+        }
+        if let Some(e) = opt.entropy {
+            let c = check_finite("optimizer.entropy.coefficient", e.coefficient)?;
+            if !(0.0..=10.0).contains(&c) {
+                return Err(err("optimizer.entropy.coefficient", c, "must be at least 0 and at most 10"));
+            }
+            if let Some(n) = e.anneal_updates {
+                check_range("optimizer.entropy.anneal_updates", n, 1, 1_000_000)?;
+            }
         }
         let reward_convergence = match opt.reward_convergence {
             None => multi.then_some(RewardConvergence { window: 500, tolerance: 0.01 }),
@@ -463,7 +499,7 @@ impl ExperimentSpec {
             baseline: self.baseline.unwrap_or(Baseline::None),
             rewards,
             optimizer: OptimizerSettings {
-                method: opt.method.unwrap_or_default(),
+                method,
                 rollouts,
                 learning_rate,
                 initial_step,
@@ -471,6 +507,7 @@ impl ExperimentSpec {
                 max_updates,
                 line_search_tries,
                 reward_convergence,
+                entropy: opt.entropy,
             },
             runs,
             seed: self.seed.unwrap_or(1),

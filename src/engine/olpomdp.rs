@@ -1,0 +1,115 @@
+//! OLPOMDP (Baxter, Bartlett & Weaver 2001): GPOMDP's online form. The
+//! parameters move after every time step, theta <- theta + alpha (r - b) z,
+//! with one trace per agent, z <- beta z + score (eq. 4.12: the agents' terms
+//! are averaged). Traces are reset at each episode's end, as GPOMDP's are in
+//! the repeating variant.
+//!
+//! One *policy update* here is one segment of T online steps, so that curves,
+//! `max_updates` and checkpoints keep their meaning: a segment starts a fresh
+//! episode with zero traces, and the state between segments is theta and the
+//! run's generator only.
+
+use super::env::EnvState;
+use super::gpomdp::EstimateStats;
+use super::policy::{self, OUTPUTS, Policy};
+use super::problem::Problem;
+use super::rng::Rng;
+
+/// Scratch space of online segments, reused between updates.
+#[derive(Default)]
+pub struct Online {
+    traces: Vec<f64>,
+    /// The segment's sum of (r - b) z / N: its GPOMDP estimate times T.
+    delta: Vec<f64>,
+    steps: usize,
+    xs: Vec<f64>,
+    hs: Vec<f64>,
+    ps: Vec<[f64; OUTPUTS]>,
+    actions: Vec<usize>,
+    rewards: Vec<f64>,
+}
+
+impl Online {
+    /// Runs T online steps from a fresh episode, moving `theta` after every
+    /// step by `learning_rate` (r - `baseline`) z. Returns the segment's
+    /// statistics and ||Delta||^2 of its implied estimate (sum / T).
+    pub fn segment(
+        &mut self,
+        problem: &Problem,
+        theta: &mut [f64],
+        learning_rate: f64,
+        baseline: f64,
+        rng: &mut Rng,
+    ) -> (EstimateStats, f64) {
+        let (n, ni, nh) = (problem.world.agents, problem.shape.inputs, problem.shape.hidden);
+        let k = problem.shape.params();
+        self.traces.clear();
+        self.traces.resize(n * k, 0.0);
+        self.delta.clear();
+        self.delta.resize(k, 0.0);
+        self.xs.resize(n * ni, 0.0);
+        self.hs.resize(n * nh, 0.0);
+        self.ps.resize(n, [0.0; OUTPUTS]);
+        self.actions.resize(n, 0);
+        self.rewards.resize(n, 0.0);
+        let mut env = EnvState::new(&problem.world);
+        env.reset_random(&problem.world, rng);
+        let mut net = Policy::new(problem.shape, theta);
+        let mut stats = EstimateStats::default();
+        let mut reward_sum = 0.0;
+        let t_max = problem.steps_per_estimate;
+        let mut t = 0;
+        while t < t_max {
+            if env.done() {
+                stats.episodes_completed += 1;
+                env.reset_random(&problem.world, rng);
+                continue;
+            }
+            for a in 0..n {
+                let x = &mut self.xs[a * ni..(a + 1) * ni];
+                problem.sensor.observe(&env.values, &env.positions, a, x);
+                let h = &mut self.hs[a * nh..(a + 1) * nh];
+                net.forward(x, h, &mut self.ps[a]);
+                self.actions[a] = policy::sample(&self.ps[a], rng);
+            }
+            // Every agent's score is taken at the theta it acted with.
+            for a in 0..n {
+                let z = &mut self.traces[a * k..(a + 1) * k];
+                z.iter_mut().for_each(|v| *v *= problem.beta);
+                let (x, h) = (&self.xs[a * ni..(a + 1) * ni], &self.hs[a * nh..(a + 1) * nh]);
+                net.add_score(x, h, &self.ps[a], self.actions[a], 1.0, z);
+            }
+            let done = env.step(&problem.world, &self.actions, &mut self.rewards);
+            reward_sum += self.rewards.iter().sum::<f64>();
+            t += 1;
+            for a in 0..n {
+                let w = (self.rewards[a] - baseline) / n as f64;
+                let z = &self.traces[a * k..(a + 1) * k];
+                for ((th, d), zi) in theta.iter_mut().zip(self.delta.iter_mut()).zip(z) {
+                    *th += learning_rate * w * zi;
+                    *d += w * zi;
+                }
+            }
+            net.set_theta(theta);
+            if done {
+                stats.episodes_completed += 1;
+                stats.completed_steps += env.steps;
+                self.traces.fill(0.0);
+                env.reset_random(&problem.world, rng);
+            }
+        }
+        stats.steps = t;
+        self.steps = t;
+        stats.mean_reward = reward_sum / (t * n).max(1) as f64;
+        stats.mean_return_to_go = stats.mean_reward;
+        let norm_sq = self.implied_estimate().map(|d| d * d).sum();
+        (stats, norm_sq)
+    }
+
+    /// The last segment's (1/T) sum_t (r_t - b) z_t: at learning rate 0 this
+    /// is exactly GPOMDP's estimate (Algorithm 1) of the same trajectory.
+    pub fn implied_estimate(&self) -> impl Iterator<Item = f64> + '_ {
+        let scale = 1.0 / self.steps.max(1) as f64;
+        self.delta.iter().map(move |d| d * scale)
+    }
+}
