@@ -82,7 +82,7 @@ fn resume_from_bytes_equals_uninterrupted_run() {
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "previous", "optimizer": {"max_updates": 80, "reward_convergence": {"window": 10, "tolerance": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 60}}"#,
         r#"{"map": "thesis-3x3", "agents": 2, "reward": "difference", "optimizer": {"rollouts": 2, "max_updates": 50}}"#,
-        r#"{"map": "thesis-6x6", "baseline": "filtered", "optimizer": {"method": "olpomdp", "max_updates": 60}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "filtered", "optimizer": {"method": "olpomdp", "max_updates": 60, "entropy": {"coefficient": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 60, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
     ] {
         let exp = experiment(spec);
@@ -258,7 +258,9 @@ fn entropy_bonus_gradient_matches_finite_differences() {
 
 /// At learning rate 0 an OLPOMDP segment walks the very trajectory GPOMDP
 /// records from the same generator, and its accumulated (1/T) sum r z is
-/// Algorithm 1's estimate (baseline 0), one or several agents.
+/// Algorithm 1's estimate (baseline 0), one or several agents; with an
+/// entropy bonus it adds the batch estimate's (finite-difference checked)
+/// entropy term.
 #[test]
 fn olpomdp_at_rate_zero_is_gpomdp() {
     for spec in [
@@ -269,16 +271,24 @@ fn olpomdp_at_rate_zero_is_gpomdp() {
         let theta = problem.shape.init(1.0, &mut Rng::new(3, 0));
         let mut record = Record::default();
         record.simulate(&problem, &theta, &mut Rng::new(11, 0));
-        let mut reference = vec![0.0; problem.shape.params()];
+        let k = problem.shape.params();
+        let mut reference = vec![0.0; k];
         trace_estimate(&problem, &theta, &record, 0.0, &mut reference);
-        let mut online = sweep::engine::olpomdp::Online::default();
-        let mut moved = theta.clone();
-        let (stats, _) = online.segment(&problem, &mut moved, 0.0, 0.0, &mut Rng::new(11, 0));
-        assert_eq!(moved, theta);
-        assert_eq!(stats.steps, record.steps());
-        let size = reference.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-        let diff = online.implied_estimate().zip(&reference).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
-        assert!(size > 0.0 && diff <= 1e-9 * size, "{spec}: max diff {diff:e} vs size {size:e}");
+        let (mut plain, mut with_bonus) = (vec![0.0; k], vec![0.0; k]);
+        fast_estimate(&problem, &theta, &mut record, Offset::Constant(0.0), 0.0, &mut plain);
+        fast_estimate(&problem, &theta, &mut record, Offset::Constant(0.0), 0.7, &mut with_bonus);
+        for c in [0.0, 0.7] {
+            let expected: Vec<f64> =
+                (0..k).map(|i| reference[i] + if c > 0.0 { with_bonus[i] - plain[i] } else { 0.0 }).collect();
+            let mut online = sweep::engine::olpomdp::Online::default();
+            let mut moved = theta.clone();
+            let (stats, _) = online.segment(&problem, &mut moved, 0.0, 0.0, c, &mut Rng::new(11, 0));
+            assert_eq!(moved, theta);
+            assert_eq!(stats.steps, record.steps());
+            let size = expected.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            let diff = online.implied_estimate().zip(&expected).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(size > 0.0 && diff <= 1e-9 * size, "{spec} c {c}: max diff {diff:e} vs size {size:e}");
+        }
     }
 }
 

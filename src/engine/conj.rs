@@ -461,7 +461,9 @@ impl<'p> Trainer<'p> {
             Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
         };
         let lr = self.settings.learning_rate;
-        let (stats, norm_sq) = self.online.segment(self.problem, &mut self.state.theta, lr, b, &mut self.state.rng);
+        let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
+        let (stats, norm_sq) =
+            self.online.segment(self.problem, &mut self.state.theta, lr, b, entropy, &mut self.state.rng);
         self.state.previous_baseline = stats.mean_reward;
         self.state.filtered_baseline = Some(match self.state.filtered_baseline {
             None => stats.mean_reward,

@@ -308,7 +308,7 @@ pub fn entropy(probs: &[f64; OUTPUTS]) -> f64 {
 }
 
 /// dl += c dH/dlogit, with dH/dlogit_o = -p_o (ln p_o + H) for a softmax.
-fn add_entropy_logit_gradient(probs: &[f64; OUTPUTS], c: f64, dl: &mut [f64]) {
+pub(crate) fn add_entropy_logit_gradient(probs: &[f64; OUTPUTS], c: f64, dl: &mut [f64]) {
     let h = entropy(probs);
     for (d, &p) in dl.iter_mut().zip(probs) {
         let ln_p = if p > 0.0 { p.ln() } else { 0.0 };

@@ -2,7 +2,8 @@
 //! parameters move after every time step, theta <- theta + alpha (r - b) z,
 //! with one trace per agent, z <- beta z + score (eq. 4.12: the agents' terms
 //! are averaged). Traces are reset at each episode's end, as GPOMDP's are in
-//! the repeating variant.
+//! the repeating variant. An entropy bonus c adds alpha c grad H(mu(.|o_t))
+//! per step, the online twin of the batch estimate's term.
 //!
 //! One *policy update* here is one segment of T online steps, so that curves,
 //! `max_updates` and checkpoints keep their meaning: a segment starts a fresh
@@ -10,7 +11,7 @@
 //! run's generator only.
 
 use super::env::EnvState;
-use super::gpomdp::EstimateStats;
+use super::gpomdp::{EstimateStats, add_entropy_logit_gradient};
 use super::policy::{self, OUTPUTS, Policy};
 use super::problem::Problem;
 use super::rng::Rng;
@@ -22,6 +23,8 @@ pub struct Online {
     /// The segment's sum of (r - b) z / N: its GPOMDP estimate times T.
     delta: Vec<f64>,
     steps: usize,
+    /// One step's entropy gradient.
+    bonus: Vec<f64>,
     xs: Vec<f64>,
     hs: Vec<f64>,
     ps: Vec<[f64; OUTPUTS]>,
@@ -31,14 +34,17 @@ pub struct Online {
 
 impl Online {
     /// Runs T online steps from a fresh episode, moving `theta` after every
-    /// step by `learning_rate` (r - `baseline`) z. Returns the segment's
-    /// statistics and ||Delta||^2 of its implied estimate (sum / T).
+    /// step by `learning_rate` ((r - `baseline`) z + `entropy` grad H).
+    /// Returns the segment's statistics and ||Delta||^2 of its implied
+    /// estimate (sum / T).
+    #[allow(clippy::too_many_arguments)] // one segment's inputs; no natural grouping
     pub fn segment(
         &mut self,
         problem: &Problem,
         theta: &mut [f64],
         learning_rate: f64,
         baseline: f64,
+        entropy: f64,
         rng: &mut Rng,
     ) -> (EstimateStats, f64) {
         let (n, ni, nh) = (problem.world.agents, problem.shape.inputs, problem.shape.hidden);
@@ -47,6 +53,7 @@ impl Online {
         self.traces.resize(n * k, 0.0);
         self.delta.clear();
         self.delta.resize(k, 0.0);
+        self.bonus.resize(k, 0.0);
         self.xs.resize(n * ni, 0.0);
         self.hs.resize(n * nh, 0.0);
         self.ps.resize(n, [0.0; OUTPUTS]);
@@ -73,11 +80,17 @@ impl Online {
                 self.actions[a] = policy::sample(&self.ps[a], rng);
             }
             // Every agent's score is taken at the theta it acted with.
+            self.bonus.fill(0.0);
             for a in 0..n {
                 let z = &mut self.traces[a * k..(a + 1) * k];
                 z.iter_mut().for_each(|v| *v *= problem.beta);
                 let (x, h) = (&self.xs[a * ni..(a + 1) * ni], &self.hs[a * nh..(a + 1) * nh]);
                 net.add_score(x, h, &self.ps[a], self.actions[a], 1.0, z);
+                if entropy != 0.0 {
+                    let mut dlogit = [0.0; OUTPUTS];
+                    add_entropy_logit_gradient(&self.ps[a], entropy / n as f64, &mut dlogit);
+                    problem.shape.add_backprop(net.theta(), x, h, &dlogit, &mut self.bonus);
+                }
             }
             let done = env.step(&problem.world, &self.actions, &mut self.rewards);
             reward_sum += self.rewards.iter().sum::<f64>();
@@ -88,6 +101,12 @@ impl Online {
                 for ((th, d), zi) in theta.iter_mut().zip(self.delta.iter_mut()).zip(z) {
                     *th += learning_rate * w * zi;
                     *d += w * zi;
+                }
+            }
+            if entropy != 0.0 {
+                for ((th, d), g) in theta.iter_mut().zip(self.delta.iter_mut()).zip(&self.bonus) {
+                    *th += learning_rate * g;
+                    *d += g;
                 }
             }
             net.set_theta(theta);

@@ -310,6 +310,20 @@ mod tests {
         assert_eq!(got, vec![(154, 81), (9809, 1296), (41589, 4096)]);
     }
 
+    /// Undiscounted (beta 1) the return-optimal policy is step-optimal; at
+    /// the thesis's beta 0.95 it trades steps for early searches on 6x6.
+    #[test]
+    fn discounted_optimum_steps() {
+        for name in ["thesis-3x3", "thesis-6x6"] {
+            let map = preset(name);
+            let d = discounted_optimum(&map, &Rewards::default(), 1.0).expect("solvable");
+            let exact = single_agent_average(&map).expect("solvable").value();
+            assert!((d.average_steps - exact).abs() < 1e-12, "{name}: {} vs {exact}", d.average_steps);
+        }
+        let d = discounted_optimum(&preset("thesis-6x6"), &Rewards::default(), 0.95).expect("solvable");
+        assert!((d.average_steps - 15.25).abs() < 1e-12, "{}", d.average_steps);
+    }
+
     #[test]
     fn held_karp_equals_exhaustive_single_agent() {
         for name in ["thesis-3x3", "thesis-6x6", "thesis-8x8"] {

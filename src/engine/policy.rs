@@ -64,6 +64,13 @@ impl Shape {
         for k in 0..OUTPUTS {
             dlogit[k] = weight * (f64::from(u8::from(k == action)) - probs[k]);
         }
+        self.add_backprop(theta, x, hidden, &dlogit, grad);
+    }
+
+    /// Adds the parameter gradient of any function of the logits whose
+    /// gradient is `dlogit`, through the network at input `x`.
+    #[inline]
+    pub fn add_backprop(&self, theta: &[f64], x: &[f64], hidden: &[f64], dlogit: &[f64; OUTPUTS], grad: &mut [f64]) {
         let (h, inputs) = (self.hidden, self.inputs);
         let hidden = &hidden[..h];
         let w2 = &theta[self.w2()];
