@@ -12,14 +12,24 @@ use crate::engine::optimal;
 use crate::engine::spec::Experiment;
 use crate::reproduce::{self, ThesisRow};
 
-/// The recommended specs, one per (map, robots); also in `examples/beyond/`.
-pub const RECOMMENDED: [(&str, usize, &str); 6] = [
-    ("thesis-3x3", 1, include_str!("../examples/beyond/3x3-1.json")),
-    ("thesis-6x6", 1, include_str!("../examples/beyond/6x6-1.json")),
-    ("thesis-8x8", 1, include_str!("../examples/beyond/8x8-1.json")),
-    ("thesis-3x3", 2, include_str!("../examples/beyond/3x3-2.json")),
-    ("thesis-6x6", 2, include_str!("../examples/beyond/6x6-2.json")),
-    ("thesis-8x8", 2, include_str!("../examples/beyond/8x8-2.json")),
+/// Label of the best-policy rows.
+pub const RECOMMENDED_LABEL: &str = "sweep recommended";
+/// Label of the rows that spend the fewest steps during learning.
+pub const ONLINE_LABEL: &str = "sweep online";
+
+/// sweep's rows, grouped by (map, robots) in thesis order: the recommended
+/// spec (best policy) and, for one robot, the online spec (fewest steps
+/// during learning). Also in `examples/beyond/`.
+pub const RECOMMENDED: [(&str, usize, &str, &str); 9] = [
+    ("thesis-3x3", 1, RECOMMENDED_LABEL, include_str!("../examples/beyond/3x3-1.json")),
+    ("thesis-3x3", 1, ONLINE_LABEL, include_str!("../examples/beyond/3x3-1-online.json")),
+    ("thesis-6x6", 1, RECOMMENDED_LABEL, include_str!("../examples/beyond/6x6-1.json")),
+    ("thesis-6x6", 1, ONLINE_LABEL, include_str!("../examples/beyond/6x6-1-online.json")),
+    ("thesis-8x8", 1, RECOMMENDED_LABEL, include_str!("../examples/beyond/8x8-1.json")),
+    ("thesis-8x8", 1, ONLINE_LABEL, include_str!("../examples/beyond/8x8-1-online.json")),
+    ("thesis-3x3", 2, RECOMMENDED_LABEL, include_str!("../examples/beyond/3x3-2.json")),
+    ("thesis-6x6", 2, RECOMMENDED_LABEL, include_str!("../examples/beyond/6x6-2.json")),
+    ("thesis-8x8", 2, RECOMMENDED_LABEL, include_str!("../examples/beyond/8x8-2.json")),
 ];
 
 /// A policy trained with mixed team sizes, for the generalisation table.
@@ -31,6 +41,7 @@ pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
 pub struct BeyondPlan {
     pub map: &'static str,
     pub agents: usize,
+    pub label: &'static str,
     /// The thesis's best row for this map and team size (lowest %).
     pub thesis_variant: &'static str,
     pub thesis: ThesisRow,
@@ -41,6 +52,8 @@ pub struct BeyondPlan {
 pub struct BeyondRow {
     pub map: &'static str,
     pub agents: usize,
+    /// Which of sweep's specs ("sweep recommended", "sweep online").
+    pub label: &'static str,
     pub thesis_variant: &'static str,
     pub thesis: ThesisRow,
     pub ours: Summary,
@@ -91,7 +104,7 @@ pub fn plan(quick: bool) -> Vec<BeyondPlan> {
     let thesis = reproduce::plan(true);
     RECOMMENDED
         .iter()
-        .map(|&(map, agents, text)| {
+        .map(|&(map, agents, label, text)| {
             let table = if agents == 1 { "5.1" } else { "5.2" };
             let best = thesis
                 .iter()
@@ -101,6 +114,7 @@ pub fn plan(quick: bool) -> Vec<BeyondPlan> {
             BeyondPlan {
                 map,
                 agents,
+                label,
                 thesis_variant: best.experiment_name,
                 thesis: best.thesis.clone(),
                 experiment: recommended(map, agents, text, quick),
@@ -125,6 +139,7 @@ pub fn run(plan: &[BeyondPlan], threads: usize, hooks: &dyn RunHooks) -> BeyondR
         rows.push(BeyondRow {
             map: p.map,
             agents: p.agents,
+            label: p.label,
             thesis_variant: p.thesis_variant,
             thesis: p.thesis.clone(),
             ours,
@@ -133,14 +148,17 @@ pub fn run(plan: &[BeyondPlan], threads: usize, hooks: &dyn RunHooks) -> BeyondR
             wall_seconds: started.elapsed().as_secs_f64(),
             spec: p.experiment.clone(),
         });
-        if p.map == "thesis-8x8" && p.agents == 2 {
+        if p.map == "thesis-8x8" && p.agents == 2 && p.label == RECOMMENDED_LABEL {
             two_robot_8x8 = Some((p.experiment.clone(), runs));
         }
     }
     let quick = plan.first().is_some_and(|p| p.experiment.runs < 10);
     let mut generalisation = Vec::new();
     if let Some((e, runs)) = two_robot_8x8 {
-        let wall = rows.iter().find(|r| r.map == "thesis-8x8" && r.agents == 2).map_or(0.0, |r| r.wall_seconds);
+        let wall = rows
+            .iter()
+            .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
+            .map_or(0.0, |r| r.wall_seconds);
         generalisation.push(GeneraliseSet {
             trained_with: vec![2],
             wall_seconds: wall,

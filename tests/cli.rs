@@ -36,6 +36,19 @@ fn optimal_prints_the_thesis_numbers() {
     }
 }
 
+/// `--beta` reports the steps of the policy that maximises eta_beta.
+#[test]
+fn optimal_with_beta_reports_the_discounted_policy() {
+    let doc = json(&["optimal", "--map", "thesis-6x6", "--beta", "0.95", "--json"]);
+    let d = &doc["discounted"];
+    assert_eq!(d["average_steps_of_that_policy"], 15.25);
+    assert!((d["percent_above_optimal_steps"].as_f64().unwrap_or(0.0) - 0.919_117_647).abs() < 1e-6, "{d}");
+    let (ok, _, stderr) = sweep(&["optimal", "--map", "thesis-3x3", "--beta", "1.5"]);
+    assert!(!ok && stderr.contains("--beta 1.5: must be in (0, 1]"), "{stderr}");
+    let (ok, _, stderr) = sweep(&["optimal", "--map", "thesis-3x3", "--agents", "2", "--beta", "0.9"]);
+    assert!(!ok && stderr.contains("one agent"), "{stderr}");
+}
+
 #[test]
 fn optimal_reads_map_files_and_reports_errors() {
     let dir = std::env::temp_dir().join(format!("sweep-cli-{}", std::process::id()));

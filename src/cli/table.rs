@@ -114,31 +114,35 @@ pub fn beyond(report: &crate::beyond::BeyondReport) -> String {
         "{:<11} {:>6} {:<26} {:>8} {:>8} {:>9} {:>7} {:>8} {:>10} {:>8}",
         "map", "robots", "row", "s(theta)", "%", "% 2-opt", "bad", "updates", "steps", "wall s"
     );
+    let mut previous: Option<(&str, usize)> = None;
     for r in &report.rows {
         let two = r.agents > 1;
         let (o, t) = (&r.ours, &r.thesis);
         let ours_pct = if two { o.percent_of_single_agent } else { o.percent_from_optimal };
-        let thesis_steps = t.steps_during_learning.map_or("-".into(), |s| format!("{:.2}M", s / 1e6));
-        let _ = writeln!(
-            out,
-            "{:<11} {:>6} {:<26} {:>8.4} {:>8} {:>9} {:>7} {:>8.0} {:>10} {:>8}",
-            r.map,
-            r.agents,
-            format!("thesis: {}", r.thesis_variant),
-            t.mean_steps,
-            format!("{:.1}", t.percent),
-            "-",
-            t.bad_runs,
-            t.policy_updates,
-            thesis_steps,
-            "-"
-        );
+        if previous != Some((r.map, r.agents)) {
+            let thesis_steps = t.steps_during_learning.map_or("-".into(), |s| format!("{:.2}M", s / 1e6));
+            let _ = writeln!(
+                out,
+                "{:<11} {:>6} {:<26} {:>8.4} {:>8} {:>9} {:>7} {:>8.0} {:>10} {:>8}",
+                r.map,
+                r.agents,
+                format!("thesis: {}", r.thesis_variant),
+                t.mean_steps,
+                format!("{:.1}", t.percent),
+                "-",
+                t.bad_runs,
+                t.policy_updates,
+                thesis_steps,
+                "-"
+            );
+            previous = Some((r.map, r.agents));
+        }
         let _ = writeln!(
             out,
             "{:<11} {:>6} {:<26} {:>8.4} {:>8} {:>9} {:>7} {:>8.0} {:>10} {:>8.1}",
             "",
             "",
-            "sweep recommended",
+            r.label,
             o.mean_steps,
             pct(ours_pct),
             pct(o.percent_of_two_agent_optimum),
