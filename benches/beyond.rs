@@ -1,6 +1,7 @@
 //! Time to a target with the recommended settings (`examples/beyond/`): one
-//! run, its rollouts on both cores, the policy evaluated (200 sampled
-//! episodes, not counted in the time) every 100 updates.
+//! run, its rollouts on both cores (OLPOMDP runs on one: it has no batch),
+//! the policy evaluated (200 sampled episodes, not counted in the time)
+//! every 100 updates.
 //!
 //! `cargo bench --bench beyond` (a few minutes). Prints, per threshold, the
 //! training wall seconds, updates and time steps when the evaluated policy
@@ -68,10 +69,12 @@ fn main() {
     let six = optimal::single_agent_average(&sweep::engine::map::Map::preset("thesis-6x6").unwrap()).unwrap().value();
     let eight = optimal::single_agent_average(&sweep::engine::map::Map::preset("thesis-8x8").unwrap()).unwrap().value();
     let pct = |p: f64, base: f64| (format!("within {p} % of optimal"), base * (1.0 + p / 100.0));
+    let six_targets = [pct(20.0, six), pct(10.0, six), pct(5.0, six), pct(3.0, six)];
+    time_to("thesis-6x6, one robot, recommended (Adam)", include_str!("../examples/beyond/6x6-1.json"), &six_targets);
     time_to(
-        "thesis-6x6, one robot",
-        include_str!("../examples/beyond/6x6-1.json"),
-        &[pct(20.0, six), pct(15.0, six), pct(10.0, six), pct(5.0, six)],
+        "thesis-6x6, one robot, online (OLPOMDP)",
+        include_str!("../examples/beyond/6x6-1-online.json"),
+        &six_targets,
     );
     let share = |p: f64| (format!("{p} % of the single optimum"), eight * p / 100.0);
     time_to(

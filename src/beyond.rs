@@ -95,7 +95,12 @@ fn recommended(map: &str, agents: usize, text: &str, quick: bool) -> Experiment 
     if quick {
         e.runs = reproduce::QUICK_RUNS;
         e.evaluation_episodes = reproduce::QUICK_EVALUATION_EPISODES;
-        e.optimizer.max_updates = e.optimizer.max_updates.min(reproduce::QUICK_MAX_UPDATES);
+        let full = e.optimizer.max_updates;
+        e.optimizer.max_updates = full.min(reproduce::QUICK_MAX_UPDATES);
+        // The entropy bonus anneals over the same share of the shorter run.
+        if let Some(bonus) = e.optimizer.entropy.as_mut() {
+            bonus.anneal_updates = bonus.anneal_updates.map(|n| (n * e.optimizer.max_updates / full).max(1));
+        }
     }
     e
 }

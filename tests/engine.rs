@@ -82,7 +82,7 @@ fn resume_from_bytes_equals_uninterrupted_run() {
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "previous", "optimizer": {"max_updates": 80, "reward_convergence": {"window": 10, "tolerance": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 60}}"#,
         r#"{"map": "thesis-3x3", "agents": 2, "reward": "difference", "optimizer": {"rollouts": 2, "max_updates": 50}}"#,
-        r#"{"map": "thesis-6x6", "baseline": "filtered", "optimizer": {"method": "olpomdp", "max_updates": 60, "entropy": {"coefficient": 0.5}}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "filtered", "optimizer": {"method": "olpomdp", "max_updates": 60, "gradient_tolerance": 0, "entropy": {"coefficient": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 60, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
     ] {
         let exp = experiment(spec);
@@ -303,4 +303,77 @@ fn olpomdp_improves_on_the_small_map() {
     assert!(first > 5.0, "random start policy should need many steps, got {first}");
     let pct = report.summary.percent_from_optimal.unwrap_or(f64::MAX);
     assert!(pct < 15.0, "OLPOMDP ended {pct} % above optimal");
+}
+
+/// OLPOMDP against a plain step-by-step loop written from the algorithm:
+/// act at theta_t, z <- beta z + score(theta_t), then theta += lr ((r - b) z
+/// + c grad H) / N per agent, traces reset at each episode's end.
+#[test]
+fn olpomdp_follows_the_online_rule() {
+    use sweep::engine::env::EnvState;
+    use sweep::engine::policy::{OUTPUTS, Policy, sample};
+    let (lr, b, c) = (0.005, -0.05, 0.3);
+    for spec in [
+        r#"{"map": "thesis-3x3", "agents": 2, "reward": "global"}"#,
+        r#"{"map": "thesis-3x3", "sensor_window": 1, "steps_per_estimate": 300}"#,
+    ] {
+        let problem = experiment(spec).problem();
+        let (n, ni, nh, k) = (problem.world.agents, problem.shape.inputs, problem.shape.hidden, problem.shape.params());
+        let start = problem.shape.init(0.5, &mut Rng::new(5, 0));
+        let mut theta = start.clone();
+        let mut rng = Rng::new(21, 0);
+        let mut env = EnvState::new(&problem.world);
+        env.reset_random(&problem.world, &mut rng);
+        let mut z = vec![vec![0.0; k]; n];
+        let (mut x, mut h) = (vec![vec![0.0; ni]; n], vec![vec![0.0; nh]; n]);
+        let mut p = vec![[0.0; OUTPUTS]; n];
+        let mut actions = vec![0usize; n];
+        let mut rewards = vec![0.0; n];
+        let (mut t, mut episodes) = (0, 0);
+        while t < problem.steps_per_estimate {
+            if env.done() {
+                env.reset_random(&problem.world, &mut rng);
+                continue;
+            }
+            let net = Policy::new(problem.shape, &theta);
+            for a in 0..n {
+                problem.sensor.observe(&env.values, &env.positions, a, &mut x[a]);
+                net.forward(&x[a], &mut h[a], &mut p[a]);
+                actions[a] = sample(&p[a], &mut rng);
+            }
+            let mut bonus = vec![0.0; k];
+            for a in 0..n {
+                z[a].iter_mut().for_each(|v| *v *= problem.beta);
+                net.add_score(&x[a], &h[a], &p[a], actions[a], 1.0, &mut z[a]);
+                // grad H = sum_u p_u (-ln p_u - H) grad log p_u.
+                let entropy: f64 = -p[a].iter().map(|q| q * q.ln()).sum::<f64>();
+                for u in 0..OUTPUTS {
+                    let w = c / n as f64 * p[a][u] * (-p[a][u].ln() - entropy);
+                    net.add_score(&x[a], &h[a], &p[a], u, w, &mut bonus);
+                }
+            }
+            let done = env.step(&problem.world, &actions, &mut rewards);
+            t += 1;
+            for a in 0..n {
+                for (th, zi) in theta.iter_mut().zip(&z[a]) {
+                    *th += lr * (rewards[a] - b) / n as f64 * zi;
+                }
+            }
+            for (th, g) in theta.iter_mut().zip(&bonus) {
+                *th += lr * g;
+            }
+            if done {
+                episodes += 1;
+                z.iter_mut().for_each(|v| v.fill(0.0));
+                env.reset_random(&problem.world, &mut rng);
+            }
+        }
+        let mut online = sweep::engine::olpomdp::Online::default();
+        let mut moved = start.clone();
+        let (stats, _) = online.segment(&problem, &mut moved, lr, b, c, &mut Rng::new(21, 0));
+        assert!(episodes > 2 && stats.episodes_completed == episodes, "{spec}: {episodes} episodes");
+        let size = theta.iter().zip(&start).fold(0.0f64, |m, (a, s)| m.max((a - s).abs()));
+        let diff = moved.iter().zip(&theta).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(size > 1e-3 && diff <= 1e-9 * size, "{spec}: theta differs by {diff:e} (moved {size:e})");
+    }
 }

@@ -254,6 +254,11 @@ fn preset_names() -> String {
 }
 
 fn optimal_cmd(map_arg: &str, agents: usize, beta: Option<f64>, json: bool) -> Result<()> {
+    match beta {
+        Some(b) if agents != 1 => bail!("--beta {b}: the discounted solver handles one agent"),
+        Some(b) if !(b > 0.0 && b <= 1.0) => bail!("--beta {b}: must be in (0, 1]"),
+        _ => {}
+    }
     let map = load_map(map_arg)?;
     let avg = match agents {
         1 => optimal::single_agent_average(&map)?,
@@ -270,8 +275,6 @@ fn optimal_cmd(map_arg: &str, agents: usize, beta: Option<f64>, json: bool) -> R
         doc["percent_of_single_agent"] = json!(100.0 * avg.value() / single.value());
     }
     let discounted = match beta {
-        Some(b) if agents != 1 => bail!("--beta {b}: the discounted solver handles one agent"),
-        Some(b) if !(b > 0.0 && b <= 1.0) => bail!("--beta {b}: must be in (0, 1]"),
         Some(b) => Some((b, optimal::discounted_optimum(&map, &Rewards::default(), b)?)),
         None => None,
     };

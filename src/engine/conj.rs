@@ -115,11 +115,13 @@ pub enum StopReason {
 pub struct CurvePoint {
     /// 1-based index of the policy update.
     pub update: u64,
-    /// Average steps per episode in the simulation at the updated parameters.
+    /// Average steps per episode in the simulation at the updated parameters
+    /// (Adam: at the parameters before the step; OLPOMDP: over the segment,
+    /// while they moved).
     pub mean_steps: f64,
     /// Average reward per agent-step in that simulation.
     pub mean_reward: f64,
-    /// ||Delta||^2 of the gradient at the updated parameters.
+    /// ||Delta||^2 of the gradient estimate of that simulation.
     pub gradient_norm_sq: f64,
     /// Time steps simulated by this run so far, every estimate counted.
     pub steps_during_learning: u64,

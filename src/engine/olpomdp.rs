@@ -125,8 +125,11 @@ impl Online {
         (stats, norm_sq)
     }
 
-    /// The last segment's (1/T) sum_t (r_t - b) z_t: at learning rate 0 this
-    /// is exactly GPOMDP's estimate (Algorithm 1) of the same trajectory.
+    /// The last segment's (1/T) sum_t (r_t - b) z_t (plus the entropy term):
+    /// at learning rate 0 and b = 0 this is exactly GPOMDP's estimate
+    /// (Algorithm 1) of the same trajectory. With b != 0 it differs from the
+    /// batch estimate's baseline term (b sum z on the reward scale against
+    /// b sum score on the return scale); both leave it unbiased.
     pub fn implied_estimate(&self) -> impl Iterator<Item = f64> + '_ {
         let scale = 1.0 / self.steps.max(1) as f64;
         self.delta.iter().map(move |d| d * scale)

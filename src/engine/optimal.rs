@@ -204,14 +204,19 @@ pub fn single_agent_optimal_return(map: &Map, rewards: &Rewards, beta: f64) -> R
 pub struct DiscountedOptimum {
     /// Optimal expected discounted return from a uniform start.
     pub average_return: f64,
-    /// Average steps of the policy that attains it (ties broken towards fewer
-    /// steps). Above the step optimum when beta < 1 values early searches over
-    /// an early finish: the ceiling of any learner that optimises eta_beta.
+    /// Average steps of an optimal policy for that return (among optimal
+    /// actions, the fewest steps). Above the step optimum when beta < 1
+    /// values early searches over an early finish: what a learner that
+    /// maximised eta_beta exactly would end with.
     pub average_steps: f64,
 }
 
-/// Exact value iteration over (cell, searched set), layer by layer, then a
-/// walk of the greedy policy from every start.
+/// Actions counted as optimal when their value is within this of the best.
+const TIE: f64 = 1e-9;
+
+/// Exact value iteration over (cell, searched set), layer by layer (values
+/// only rise, so each layer's sweep ends), then, per layer, the fewest steps
+/// to the end among actions within [`TIE`] of optimal (steps only fall).
 pub fn discounted_optimum(map: &Map, rewards: &Rewards, beta: f64) -> Result<DiscountedOptimum, EngineError> {
     let targets = map.target_cells();
     if targets.len() > 16 {
@@ -219,6 +224,10 @@ pub fn discounted_optimum(map: &Map, rewards: &Rewards, beta: f64) -> Result<Dis
             "{} targets; the optimal-return solver handles at most 16",
             targets.len()
         )));
+    }
+    if beta >= 1.0 && (rewards.step > 0.0 || rewards.off_map > 0.0) {
+        // A rewarded loop would make the undiscounted value unbounded.
+        return Err(EngineError::OptimumUnavailable("beta 1 with a positive move reward has no optimum".into()));
     }
     let cells = map.cells();
     let bit_of: Vec<usize> = (0..cells).map(|c| targets.iter().position(|&t| t == c).map_or(0, |i| 1 << i)).collect();
@@ -234,7 +243,18 @@ pub fn discounted_optimum(map: &Map, rewards: &Rewards, beta: f64) -> Result<Dis
             _ => None,
         }
     };
-    // value and steps-to-go of the greedy policy, per (mask, cell).
+    // (successor index, reward, terminal) of each (mask, cell, action).
+    let outcome = |mask: usize, c: usize, action: usize| -> (usize, f64, bool) {
+        let (to, mut r) = match mv(c, action) {
+            Some(to) => (to, rewards.step),
+            None => (c, rewards.off_map),
+        };
+        let m2 = mask | bit_of[to];
+        if m2 != mask {
+            r += rewards.search;
+        }
+        if m2 == full { (m2 * cells + to, r + rewards.terminal, true) } else { (m2 * cells + to, r, false) }
+    };
     let mut value = vec![f64::NEG_INFINITY; (full + 1) * cells];
     let mut steps = vec![u32::MAX; (full + 1) * cells];
     value[full * cells..].fill(0.0);
@@ -243,27 +263,34 @@ pub fn discounted_optimum(map: &Map, rewards: &Rewards, beta: f64) -> Result<Dis
         loop {
             let mut changed = false;
             for c in 0..cells {
-                let mut best = (f64::NEG_INFINITY, u32::MAX);
+                let mut best = f64::NEG_INFINITY;
                 for action in 0..4 {
-                    let (to, mut r) = match mv(c, action) {
-                        Some(to) => (to, rewards.step),
-                        None => (c, rewards.off_map),
-                    };
-                    let m2 = mask | bit_of[to];
-                    if m2 != mask {
-                        r += rewards.search;
-                    }
-                    let i = m2 * cells + to;
-                    let q = if m2 == full { r + rewards.terminal } else { r + beta * value[i] };
-                    let s = steps[i].saturating_add(1);
-                    if q > best.0 + 1e-12 || (q >= best.0 - 1e-12 && s < best.1) {
-                        best = (q, s);
+                    let (i, r, terminal) = outcome(mask, c, action);
+                    best = best.max(if terminal { r } else { r + beta * value[i] });
+                }
+                if best > value[mask * cells + c] {
+                    value[mask * cells + c] = best;
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        loop {
+            let mut changed = false;
+            for c in 0..cells {
+                let v = value[mask * cells + c];
+                let mut fewest = u32::MAX;
+                for action in 0..4 {
+                    let (i, r, terminal) = outcome(mask, c, action);
+                    let q = if terminal { r } else { r + beta * value[i] };
+                    if q >= v - TIE {
+                        fewest = fewest.min(steps[i].saturating_add(1));
                     }
                 }
-                let i = mask * cells + c;
-                if best.0 > value[i] + 1e-12 || (best.0 >= value[i] - 1e-12 && best.1 < steps[i]) {
-                    value[i] = best.0;
-                    steps[i] = best.1;
+                if fewest < steps[mask * cells + c] {
+                    steps[mask * cells + c] = fewest;
                     changed = true;
                 }
             }
@@ -322,6 +349,17 @@ mod tests {
         }
         let d = discounted_optimum(&preset("thesis-6x6"), &Rewards::default(), 0.95).expect("solvable");
         assert!((d.average_steps - 15.25).abs() < 1e-12, "{}", d.average_steps);
+        // Free moves, no discount: every finishing policy ties, and the tie
+        // break must still find the step optimum.
+        let free = Rewards { step: 0.0, off_map: 0.0, ..Rewards::default() };
+        for name in ["thesis-3x3", "thesis-6x6"] {
+            let map = preset(name);
+            let d = discounted_optimum(&map, &free, 1.0).expect("solvable");
+            let exact = single_agent_average(&map).expect("solvable").value();
+            assert!((d.average_steps - exact).abs() < 1e-12, "{name} free moves: {} vs {exact}", d.average_steps);
+        }
+        let paid = Rewards { step: 0.1, ..Rewards::default() };
+        assert!(discounted_optimum(&preset("thesis-3x3"), &paid, 1.0).is_err());
     }
 
     #[test]

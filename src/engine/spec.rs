@@ -77,11 +77,11 @@ pub struct ExperimentSpec {
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OptimizerSpec {
-    /// `conjpomdp` (default, the thesis's) or `adam`.
+    /// `conjpomdp` (default, the thesis's), `adam` or `olpomdp`.
     pub method: Option<Method>,
     /// Simulations of T steps averaged into each gradient estimate (default 1).
     pub rollouts: Option<usize>,
-    /// Adam's step size (default 0.01).
+    /// Adam's step size, or OLPOMDP's per time step (default 0.01).
     pub learning_rate: Option<f64>,
     pub initial_step: Option<f64>,
     pub gradient_tolerance: Option<f64>,
@@ -363,6 +363,31 @@ impl ExperimentSpec {
         let line_search_tries = check_range("optimizer.line_search_tries", opt.line_search_tries.unwrap_or(4), 1, 30)?;
         let rollouts = check_range("optimizer.rollouts", opt.rollouts.unwrap_or(1), 1, 256)?;
         let train_agents = self.train_agents.clone().unwrap_or_default();
+        let method = opt.method.unwrap_or_default();
+        if method == Method::Olpomdp {
+            // The online form has no batch to pool and no estimate to subtract
+            // an after-the-fact baseline from.
+            if rollouts > 1 {
+                return Err(err("optimizer.rollouts", rollouts, "must be 1 with optimizer.method \"olpomdp\""));
+            }
+            if !train_agents.is_empty() {
+                return Err(err(
+                    "train_agents",
+                    format!("{train_agents:?}"),
+                    "is not available with optimizer.method \"olpomdp\"",
+                ));
+            }
+            if let Some(b @ (Baseline::Current | Baseline::PerStep)) = self.baseline {
+                return Err(err(
+                    "baseline",
+                    if b == Baseline::Current { "current" } else { "per_step" },
+                    "must be none, previous or filtered with optimizer.method \"olpomdp\"",
+                ));
+            }
+            if self.episodes == Some(EpisodeMode::NonRepeating) {
+                return Err(err("episodes", "non_repeating", "must be repeating with optimizer.method \"olpomdp\""));
+            }
+        }
         if !train_agents.is_empty() {
             if train_agents.len() > 8 {
                 return Err(err("train_agents", format!("{train_agents:?}"), "must hold at most 8 team sizes"));
@@ -395,31 +420,6 @@ impl ExperimentSpec {
                         train_agents.len()
                     ),
                 ));
-            }
-        }
-        let method = opt.method.unwrap_or_default();
-        if method == Method::Olpomdp {
-            // The online form has no batch to pool and no estimate to subtract
-            // an after-the-fact baseline from.
-            if rollouts > 1 {
-                return Err(err("optimizer.rollouts", rollouts, "must be 1 with optimizer.method \"olpomdp\""));
-            }
-            if !train_agents.is_empty() {
-                return Err(err(
-                    "train_agents",
-                    format!("{train_agents:?}"),
-                    "is not available with optimizer.method \"olpomdp\"",
-                ));
-            }
-            if let Some(b @ (Baseline::Current | Baseline::PerStep)) = self.baseline {
-                return Err(err(
-                    "baseline",
-                    format!("{b:?}").to_lowercase(),
-                    "must be none, previous or filtered with optimizer.method \"olpomdp\"",
-                ));
-            }
-            if self.episodes == Some(EpisodeMode::NonRepeating) {
-                return Err(err("episodes", "non_repeating", "must be repeating with optimizer.method \"olpomdp\""));
             }
         }
         let learning_rate = check_finite("optimizer.learning_rate", opt.learning_rate.unwrap_or(0.01))?;
