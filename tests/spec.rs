@@ -212,9 +212,23 @@ fn generated_maps_and_beyond_specs_resolve() {
     assert_eq!(e.shape().inputs, 4 * e.sensor_layers.len() + 48);
     assert_eq!(e.problem().sensor.input_len(), e.shape().inputs);
     // The recommended specs of `sweep reproduce --beyond` are full experiments.
-    for p in sweep::beyond::plan(false) {
+    let full = sweep::beyond::plan(false);
+    for p in &full {
         assert_eq!(p.experiment.runs, 10, "{}", p.map);
         assert_eq!(p.experiment.agents, p.agents);
+    }
+    // Every (map, robots) has a recommended row; one robot also an online one.
+    for (map, agents) in [("thesis-3x3", 1), ("thesis-6x6", 1), ("thesis-8x8", 1), ("thesis-8x8", 2)] {
+        let labels: Vec<&str> = full.iter().filter(|p| p.map == map && p.agents == agents).map(|p| p.label).collect();
+        let want = if agents == 1 { vec!["sweep recommended", "sweep online"] } else { vec!["sweep recommended"] };
+        assert_eq!(labels, want, "{map} x{agents}");
+    }
+    // Quick mode shortens the entropy schedule with the run.
+    for p in sweep::beyond::plan(true) {
+        let o = p.experiment.optimizer;
+        if let Some(n) = o.entropy.and_then(|e| e.anneal_updates) {
+            assert!(n < o.max_updates, "{} {}: anneal {n} of {}", p.map, p.label, o.max_updates);
+        }
     }
     // A relative-observation policy cannot change its team size.
     let rel = Experiment::from_json(r#"{"map": "thesis-3x3", "agents": 2}"#).unwrap();
