@@ -89,6 +89,16 @@ fn every_rule_names_field_value_and_rule() {
             "between 1",
         ),
         (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "final_coefficient": -1}}}"##,
+            "optimizer.entropy.final_coefficient",
+            "needs optimizer.entropy.anneal_updates",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "anneal_updates": 5, "final_coefficient": -11}}}"##,
+            "optimizer.entropy.final_coefficient",
+            "between -10 and 10",
+        ),
+        (
             r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "decay": 2}}}"##,
             "optimizer.entropy.decay",
             "unknown field",

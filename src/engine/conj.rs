@@ -79,6 +79,14 @@ pub struct EntropyBonus {
     pub coefficient: f64,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anneal_updates: Option<u64>,
+    /// Where the annealed coefficient ends (default 0); a negative value
+    /// turns the bonus into a penalty that sharpens the final policy.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub final_coefficient: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl EntropyBonus {
@@ -86,7 +94,15 @@ impl EntropyBonus {
     pub fn at(&self, t: u64) -> f64 {
         match self.anneal_updates {
             None => self.coefficient,
-            Some(n) => self.coefficient * (1.0 - t as f64 / n.max(1) as f64).max(0.0),
+            Some(n) => {
+                let progress = (t as f64 / n.max(1) as f64).min(1.0);
+                if self.final_coefficient == 0.0 {
+                    // Kept in this form so that existing runs stay bit-identical.
+                    self.coefficient * (1.0 - progress)
+                } else {
+                    self.coefficient + (self.final_coefficient - self.coefficient) * progress
+                }
+            }
         }
     }
 }
@@ -566,6 +582,18 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn entropy_schedule_moves_linearly_then_holds() {
+        let fade = EntropyBonus { coefficient: 2.0, anneal_updates: Some(4), final_coefficient: 0.0 };
+        let got: Vec<f64> = (0..6).map(|t| fade.at(t)).collect();
+        assert_eq!(got, vec![2.0, 1.5, 1.0, 0.5, 0.0, 0.0]);
+        let sharpen = EntropyBonus { final_coefficient: -1.0, ..fade };
+        let got: Vec<f64> = (0..6).map(|t| sharpen.at(t)).collect();
+        assert_eq!(got, vec![2.0, 1.25, 0.5, -0.25, -1.0, -1.0]);
+        let constant = EntropyBonus { anneal_updates: None, ..fade };
+        assert_eq!(constant.at(1_000), 2.0);
+    }
 
     /// A version-1 checkpoint (written before Adam's moments existed) still
     /// resumes: its bytes are version 2's without the trailing empty vector.

@@ -434,6 +434,17 @@ impl ExperimentSpec {
             if let Some(n) = e.anneal_updates {
                 check_range("optimizer.entropy.anneal_updates", n, 1, 1_000_000)?;
             }
+            let f = check_finite("optimizer.entropy.final_coefficient", e.final_coefficient)?;
+            if !(-10.0..=10.0).contains(&f) {
+                return Err(err("optimizer.entropy.final_coefficient", f, "must be between -10 and 10"));
+            }
+            if f != 0.0 && e.anneal_updates.is_none() {
+                return Err(err(
+                    "optimizer.entropy.final_coefficient",
+                    f,
+                    "needs optimizer.entropy.anneal_updates (the schedule it ends)",
+                ));
+            }
         }
         let reward_convergence = match opt.reward_convergence {
             None => multi.then_some(RewardConvergence { window: 500, tolerance: 0.01 }),
