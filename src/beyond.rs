@@ -18,9 +18,9 @@ pub const RECOMMENDED_LABEL: &str = "sweep recommended";
 pub const ONLINE_LABEL: &str = "sweep online";
 
 /// sweep's rows, grouped by (map, robots) in thesis order: the recommended
-/// spec (best policy) and, for one robot, the online spec (fewest steps
-/// during learning). Also in `examples/beyond/`.
-pub const RECOMMENDED: [(&str, usize, &str, &str); 9] = [
+/// spec (best policy) and, where it beats the thesis, the online spec
+/// (fewest steps during learning). Also in `examples/beyond/`.
+pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
     ("thesis-3x3", 1, RECOMMENDED_LABEL, include_str!("../examples/beyond/3x3-1.json")),
     ("thesis-3x3", 1, ONLINE_LABEL, include_str!("../examples/beyond/3x3-1-online.json")),
     ("thesis-6x6", 1, RECOMMENDED_LABEL, include_str!("../examples/beyond/6x6-1.json")),
@@ -28,8 +28,11 @@ pub const RECOMMENDED: [(&str, usize, &str, &str); 9] = [
     ("thesis-8x8", 1, RECOMMENDED_LABEL, include_str!("../examples/beyond/8x8-1.json")),
     ("thesis-8x8", 1, ONLINE_LABEL, include_str!("../examples/beyond/8x8-1-online.json")),
     ("thesis-3x3", 2, RECOMMENDED_LABEL, include_str!("../examples/beyond/3x3-2.json")),
+    ("thesis-3x3", 2, ONLINE_LABEL, include_str!("../examples/beyond/3x3-2-online.json")),
     ("thesis-6x6", 2, RECOMMENDED_LABEL, include_str!("../examples/beyond/6x6-2.json")),
+    ("thesis-6x6", 2, ONLINE_LABEL, include_str!("../examples/beyond/6x6-2-online.json")),
     ("thesis-8x8", 2, RECOMMENDED_LABEL, include_str!("../examples/beyond/8x8-2.json")),
+    ("thesis-8x8", 2, ONLINE_LABEL, include_str!("../examples/beyond/8x8-2-online.json")),
 ];
 
 /// A policy trained with mixed team sizes, for the generalisation table.

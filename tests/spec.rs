@@ -227,10 +227,17 @@ fn generated_maps_and_beyond_specs_resolve() {
         assert_eq!(p.experiment.runs, 10, "{}", p.map);
         assert_eq!(p.experiment.agents, p.agents);
     }
-    // Every (map, robots) has a recommended row; one robot also an online one.
-    for (map, agents) in [("thesis-3x3", 1), ("thesis-6x6", 1), ("thesis-8x8", 1), ("thesis-8x8", 2)] {
+    // Every (map, robots) has a recommended row and an online one.
+    for (map, agents) in [
+        ("thesis-3x3", 1),
+        ("thesis-6x6", 1),
+        ("thesis-8x8", 1),
+        ("thesis-6x6", 2),
+        ("thesis-8x8", 2),
+        ("thesis-3x3", 2),
+    ] {
         let labels: Vec<&str> = full.iter().filter(|p| p.map == map && p.agents == agents).map(|p| p.label).collect();
-        let want = if agents == 1 { vec!["sweep recommended", "sweep online"] } else { vec!["sweep recommended"] };
+        let want = vec!["sweep recommended", "sweep online"];
         assert_eq!(labels, want, "{map} x{agents}");
     }
     // Quick mode shortens the entropy schedule with the run.
