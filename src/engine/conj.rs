@@ -351,14 +351,20 @@ impl<'p> Trainer<'p> {
             let weights = EstimateWeights { constant_baseline: tracked, entropy };
             self.batch.estimate(self.problem, self.teams, theta, &seeds, weights, self.threads, out)
         };
-        self.state.previous_baseline = stats.mean_return_to_go;
-        self.state.filtered_baseline = Some(match self.state.filtered_baseline {
-            None => stats.mean_return_to_go,
-            Some(f) => f + BASELINE_FILTER_ALPHA * (stats.mean_return_to_go - f),
-        });
-        self.state.steps_during_learning += stats.steps as u64;
-        self.state.gradient_evaluations += 1;
+        self.note_estimate(stats.mean_return_to_go, stats.steps);
         stats
+    }
+
+    /// Books one estimate: its baseline quantity b for the `previous` and
+    /// `filtered` baselines, and its steps.
+    fn note_estimate(&mut self, b: f64, steps: usize) {
+        self.state.previous_baseline = b;
+        self.state.filtered_baseline = Some(match self.state.filtered_baseline {
+            None => b,
+            Some(f) => f + BASELINE_FILTER_ALPHA * (b - f),
+        });
+        self.state.steps_during_learning += steps as u64;
+        self.state.gradient_evaluations += 1;
     }
 
     /// Delta . h at theta0 + s h, with Delta written to `self.delta`.
@@ -482,13 +488,7 @@ impl<'p> Trainer<'p> {
         let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
         let (stats, norm_sq) =
             self.online.segment(self.problem, &mut self.state.theta, lr, b, entropy, &mut self.state.rng);
-        self.state.previous_baseline = stats.mean_reward;
-        self.state.filtered_baseline = Some(match self.state.filtered_baseline {
-            None => stats.mean_reward,
-            Some(f) => f + BASELINE_FILTER_ALPHA * (stats.mean_reward - f),
-        });
-        self.state.steps_during_learning += stats.steps as u64;
-        self.state.gradient_evaluations += 1;
+        self.note_estimate(stats.mean_reward, stats.steps);
         let point = self.finish_update(&stats, norm_sq, lr);
         if norm_sq < self.settings.gradient_tolerance {
             self.state.stopped = Some(StopReason::GradientTolerance);
