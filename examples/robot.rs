@@ -90,7 +90,7 @@ async fn main() {
             let (mut actions, mut rewards) = (vec![0; exp.agents], vec![0.0; exp.agents]);
             while !env.done() && env.steps < exp.max_episode_steps {
                 for (a, act) in actions.iter_mut().enumerate() {
-                    sensor.observe(&env.values, &env.positions, a, &mut x);
+                    sensor.observe(&env.values, &env.positions, a, env.last_move(a), &mut x);
                     board.net.forward(&x, &mut hidden, &mut probs);
                     *act = policy::sample(&probs, &mut rng);
                 }

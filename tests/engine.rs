@@ -22,7 +22,7 @@ fn fast_form_equals_trace_form() {
         r#"{"map": "thesis-6x6", "episodes": "non_repeating"}"#,
         r#"{"map": "thesis-8x8", "steps_per_estimate": 300}"#,
         r#"{"map": "thesis-6x6", "agents": 2, "reward": "global"}"#,
-        r#"{"map": "thesis-3x3", "agents": 2, "reward": "local", "observe_others": "density"}"#,
+        r#"{"map": "thesis-3x3", "agents": 2, "reward": "local", "observe_others": "density", "observe_last_move": true}"#,
         r#"{"map": "thesis-8x8", "agents": 3, "reward": "combined", "beta": 0.5}"#,
     ];
     let mut rng = Rng::new(9, 0);
@@ -82,7 +82,7 @@ fn resume_from_bytes_equals_uninterrupted_run() {
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "previous", "optimizer": {"max_updates": 80, "reward_convergence": {"window": 10, "tolerance": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 60}}"#,
         r#"{"map": "thesis-3x3", "agents": 2, "reward": "difference", "optimizer": {"rollouts": 2, "max_updates": 50}}"#,
-        r#"{"map": "thesis-6x6", "baseline": "filtered", "optimizer": {"method": "olpomdp", "max_updates": 60, "gradient_tolerance": 0, "entropy": {"coefficient": 0.5}}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "filtered", "observe_last_move": true, "optimizer": {"method": "olpomdp", "max_updates": 60, "gradient_tolerance": 0, "entropy": {"coefficient": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 60, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
     ] {
         let exp = experiment(spec);
@@ -315,7 +315,7 @@ fn olpomdp_follows_the_online_rule() {
     let (lr, b, c) = (0.005, -0.05, 0.3);
     for spec in [
         r#"{"map": "thesis-3x3", "agents": 2, "reward": "global"}"#,
-        r#"{"map": "thesis-3x3", "sensor_window": 1, "steps_per_estimate": 300}"#,
+        r#"{"map": "thesis-3x3", "sensor_window": 1, "observe_last_move": true, "steps_per_estimate": 300}"#,
     ] {
         let problem = experiment(spec).problem();
         let (n, ni, nh, k) = (problem.world.agents, problem.shape.inputs, problem.shape.hidden, problem.shape.params());
@@ -337,7 +337,7 @@ fn olpomdp_follows_the_online_rule() {
             }
             let net = Policy::new(problem.shape, &theta);
             for a in 0..n {
-                problem.sensor.observe(&env.values, &env.positions, a, &mut x[a]);
+                problem.sensor.observe(&env.values, &env.positions, a, env.last_move(a), &mut x[a]);
                 net.forward(&x[a], &mut h[a], &mut p[a]);
                 actions[a] = sample(&p[a], &mut rng);
             }

@@ -40,7 +40,7 @@ proptest! {
         env.reset_random(&world, &mut Rng::new(seed, 0));
         let mut x = vec![0.0; sensor.input_len()];
         for me in 0..agents {
-            sensor.observe(&env.values, &env.positions, me, &mut x);
+            sensor.observe(&env.values, &env.positions, me, env.last_move(me), &mut x);
             let (features, density) = x.split_at(4 * layers.len());
             let norm: f64 = features.iter().map(|f| f * f).sum::<f64>().sqrt();
             prop_assert!(norm == 0.0 || (norm - 1.0).abs() < 1e-12, "norm {}", norm);

@@ -100,16 +100,22 @@ async fn rest_and_grpc_submissions_give_the_same_answers() {
 }
 
 /// The engine's own answer for the observation the test sends to Act.
-fn engine_probs(p: &pb::Policy, rows: &[&str], positions: &[(usize, usize)], agent: usize) -> [f64; OUTPUTS] {
+fn engine_probs(
+    p: &pb::Policy,
+    rows: &[&str],
+    positions: &[(usize, usize)],
+    agent: usize,
+    last_move: Option<usize>,
+) -> [f64; OUTPUTS] {
     let (w, h) = (rows[0].len(), rows.len());
     let values: Vec<f64> =
         rows.iter().flat_map(|r| r.chars()).map(|c| if c == '#' { TARGET_VALUE } else { CLEAR_VALUE }).collect();
     let cells: Vec<usize> = positions.iter().map(|&(x, y)| y * w + x).collect();
     let layers: Vec<usize> = p.sensor_layers.iter().map(|&l| l as usize).collect();
     let mode: ObserveOthers = serde_json::from_value(json!(p.observe_others)).unwrap();
-    let sensor = Sensor::for_grid(w, h, &layers, mode, positions.len());
+    let sensor = Sensor::for_grid(w, h, &layers, mode, positions.len()).with_last_move(p.observe_last_move);
     let mut x = vec![0.0; sensor.input_len()];
-    sensor.observe(&values, &cells, agent, &mut x);
+    sensor.observe(&values, &cells, agent, last_move, &mut x);
     let net = Policy::new(Shape { inputs: p.inputs as usize, hidden: p.hidden as usize }, &p.weights);
     let mut hidden = vec![0.0; p.hidden as usize];
     let mut probs = [0.0; OUTPUTS];
@@ -120,7 +126,7 @@ fn engine_probs(p: &pb::Policy, rows: &[&str], positions: &[(usize, usize)], age
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn policy_fetch_and_act_equal_the_engine() {
     let server = start("act", 2).await;
-    let spec = r#"{"map": "thesis-6x6", "agents": 2, "runs": 1, "evaluation_episodes": 20, "policy_channel": "field-a", "optimizer": {"max_updates": 15}}"#;
+    let spec = r#"{"map": "thesis-6x6", "agents": 2, "observe_last_move": true, "runs": 1, "evaluation_episodes": 20, "policy_channel": "field-a", "optimizer": {"max_updates": 15}}"#;
     let (status, created) = post(&format!("{}/v1/experiments", server.http), spec).await;
     assert_eq!(status, 201, "{created}");
     let id = created["id"].as_str().unwrap();
@@ -128,7 +134,7 @@ async fn policy_fetch_and_act_equal_the_engine() {
     let mut policies = server.policies().await;
     let target = Some(pb::get_policy_request::Target::Channel("field-a".into()));
     let p = policies.get_policy(pb::GetPolicyRequest { target, version: 0 }).await.unwrap().into_inner();
-    assert_eq!((p.version, p.agents, p.observe_others.as_str()), (1, 2, "relative"));
+    assert_eq!((p.version, p.agents, p.observe_others.as_str(), p.observe_last_move), (1, 2, "relative", true));
     assert_eq!(p.actions, ["up", "left", "down", "right"]);
     assert_eq!(p.weights.len(), (p.hidden * p.inputs + p.hidden + 4 * p.hidden + 4) as usize);
     assert_eq!(p.sha256, sweep::engine::experiment::parameters_sha256(&p.weights));
@@ -140,7 +146,8 @@ async fn policy_fetch_and_act_equal_the_engine() {
 
     let rows = ["....#.", "#...#.", "#####.", ".####.", "..#...", "......"];
     let positions = [(1, 1), (4, 4)];
-    let want = engine_probs(&p, &rows, &positions, 1);
+    let want = engine_probs(&p, &rows, &positions, 1, Some(2));
+    assert_ne!(want, engine_probs(&p, &rows, &positions, 1, None), "the last move is an input");
     let req = pb::ActRequest {
         channel: "field-a".into(),
         rows: rows.iter().map(|r| r.to_string()).collect(),
@@ -149,11 +156,12 @@ async fn policy_fetch_and_act_equal_the_engine() {
         greedy: true,
         seed: 0,
         version: 0,
+        last_move: Some(2),
     };
     let got = policies.act(req.clone()).await.unwrap().into_inner();
     assert_eq!(got.probabilities, want.to_vec());
     assert_eq!(got.action as usize, sweep::engine::policy::greedy(&want));
-    let body = json!({"rows": rows, "positions": [[1, 1], [4, 4]], "agent": 1, "greedy": true});
+    let body = json!({"rows": rows, "positions": [[1, 1], [4, 4]], "agent": 1, "greedy": true, "last_move": 2});
     let (status, rest) = post(&format!("{}/v1/policies/field-a/act", server.http), &body.to_string()).await;
     assert_eq!(status, 200, "{rest}");
     let rest_probs: Vec<f64> = rest["probabilities"].as_array().unwrap().iter().filter_map(Value::as_f64).collect();
@@ -173,6 +181,13 @@ async fn policy_fetch_and_act_equal_the_engine() {
     let e = policies.act(bad).await.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().contains("positions"), "{}", e.message());
+    let bad = pb::ActRequest { last_move: Some(4), ..req.clone() };
+    let e = policies.act(bad).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("last_move"), "{}", e.message());
+    let body = json!({"rows": rows, "positions": [[1, 1], [4, 4]], "agent": 1, "last_move": 7});
+    let (status, e) = post(&format!("{}/v1/policies/field-a/act", server.http), &body.to_string()).await;
+    assert_eq!((status, e["error"]["field"].as_str()), (400, Some("last_move")), "{e}");
     server.stop().await;
 }
 

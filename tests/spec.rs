@@ -24,6 +24,13 @@ fn minimal_spec_takes_thesis_defaults() {
     // The resolved experiment is itself a valid spec that resolves to itself.
     let text = serde_json::to_string(&two).expect("serialise");
     assert_eq!(Experiment::from_json(&text).expect("round trip"), two);
+    // Options left off stay out of the JSON, so stored experiments keep their bytes.
+    assert!(!text.contains("observe_last_move"), "{text}");
+    let memory = Experiment::from_json(r##"{"map": "thesis-6x6", "observe_last_move": true}"##).expect("valid");
+    assert_eq!(memory.shape().inputs, one.shape().inputs + 4);
+    assert_eq!(memory.problem().sensor.input_len(), memory.shape().inputs);
+    let text = serde_json::to_string(&memory).expect("serialise");
+    assert_eq!(Experiment::from_json(&text).expect("round trip"), memory);
 }
 
 #[test]
@@ -200,7 +207,10 @@ fn json_schema_matches_the_spec() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/experiment-spec.schema.json");
     let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     // Optional fields that serialise only when set are set here.
-    let exp = Experiment::from_json(r#"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1}}}"#).unwrap();
+    let exp = Experiment::from_json(
+        r#"{"map": "thesis-3x3", "observe_last_move": true, "optimizer": {"entropy": {"coefficient": 1}}}"#,
+    )
+    .unwrap();
     assert_eq!(sorted_keys(&schema["properties"]), sorted_keys(&serde_json::to_value(&exp).unwrap()));
     assert_eq!(
         sorted_keys(&schema["properties"]["optimizer"]["properties"]),

@@ -61,6 +61,7 @@ pub fn act(server: &str, channel: &str, clients: usize, seconds: f64) -> Result<
             greedy: false,
             seed: 0,
             version: 0,
+            last_move: None,
         };
         let deadline = Instant::now() + Duration::from_secs_f64(seconds);
         let started = Instant::now();

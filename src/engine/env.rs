@@ -98,9 +98,14 @@ pub struct EnvState {
     pub remaining: usize,
     /// Time steps taken in this episode.
     pub steps: usize,
+    /// Each agent's previous action this episode (`NO_MOVE` at the start).
+    last_moves: Vec<u8>,
     /// Scratch: whether agent i searched a target this step.
     searched: Vec<bool>,
 }
+
+/// `last_moves` entry before an agent's first move of an episode.
+const NO_MOVE: u8 = u8::MAX;
 
 impl EnvState {
     pub fn new(world: &World) -> EnvState {
@@ -109,6 +114,7 @@ impl EnvState {
             positions: vec![0; world.agents],
             remaining: 0,
             steps: 0,
+            last_moves: vec![NO_MOVE; world.agents],
             searched: vec![false; world.agents],
         }
     }
@@ -143,10 +149,18 @@ impl EnvState {
         }
         self.remaining = remaining;
         self.steps = 0;
+        self.last_moves.fill(NO_MOVE);
     }
 
     pub fn done(&self) -> bool {
         self.remaining == 0
+    }
+
+    /// Agent `agent`'s previous action this episode, if it has moved.
+    #[inline]
+    pub fn last_move(&self, agent: usize) -> Option<usize> {
+        let u = self.last_moves[agent];
+        (u != NO_MOVE).then_some(usize::from(u))
     }
 
     /// Moves every agent at once and writes each agent's reward under the
@@ -156,6 +170,7 @@ impl EnvState {
         let r = &world.rewards;
         let n = self.positions.len();
         for i in 0..n {
+            self.last_moves[i] = actions[i] as u8;
             match world.destination(self.positions[i], actions[i]) {
                 Some(to) => {
                     self.positions[i] = to;
@@ -339,6 +354,23 @@ mod tests {
         assert_eq!(r, [-0.6, -0.6]);
         s.step(&w, &[1, 3], &mut r); // apart again
         assert_eq!(r, [-0.1, -0.1]);
+    }
+
+    /// Each agent remembers its own last action, a move off the grid
+    /// included, until the next episode starts.
+    #[test]
+    fn last_moves_follow_each_agent_and_reset_with_the_episode() {
+        let w = world(2, RewardScheme::Local);
+        let mut s = EnvState::new(&w);
+        s.reset_at(&w, &[6, 8]);
+        assert_eq!((s.last_move(0), s.last_move(1)), (None, None));
+        let mut r = [0.0; 2];
+        s.step(&w, &[1, 0], &mut r); // agent 0 off the grid, agent 1 up
+        assert_eq!((s.last_move(0), s.last_move(1)), (Some(1), Some(0)));
+        s.step(&w, &[3, 2], &mut r);
+        assert_eq!((s.last_move(0), s.last_move(1)), (Some(3), Some(2)));
+        s.reset_random(&w, &mut Rng::new(1, 0));
+        assert_eq!((s.last_move(0), s.last_move(1)), (None, None));
     }
 
     #[test]

@@ -121,7 +121,7 @@ impl Record {
             for a in 0..n {
                 let k = t * n + a;
                 let x = &mut self.xs[k * ni..(k + 1) * ni];
-                problem.sensor.observe(&env.values, &env.positions, a, x);
+                problem.sensor.observe(&env.values, &env.positions, a, env.last_move(a), x);
                 let h = &mut self.hs[k * nh..(k + 1) * nh];
                 net.forward(x, h, &mut self.ps[k]);
                 let u = policy::sample(&self.ps[k], rng);

@@ -72,7 +72,14 @@ pub struct Sensor {
     window_offsets: Vec<u32>,
     window_cell: Vec<u16>,
     window_feature: Vec<u16>,
+    /// Beyond the thesis: one-hot of the agent's previous move (4 features,
+    /// all 0 at an episode's start), the last features. A one-step memory:
+    /// the sensor alone cannot tell a sweep's direction from its reverse.
+    last_move: bool,
 }
+
+/// Features of the previous-move memory.
+pub const LAST_MOVE_FEATURES: usize = 4;
 
 /// Features of a window of radius r (every cell but the agent's own).
 pub fn window_features(radius: usize) -> usize {
@@ -150,7 +157,18 @@ impl Sensor {
             window_offsets: vec![0; w * h + 1],
             window_cell: Vec::new(),
             window_feature: Vec::new(),
+            last_move: false,
         }
+    }
+
+    /// Adds (or removes) the previous-move features.
+    pub fn with_last_move(mut self, on: bool) -> Sensor {
+        self.last_move = on;
+        self
+    }
+
+    pub fn observes_last_move(&self) -> bool {
+        self.last_move
     }
 
     /// Adds the egocentric window of radius `radius` (0 removes it).
@@ -191,7 +209,9 @@ impl Sensor {
 
     /// Length of the whole observation vector.
     pub fn input_len(&self) -> usize {
-        self.ring_input_len() + if self.window > 0 { window_features(self.window) } else { 0 }
+        self.ring_input_len()
+            + if self.window > 0 { window_features(self.window) } else { 0 }
+            + if self.last_move { LAST_MOVE_FEATURES } else { 0 }
     }
 
     fn ring_input_len(&self) -> usize {
@@ -208,8 +228,10 @@ impl Sensor {
 
     /// Writes the observation of the agent `me` into `out` (length
     /// [`input_len`](Self::input_len)). `values` holds each cell's current
-    /// value (1.0 target, 0.2 clear); `positions` every agent's cell.
-    pub fn observe(&self, values: &[f64], positions: &[usize], me: usize, out: &mut [f64]) {
+    /// value (1.0 target, 0.2 clear); `positions` every agent's cell;
+    /// `last_move` the agent's previous action this episode (read only when
+    /// the sensor observes it).
+    pub fn observe(&self, values: &[f64], positions: &[usize], me: usize, last_move: Option<usize>, out: &mut [f64]) {
         let pos = positions[me];
         let nf = self.map_features();
         let (map_part, rest) = out.split_at_mut(nf);
@@ -230,11 +252,18 @@ impl Sensor {
             ObserveOthers::Relative => self.relative(positions, me, others),
             ObserveOthers::Density => self.density(positions, me, others),
         }
+        let (window, memory) = window.split_at_mut(if self.window > 0 { window_features(self.window) } else { 0 });
         if self.window > 0 {
             window.fill(0.0);
             let (lo, hi) = (self.window_offsets[pos] as usize, self.window_offsets[pos + 1] as usize);
             for k in lo..hi {
                 window[self.window_feature[k] as usize] = values[self.window_cell[k] as usize];
+            }
+        }
+        if self.last_move {
+            memory.fill(0.0);
+            if let Some(slot) = last_move.and_then(|u| memory.get_mut(u)) {
+                *slot = 1.0;
             }
         }
     }
@@ -285,6 +314,27 @@ impl Sensor {
 mod window_tests {
     use super::*;
 
+    /// The previous move is a one-hot after everything else (window
+    /// included), all zeros before the first move; the rest is unchanged.
+    #[test]
+    fn last_move_is_a_one_hot_after_the_window() {
+        let map = Map::parse("#..\n.#.\n..#").expect("map");
+        let plain = Sensor::new(&map, &[1, 1], ObserveOthers::None, 1).with_window(1);
+        let sensor = plain.clone().with_last_move(true);
+        assert_eq!(sensor.input_len(), plain.input_len() + LAST_MOVE_FEATURES);
+        let values: Vec<f64> =
+            (0..9).map(|c| if [0, 4, 8].contains(&c) { TARGET_VALUE } else { CLEAR_VALUE }).collect();
+        let mut base = vec![0.0; plain.input_len()];
+        plain.observe(&values, &[3], 0, Some(1), &mut base);
+        let n = base.len();
+        for (last, hot) in [(None, [0.0; 4]), (Some(0), [1.0, 0.0, 0.0, 0.0]), (Some(3), [0.0, 0.0, 0.0, 1.0])] {
+            let mut x = vec![9.0; sensor.input_len()];
+            sensor.observe(&values, &[3], 0, last, &mut x);
+            assert_eq!(&x[..n], &base[..], "{last:?}");
+            assert_eq!(&x[n..], &hot, "{last:?}");
+        }
+    }
+
     /// The window holds raw cell values around the agent, row by row, with
     /// 0.0 beyond the grid and the agent's own cell left out.
     #[test]
@@ -295,15 +345,15 @@ mod window_tests {
         let values: Vec<f64> =
             (0..9).map(|c| if [0, 4, 8].contains(&c) { TARGET_VALUE } else { CLEAR_VALUE }).collect();
         let mut x = vec![0.0; sensor.input_len()];
-        sensor.observe(&values, &[0], 0, &mut x);
+        sensor.observe(&values, &[0], 0, None, &mut x);
         // Around (0,0): up-left, up, up-right, left are off the grid.
         assert_eq!(&x[8..], &[0.0, 0.0, 0.0, 0.0, CLEAR_VALUE, 0.0, CLEAR_VALUE, TARGET_VALUE]);
-        sensor.observe(&values, &[4], 0, &mut x);
+        sensor.observe(&values, &[4], 0, None, &mut x);
         assert_eq!(&x[8..], &[TARGET_VALUE, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, TARGET_VALUE]);
         // The ring part is the same with or without the window.
         let plain = Sensor::new(&map, &[1, 1], ObserveOthers::None, 1);
         let mut y = vec![0.0; plain.input_len()];
-        plain.observe(&values, &[4], 0, &mut y);
+        plain.observe(&values, &[4], 0, None, &mut y);
         assert_eq!(&x[..8], &y[..]);
     }
 }
@@ -339,7 +389,7 @@ mod tests {
         let values: Vec<f64> =
             (0..map.cells()).map(|c| if map.is_target(c) { TARGET_VALUE } else { CLEAR_VALUE }).collect();
         let mut out = vec![f64::NAN; sensor.input_len()];
-        sensor.observe(&values, positions, 0, &mut out);
+        sensor.observe(&values, positions, 0, None, &mut out);
         out
     }
 

@@ -16,7 +16,7 @@ use super::generate::{Bombarded, MAX_GENERATED_SIDE};
 use super::map::{Map, PRESETS};
 use super::policy::Shape;
 use super::problem::{Baseline, EpisodeMode, Problem};
-use super::sensor::{ObserveOthers, Sensor, default_layers, window_features};
+use super::sensor::{LAST_MOVE_FEATURES, ObserveOthers, Sensor, default_layers, window_features};
 
 /// A rejected spec: which field, what value, which rule.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, thiserror::Error)]
@@ -59,6 +59,8 @@ pub struct ExperimentSpec {
     pub sensor_layers: Option<Vec<usize>>,
     /// Radius of the egocentric window of raw cells (0 = none, the thesis's).
     pub sensor_window: Option<usize>,
+    /// Append a one-hot of the agent's previous move (default false).
+    pub observe_last_move: Option<bool>,
     /// Team sizes to train on, one per rollout in turn (default: `agents`).
     pub train_agents: Option<Vec<usize>>,
     pub steps_per_estimate: Option<usize>,
@@ -136,6 +138,12 @@ pub struct Experiment {
     /// appended to the observation; 0 (the default) = none.
     #[serde(default)]
     pub sensor_window: usize,
+    /// Beyond the thesis: 4 more inputs, a one-hot of the agent's previous
+    /// move (all 0 at an episode's start); false (the default) = none.
+    /// Absent from the serialised form when false, so older experiments
+    /// keep their exact JSON.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub observe_last_move: bool,
     /// Beyond the thesis: team sizes trained on, rollout r on entry
     /// r % len; empty = `agents` only. Evaluation uses `agents`.
     #[serde(default)]
@@ -168,13 +176,13 @@ pub const MAX_EVALUATION_AGENT_STEPS: usize = 2_000_000_000;
 
 /// Network inputs for a sensor layout (what `Sensor::input_len` gives,
 /// without building the tables).
-fn input_len(layers: usize, mode: ObserveOthers, agents: usize, window: usize) -> usize {
+fn input_len(layers: usize, mode: ObserveOthers, agents: usize, window: usize, last_move: bool) -> usize {
     let rings = match mode {
         ObserveOthers::None => 4 * layers,
         ObserveOthers::Relative => 4 * layers + 2 * (agents - 1),
         ObserveOthers::Density => 8 * layers,
     };
-    rings + if window > 0 { window_features(window) } else { 0 }
+    rings + if window > 0 { window_features(window) } else { 0 } + if last_move { LAST_MOVE_FEATURES } else { 0 }
 }
 
 fn size_class(map: &Map) -> usize {
@@ -334,6 +342,7 @@ impl ExperimentSpec {
             }
         };
         let sensor_window = check_range("sensor_window", self.sensor_window.unwrap_or(0), 0, 15)?;
+        let observe_last_move = self.observe_last_move.unwrap_or(false);
         let default_t = if multi { [100, 200, 400][class] } else { 100 };
         let steps_per_estimate =
             check_range("steps_per_estimate", self.steps_per_estimate.unwrap_or(default_t), 1, 1_000_000)?;
@@ -466,7 +475,11 @@ impl ExperimentSpec {
         let largest_team = train_agents.iter().copied().max().unwrap_or(agents).max(agents);
         let record_bytes = steps_per_estimate
             .saturating_mul(largest_team)
-            .saturating_mul(input_len(sensor_layers.len(), observe_others, agents, sensor_window) + 2 * hidden + 10)
+            .saturating_mul(
+                input_len(sensor_layers.len(), observe_others, agents, sensor_window, observe_last_move)
+                    + 2 * hidden
+                    + 10,
+            )
             .saturating_mul(8)
             .saturating_mul(rollouts);
         if record_bytes > MAX_RECORD_BYTES {
@@ -504,6 +517,7 @@ impl ExperimentSpec {
             hidden,
             sensor_layers,
             sensor_window,
+            observe_last_move,
             train_agents,
             steps_per_estimate,
             episodes: self.episodes.unwrap_or(EpisodeMode::Repeating),
@@ -561,7 +575,13 @@ impl Experiment {
     /// The network's shape (cheap: no sensor tables are built).
     pub fn shape(&self) -> Shape {
         Shape {
-            inputs: input_len(self.sensor_layers.len(), self.observe_others, self.agents, self.sensor_window),
+            inputs: input_len(
+                self.sensor_layers.len(),
+                self.observe_others,
+                self.agents,
+                self.sensor_window,
+                self.observe_last_move,
+            ),
             hidden: self.hidden,
         }
     }
@@ -570,7 +590,9 @@ impl Experiment {
     /// with `agents` agents (training uses its own map and count; Act and
     /// robots may ask for others).
     pub fn sensor_for_grid(&self, w: usize, h: usize, agents: usize) -> Sensor {
-        Sensor::for_grid(w, h, &self.sensor_layers, self.observe_others, agents).with_window(self.sensor_window)
+        Sensor::for_grid(w, h, &self.sensor_layers, self.observe_others, agents)
+            .with_window(self.sensor_window)
+            .with_last_move(self.observe_last_move)
     }
 
     /// The problems of `train_agents` (empty when training uses `agents` only).

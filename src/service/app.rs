@@ -54,6 +54,9 @@ pub struct ActInput {
     pub agent: usize,
     pub greedy: bool,
     pub seed: u64,
+    /// The asking agent's previous move this episode (0 up .. 3 right);
+    /// `None` at an episode's start. Read by policies that observe it.
+    pub last_move: Option<u32>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -400,6 +403,15 @@ impl App {
                 format!("agent: must index positions (0..{agents}, got {})", input.agent),
             ));
         }
+        let last_move = match input.last_move {
+            Some(u) if u as usize >= OUTPUTS => {
+                return Err(ServiceError::invalid(
+                    "last_move",
+                    format!("last_move: must be an action index 0 (up) to 3 (right), or absent (got {u})"),
+                ));
+            }
+            u => u.map(|u| u as usize),
+        };
         let mut cells = Vec::with_capacity(agents);
         for (i, &(x, y)) in input.positions.iter().enumerate() {
             if x >= width || y >= height {
@@ -419,7 +431,7 @@ impl App {
                 .clone()
         };
         let mut x = vec![0.0; sensor.input_len()];
-        sensor.observe(&values, &cells, input.agent, &mut x);
+        sensor.observe(&values, &cells, input.agent, last_move, &mut x);
         let mut hidden = vec![0.0; exp.hidden];
         let mut probs = [0.0; OUTPUTS];
         policy.net.forward(&x, &mut hidden, &mut probs);

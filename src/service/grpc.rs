@@ -95,6 +95,7 @@ pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
         weights: row.theta.clone(),
         sensor_layers: exp.sensor_layers.iter().map(|&l| l as u32).collect(),
         sensor_window: exp.sensor_window as u32,
+        observe_last_move: exp.observe_last_move,
         observe_others: serde_json::to_value(exp.observe_others)
             .ok()
             .and_then(|v| v.as_str().map(String::from))
@@ -113,7 +114,7 @@ pub fn policy_json(p: &pb::Policy) -> serde_json::Value {
     serde_json::json!({
         "channel": p.channel, "version": p.version, "experiment_id": p.experiment_id, "run": p.run,
         "sha256": p.sha256, "inputs": p.inputs, "hidden": p.hidden, "weights": p.weights,
-        "sensor_layers": p.sensor_layers, "sensor_window": p.sensor_window, "observe_others": p.observe_others, "agents": p.agents,
+        "sensor_layers": p.sensor_layers, "sensor_window": p.sensor_window, "observe_last_move": p.observe_last_move, "observe_others": p.observe_others, "agents": p.agents,
         "max_width": p.max_width, "max_height": p.max_height, "actions": p.actions,
         "spec": serde_json::from_str::<serde_json::Value>(&p.spec_json).unwrap_or(serde_json::Value::Null),
         "created_at": p.created_at,
@@ -129,6 +130,7 @@ fn act_input(r: &pb::ActRequest) -> ActInput {
         agent: r.agent as usize,
         greedy: r.greedy,
         seed: r.seed,
+        last_move: r.last_move,
     }
 }
 

@@ -143,6 +143,9 @@ struct ActBody {
     seed: u64,
     #[serde(default)]
     version: i64,
+    /// Previous move (0 up .. 3 right); absent or null at an episode's start.
+    #[serde(default)]
+    last_move: Option<u32>,
 }
 
 async fn act(State(app): State<Arc<App>>, Path(channel): Path<String>, req: Request) -> Result<Json<Value>> {
@@ -160,6 +163,7 @@ async fn act(State(app): State<Arc<App>>, Path(channel): Path<String>, req: Requ
         agent: body.agent,
         greedy: body.greedy,
         seed: body.seed,
+        last_move: body.last_move,
     };
     Ok(Json(serde_json::to_value(app.act(&input).await?).map_err(|e| ServiceError::Internal(e.into()))?))
 }
