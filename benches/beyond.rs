@@ -69,12 +69,22 @@ fn main() {
     let six = optimal::single_agent_average(&sweep::engine::map::Map::preset("thesis-6x6").unwrap()).unwrap().value();
     let eight = optimal::single_agent_average(&sweep::engine::map::Map::preset("thesis-8x8").unwrap()).unwrap().value();
     let pct = |p: f64, base: f64| (format!("within {p} % of optimal"), base * (1.0 + p / 100.0));
-    let six_targets = [pct(20.0, six), pct(10.0, six), pct(5.0, six), pct(3.0, six)];
-    time_to("thesis-6x6, one robot, recommended (Adam)", include_str!("../examples/beyond/6x6-1.json"), &six_targets);
+    // 200 episodes measure s to about ±0.6 %, so "within 1 %" is a first touch.
+    let six_targets = [pct(20.0, six), pct(10.0, six), pct(5.0, six), pct(3.0, six), pct(1.0, six)];
     time_to(
-        "thesis-6x6, one robot, online (OLPOMDP)",
+        "thesis-6x6, one robot, recommended (OLPOMDP, 30 000 updates)",
+        include_str!("../examples/beyond/6x6-1.json"),
+        &six_targets,
+    );
+    time_to(
+        "thesis-6x6, one robot, online (OLPOMDP, 12 000 updates)",
         include_str!("../examples/beyond/6x6-1-online.json"),
         &six_targets,
+    );
+    time_to(
+        "thesis-8x8, one robot, recommended (Adam)",
+        include_str!("../examples/beyond/8x8-1.json"),
+        &[pct(10.0, eight), pct(5.0, eight), pct(3.0, eight), pct(1.0, eight)],
     );
     let share = |p: f64| (format!("{p} % of the single optimum"), eight * p / 100.0);
     time_to(

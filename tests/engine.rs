@@ -223,6 +223,36 @@ fn greedy_loops_are_detected_and_capped() {
     assert_eq!(stats.capped_episodes, 9);
 }
 
+/// With the previous move observed, a repeated cell is not a loop: a
+/// greedy robot that bumps the edge once and then leaves must finish, while
+/// one that alternates up and down in place is still caught.
+#[test]
+fn greedy_loop_check_counts_the_last_move() {
+    let exp =
+        experiment(r#"{"map": {"rows": ["..#"]}, "observe_last_move": true, "hidden": 2, "max_episode_steps": 500}"#);
+    let problem = exp.problem();
+    let (shape, last) = (problem.shape, problem.shape.inputs - 4);
+    let (up, down, right) = (0, 2, 3);
+    let policy = |after_up: usize| {
+        let mut theta = vec![0.0; shape.params()];
+        theta[shape.b2().start + up] = 10.0; // first move: up, off the grid
+        theta[last + up] = 5.0; // hidden 0 <- "last move was up"
+        theta[shape.inputs + last + right] = 5.0; // hidden 1 <- "last move was right"
+        theta[shape.w2().start + after_up * shape.hidden] = 20.0;
+        theta[shape.w2().start + right * shape.hidden + 1] = 20.0;
+        theta
+    };
+    let mut evaluator = sweep::engine::eval::Evaluator::new(&problem);
+    // Every start once: up, then right to the target, 3 steps from column 0,
+    // 2 from column 1, 0 from the target itself.
+    let leaves = evaluator.evaluate_greedy(&policy(right), 60, &mut Rng::new(3, 2));
+    assert_eq!((leaves.episodes, leaves.capped_episodes), (3, 0), "{leaves:?}");
+    assert!((leaves.mean_steps - 5.0 / 3.0).abs() < 1e-12, "{leaves:?}");
+    // up, down, up, ... never leaves its cell.
+    let stuck = evaluator.evaluate_greedy(&policy(down), 60, &mut Rng::new(3, 2));
+    assert_eq!((stuck.episodes, stuck.capped_episodes), (3, 2), "{stuck:?}");
+}
+
 /// The entropy term of the estimate is the gradient of the mean policy
 /// entropy over the recorded observations: checked against central finite
 /// differences, parameter by parameter.

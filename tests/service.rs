@@ -113,7 +113,9 @@ fn engine_probs(
     let cells: Vec<usize> = positions.iter().map(|&(x, y)| y * w + x).collect();
     let layers: Vec<usize> = p.sensor_layers.iter().map(|&l| l as usize).collect();
     let mode: ObserveOthers = serde_json::from_value(json!(p.observe_others)).unwrap();
-    let sensor = Sensor::for_grid(w, h, &layers, mode, positions.len()).with_last_move(p.observe_last_move);
+    let sensor = Sensor::for_grid(w, h, &layers, mode, positions.len())
+        .with_window(p.sensor_window as usize)
+        .with_last_move(p.observe_last_move);
     let mut x = vec![0.0; sensor.input_len()];
     sensor.observe(&values, &cells, agent, last_move, &mut x);
     let net = Policy::new(Shape { inputs: p.inputs as usize, hidden: p.hidden as usize }, &p.weights);

@@ -108,12 +108,14 @@ impl<'p> Evaluator<'p> {
         let n = p.world.agents;
         let mut ret = 0.0;
         let mut discount = 1.0;
-        // A greedy policy is deterministic: if the agents' joint position
-        // repeats before another target is searched, it loops forever. Stop
-        // there and count the episode as capped (joint positions are tracked
-        // in a bitset when there are few enough of them).
-        let cells = p.world.map.cells();
-        let tuples = cells.checked_pow(n as u32).filter(|&t| t <= 1 << 16);
+        // A greedy policy is deterministic: if what it decides from (the
+        // agents' cells, and their last moves when it observes them) repeats
+        // before another target is searched, it loops forever. Stop there
+        // and count the episode as capped (joint states are tracked in a
+        // bitset when there are few enough of them).
+        let memory = p.sensor.observes_last_move();
+        let per_agent = p.world.map.cells() * if memory { OUTPUTS + 1 } else { 1 };
+        let tuples = per_agent.checked_pow(n as u32).filter(|&t| t <= 1 << 16);
         let track = choice == ActionChoice::Greedy && tuples.is_some();
         if track {
             self.seen.clear();
@@ -129,7 +131,11 @@ impl<'p> Evaluator<'p> {
                     remaining = self.env.remaining;
                     self.seen.iter_mut().for_each(|w| *w = 0);
                 }
-                let joint = self.env.positions.iter().rev().fold(0, |acc, &c| acc * cells + c);
+                let env = &self.env;
+                let joint = (0..n).rev().fold(0, |acc, a| {
+                    let last = if memory { env.last_move(a).unwrap_or(OUTPUTS) } else { 0 };
+                    acc * per_agent + env.positions[a] * if memory { OUTPUTS + 1 } else { 1 } + last
+                });
                 let (word, bit) = (joint / 64, 1u64 << (joint % 64));
                 if self.seen[word] & bit != 0 {
                     return (p.max_episode_steps, ret, true);
