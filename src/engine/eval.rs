@@ -113,8 +113,10 @@ impl<'p> Evaluator<'p> {
         // before another target is searched, it loops forever. Stop there
         // and count the episode as capped (joint states are tracked in a
         // bitset when there are few enough of them).
+        // Per agent: its cell, times (no move yet or one of four) with memory.
         let memory = p.sensor.observes_last_move();
-        let per_agent = p.world.map.cells() * if memory { OUTPUTS + 1 } else { 1 };
+        let moves = if memory { OUTPUTS + 1 } else { 1 };
+        let per_agent = p.world.map.cells() * moves;
         let tuples = per_agent.checked_pow(n as u32).filter(|&t| t <= 1 << 16);
         let track = choice == ActionChoice::Greedy && tuples.is_some();
         if track {
@@ -134,7 +136,7 @@ impl<'p> Evaluator<'p> {
                 let env = &self.env;
                 let joint = (0..n).rev().fold(0, |acc, a| {
                     let last = if memory { env.last_move(a).unwrap_or(OUTPUTS) } else { 0 };
-                    acc * per_agent + env.positions[a] * if memory { OUTPUTS + 1 } else { 1 } + last
+                    acc * per_agent + env.positions[a] * moves + last
                 });
                 let (word, bit) = (joint / 64, 1u64 << (joint % 64));
                 if self.seen[word] & bit != 0 {

@@ -81,9 +81,20 @@ pub struct Sensor {
 /// Features of the previous-move memory.
 pub const LAST_MOVE_FEATURES: usize = 4;
 
-/// Features of a window of radius r (every cell but the agent's own).
+/// Features of a window of radius r (every cell but the agent's own; 0 for r = 0).
 pub fn window_features(radius: usize) -> usize {
     (2 * radius + 1).pow(2) - 1
+}
+
+/// Length of the observation of a sensor with `layers` rings (what
+/// [`Sensor::input_len`] gives, without building the tables).
+pub fn observation_len(layers: usize, mode: ObserveOthers, agents: usize, window: usize, last_move: bool) -> usize {
+    let rings = match mode {
+        ObserveOthers::None => 4 * layers,
+        ObserveOthers::Relative => 4 * layers + 2 * (agents - 1),
+        ObserveOthers::Density => 8 * layers,
+    };
+    rings + window_features(window) + if last_move { LAST_MOVE_FEATURES } else { 0 }
 }
 
 impl Sensor {
@@ -209,17 +220,11 @@ impl Sensor {
 
     /// Length of the whole observation vector.
     pub fn input_len(&self) -> usize {
-        self.ring_input_len()
-            + if self.window > 0 { window_features(self.window) } else { 0 }
-            + if self.last_move { LAST_MOVE_FEATURES } else { 0 }
+        observation_len(self.layers, self.mode, self.agents, self.window, self.last_move)
     }
 
     fn ring_input_len(&self) -> usize {
-        match self.mode {
-            ObserveOthers::None => self.map_features(),
-            ObserveOthers::Relative => self.map_features() + 2 * (self.agents - 1),
-            ObserveOthers::Density => 2 * self.map_features(),
-        }
+        observation_len(self.layers, self.mode, self.agents, 0, false)
     }
 
     pub fn mode(&self) -> ObserveOthers {
@@ -252,7 +257,7 @@ impl Sensor {
             ObserveOthers::Relative => self.relative(positions, me, others),
             ObserveOthers::Density => self.density(positions, me, others),
         }
-        let (window, memory) = window.split_at_mut(if self.window > 0 { window_features(self.window) } else { 0 });
+        let (window, memory) = window.split_at_mut(window_features(self.window));
         if self.window > 0 {
             window.fill(0.0);
             let (lo, hi) = (self.window_offsets[pos] as usize, self.window_offsets[pos + 1] as usize);

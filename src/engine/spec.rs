@@ -16,7 +16,7 @@ use super::generate::{Bombarded, MAX_GENERATED_SIDE};
 use super::map::{Map, PRESETS};
 use super::policy::Shape;
 use super::problem::{Baseline, EpisodeMode, Problem};
-use super::sensor::{LAST_MOVE_FEATURES, ObserveOthers, Sensor, default_layers, window_features};
+use super::sensor::{ObserveOthers, Sensor, default_layers, observation_len};
 
 /// A rejected spec: which field, what value, which rule.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, thiserror::Error)]
@@ -173,17 +173,6 @@ pub const MAX_AGENTS: usize = 8;
 pub const MAX_RECORD_BYTES: usize = 1 << 30;
 /// Upper bound on the agent-steps one run's evaluation may take.
 pub const MAX_EVALUATION_AGENT_STEPS: usize = 2_000_000_000;
-
-/// Network inputs for a sensor layout (what `Sensor::input_len` gives,
-/// without building the tables).
-fn input_len(layers: usize, mode: ObserveOthers, agents: usize, window: usize, last_move: bool) -> usize {
-    let rings = match mode {
-        ObserveOthers::None => 4 * layers,
-        ObserveOthers::Relative => 4 * layers + 2 * (agents - 1),
-        ObserveOthers::Density => 8 * layers,
-    };
-    rings + if window > 0 { window_features(window) } else { 0 } + if last_move { LAST_MOVE_FEATURES } else { 0 }
-}
 
 fn size_class(map: &Map) -> usize {
     match map.width().max(map.height()) {
@@ -476,7 +465,7 @@ impl ExperimentSpec {
         let record_bytes = steps_per_estimate
             .saturating_mul(largest_team)
             .saturating_mul(
-                input_len(sensor_layers.len(), observe_others, agents, sensor_window, observe_last_move)
+                observation_len(sensor_layers.len(), observe_others, agents, sensor_window, observe_last_move)
                     + 2 * hidden
                     + 10,
             )
@@ -575,7 +564,7 @@ impl Experiment {
     /// The network's shape (cheap: no sensor tables are built).
     pub fn shape(&self) -> Shape {
         Shape {
-            inputs: input_len(
+            inputs: observation_len(
                 self.sensor_layers.len(),
                 self.observe_others,
                 self.agents,
