@@ -18,11 +18,12 @@ async fn seed(db: &str, app: &App) -> String {
     // One real submission of each kind; SQL clones them, so every row has
     // what the server itself writes (resolved spec, runs).
     let template =
-        app.submit(r#"{"name": "template", "map": "thesis-6x6", "agents": 2, "runs": 4}"#).await.expect("template").id;
+        app.submit(r#"{"name": "template", "map": "thesis-6x6", "agents": 2, "runs": 4}"#, None).await.expect("template").0.id;
     let curve_id = app
-        .submit(r#"{"name": "long curve", "map": "thesis-6x6", "runs": 10, "optimizer": {"max_updates": 10000}}"#)
+        .submit(r#"{"name": "long curve", "map": "thesis-6x6", "runs": 10, "optimizer": {"max_updates": 10000}}"#, None)
         .await
         .expect("curve experiment")
+        .0
         .id;
     let pool = sqlx::SqlitePool::connect(&format!("sqlite://{db}")).await.unwrap();
     let mut tx = pool.begin().await.unwrap();
@@ -99,6 +100,7 @@ fn main() {
             checkpoint_every: 100,
             checkpoints_kept: 3,
             max_attempts: 3,
+            ..JobSettings::default()
         };
         let app = App::new(store, settings);
         let seeding = Instant::now();

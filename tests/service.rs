@@ -32,7 +32,7 @@ async fn rest_and_grpc_submissions_give_the_same_answers() {
     let rest_id = created["id"].as_str().unwrap().to_string();
     let mut grpc = server.experiments().await;
     let grpc_exp = grpc
-        .create_experiment(pb::CreateExperimentRequest { spec_json: SMALL_SPEC.into() })
+        .create_experiment(pb::CreateExperimentRequest { spec_json: SMALL_SPEC.into(), ..Default::default() })
         .await
         .unwrap()
         .into_inner();
@@ -237,7 +237,7 @@ async fn every_class_of_bad_input_gets_its_error() {
         assert_eq!(e["error"]["field"].as_str().unwrap_or(""), field, "{body}: {e}");
         assert!(e["error"]["message"].as_str().unwrap().contains(needle), "{body}: {e}");
         let mut grpc = server.experiments().await;
-        let status = grpc.create_experiment(pb::CreateExperimentRequest { spec_json: body.into() }).await.unwrap_err();
+        let status = grpc.create_experiment(pb::CreateExperimentRequest { spec_json: body.into(), ..Default::default() }).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument, "{body}");
         assert_eq!(status.message(), e["error"]["message"].as_str().unwrap());
     }
@@ -326,6 +326,7 @@ async fn sweeps_create_their_children_over_both_transports() {
         .create_sweep(pb::CreateSweepRequest {
             spec_json: r#"{"map": "thesis-3x3", "sweep": {"random": {"samples": 3, "fields": {"hidden": [4, 8]}}}}"#
                 .into(),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -340,7 +341,7 @@ async fn sweeps_create_their_children_over_both_transports() {
     let (status, body) = post(&format!("{}/v1/sweeps", server.http), bad).await;
     assert_eq!(status, 400);
     assert_eq!(body["error"]["field"], "sweep (beta)");
-    let status = grpc.create_sweep(pb::CreateSweepRequest { spec_json: bad.into() }).await.unwrap_err();
+    let status = grpc.create_sweep(pb::CreateSweepRequest { spec_json: bad.into(), ..Default::default() }).await.unwrap_err();
     assert_eq!(status.code(), tonic::Code::InvalidArgument);
     let (status, body) = post(&format!("{}/v1/experiments", server.http), spec).await;
     assert_eq!(status, 400);

@@ -208,7 +208,7 @@ fn json_schema_matches_the_spec() {
     let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     // Optional fields that serialise only when set are set here.
     let exp = Experiment::from_json(
-        r#"{"map": "thesis-3x3", "observe_last_move": true, "optimizer": {"entropy": {"coefficient": 1}}}"#,
+        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "optimizer": {"entropy": {"coefficient": 1}}}"#,
     )
     .unwrap();
     assert_eq!(sorted_keys(&schema["properties"]), sorted_keys(&serde_json::to_value(&exp).unwrap()));

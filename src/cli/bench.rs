@@ -106,7 +106,7 @@ pub fn submit(server: &str, clients: usize, count: usize) -> Result<serde_json::
                 let (mut lat, mut errors) = (Vec::new(), 0usize);
                 for _ in 0..n {
                     let t = Instant::now();
-                    match client.create_experiment(pb::CreateExperimentRequest { spec_json: spec.into() }).await {
+                    match client.create_experiment(pb::CreateExperimentRequest { spec_json: spec.into(), request_id: String::new() }).await {
                         Ok(_) => lat.push(t.elapsed()),
                         Err(_) => errors += 1,
                     }

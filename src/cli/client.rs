@@ -70,11 +70,16 @@ pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
     };
     // A spec with a `sweep` field becomes a sweep: one line per child.
     let is_sweep = serde_json::from_str::<serde_json::Value>(&text).is_ok_and(|v| v.get("sweep").is_some());
+    // One key per invocation: the retries below cannot submit twice.
+    let request_id = format!("cli-{}-{}", std::process::id(), crate::service::clock::now_ms());
     runtime()?.block_on(async {
-        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        let c = ExperimentServiceClient::new(connect(server).await?);
         if is_sweep {
-            let s =
-                c.create_sweep(pb::CreateSweepRequest { spec_json: text }).await.map_err(status_error)?.into_inner();
+            let req = pb::CreateSweepRequest { spec_json: text, request_id };
+            let s = retry_unavailable(|| {
+                let (mut c, req) = (c.clone(), req.clone());
+                async move { c.create_sweep(req).await }
+            }).await.map_err(status_error)?.into_inner();
             if !json {
                 println!("sweep {} ({} experiments)", s.id, s.experiments.len());
             }
@@ -83,13 +88,34 @@ pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
             }
             return Ok(());
         }
-        let e = c
-            .create_experiment(pb::CreateExperimentRequest { spec_json: text })
-            .await
-            .map_err(status_error)?
-            .into_inner();
+        let req = pb::CreateExperimentRequest { spec_json: text, request_id };
+        let e = retry_unavailable(|| {
+            let (mut c, req) = (c.clone(), req.clone());
+            async move { c.create_experiment(req).await }
+        }).await.map_err(status_error)?.into_inner();
         print_experiment(&e, json)
     })
+}
+
+/// Retries a call the server answered UNAVAILABLE (database refusing
+/// writes, or restarting), waiting 1, 2 and 4 s; idempotency keys make the
+/// retried submission safe.
+async fn retry_unavailable<T, F>(mut call: impl FnMut() -> F) -> std::result::Result<T, tonic::Status>
+where
+    F: std::future::Future<Output = std::result::Result<T, tonic::Status>>,
+{
+    let mut wait = std::time::Duration::from_secs(1);
+    for _ in 0..3 {
+        match call().await {
+            Err(s) if s.code() == tonic::Code::Unavailable => {
+                eprintln!("server unavailable ({}); retrying in {} s", s.message(), wait.as_secs());
+                tokio::time::sleep(wait).await;
+                wait *= 2;
+            }
+            other => return other,
+        }
+    }
+    call().await
 }
 
 pub fn status(server: &str, id: Option<String>, state: Option<String>, json: bool) -> Result<()> {

@@ -40,9 +40,25 @@ pub struct ServeArgs {
     /// Lease of a claimed run; a silent worker's runs are taken over after it.
     #[arg(long, env = "SWEEP_LEASE_SECONDS", default_value_t = 30.0)]
     pub lease_seconds: f64,
-    /// Claims of one run before it is marked failed.
+    /// Attempts of one run that end without progress (a lost lease with no
+    /// new checkpoint) before it is marked failed; crashes after progress
+    /// do not count.
     #[arg(long, env = "SWEEP_MAX_ATTEMPTS", default_value_t = 3)]
     pub max_attempts: i64,
+    /// Wall-time budget of one run over all its attempts, in seconds; past
+    /// it the run fails with that reason (a spec's `max_wall_seconds` may
+    /// ask for less).
+    #[arg(long, env = "SWEEP_RUN_WALL_SECONDS", default_value_t = 86_400.0)]
+    pub run_wall_seconds: f64,
+    /// Queued runs beyond which submissions are refused (429 / RESOURCE_EXHAUSTED).
+    #[arg(long, env = "SWEEP_MAX_QUEUED_RUNS", default_value_t = 10_000)]
+    pub max_queued_runs: i64,
+    /// Largest grid side Act accepts (its sensor table grows as side^4).
+    #[arg(long, env = "SWEEP_ACT_MAX_SIDE", default_value_t = 32)]
+    pub act_max_side: usize,
+    /// Bound on the memory of Act's cached sensor tables, in MiB.
+    #[arg(long, env = "SWEEP_SENSOR_CACHE_MIB", default_value_t = 64)]
+    pub sensor_cache_mib: usize,
     /// Time allowed for checkpointing and draining on SIGTERM.
     #[arg(long, env = "SWEEP_GRACE_SECONDS", default_value_t = 20.0)]
     pub grace_seconds: f64,
@@ -74,12 +90,28 @@ impl ServeArgs {
         if !(0.0..=3600.0).contains(&self.grace_seconds) {
             bail!("--grace-seconds {}: must be between 0 and 3600", self.grace_seconds);
         }
+        if !(1.0..=crate::engine::spec::MAX_WALL_SECONDS).contains(&self.run_wall_seconds) {
+            bail!("--run-wall-seconds {}: must be between 1 and 2592000 (30 days)", self.run_wall_seconds);
+        }
+        if self.max_queued_runs < 1 {
+            bail!("--max-queued-runs {}: must be at least 1", self.max_queued_runs);
+        }
+        if !(1..=crate::engine::map::MAX_SIDE).contains(&self.act_max_side) {
+            bail!("--act-max-side {}: must be between 1 and {}", self.act_max_side, crate::engine::map::MAX_SIDE);
+        }
+        if !(1..=65_536).contains(&self.sensor_cache_mib) {
+            bail!("--sensor-cache-mib {}: must be between 1 and 65536", self.sensor_cache_mib);
+        }
         Ok(JobSettings {
             workers,
             lease: Duration::from_secs_f64(self.lease_seconds),
             checkpoint_every: self.checkpoint_every,
             checkpoints_kept: self.checkpoints_kept,
             max_attempts: self.max_attempts,
+            run_wall_budget: Duration::from_secs_f64(self.run_wall_seconds),
+            max_queued_runs: self.max_queued_runs,
+            act_max_side: self.act_max_side,
+            sensor_cache_bytes: self.sensor_cache_mib << 20,
         })
     }
 }

@@ -16,7 +16,7 @@ pub const TARGET_VALUE: f64 = 1.0;
 pub const CLEAR_VALUE: f64 = 0.2;
 
 /// How an agent perceives the other agents (thesis 4.5.3).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ObserveOthers {
     /// Not at all (the thesis's "independent" agents).
@@ -176,6 +176,16 @@ impl Sensor {
     pub fn with_last_move(mut self, on: bool) -> Sensor {
         self.last_move = on;
         self
+    }
+
+    /// Bytes held by the tables (what a cache of sensors must account for).
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of;
+        self.ring_of_distance.len() * size_of::<usize>()
+            + (self.offsets.len() + self.window_offsets.len()) * size_of::<u32>()
+            + (self.entry_cell.len() + self.window_cell.len() + self.window_feature.len()) * size_of::<u16>()
+            + self.entry_feature.len()
+            + self.entry_weight.len() * size_of::<f64>()
     }
 
     pub fn observes_last_move(&self) -> bool {

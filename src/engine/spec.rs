@@ -74,6 +74,9 @@ pub struct ExperimentSpec {
     pub max_episode_steps: Option<usize>,
     /// Initial weights are drawn from U(-x, x); default 0.1.
     pub initial_weight_range: Option<f64>,
+    /// Wall-time budget of each run, in seconds (the server may set a lower
+    /// one); past it the run stops with that reason. Default: none.
+    pub max_wall_seconds: Option<f64>,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -160,6 +163,11 @@ pub struct Experiment {
     /// Evaluation episode cap. Default 32 x W x H.
     pub max_episode_steps: usize,
     pub initial_weight_range: f64,
+    /// Wall-time budget of each run in seconds; absent = none (the server's
+    /// `--run-wall-seconds` applies). Absent from the serialised form when
+    /// none, so older experiments keep their exact JSON.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_wall_seconds: Option<f64>,
 }
 
 /// Mixed-team training builds one problem per team size; its sensor tables
@@ -172,6 +180,8 @@ pub const MAX_AGENTS: usize = 8;
 /// the server for tens of GB).
 pub const MAX_RECORD_BYTES: usize = 1 << 30;
 /// Upper bound on the agent-steps one run's evaluation may take.
+/// Longest wall-time budget a spec may ask for (30 days).
+pub const MAX_WALL_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
 pub const MAX_EVALUATION_AGENT_STEPS: usize = 2_000_000_000;
 
 fn size_class(map: &Map) -> usize {
@@ -493,6 +503,16 @@ impl ExperimentSpec {
             ));
         }
         let initial_weight_range = check_finite("initial_weight_range", self.initial_weight_range.unwrap_or(0.1))?;
+        let max_wall_seconds = match self.max_wall_seconds {
+            None => None,
+            Some(v) => {
+                let v = check_finite("max_wall_seconds", v)?;
+                if !(v >= 1.0 && v <= MAX_WALL_SECONDS) {
+                    return Err(err("max_wall_seconds", v, format!("must be between 1 and {MAX_WALL_SECONDS} (30 days)")));
+                }
+                Some(v)
+            }
+        };
         if initial_weight_range <= 0.0 || initial_weight_range > 10.0 {
             return Err(err("initial_weight_range", initial_weight_range, "must be above 0 and at most 10"));
         }
@@ -528,6 +548,7 @@ impl ExperimentSpec {
             evaluation_episodes,
             max_episode_steps,
             initial_weight_range,
+            max_wall_seconds,
         })
     }
 }

@@ -9,14 +9,13 @@ use std::time::Duration;
 use serde_json::Value;
 use tokio::sync::{Notify, broadcast};
 
-use super::error::{Result, ServiceError};
+pub use super::act::{ActInput, ActOutput, LoadedPolicy};
+use super::act::{SensorCache, act};
+use super::error::{Result, ServiceError, short};
 use super::metrics::Metrics;
-use super::store::{ExperimentRow, PolicyRow, State, Store, SweepRow};
+use super::store::{Admission, ExperimentRow, Idempotency, State, Store, SweepRow, sha256_hex};
 use crate::engine::conj::CurvePoint;
-use crate::engine::env::ACTIONS;
-use crate::engine::policy::{self, OUTPUTS, Policy};
-use crate::engine::rng::Rng;
-use crate::engine::sensor::{CLEAR_VALUE, ObserveOthers, Sensor, TARGET_VALUE};
+use crate::engine::policy::Policy;
 use crate::engine::spec::Experiment;
 
 /// Settings of the job machinery (validated at start-up by the config).
@@ -26,7 +25,34 @@ pub struct JobSettings {
     pub lease: Duration,
     pub checkpoint_every: u64,
     pub checkpoints_kept: i64,
+    /// Attempts without progress before a run fails (crashes that made
+    /// progress do not count).
     pub max_attempts: i64,
+    /// Wall-time budget of one run over all its attempts (a spec's
+    /// `max_wall_seconds` may ask for less).
+    pub run_wall_budget: Duration,
+    /// Queued runs beyond which submissions are refused with 429.
+    pub max_queued_runs: i64,
+    /// Largest grid side Act accepts (its sensor table grows as side^4).
+    pub act_max_side: usize,
+    /// Bound on the bytes of cached sensor tables.
+    pub sensor_cache_bytes: usize,
+}
+
+impl Default for JobSettings {
+    fn default() -> Self {
+        JobSettings {
+            workers: 1,
+            lease: Duration::from_secs(30),
+            checkpoint_every: 100,
+            checkpoints_kept: 3,
+            max_attempts: 3,
+            run_wall_budget: Duration::from_secs(24 * 3600),
+            max_queued_runs: 10_000,
+            act_max_side: 32,
+            sensor_cache_bytes: 64 << 20,
+        }
+    }
 }
 
 /// Something happened to an experiment (watchers re-read it).
@@ -35,37 +61,6 @@ pub struct Event {
     pub experiment_id: String,
     pub run: Option<usize>,
     pub point: Option<CurvePoint>,
-}
-
-/// A policy ready to act: parameters prepared, sensor tables per grid size.
-pub struct LoadedPolicy {
-    pub row: PolicyRow,
-    pub net: Policy,
-    sensors: Mutex<HashMap<(usize, usize, usize), Arc<Sensor>>>,
-}
-
-/// One observation and the policy's answer.
-#[derive(Clone, Debug)]
-pub struct ActInput {
-    pub channel: String,
-    pub version: i64,
-    pub rows: Vec<String>,
-    pub positions: Vec<(usize, usize)>,
-    pub agent: usize,
-    pub greedy: bool,
-    pub seed: u64,
-    /// The asking agent's previous move this episode (0 up .. 3 right);
-    /// `None` at an episode's start. Read by policies that observe it.
-    pub last_move: Option<u32>,
-}
-
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct ActOutput {
-    pub action: usize,
-    pub action_name: &'static str,
-    pub probabilities: [f64; OUTPUTS],
-    pub version: i64,
-    pub sha256: String,
 }
 
 /// Shared state of one server process.
@@ -83,10 +78,14 @@ pub struct App {
     pub shutting_down: AtomicBool,
     /// Stop flags of the runs training in this process, by experiment.
     pub running: Mutex<HashMap<String, Vec<Arc<AtomicBool>>>>,
+    /// Loaded policies by (channel, version), at most `MAX_LOADED` of them.
     policies: Mutex<HashMap<(String, i64), Arc<LoadedPolicy>>>,
+    /// Sensor tables for Act, bounded in bytes.
+    pub sensors: SensorCache,
     /// What a (channel, experiment, version) request resolved to, and when:
     /// Act must not query the database per request. Cleared on every publish
-    /// in this process; entries expire after RESOLVE_TTL in any case.
+    /// in this process; entries expire after RESOLVE_TTL in any case, and
+    /// at most `MAX_RESOLVED` are kept (clients choose the keys).
     resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Arc<LoadedPolicy>)>>,
     /// Exact single-agent optima by map rows, for the dashboard's curves
     /// (Held-Karp on 8x8 takes a fraction of a second: not per page view).
@@ -98,6 +97,9 @@ type ResolveKey = (String, String, i64);
 
 /// How long a resolved channel name is trusted without asking the store.
 const RESOLVE_TTL: Duration = Duration::from_secs(1);
+/// Bounds of the two policy caches (entries), so no client can grow them.
+const MAX_RESOLVED: usize = 1024;
+const MAX_LOADED: usize = 64;
 
 pub const MAX_BODY_BYTES: usize = 1 << 20;
 
@@ -112,6 +114,7 @@ impl App {
     pub fn new(store: Store, settings: JobSettings) -> Arc<App> {
         Arc::new(App {
             store,
+            sensors: SensorCache::new(settings.sensor_cache_bytes),
             settings,
             metrics: Metrics::default(),
             events: broadcast::channel(1024).0,
@@ -151,12 +154,20 @@ impl App {
         let _ = self.events.send(Event { experiment_id: experiment_id.to_string(), run, point });
     }
 
+    fn admission(&self) -> Admission {
+        Admission { max_queued_runs: self.settings.max_queued_runs }
+    }
+
     /// Validates a submission body (the engine spec plus `policy_channel`
-    /// and `priority`) and commits it before answering.
-    pub async fn submit(&self, body: &str) -> Result<ExperimentRow> {
+    /// and `priority`) and commits it before answering. A retry with the
+    /// same `idempotency_key` and body returns the first submission's
+    /// experiment (`false`: nothing new was created).
+    pub async fn submit(&self, body: &str, idempotency_key: Option<&str>) -> Result<(ExperimentRow, bool)> {
         if self.shutting_down.load(Ordering::Relaxed) {
             return Err(ServiceError::Unavailable);
         }
+        let key = checked_idempotency_key(idempotency_key)?;
+        let request_sha256 = sha256_hex(body.as_bytes());
         let mut doc: Value = match serde_json::from_str(body) {
             Ok(v) => v,
             Err(e) => return Err(ServiceError::invalid("", format!("the body is not valid JSON: {e}"))),
@@ -195,18 +206,27 @@ impl App {
             ));
         }
         let experiment = Experiment::from_json(&doc.to_string())?;
-        let row = self.store.create_experiment(&experiment, channel.as_deref(), priority).await?;
-        self.metrics.submissions.fetch_add(1, Ordering::Relaxed);
-        self.work_available.notify_waiters();
-        self.notify(&row.id, None, None);
-        Ok(row)
+        let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
+        let (row, created) = self
+            .store
+            .create_experiment(&experiment, channel.as_deref(), priority, idempotency, self.admission())
+            .await?;
+        if created {
+            self.metrics.submissions.fetch_add(1, Ordering::Relaxed);
+            self.work_available.notify_waiters();
+            self.notify(&row.id, None, None);
+        }
+        Ok((row, created))
     }
 
-    /// Validates a sweep (every child) and commits it with all its children.
-    pub async fn submit_sweep(&self, body: &str) -> Result<SweepRow> {
+    /// Validates a sweep (every child) and commits it with all its children
+    /// (idempotent like [`App::submit`]).
+    pub async fn submit_sweep(&self, body: &str, idempotency_key: Option<&str>) -> Result<(SweepRow, bool)> {
         if self.shutting_down.load(Ordering::Relaxed) {
             return Err(ServiceError::Unavailable);
         }
+        let key = checked_idempotency_key(idempotency_key)?;
+        let request_sha256 = sha256_hex(body.as_bytes());
         let doc: Value = serde_json::from_str(body)
             .map_err(|e| ServiceError::invalid("", format!("the body is not valid JSON: {e}")))?;
         if !doc.is_object() {
@@ -225,13 +245,17 @@ impl App {
         })?;
         let experiments: Vec<Experiment> = children.into_iter().map(|c| c.experiment).collect();
         let name = doc.get("name").and_then(Value::as_str);
-        let row = self.store.create_sweep(name, &doc.to_string(), &experiments).await?;
-        self.metrics.submissions.fetch_add(row.experiments.len() as u64, Ordering::Relaxed);
-        self.work_available.notify_waiters();
-        for e in &row.experiments {
-            self.notify(&e.id, None, None);
+        let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
+        let (row, created) =
+            self.store.create_sweep(name, &doc.to_string(), &experiments, idempotency, self.admission()).await?;
+        if created {
+            self.metrics.submissions.fetch_add(row.experiments.len() as u64, Ordering::Relaxed);
+            self.work_available.notify_waiters();
+            for e in &row.experiments {
+                self.notify(&e.id, None, None);
+            }
         }
-        Ok(row)
+        Ok((row, created))
     }
 
     pub async fn list(&self, state: &str, page_size: u32, page_token: &str) -> Result<(Vec<ExperimentRow>, String)> {
@@ -240,7 +264,7 @@ impl App {
             s => Some(State::parse(s).ok_or_else(|| {
                 ServiceError::invalid(
                     "state",
-                    format!("state: must be one of queued, running, succeeded, failed, cancelled (got {s:?})"),
+                    format!("state: must be one of queued, running, succeeded, failed, cancelled (got {:?})", short(s)),
                 )
             })?),
         };
@@ -251,7 +275,7 @@ impl App {
         let before = match page_token {
             "" => None,
             t => Some(t.parse::<i64>().map_err(|_| {
-                ServiceError::invalid("page_token", format!("page_token: not a token this server issued (got {t:?})"))
+                ServiceError::invalid("page_token", format!("page_token: not a token this server issued (got {:?})", short(t)))
             })?),
         };
         let rows = self.store.list_experiments(state, limit, before).await?;
@@ -274,6 +298,18 @@ impl App {
         Ok(row)
     }
 
+    /// Queues a failed or cancelled experiment again; its runs resume from
+    /// their checkpoints.
+    pub async fn retry(&self, id: &str) -> Result<ExperimentRow> {
+        if self.shutting_down.load(Ordering::Relaxed) {
+            return Err(ServiceError::Unavailable);
+        }
+        let row = self.store.retry(id).await?;
+        self.work_available.notify_waiters();
+        self.notify(id, None, None);
+        Ok(row)
+    }
+
     /// Resolves `channel` ("name", "name@7", or "latest" for the newest
     /// version of any channel) to a loaded policy.
     pub async fn policy(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
@@ -285,6 +321,9 @@ impl App {
         }
         let loaded = self.resolve_policy(channel, experiment_id, version).await?;
         if let Ok(mut m) = self.resolved.lock() {
+            if m.len() >= MAX_RESOLVED {
+                m.clear();
+            }
             m.insert(key, (std::time::Instant::now(), loaded.clone()));
         }
         Ok(loaded)
@@ -309,7 +348,7 @@ impl App {
                     v.parse::<i64>().map_err(|_| {
                         ServiceError::invalid(
                             "channel",
-                            format!("channel: version after '@' must be a number or 'latest' (got {v:?})"),
+                            format!("channel: version after '@' must be a number or 'latest' (got {:?})", short(v)),
                         )
                     })?,
                 ),
@@ -332,125 +371,38 @@ impl App {
             return Ok(p);
         }
         let problem = row.experiment.problem();
-        let loaded = Arc::new(LoadedPolicy {
-            net: Policy::new(problem.shape, &row.theta),
-            row,
-            sensors: Mutex::new(HashMap::new()),
-        });
+        let loaded = Arc::new(LoadedPolicy { net: Policy::new(problem.shape, &row.theta), row });
         if let Ok(mut m) = self.policies.lock() {
+            if m.len() >= MAX_LOADED {
+                m.clear();
+            }
             m.insert(key, loaded.clone());
         }
         Ok(loaded)
     }
 
-    /// The policy's action for one agent's observation (pure computation).
-    pub fn act_with(&self, policy: &LoadedPolicy, input: &ActInput) -> Result<ActOutput> {
-        let exp = &policy.row.experiment;
-        let height = input.rows.len();
-        let width = input.rows.first().map_or(0, |r| r.len());
-        if width == 0 || height == 0 || width > 64 || height > 64 {
-            return Err(ServiceError::invalid(
-                "rows",
-                format!("rows: the grid must be 1x1 to 64x64 (got {width}x{height})"),
-            ));
-        }
-        let mut values = Vec::with_capacity(width * height);
-        for (y, row) in input.rows.iter().enumerate() {
-            if row.len() != width {
-                return Err(ServiceError::invalid(
-                    "rows",
-                    format!("rows: row {y} has {} cells, row 0 has {width}", row.len()),
-                ));
-            }
-            for (x, ch) in row.chars().enumerate() {
-                values.push(match ch {
-                    '#' => TARGET_VALUE,
-                    '.' => CLEAR_VALUE,
-                    other => {
-                        return Err(ServiceError::invalid(
-                            "rows",
-                            format!("rows: row {y}, column {x}: {other:?} is neither '#' nor '.'"),
-                        ));
-                    }
-                });
-            }
-        }
-        let agents = input.positions.len();
-        if agents > crate::engine::spec::MAX_AGENTS {
-            return Err(ServiceError::invalid(
-                "positions",
-                format!("positions: at most {} agents (got {agents})", crate::engine::spec::MAX_AGENTS),
-            ));
-        }
-        if agents == 0 {
-            return Err(ServiceError::invalid(
-                "positions",
-                "positions: give every agent's (x, y), the asking agent included",
-            ));
-        }
-        if exp.observe_others == ObserveOthers::Relative && agents != exp.agents {
-            return Err(ServiceError::invalid(
-                "positions",
-                format!(
-                    "positions: this policy observes others by relative position and was trained for {} agents (got {agents})",
-                    exp.agents
-                ),
-            ));
-        }
-        if input.agent >= agents {
-            return Err(ServiceError::invalid(
-                "agent",
-                format!("agent: must index positions (0..{agents}, got {})", input.agent),
-            ));
-        }
-        let last_move = match input.last_move {
-            Some(u) if u as usize >= OUTPUTS => {
-                return Err(ServiceError::invalid(
-                    "last_move",
-                    format!("last_move: must be an action index 0 (up) to 3 (right), or absent (got {u})"),
-                ));
-            }
-            u => u.map(|u| u as usize),
-        };
-        let mut cells = Vec::with_capacity(agents);
-        for (i, &(x, y)) in input.positions.iter().enumerate() {
-            if x >= width || y >= height {
-                return Err(ServiceError::invalid(
-                    "positions",
-                    format!("positions[{i}]: ({x}, {y}) is outside the {width}x{height} grid"),
-                ));
-            }
-            cells.push(y * width + x);
-        }
-        let sensor = {
-            let mut cache =
-                policy.sensors.lock().map_err(|_| ServiceError::Internal(anyhow::anyhow!("sensor cache poisoned")))?;
-            cache
-                .entry((width, height, agents))
-                .or_insert_with(|| Arc::new(exp.sensor_for_grid(width, height, agents)))
-                .clone()
-        };
-        let mut x = vec![0.0; sensor.input_len()];
-        sensor.observe(&values, &cells, input.agent, last_move, &mut x);
-        let mut hidden = vec![0.0; exp.hidden];
-        let mut probs = [0.0; OUTPUTS];
-        policy.net.forward(&x, &mut hidden, &mut probs);
-        let action =
-            if input.greedy { policy::greedy(&probs) } else { policy::sample(&probs, &mut Rng::new(input.seed, 3)) };
-        Ok(ActOutput {
-            action,
-            action_name: ACTIONS[action],
-            probabilities: probs,
-            version: policy.row.version,
-            sha256: policy.row.sha256.clone(),
-        })
+    /// The policy's action for one agent's observation.
+    pub async fn act_with(&self, policy: &LoadedPolicy, input: &ActInput) -> Result<ActOutput> {
+        act(policy, input, &self.sensors, self.settings.act_max_side).await
     }
 
     pub async fn act(&self, input: &ActInput) -> Result<ActOutput> {
         let started = std::time::Instant::now();
         let policy = self.policy(&input.channel, "", input.version).await?;
-        let out = self.act_with(&policy, input);
+        let out = self.act_with(&policy, input).await;
         self.metrics.observe_act(started.elapsed());
         out
+    }
+}
+
+/// An idempotency key as given (header or gRPC `request_id`), checked.
+fn checked_idempotency_key(key: Option<&str>) -> Result<Option<&str>> {
+    match key {
+        None | Some("") => Ok(None),
+        Some(k) if k.len() <= 200 && k.bytes().all(|b| b.is_ascii_graphic()) => Ok(Some(k)),
+        Some(k) => Err(ServiceError::invalid(
+            "Idempotency-Key",
+            format!("Idempotency-Key: must be 1-200 printable ASCII characters (got {:?})", short(k)),
+        )),
     }
 }

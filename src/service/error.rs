@@ -22,6 +22,13 @@ pub enum ServiceError {
     PayloadTooLarge { limit: usize },
     #[error("the server is shutting down")]
     Unavailable,
+    /// The database refused a write (disk full, read-only, I/O error, busy):
+    /// nothing was stored, the client may retry.
+    #[error("the database cannot store this right now (disk full, read-only or failing); nothing was changed, retry later")]
+    StorageUnavailable(#[source] anyhow::Error),
+    /// A server limit (queue length, rate) refuses the request for now.
+    #[error("{message}")]
+    ResourceExhausted { message: String, retry_after_seconds: u64 },
     #[error("internal error")]
     Internal(#[source] anyhow::Error),
 }
@@ -39,7 +46,8 @@ impl ServiceError {
             ServiceError::NotFound { .. } => "not_found",
             ServiceError::FailedPrecondition(_) => "failed_precondition",
             ServiceError::PayloadTooLarge { .. } => "payload_too_large",
-            ServiceError::Unavailable => "unavailable",
+            ServiceError::Unavailable | ServiceError::StorageUnavailable(_) => "unavailable",
+            ServiceError::ResourceExhausted { .. } => "resource_exhausted",
             ServiceError::Internal(_) => "internal",
         }
     }
@@ -51,13 +59,31 @@ impl ServiceError {
             | ServiceError::FailedPrecondition(_)
             | ServiceError::PayloadTooLarge { .. }
             | ServiceError::Unavailable
+            | ServiceError::StorageUnavailable(_)
+            | ServiceError::ResourceExhausted { .. }
             | ServiceError::Internal(_) => None,
         }
     }
 
+    /// Seconds a client should wait before retrying, where that is known.
+    fn retry_after(&self) -> Option<u64> {
+        match self {
+            ServiceError::StorageUnavailable(_) => Some(STORAGE_RETRY_AFTER),
+            ServiceError::ResourceExhausted { retry_after_seconds, .. } => Some(*retry_after_seconds),
+            ServiceError::InvalidArgument { .. }
+            | ServiceError::NotFound { .. }
+            | ServiceError::FailedPrecondition(_)
+            | ServiceError::PayloadTooLarge { .. }
+            | ServiceError::Unavailable
+            | ServiceError::Internal(_) => None,
+        }
+    }
+
+    /// Internal causes are logged with their whole chain (storage faults are
+    /// logged where the write failed, once).
     fn log_internal(&self) {
         if let ServiceError::Internal(cause) = self {
-            tracing::error!(error = ?cause, "internal error");
+            tracing::error!(error = format!("{cause:#}"), "internal error");
         }
     }
 }
@@ -68,9 +94,21 @@ impl From<SpecError> for ServiceError {
     }
 }
 
+/// Seconds a client is asked to wait after a storage fault.
+const STORAGE_RETRY_AFTER: u64 = 5;
+
 impl From<sqlx::Error> for ServiceError {
     fn from(e: sqlx::Error) -> Self {
-        ServiceError::Internal(e.into())
+        super::store::db_error("database", e)
+    }
+}
+
+/// At most a short prefix of a client's input, for error messages.
+pub fn short(input: &str) -> String {
+    const MAX: usize = 64;
+    match input.char_indices().nth(MAX) {
+        Some((cut, _)) => format!("{}...", &input[..cut]),
+        None => input.to_string(),
     }
 }
 
@@ -82,11 +120,16 @@ impl IntoResponse for ServiceError {
             ServiceError::NotFound { .. } => StatusCode::NOT_FOUND,
             ServiceError::FailedPrecondition(_) => StatusCode::CONFLICT,
             ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-            ServiceError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::Unavailable | ServiceError::StorageUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::ResourceExhausted { .. } => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         let body = json!({ "error": { "code": self.code(), "message": self.to_string(), "field": self.field() } });
-        (status, Json(body)).into_response()
+        let mut response = (status, Json(body)).into_response();
+        if let Some(seconds) = self.retry_after() {
+            response.headers_mut().insert(axum::http::header::RETRY_AFTER, seconds.into());
+        }
+        response
     }
 }
 
@@ -99,7 +142,14 @@ impl From<ServiceError> for tonic::Status {
             ServiceError::NotFound { .. } => tonic::Status::not_found(message),
             ServiceError::FailedPrecondition(_) => tonic::Status::failed_precondition(message),
             ServiceError::PayloadTooLarge { .. } => tonic::Status::resource_exhausted(message),
-            ServiceError::Unavailable => tonic::Status::unavailable(message),
+            ServiceError::Unavailable | ServiceError::StorageUnavailable(_) => tonic::Status::unavailable(message),
+            ServiceError::ResourceExhausted { retry_after_seconds, .. } => {
+                let mut status = tonic::Status::resource_exhausted(message);
+                if let Ok(v) = retry_after_seconds.to_string().parse() {
+                    status.metadata_mut().insert("retry-after", v);
+                }
+                status
+            }
             ServiceError::Internal(_) => tonic::Status::internal(message),
         }
     }

@@ -154,12 +154,14 @@ impl ExperimentService for Api {
         &self,
         req: Request<pb::CreateExperimentRequest>,
     ) -> Result<Response<pb::Experiment>, Status> {
-        let row = self.app.submit(&req.into_inner().spec_json).await?;
+        let r = req.into_inner();
+        let (row, _) = self.app.submit(&r.spec_json, Some(&r.request_id)).await?;
         Ok(Response::new(experiment_pb(&row)))
     }
 
     async fn create_sweep(&self, req: Request<pb::CreateSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
-        Ok(Response::new(sweep_pb(&self.app.submit_sweep(&req.into_inner().spec_json).await?)))
+        let r = req.into_inner();
+        Ok(Response::new(sweep_pb(&self.app.submit_sweep(&r.spec_json, Some(&r.request_id)).await?.0)))
     }
 
     async fn get_sweep(&self, req: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
@@ -187,6 +189,13 @@ impl ExperimentService for Api {
         req: Request<pb::CancelExperimentRequest>,
     ) -> Result<Response<pb::Experiment>, Status> {
         Ok(Response::new(experiment_pb(&self.app.cancel(&req.into_inner().id).await?)))
+    }
+
+    async fn retry_experiment(
+        &self,
+        req: Request<pb::RetryExperimentRequest>,
+    ) -> Result<Response<pb::Experiment>, Status> {
+        Ok(Response::new(experiment_pb(&self.app.retry(&req.into_inner().id).await?)))
     }
 
     type WatchExperimentStream = EventStream;

@@ -24,6 +24,7 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/v1/experiments", post(create).get(list))
         .route("/v1/experiments/{id}", get(get_one))
         .route("/v1/experiments/{id}/cancel", post(cancel))
+        .route("/v1/experiments/{id}/retry", post(retry))
         .route("/v1/experiments/{id}/curve", get(curve))
         .route("/v1/experiments/{id}/evaluation", get(evaluation))
         .route("/v1/experiments/{id}/replay", get(super::dashboard::replay))
@@ -54,16 +55,33 @@ async fn body_text(body: Body) -> Result<String> {
     String::from_utf8(bytes.to_vec()).map_err(|_| ServiceError::invalid("", "the body must be UTF-8 JSON"))
 }
 
+/// The `Idempotency-Key` header, if any.
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>> {
+    match headers.get("idempotency-key") {
+        None => Ok(None),
+        Some(v) => v.to_str().map(|s| Some(s.to_string())).map_err(|_| {
+            ServiceError::invalid("Idempotency-Key", "Idempotency-Key: must be printable ASCII")
+        }),
+    }
+}
+
+/// 201 for a new submission, 200 for a retry answered with the first one.
+fn created(is_new: bool) -> StatusCode {
+    if is_new { StatusCode::CREATED } else { StatusCode::OK }
+}
+
 async fn create(State(app): State<Arc<App>>, req: Request) -> Result<Response> {
+    let key = idempotency_key(req.headers())?;
     let text = body_text(req.into_body()).await?;
-    let row = app.submit(&text).await?;
-    Ok((StatusCode::CREATED, Json(row)).into_response())
+    let (row, is_new) = app.submit(&text, key.as_deref()).await?;
+    Ok((created(is_new), Json(row)).into_response())
 }
 
 async fn create_sweep(State(app): State<Arc<App>>, req: Request) -> Result<Response> {
+    let key = idempotency_key(req.headers())?;
     let text = body_text(req.into_body()).await?;
-    let row = app.submit_sweep(&text).await?;
-    Ok((StatusCode::CREATED, Json(row)).into_response())
+    let (row, is_new) = app.submit_sweep(&text, key.as_deref()).await?;
+    Ok((created(is_new), Json(row)).into_response())
 }
 
 async fn get_sweep(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
@@ -94,6 +112,10 @@ async fn get_one(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<
 
 async fn cancel(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
     Ok(Json(serde_json::to_value(app.cancel(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+}
+
+async fn retry(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
+    Ok(Json(serde_json::to_value(app.retry(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
 }
 
 async fn curve(
@@ -168,11 +190,15 @@ async fn act(State(app): State<Arc<App>>, Path(channel): Path<String>, req: Requ
     Ok(Json(serde_json::to_value(app.act(&input).await?).map_err(|e| ServiceError::Internal(e.into()))?))
 }
 
+/// Ready when not shutting down and the database takes a real write (a
+/// probe, at most once a second).
 async fn ready(State(app): State<Arc<App>>) -> Result<&'static str> {
     if app.shutting_down.load(std::sync::atomic::Ordering::Relaxed) {
         return Err(ServiceError::Unavailable);
     }
-    app.store.ping().await?;
+    if !app.store.probe_writable().await {
+        return Err(ServiceError::StorageUnavailable(anyhow::anyhow!("write probe failed")));
+    }
     Ok("ready")
 }
 
@@ -180,6 +206,11 @@ async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
     let states = app.store.counts_by_state().await?;
     let states: Vec<(&str, i64)> = states.iter().map(|(s, n)| (s.as_str(), *n)).collect();
     let running = app.running.lock().map(|m| m.values().map(Vec::len).sum()).unwrap_or(0);
-    let text = app.metrics.render(&states, app.store.queued_runs().await?, running);
+    let gauges = super::metrics::Gauges {
+        store_writable: app.store.writable(),
+        store_write_failures: app.store.write_failures(),
+        sensor_cache_bytes: app.sensors.bytes(),
+    };
+    let text = app.metrics.render(&states, app.store.queued_runs().await?, running, &gauges);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
 }

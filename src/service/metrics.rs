@@ -7,6 +7,13 @@ use std::time::Duration;
 /// Upper bounds of the Act latency buckets, in seconds.
 const ACT_BUCKETS: [f64; 10] = [0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002, 0.005, 0.01, 0.05, 0.25];
 
+/// Values read when rendering, not counted here.
+pub struct Gauges {
+    pub store_writable: bool,
+    pub store_write_failures: u64,
+    pub sensor_cache_bytes: usize,
+}
+
 #[derive(Default)]
 pub struct Metrics {
     pub submissions: AtomicU64,
@@ -31,8 +38,8 @@ impl Metrics {
         self.act_micros.fetch_add(elapsed.as_micros() as u64, Ordering::Relaxed);
     }
 
-    /// Renders everything; `states` and `queue_depth` come from the store.
-    pub fn render(&self, states: &[(&str, i64)], queue_depth: i64, running_runs: usize) -> String {
+    /// Renders everything; the gauges come from the store and the caches.
+    pub fn render(&self, states: &[(&str, i64)], queue_depth: i64, running_runs: usize, gauges: &Gauges) -> String {
         let mut out = String::new();
         let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
         let _ = writeln!(out, "# HELP sweep_experiments Experiments by state.\n# TYPE sweep_experiments gauge");
@@ -48,6 +55,17 @@ impl Metrics {
             "# HELP sweep_running_runs Training runs in this process.\n# TYPE sweep_running_runs gauge\nsweep_running_runs {running_runs}"
         );
         for (name, help, value) in [
+            ("sweep_store_writable", "1 while the database takes writes, 0 after a refused write until one commits.", gauges.store_writable as u64),
+            ("sweep_sensor_cache_bytes", "Bytes of Act's cached sensor tables.", gauges.sensor_cache_bytes as u64),
+        ] {
+            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {value}");
+        }
+        for (name, help, value) in [
+            (
+                "sweep_store_write_failures_total",
+                "Writes the database refused (disk full, read-only, I/O error, busy); nothing of them was acknowledged.",
+                gauges.store_write_failures,
+            ),
             ("sweep_submissions_total", "Accepted submissions.", get(&self.submissions)),
             ("sweep_checkpoint_writes_total", "Checkpoints written.", get(&self.checkpoint_writes)),
             (
@@ -55,7 +73,7 @@ impl Metrics {
                 "Agent-steps simulated by training; rate() gives agent-steps/s.",
                 get(&self.training_agent_steps),
             ),
-            ("sweep_policy_updates_total", "CONJPOMDP policy updates.", get(&self.policy_updates)),
+            ("sweep_policy_updates_total", "Policy updates, every optimizer.", get(&self.policy_updates)),
         ] {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
         }

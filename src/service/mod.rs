@@ -4,6 +4,7 @@
 //! [`serve`] takes its listeners and its shutdown signal from the caller, so
 //! tests bind 127.0.0.1:0 and drive the very entry point the binary uses.
 
+pub mod act;
 pub mod app;
 pub mod clock;
 pub mod dashboard;
@@ -49,6 +50,25 @@ pub async fn serve(
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<ExperimentServiceServer<grpc::Api>>().await;
     health_reporter.set_serving::<PolicyServiceServer<grpc::Api>>().await;
+    // gRPC health follows /readyz: NOT_SERVING while the database refuses
+    // writes (a probe each second) and from the start of a shutdown.
+    let health_task = {
+        let (app, reporter, mut stop) = (app.clone(), health_reporter.clone(), stop_rx.clone());
+        tokio::spawn(async move {
+            let mut serving = true;
+            loop {
+                let ready = !app.shutting_down.load(Ordering::Relaxed) && app.store.probe_writable().await;
+                if ready != serving {
+                    serving = ready;
+                    set_health(&reporter, ready).await;
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    _ = stop.changed() => break,
+                }
+            }
+        })
+    };
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(grpc::FILE_DESCRIPTOR_SET)
         .build_v1()
@@ -76,6 +96,7 @@ pub async fn serve(
     shutdown.await;
     info!("shutting down: no new claims, checkpointing running runs");
     app.shutting_down.store(true, Ordering::Relaxed);
+    set_health(&health_reporter, false).await;
     if let Ok(running) = app.running.lock() {
         running.values().flatten().for_each(|f| f.store(true, Ordering::Relaxed));
     }
@@ -84,6 +105,7 @@ pub async fn serve(
             let _ = w.await;
         }
         let _ = stop_tx.send(true);
+        let _ = health_task.await;
         let _ = http_task.await;
         let _ = grpc_task.await;
     };
@@ -95,6 +117,18 @@ pub async fn serve(
     }
     info!("stopped");
     Ok(())
+}
+
+async fn set_health(reporter: &tonic_health::server::HealthReporter, serving: bool) {
+    if serving {
+        reporter.set_serving::<ExperimentServiceServer<grpc::Api>>().await;
+        reporter.set_serving::<PolicyServiceServer<grpc::Api>>().await;
+        reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+    } else {
+        reporter.set_not_serving::<ExperimentServiceServer<grpc::Api>>().await;
+        reporter.set_not_serving::<PolicyServiceServer<grpc::Api>>().await;
+        reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+    }
 }
 
 fn hostname() -> String {

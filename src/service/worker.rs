@@ -10,6 +10,7 @@ use tokio::sync::{mpsc, watch};
 use tracing::{Instrument, info, info_span, warn};
 
 use super::app::App;
+use super::error::ServiceError;
 use super::store::Claim;
 use crate::engine::conj::{CurvePoint, Trainer};
 use crate::engine::experiment::{RunOutcome, finish_run};
@@ -27,11 +28,22 @@ enum Report {
 
 /// Flush curve points to the store at least this often.
 const FLUSH_EVERY: Duration = Duration::from_millis(500);
+/// Longest wait between attempts to save while the database refuses writes.
+const MAX_BACKOFF: Duration = Duration::from_secs(30);
 
 pub async fn worker_loop(app: Arc<App>, worker: String, mut shutdown: watch::Receiver<bool>) {
     loop {
         if *shutdown.borrow() || app.shutting_down.load(Ordering::Relaxed) {
             break;
+        }
+        // No claims while the database cannot be written: a claim would fail,
+        // and a run claimed now could not save its progress.
+        if !app.store.writable() && !app.store.probe_writable().await {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                _ = shutdown.changed() => {}
+            }
+            continue;
         }
         match app.store.claim(&worker, app.settings.lease, app.settings.max_attempts).await {
             Ok(Some(claim)) => {
@@ -47,7 +59,7 @@ pub async fn worker_loop(app: Arc<App>, worker: String, mut shutdown: watch::Rec
                 }
             }
             Err(e) => {
-                warn!(error = %e, "claim failed");
+                warn!(error = format!("{:#}", anyhow::Error::from(e)), "claim failed");
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
         }
@@ -95,12 +107,21 @@ fn train_blocking(
     let _ = tx.blocking_send(Report::Finished(Box::new(outcome), final_state, optima));
 }
 
+/// Why the async side asked a run to stop (the stop flag says only that).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum StopCause {
+    /// Cancelled, or the lease was taken over: nothing more to write.
+    LeaseLost,
+    /// Past its wall-time budget: the run fails with that reason.
+    OverBudget,
+}
+
 async fn run_claim(app: &Arc<App>, claim: Claim) {
     let settings = app.settings.clone();
     let checkpoint = match app.store.latest_checkpoint(&claim.experiment_id, claim.run_index).await {
         Ok(c) => c,
         Err(e) => {
-            warn!(error = %e, "reading checkpoint failed; releasing the run");
+            warn!(error = format!("{:#}", anyhow::Error::from(e)), "reading checkpoint failed; releasing the run");
             let _ = app.store.release(&claim).await;
             tokio::time::sleep(Duration::from_secs(1)).await;
             return;
@@ -115,6 +136,12 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
         .as_ref()
         .and_then(|(_, b)| crate::engine::conj::TrainingState::from_bytes(b).ok())
         .map_or(0, |s| s.steps_during_learning);
+    let budget = match claim.experiment.max_wall_seconds {
+        Some(s) => settings.run_wall_budget.min(Duration::from_secs_f64(s)),
+        None => settings.run_wall_budget,
+    };
+    let started = Instant::now();
+    let train_ms = |started: Instant| claim.train_ms.saturating_add(started.elapsed().as_millis() as i64);
     let stop = Arc::new(AtomicBool::new(false));
     if let Ok(mut running) = app.running.lock() {
         running.entry(claim.experiment_id.clone()).or_default().push(stop.clone());
@@ -126,9 +153,9 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
         tokio::task::spawn_blocking(move || train_blocking(claim, checkpoint, stop, settings.checkpoint_every, tx))
     };
     let agents = claim.experiment.agents as u64;
-    let mut pending: Vec<CurvePoint> = Vec::new();
-    let mut last_flush = Instant::now();
+    let mut saver = Saver::new(&claim);
     let mut last_steps = resumed_steps;
+    let mut cause = None;
     let mut heartbeat = tokio::time::interval(settings.lease / 3);
     loop {
         let report = tokio::select! {
@@ -137,11 +164,15 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
                 if app.shutting_down.load(Ordering::Relaxed) {
                     stop.store(true, Ordering::Relaxed);
                 }
-                let updates = pending.last().map_or(0, |p| p.update);
-                if !flush(app, &claim, updates, &mut pending, None).await {
+                if cause.is_none() && claim.train_ms as u128 + started.elapsed().as_millis() > budget.as_millis() {
+                    warn!(budget_seconds = budget.as_secs_f64(), "run past its wall-time budget; stopping");
+                    cause = Some(StopCause::OverBudget);
                     stop.store(true, Ordering::Relaxed);
                 }
-                last_flush = Instant::now();
+                if saver.due() && saver.save(app, train_ms(started), None).await == Saved::LeaseLost {
+                    cause.get_or_insert(StopCause::LeaseLost);
+                    stop.store(true, Ordering::Relaxed);
+                }
                 continue;
             }
         };
@@ -153,43 +184,48 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
                     .training_agent_steps
                     .fetch_add(agents * p.steps_during_learning.saturating_sub(last_steps), Ordering::Relaxed);
                 last_steps = p.steps_during_learning;
-                pending.push(p);
-                if last_flush.elapsed() >= FLUSH_EVERY {
-                    let run = claim.run_index;
-                    if !flush(app, &claim, p.update, &mut pending, None).await {
+                saver.push(p);
+                if saver.due() {
+                    if saver.save(app, train_ms(started), None).await == Saved::LeaseLost {
+                        cause.get_or_insert(StopCause::LeaseLost);
                         stop.store(true, Ordering::Relaxed);
                     }
-                    app.notify(&claim.experiment_id, Some(run), Some(p));
-                    last_flush = Instant::now();
+                    app.notify(&claim.experiment_id, Some(claim.run_index), Some(p));
                 }
             }
             Report::Checkpoint(updates, state) => {
-                if !flush(app, &claim, updates, &mut pending, Some(&state)).await {
+                saver.updates = saver.updates.max(updates);
+                if saver.save(app, train_ms(started), Some(&state)).await == Saved::LeaseLost {
+                    cause.get_or_insert(StopCause::LeaseLost);
                     stop.store(true, Ordering::Relaxed);
                 }
-                last_flush = Instant::now();
             }
             Report::Stopped(updates, state) => {
-                if app.shutting_down.load(Ordering::Relaxed)
-                    && flush(app, &claim, updates, &mut pending, Some(&state)).await
-                {
-                    info!(updates, "checkpointed for shutdown");
-                    let _ = app.store.release(&claim).await;
+                saver.updates = saver.updates.max(updates);
+                match cause {
+                    Some(StopCause::OverBudget) => {
+                        let why = format!(
+                            "run {} exceeded its wall-time budget of {} s (spec max_wall_seconds, server --run-wall-seconds) after {updates} updates; retry to continue from its checkpoint",
+                            claim.run_index,
+                            budget.as_secs()
+                        );
+                        let _ = saver.save(app, train_ms(started), Some(&state)).await;
+                        let _ = app.store.fail_run(&claim.experiment_id, claim.run_index, &claim.owner, &why).await;
+                        app.notify(&claim.experiment_id, Some(claim.run_index), None);
+                    }
+                    Some(StopCause::LeaseLost) => {}
+                    None if app.shutting_down.load(Ordering::Relaxed) => {
+                        if saver.save(app, train_ms(started), Some(&state)).await == Saved::Yes {
+                            info!(updates, "checkpointed for shutdown");
+                            let _ = app.store.release(&claim).await;
+                        }
+                    }
+                    None => {}
                 }
                 break;
             }
             Report::Finished(outcome, state, optima) => {
-                match app.store.finish_run(&claim, &outcome, &state, &pending, settings.checkpoints_kept, optima).await
-                {
-                    Ok(Some((channel, version))) => {
-                        info!(%channel, version, "experiment succeeded; policy published");
-                        app.on_published(channel, version);
-                    }
-                    Ok(None) => info!(mean_steps = outcome.mean_steps, "run finished"),
-                    Err(e) => warn!(error = %e, "storing the finished run failed"),
-                }
-                app.metrics.checkpoint_writes.fetch_add(1, Ordering::Relaxed);
-                app.notify(&claim.experiment_id, Some(claim.run_index), None);
+                store_finished(app, &claim, &outcome, &state, &mut saver, train_ms(started), optima).await;
                 break;
             }
             Report::Failed(why) => {
@@ -219,31 +255,110 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
     app.work_available.notify_waiters();
 }
 
-/// Writes pending points (and a checkpoint) under the lease; false when the
-/// lease is gone and the run must stop.
-async fn flush(
+/// Commits a finished run, retrying with backoff while the database refuses
+/// writes: the result exists only in memory until then, and nothing is
+/// reported before it is committed. Gives up on shutdown (the lease then
+/// expires and the run resumes from its last checkpoint).
+async fn store_finished(
     app: &App,
     claim: &Claim,
-    updates: u64,
-    pending: &mut Vec<CurvePoint>,
-    checkpoint: Option<&[u8]>,
-) -> bool {
-    let s = &app.settings;
-    match app.store.save_progress(claim, s.lease, updates, pending, checkpoint, s.checkpoints_kept).await {
-        Ok(true) => {
-            pending.clear();
-            if checkpoint.is_some() {
+    outcome: &RunOutcome,
+    state: &[u8],
+    saver: &mut Saver<'_>,
+    train_ms: i64,
+    optima: crate::engine::experiment::Optima,
+) {
+    let keep = app.settings.checkpoints_kept;
+    let mut backoff = FLUSH_EVERY;
+    loop {
+        match app.store.finish_run(claim, outcome, state, &saver.pending, keep, train_ms, optima).await {
+            Ok(published) => {
                 app.metrics.checkpoint_writes.fetch_add(1, Ordering::Relaxed);
+                match published {
+                    Some((channel, version)) => {
+                        info!(%channel, version, "experiment succeeded; policy published");
+                        app.on_published(channel, version);
+                    }
+                    None => info!(mean_steps = outcome.mean_steps, "run finished"),
+                }
+                app.notify(&claim.experiment_id, Some(claim.run_index), None);
+                return;
             }
-            true
-        }
-        Ok(false) => {
-            info!("lease lost (cancelled or taken over); stopping");
-            false
-        }
-        Err(e) => {
-            warn!(error = %e, "saving progress failed");
-            true
+            Err(e @ ServiceError::StorageUnavailable(_)) if !app.shutting_down.load(Ordering::Relaxed) => {
+                warn!(error = %e, retry_in = ?backoff, "storing the finished run failed; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(MAX_BACKOFF);
+            }
+            Err(e) => {
+                warn!(error = format!("{:#}", anyhow::Error::from(e)), "storing the finished run failed");
+                return;
+            }
         }
     }
+}
+
+/// Curve points and checkpoints on their way to the store, with backoff
+/// while the database refuses writes (points stay in memory meanwhile).
+struct Saver<'c> {
+    claim: &'c Claim,
+    pending: Vec<CurvePoint>,
+    /// Newest update reported (the lease's progress mark).
+    updates: u64,
+    next_at: Instant,
+    backoff: Duration,
+}
+
+impl<'c> Saver<'c> {
+    fn new(claim: &'c Claim) -> Saver<'c> {
+        Saver { claim, pending: Vec::new(), updates: 0, next_at: Instant::now() + FLUSH_EVERY, backoff: FLUSH_EVERY }
+    }
+
+    fn push(&mut self, p: CurvePoint) {
+        self.updates = self.updates.max(p.update);
+        self.pending.push(p);
+    }
+
+    fn due(&self) -> bool {
+        Instant::now() >= self.next_at
+    }
+
+    /// Writes pending points (and a checkpoint) under the lease and extends
+    /// it. A storage fault keeps everything pending and backs off.
+    async fn save(&mut self, app: &App, train_ms: i64, checkpoint: Option<&[u8]>) -> Saved {
+        let s = &app.settings;
+        let result = app
+            .store
+            .save_progress(self.claim, s.lease, self.updates, train_ms, &self.pending, checkpoint, s.checkpoints_kept)
+            .await;
+        match result {
+            Ok(true) => {
+                self.pending.clear();
+                if checkpoint.is_some() {
+                    app.metrics.checkpoint_writes.fetch_add(1, Ordering::Relaxed);
+                }
+                self.backoff = FLUSH_EVERY;
+                self.next_at = Instant::now() + FLUSH_EVERY;
+                Saved::Yes
+            }
+            Ok(false) => {
+                info!("lease lost (cancelled or taken over); stopping");
+                Saved::LeaseLost
+            }
+            Err(e) => {
+                warn!(error = %e, retry_in = ?self.backoff, pending = self.pending.len(), "saving progress failed");
+                self.next_at = Instant::now() + self.backoff;
+                self.backoff = (self.backoff * 2).min(MAX_BACKOFF);
+                Saved::Deferred
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Saved {
+    Yes,
+    /// Cancelled or taken over: the run must stop.
+    LeaseLost,
+    /// The database refused the write; kept for the next attempt.
+    Deferred,
 }

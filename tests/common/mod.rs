@@ -39,6 +39,7 @@ pub async fn start(tag: &str, workers: usize) -> TestServer {
         checkpoint_every: 10,
         checkpoints_kept: 3,
         max_attempts: 3,
+        ..JobSettings::default()
     };
     let app = App::new(store, settings);
     let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();

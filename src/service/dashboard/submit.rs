@@ -162,8 +162,8 @@ pub async fn submit(
         Some(spec) => spec.clone(),
         None => spec_from_fields(&form),
     };
-    match app.submit(&body).await {
-        Ok(row) => Redirect::to(&format!("/experiments/{}", row.id)).into_response(),
+    match app.submit(&body, None).await {
+        Ok((row, _)) => Redirect::to(&format!("/experiments/{}", row.id)).into_response(),
         Err(e @ ServiceError::InvalidArgument { .. }) => {
             (axum::http::StatusCode::BAD_REQUEST, page("submit", Live::No, &submit_page(&form, Some(&e))))
                 .into_response()

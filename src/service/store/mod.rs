@@ -1,0 +1,542 @@
+//! The durable queue and results store (SQLite through sqlx).
+//!
+//! Writes go through a single-connection pool, so they are serialised in
+//! process and never meet "database is locked"; reads use their own pool (WAL
+//! lets them run beside the writer). Every write is one `BEGIN IMMEDIATE` ..
+//! `COMMIT` through [`Store::write`]: a failure anywhere closes the writer
+//! connection (SQLite rolls back), so no transaction is ever left open behind
+//! later writes, and the caller gets an error, never an acknowledgement.
+//! Every write a worker makes is fenced by its lease: `AND lock_by = ?` plus
+//! a rows-affected check.
+//!
+//! By concern: `queue` (submissions, claims, leases, retries), `results`
+//! (finished runs, curves, evaluations), `policies` (published versions).
+
+mod policies;
+mod queue;
+mod results;
+
+use std::str::FromStr;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+use sqlx::pool::PoolConnection;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
+};
+use sqlx::{Row, Sqlite};
+
+use super::clock::now_ms;
+use super::error::{Result, ServiceError};
+use crate::engine::conj::CurvePoint;
+use crate::engine::spec::Experiment;
+
+/// Lifecycle of experiments and of runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum State {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl State {
+    pub const ALL: [State; 5] = [State::Queued, State::Running, State::Succeeded, State::Failed, State::Cancelled];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            State::Queued => "queued",
+            State::Running => "running",
+            State::Succeeded => "succeeded",
+            State::Failed => "failed",
+            State::Cancelled => "cancelled",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<State> {
+        State::ALL.into_iter().find(|st| st.as_str() == s)
+    }
+
+    pub fn is_final(self) -> bool {
+        matches!(self, State::Succeeded | State::Failed | State::Cancelled)
+    }
+}
+
+/// An experiment as stored.
+#[derive(Clone, Debug, Serialize)]
+pub struct ExperimentRow {
+    pub id: String,
+    #[serde(skip)]
+    pub seq: i64,
+    pub name: Option<String>,
+    pub state: State,
+    pub policy_channel: String,
+    pub priority: i64,
+    pub runs_total: i64,
+    pub runs_done: i64,
+    pub updates_done: i64,
+    pub updates_max: i64,
+    pub progress: f64,
+    /// Checkpoints stored for its runs (the last few per run plus finals).
+    pub checkpoints: i64,
+    pub error: Option<String>,
+    pub created_at: String,
+    pub updated_at: String,
+    pub spec: serde_json::Value,
+    pub summary: Option<serde_json::Value>,
+    /// The sweep this experiment is a child of.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sweep_id: Option<String>,
+}
+
+/// A sweep and its children.
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepRow {
+    pub id: String,
+    pub name: Option<String>,
+    pub spec: serde_json::Value,
+    pub created_at: String,
+    pub experiments: Vec<ExperimentRow>,
+}
+
+/// One stored checkpoint (without its bytes).
+#[derive(Clone, Debug, Serialize)]
+pub struct CheckpointInfo {
+    pub run_index: i64,
+    pub updates: i64,
+    pub sha256: String,
+    pub is_final: bool,
+    pub created_at: String,
+}
+
+/// One published version of a policy channel (without its parameters).
+#[derive(Clone, Debug, Serialize)]
+pub struct PolicyVersion {
+    pub version: i64,
+    pub experiment_id: String,
+    pub run_index: i64,
+    pub sha256: String,
+    pub created_at: String,
+}
+
+/// A run claimed by a worker, with its lease.
+#[derive(Clone, Debug)]
+pub struct Claim {
+    pub experiment_id: String,
+    pub run_index: usize,
+    pub owner: String,
+    pub attempts: i64,
+    /// Wall time this run already spent training in earlier attempts.
+    pub train_ms: i64,
+    pub experiment: Experiment,
+}
+
+/// A published policy version.
+#[derive(Clone, Debug)]
+pub struct PolicyRow {
+    pub channel: String,
+    pub version: i64,
+    pub experiment_id: String,
+    pub run_index: i64,
+    pub theta: Vec<f64>,
+    pub sha256: String,
+    pub experiment: Experiment,
+    pub created_at: String,
+}
+
+/// What a submission is (for idempotency: a retried request is the same
+/// key with the same body).
+#[derive(Clone, Copy, Debug)]
+pub struct Idempotency<'a> {
+    pub key: &'a str,
+    pub request_sha256: &'a str,
+}
+
+/// Limits checked inside the submission's own transaction.
+#[derive(Clone, Copy, Debug)]
+pub struct Admission {
+    /// Queued runs beyond which a submission is refused (429).
+    pub max_queued_runs: i64,
+}
+
+impl Default for Admission {
+    fn default() -> Self {
+        Admission { max_queued_runs: i64::MAX }
+    }
+}
+
+#[derive(Clone)]
+pub struct Store {
+    writer: SqlitePool,
+    reader: SqlitePool,
+    health: std::sync::Arc<WriteHealth>,
+}
+
+/// Whether the database took the last write, and how often it refused.
+#[derive(Default)]
+struct WriteHealth {
+    /// False from a failed write until the next one that commits.
+    writable: AtomicBool,
+    failures: AtomicU64,
+    /// When the write probe last ran (readiness asks at most once a second).
+    last_probe: Mutex<Option<Instant>>,
+}
+
+/// Probes of writability are at least this far apart.
+const PROBE_EVERY: Duration = Duration::from_secs(1);
+
+/// The writer connection inside a transaction. Dropped while still open (an
+/// error, or the request's future cancelled), the connection is closed
+/// rather than returned to the pool: SQLite rolls back, and the next write
+/// starts on a fresh connection with no transaction behind it.
+struct OpenTx {
+    conn: PoolConnection<Sqlite>,
+    open: bool,
+}
+
+impl Drop for OpenTx {
+    fn drop(&mut self) {
+        if self.open {
+            self.conn.close_on_drop();
+        }
+    }
+}
+
+/// SQLite result codes that mean "the database cannot take writes now"
+/// rather than a bug: busy, locked, out of memory, read-only, I/O error,
+/// corrupt, full, cannot open, protocol (primary codes, see sqlite3.h).
+fn is_storage_fault(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(db) => {
+            let code = db.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0) & 0xff;
+            matches!(code, 5 | 6 | 7 | 8 | 10 | 11 | 13 | 14 | 15)
+        }
+        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::WorkerCrashed => true,
+        _ => false,
+    }
+}
+
+/// A database error as the service's error: storage faults are
+/// `StorageUnavailable` (503), anything else is internal. `what` names the
+/// statement or operation, so the log says which write failed.
+pub(crate) fn db_error(what: &'static str, e: sqlx::Error) -> ServiceError {
+    let code = match &e {
+        sqlx::Error::Database(db) => db.code().map(|c| c.to_string()),
+        _ => None,
+    };
+    let fault = is_storage_fault(&e);
+    let cause = anyhow::Error::new(e).context(match code {
+        Some(code) => format!("{what} (SQLite code {code})"),
+        None => what.to_string(),
+    });
+    if fault { ServiceError::StorageUnavailable(cause) } else { ServiceError::Internal(cause) }
+}
+
+/// `?` on a sqlx result inside the store, naming the statement.
+trait Db<T> {
+    fn db(self, what: &'static str) -> Result<T>;
+}
+
+impl<T> Db<T> for std::result::Result<T, sqlx::Error> {
+    fn db(self, what: &'static str) -> Result<T> {
+        self.map_err(|e| db_error(what, e))
+    }
+}
+
+fn theta_bytes(theta: &[f64]) -> Vec<u8> {
+    theta.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn theta_from(bytes: &[u8]) -> Vec<f64> {
+    bytes.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect()
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn internal(e: impl Into<anyhow::Error>) -> ServiceError {
+    ServiceError::Internal(e.into())
+}
+
+fn parse_experiment(spec_json: &str) -> Result<Experiment> {
+    Experiment::from_json(spec_json).map_err(|e| internal(anyhow::anyhow!("stored spec no longer valid: {e}")))
+}
+
+const EXPERIMENT_COLUMNS: &str = "e.id, e.seq, e.name, e.state, e.policy_channel, e.priority, e.runs_total, e.updates_max, \
+    e.error, e.created_at, e.updated_at, e.spec_json, e.summary_json, e.sweep_id, \
+    (SELECT COUNT(*) FROM runs r WHERE r.experiment_id = e.id AND r.state = 'succeeded') AS runs_done, \
+    (SELECT COALESCE(SUM(r.updates_done), 0) FROM runs r WHERE r.experiment_id = e.id) AS updates_done, \
+    (SELECT COUNT(*) FROM checkpoints c WHERE c.experiment_id = e.id) AS checkpoints";
+
+fn experiment_row(row: &SqliteRow) -> Result<ExperimentRow> {
+    let state: String = row.try_get("state")?;
+    let spec_json: String = row.try_get("spec_json")?;
+    let summary_json: Option<String> = row.try_get("summary_json")?;
+    let (runs_total, updates_max): (i64, i64) = (row.try_get("runs_total")?, row.try_get("updates_max")?);
+    let (runs_done, updates_done): (i64, i64) = (row.try_get("runs_done")?, row.try_get("updates_done")?);
+    let state = State::parse(&state).ok_or_else(|| internal(anyhow::anyhow!("bad state {state}")))?;
+    let progress = match state {
+        State::Succeeded => 1.0,
+        _ if updates_max > 0 => (updates_done as f64 / updates_max as f64).min(1.0),
+        _ => 0.0,
+    };
+    Ok(ExperimentRow {
+        id: row.try_get("id")?,
+        seq: row.try_get("seq")?,
+        name: row.try_get("name")?,
+        state,
+        policy_channel: row.try_get("policy_channel")?,
+        priority: row.try_get("priority")?,
+        runs_total,
+        runs_done,
+        updates_done,
+        updates_max,
+        progress,
+        checkpoints: row.try_get("checkpoints")?,
+        error: row.try_get("error")?,
+        created_at: row.try_get("created_at")?,
+        updated_at: row.try_get("updated_at")?,
+        spec: serde_json::from_str(&spec_json).map_err(internal)?,
+        summary: summary_json.map(|s| serde_json::from_str(&s)).transpose().map_err(internal)?,
+        sweep_id: row.try_get("sweep_id")?,
+    })
+}
+
+impl Store {
+    /// Opens (creating if needed) and migrates the database at `path`.
+    pub async fn open(path: &str) -> anyhow::Result<Store> {
+        let options = SqliteConnectOptions::from_str(&format!("sqlite://{path}"))
+            .with_context(|| format!("database path {path}"))?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // FULL: an acknowledged submission survives a power cut, not just a crash.
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            // A write waits this long for the lock before it is a 503 (only
+            // another process, e.g. `sqlite3` or a backup, can hold it).
+            .busy_timeout(Duration::from_secs(5));
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect_with(options.clone())
+            .await?;
+        sqlx::migrate!("./migrations").run(&writer).await.context("migrating the database")?;
+        let reader = SqlitePoolOptions::new()
+            .max_connections(4)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect_with(options.read_only(true))
+            .await?;
+        let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
+        Ok(Store { writer, reader, health: std::sync::Arc::new(health) })
+    }
+
+    /// Runs `body` in one write transaction and commits it. Any error, in
+    /// `body` or in COMMIT, leaves nothing behind: business errors roll back,
+    /// storage faults close the connection (see [`OpenTx`]).
+    async fn write<T>(
+        &self,
+        op: &'static str,
+        body: impl AsyncFnOnce(&mut SqliteConnection) -> Result<T>,
+    ) -> Result<T> {
+        let result = async {
+            let mut tx = OpenTx { conn: self.writer.acquire().await.db(op)?, open: true };
+            sqlx::query("BEGIN IMMEDIATE").execute(&mut *tx.conn).await.db(op)?;
+            match body(&mut tx.conn).await {
+                Ok(value) => {
+                    sqlx::query("COMMIT").execute(&mut *tx.conn).await.db(op)?;
+                    tx.open = false;
+                    Ok(value)
+                }
+                Err(e) => {
+                    if !matches!(e, ServiceError::StorageUnavailable(_) | ServiceError::Internal(_))
+                        && sqlx::query("ROLLBACK").execute(&mut *tx.conn).await.is_ok()
+                    {
+                        tx.open = false;
+                    }
+                    Err(e)
+                }
+            }
+        }
+        .await;
+        self.note_write(op, &result);
+        result
+    }
+
+    fn note_write<T>(&self, op: &'static str, result: &Result<T>) {
+        match result {
+            Err(ServiceError::StorageUnavailable(cause)) => {
+                self.health.failures.fetch_add(1, Ordering::Relaxed);
+                if self.health.writable.swap(false, Ordering::Relaxed) {
+                    tracing::error!(op, error = format!("{cause:#}"), "the database refused a write; not ready until writes succeed again");
+                } else {
+                    tracing::warn!(op, error = format!("{cause:#}"), "write failed");
+                }
+            }
+            Err(ServiceError::Internal(cause)) => tracing::error!(op, error = format!("{cause:#}"), "write failed"),
+            Ok(_) => {
+                if !self.health.writable.swap(true, Ordering::Relaxed) {
+                    tracing::info!(op, "the database takes writes again");
+                }
+            }
+            Err(_) => {}
+        }
+    }
+
+    /// Whether the last write (or probe) committed.
+    pub fn writable(&self) -> bool {
+        self.health.writable.load(Ordering::Relaxed)
+    }
+
+    /// Writes that failed for storage reasons since start.
+    pub fn write_failures(&self) -> u64 {
+        self.health.failures.load(Ordering::Relaxed)
+    }
+
+    /// A real write, at most once per second: commits a tiny row and reports
+    /// whether the database can be written (readiness, idle workers).
+    pub async fn probe_writable(&self) -> bool {
+        let due = match self.health.last_probe.lock() {
+            Ok(mut last) => {
+                let due = last.is_none_or(|t| t.elapsed() >= PROBE_EVERY);
+                if due {
+                    *last = Some(Instant::now());
+                }
+                due
+            }
+            Err(_) => true,
+        };
+        if due {
+            let _ = self
+                .write("write probe", async |c| {
+                    sqlx::query("UPDATE store_probe SET at_ms = ? WHERE id = 1")
+                        .bind(now_ms())
+                        .execute(&mut *c)
+                        .await
+                        .db("UPDATE store_probe")?;
+                    Ok(())
+                })
+                .await;
+        }
+        self.writable()
+    }
+
+    pub async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").execute(&self.reader).await.db("SELECT 1")?;
+        Ok(())
+    }
+
+    pub async fn get_experiment(&self, id: &str) -> Result<ExperimentRow> {
+        let row = sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.id = ?"))
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await
+            .db("SELECT experiment")?
+            .ok_or_else(|| ServiceError::NotFound { what: "experiment", id: id.to_string() })?;
+        experiment_row(&row)
+    }
+
+    pub async fn get_sweep(&self, id: &str) -> Result<SweepRow> {
+        let row = sqlx::query("SELECT id, name, spec_json, created_at FROM sweeps WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await
+            .db("SELECT sweep")?
+            .ok_or_else(|| ServiceError::NotFound { what: "sweep", id: id.to_string() })?;
+        let spec_json: String = row.try_get(2).db("sweep row")?;
+        let children =
+            sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.sweep_id = ? ORDER BY e.seq"))
+                .bind(id)
+                .fetch_all(&self.reader)
+                .await
+                .db("SELECT sweep children")?;
+        Ok(SweepRow {
+            id: row.try_get(0).db("sweep row")?,
+            name: row.try_get(1).db("sweep row")?,
+            spec: serde_json::from_str(&spec_json).map_err(internal)?,
+            created_at: row.try_get(3).db("sweep row")?,
+            experiments: children.iter().map(experiment_row).collect::<Result<_>>()?,
+        })
+    }
+
+    /// Newest first; `before_seq` continues a page.
+    pub async fn list_experiments(
+        &self,
+        state: Option<State>,
+        limit: i64,
+        before_seq: Option<i64>,
+    ) -> Result<Vec<ExperimentRow>> {
+        let rows = sqlx::query(&format!(
+            "SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE (?1 IS NULL OR e.state = ?1) AND (?2 IS NULL OR e.seq < ?2) \
+             ORDER BY e.seq DESC LIMIT ?3"
+        ))
+        .bind(state.map(State::as_str))
+        .bind(before_seq)
+        .bind(limit)
+        .fetch_all(&self.reader)
+        .await
+        .db("SELECT experiments")?;
+        rows.iter().map(experiment_row).collect()
+    }
+
+    pub async fn counts_by_state(&self) -> Result<Vec<(State, i64)>> {
+        let rows = sqlx::query("SELECT state, COUNT(*) FROM experiments GROUP BY state")
+            .fetch_all(&self.reader)
+            .await
+            .db("SELECT counts")?;
+        let mut out: Vec<(State, i64)> = State::ALL.iter().map(|s| (*s, 0)).collect();
+        for r in rows {
+            let (s, n): (String, i64) = (r.try_get(0).db("counts row")?, r.try_get(1).db("counts row")?);
+            if let Some(slot) = out.iter_mut().find(|(st, _)| st.as_str() == s) {
+                slot.1 = n;
+            }
+        }
+        Ok(out)
+    }
+
+    pub async fn queued_runs(&self) -> Result<i64> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE state = 'queued'")
+            .fetch_one(&self.reader)
+            .await
+            .db("SELECT queued runs")
+    }
+}
+
+/// Averages consecutive buckets so that at most `max_points` remain; each
+/// bucket reports its last update index and cumulative step count. The
+/// reference for the SQL in [`Store::curve`] (equal up to rounding).
+pub fn downsample(points: &[CurvePoint], max_points: usize) -> Vec<CurvePoint> {
+    if max_points == 0 || points.len() <= max_points {
+        return points.to_vec();
+    }
+    let bucket = points.len().div_ceil(max_points);
+    points
+        .chunks(bucket)
+        .map(|c| {
+            let n = c.len() as f64;
+            let last = c[c.len() - 1];
+            CurvePoint {
+                update: last.update,
+                mean_steps: c.iter().map(|p| p.mean_steps).sum::<f64>() / n,
+                mean_reward: c.iter().map(|p| p.mean_reward).sum::<f64>() / n,
+                gradient_norm_sq: c.iter().map(|p| p.gradient_norm_sq).sum::<f64>() / n,
+                steps_during_learning: last.steps_during_learning,
+                step_size: c.iter().map(|p| p.step_size).sum::<f64>() / n,
+            }
+        })
+        .collect()
+}
+
+/// Id bits: the submission number mixed with the clock, so ids are unique
+/// in one database and not guessable in sequence.
+fn new_id_bits(seq: i64) -> u64 {
+    let mut rng = crate::engine::rng::Rng::new(now_ms() as u64 ^ (seq as u64).rotate_left(32), seq as u64);
+    (rng.next_u64() & !0xFFFF_FFFF) | (seq as u64 & 0xFFFF_FFFF)
+}
