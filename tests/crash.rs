@@ -7,81 +7,13 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
+use common::child::{get, post, start, wait_for};
 use serde_json::Value;
 use sweep::engine::experiment::{Quiet, train_run};
 use sweep::engine::spec::Experiment;
-
-struct Server {
-    child: Child,
-    http: String,
-    log: mpsc::Receiver<String>,
-}
-
-#[allow(clippy::zombie_processes)] // waited for by the caller, or by Drop
-fn start(db: &str) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_sweep"))
-        .args(["serve", "--db", db, "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0", "--workers", "1"])
-        .args(["--checkpoint-every", "20", "--lease-seconds", "1", "--log-format", "json"])
-        .env("SWEEP_LOG", "info")
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("start sweep serve");
-    let (tx, rx) = mpsc::channel();
-    let stderr = child.stderr.take().unwrap();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while Instant::now() < deadline {
-        let Ok(line) = rx.recv_timeout(Duration::from_secs(1)) else { continue };
-        let Ok(v) = serde_json::from_str::<Value>(&line) else { continue };
-        if v["fields"]["message"] == "sweep serving" {
-            let http = v["fields"]["http"].as_str().unwrap().to_string();
-            return Server { child, http: format!("http://{http}"), log: rx };
-        }
-    }
-    panic!("server did not start");
-}
-
-impl Drop for Server {
-    /// A failing test must not leave a server running.
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn get(url: &str) -> Value {
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    rt.block_on(async { reqwest::get(url).await.unwrap().json().await.unwrap() })
-}
-
-fn post(url: &str, body: &str) -> Value {
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    rt.block_on(async {
-        reqwest::Client::new().post(url).body(body.to_string()).send().await.unwrap().json().await.unwrap()
-    })
-}
-
-fn wait_for(server: &Server, id: &str, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let e = get(&format!("{}/v1/experiments/{id}", server.http));
-        if ok(&e) {
-            return e;
-        }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}: {e}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
 
 #[test]
 fn sigkill_after_a_checkpoint_then_restart_resumes_exactly() {
@@ -90,7 +22,7 @@ fn sigkill_after_a_checkpoint_then_restart_resumes_exactly() {
     let spec = r#"{"map": "thesis-6x6", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 1500, "gradient_tolerance": 0}}"#;
     let small = r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 20, "optimizer": {"max_updates": 30}}"#;
 
-    let mut first = start(db);
+    let mut first = start(db, &[]);
     let long = post(&format!("{}/v1/experiments", first.http), spec)["id"].as_str().unwrap().to_string();
     let queued = post(&format!("{}/v1/experiments", first.http), small)["id"].as_str().unwrap().to_string();
     let before = wait_for(&first, &long, "a checkpoint", |e| e["checkpoints"].as_u64().unwrap_or(0) >= 2);
@@ -98,7 +30,7 @@ fn sigkill_after_a_checkpoint_then_restart_resumes_exactly() {
     first.child.kill().unwrap(); // SIGKILL: no shutdown path runs
     first.child.wait().unwrap();
 
-    let mut second = start(db);
+    let mut second = start(db, &[]);
     let done = wait_for(&second, &long, "completion", |e| e["state"] != "running" && e["state"] != "queued");
     assert_eq!(done["state"], "succeeded", "{done}");
     let other = wait_for(&second, &queued, "the queued submission", |e| e["state"] == "succeeded");
@@ -137,7 +69,7 @@ fn sigterm_checkpoints_and_exits_promptly() {
     let db = common::temp_db("term");
     let db = db.to_str().unwrap();
     let spec = r#"{"map": "thesis-8x8", "runs": 1, "optimizer": {"max_updates": 100000, "gradient_tolerance": 0}}"#;
-    let mut server = start(db);
+    let mut server = start(db, &[]);
     let id = post(&format!("{}/v1/experiments", server.http), spec)["id"].as_str().unwrap().to_string();
     wait_for(&server, &id, "progress", |e| e["updates_done"].as_u64().unwrap_or(0) > 0);
     let seen = get(&format!("{}/v1/experiments/{id}", server.http))["updates_done"].as_u64().unwrap_or(0);
@@ -155,7 +87,7 @@ fn sigterm_checkpoints_and_exits_promptly() {
         .expect("a shutdown checkpoint");
     assert!(shutdown_at >= seen, "checkpoint at {shutdown_at}, progress seen {seen}");
     // The run went back to the queue: a restart resumes right there, at once.
-    let mut again = start(db);
+    let mut again = start(db, &[]);
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut resumed = None;
     while resumed.is_none() && Instant::now() < deadline {

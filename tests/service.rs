@@ -237,7 +237,10 @@ async fn every_class_of_bad_input_gets_its_error() {
         assert_eq!(e["error"]["field"].as_str().unwrap_or(""), field, "{body}: {e}");
         assert!(e["error"]["message"].as_str().unwrap().contains(needle), "{body}: {e}");
         let mut grpc = server.experiments().await;
-        let status = grpc.create_experiment(pb::CreateExperimentRequest { spec_json: body.into(), ..Default::default() }).await.unwrap_err();
+        let status = grpc
+            .create_experiment(pb::CreateExperimentRequest { spec_json: body.into(), ..Default::default() })
+            .await
+            .unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument, "{body}");
         assert_eq!(status.message(), e["error"]["message"].as_str().unwrap());
     }
@@ -341,7 +344,8 @@ async fn sweeps_create_their_children_over_both_transports() {
     let (status, body) = post(&format!("{}/v1/sweeps", server.http), bad).await;
     assert_eq!(status, 400);
     assert_eq!(body["error"]["field"], "sweep (beta)");
-    let status = grpc.create_sweep(pb::CreateSweepRequest { spec_json: bad.into(), ..Default::default() }).await.unwrap_err();
+    let status =
+        grpc.create_sweep(pb::CreateSweepRequest { spec_json: bad.into(), ..Default::default() }).await.unwrap_err();
     assert_eq!(status.code(), tonic::Code::InvalidArgument);
     let (status, body) = post(&format!("{}/v1/experiments", server.http), spec).await;
     assert_eq!(status, 400);

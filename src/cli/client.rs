@@ -79,7 +79,10 @@ pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
             let s = retry_unavailable(|| {
                 let (mut c, req) = (c.clone(), req.clone());
                 async move { c.create_sweep(req).await }
-            }).await.map_err(status_error)?.into_inner();
+            })
+            .await
+            .map_err(status_error)?
+            .into_inner();
             if !json {
                 println!("sweep {} ({} experiments)", s.id, s.experiments.len());
             }
@@ -92,7 +95,10 @@ pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
         let e = retry_unavailable(|| {
             let (mut c, req) = (c.clone(), req.clone());
             async move { c.create_experiment(req).await }
-        }).await.map_err(status_error)?.into_inner();
+        })
+        .await
+        .map_err(status_error)?
+        .into_inner();
         print_experiment(&e, json)
     })
 }

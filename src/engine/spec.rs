@@ -508,7 +508,11 @@ impl ExperimentSpec {
             Some(v) => {
                 let v = check_finite("max_wall_seconds", v)?;
                 if !(v >= 1.0 && v <= MAX_WALL_SECONDS) {
-                    return Err(err("max_wall_seconds", v, format!("must be between 1 and {MAX_WALL_SECONDS} (30 days)")));
+                    return Err(err(
+                        "max_wall_seconds",
+                        v,
+                        format!("must be between 1 and {MAX_WALL_SECONDS} (30 days)"),
+                    ));
                 }
                 Some(v)
             }

@@ -199,7 +199,10 @@ pub async fn act(policy: &LoadedPolicy, input: &ActInput, cache: &SensorCache, m
         ));
     }
     if agents == 0 {
-        return Err(ServiceError::invalid("positions", "positions: give every agent's (x, y), the asking agent included"));
+        return Err(ServiceError::invalid(
+            "positions",
+            "positions: give every agent's (x, y), the asking agent included",
+        ));
     }
     if exp.observe_others == ObserveOthers::Relative && agents != exp.agents {
         return Err(ServiceError::invalid(

@@ -275,7 +275,10 @@ impl App {
         let before = match page_token {
             "" => None,
             t => Some(t.parse::<i64>().map_err(|_| {
-                ServiceError::invalid("page_token", format!("page_token: not a token this server issued (got {:?})", short(t)))
+                ServiceError::invalid(
+                    "page_token",
+                    format!("page_token: not a token this server issued (got {:?})", short(t)),
+                )
             })?),
         };
         let rows = self.store.list_experiments(state, limit, before).await?;

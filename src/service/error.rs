@@ -24,7 +24,9 @@ pub enum ServiceError {
     Unavailable,
     /// The database refused a write (disk full, read-only, I/O error, busy):
     /// nothing was stored, the client may retry.
-    #[error("the database cannot store this right now (disk full, read-only or failing); nothing was changed, retry later")]
+    #[error(
+        "the database cannot store this right now (disk full, read-only or failing); nothing was changed, retry later"
+    )]
     StorageUnavailable(#[source] anyhow::Error),
     /// A server limit (queue length, rate) refuses the request for now.
     #[error("{message}")]

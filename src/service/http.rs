@@ -59,9 +59,10 @@ async fn body_text(body: Body) -> Result<String> {
 fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>> {
     match headers.get("idempotency-key") {
         None => Ok(None),
-        Some(v) => v.to_str().map(|s| Some(s.to_string())).map_err(|_| {
-            ServiceError::invalid("Idempotency-Key", "Idempotency-Key: must be printable ASCII")
-        }),
+        Some(v) => v
+            .to_str()
+            .map(|s| Some(s.to_string()))
+            .map_err(|_| ServiceError::invalid("Idempotency-Key", "Idempotency-Key: must be printable ASCII")),
     }
 }
 

@@ -55,7 +55,11 @@ impl Metrics {
             "# HELP sweep_running_runs Training runs in this process.\n# TYPE sweep_running_runs gauge\nsweep_running_runs {running_runs}"
         );
         for (name, help, value) in [
-            ("sweep_store_writable", "1 while the database takes writes, 0 after a refused write until one commits.", gauges.store_writable as u64),
+            (
+                "sweep_store_writable",
+                "1 while the database takes writes, 0 after a refused write until one commits.",
+                gauges.store_writable as u64,
+            ),
             ("sweep_sensor_cache_bytes", "Bytes of Act's cached sensor tables.", gauges.sensor_cache_bytes as u64),
         ] {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {value}");

@@ -29,7 +29,7 @@ enum Report {
 /// Flush curve points to the store at least this often.
 const FLUSH_EVERY: Duration = Duration::from_millis(500);
 /// Longest wait between attempts to save while the database refuses writes.
-const MAX_BACKOFF: Duration = Duration::from_secs(30);
+const MAX_BACKOFF: Duration = Duration::from_secs(5);
 
 pub async fn worker_loop(app: Arc<App>, worker: String, mut shutdown: watch::Receiver<bool>) {
     loop {

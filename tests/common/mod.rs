@@ -1,6 +1,8 @@
 //! Starts the real server in process on ephemeral ports.
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
+pub mod child;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;

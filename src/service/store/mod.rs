@@ -375,7 +375,11 @@ impl Store {
             Err(ServiceError::StorageUnavailable(cause)) => {
                 self.health.failures.fetch_add(1, Ordering::Relaxed);
                 if self.health.writable.swap(false, Ordering::Relaxed) {
-                    tracing::error!(op, error = format!("{cause:#}"), "the database refused a write; not ready until writes succeed again");
+                    tracing::error!(
+                        op,
+                        error = format!("{cause:#}"),
+                        "the database refused a write; not ready until writes succeed again"
+                    );
                 } else {
                     tracing::warn!(op, error = format!("{cause:#}"), "write failed");
                 }

@@ -6,7 +6,9 @@ use std::time::Duration;
 use sqlx::Row;
 use sqlx::sqlite::SqliteConnection;
 
-use super::{Admission, Claim, Db, ExperimentRow, Idempotency, Store, SweepRow, new_id_bits, parse_experiment, sha256_hex};
+use super::{
+    Admission, Claim, Db, ExperimentRow, Idempotency, Store, SweepRow, new_id_bits, parse_experiment, sha256_hex,
+};
 use crate::engine::conj::CurvePoint;
 use crate::engine::spec::Experiment;
 use crate::service::clock::{now_ms, now_rfc3339};
@@ -304,7 +306,11 @@ async fn experiment_state(c: &mut SqliteConnection, id: &str) -> Result<String> 
 
 /// The id an idempotency key was first used for; refuses a key reused for
 /// a different request.
-async fn earlier_submission(c: &mut SqliteConnection, table: &'static str, key: Idempotency<'_>) -> Result<Option<String>> {
+async fn earlier_submission(
+    c: &mut SqliteConnection,
+    table: &'static str,
+    key: Idempotency<'_>,
+) -> Result<Option<String>> {
     let sql = if table == "sweeps" {
         "SELECT id, request_sha256 FROM sweeps WHERE idempotency_key = ?"
     } else {

@@ -214,4 +214,3 @@ async fn finish_experiment(
         .await?;
     Ok((channel, version))
 }
-
