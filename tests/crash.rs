@@ -102,3 +102,118 @@ fn sigterm_checkpoints_and_exits_promptly() {
     again.child.kill().unwrap();
     again.child.wait().unwrap();
 }
+
+/// The final parameters of every run of `spec` trained uninterrupted.
+fn uninterrupted_shas(spec: &str) -> Vec<String> {
+    let exp = Experiment::from_json(spec).unwrap();
+    (0..exp.runs).map(|i| train_run(&exp.problem(), &exp, i, &Quiet).parameters_sha256).collect()
+}
+
+fn final_shas(server: &common::child::Server, id: &str) -> Vec<String> {
+    let eval = get(&format!("{}/v1/experiments/{id}/evaluation", server.http));
+    eval["runs"].as_array().unwrap().iter().map(|r| r["parameters_sha256"].as_str().unwrap().to_string()).collect()
+}
+
+/// SIGKILL at 20 pseudo-random moments (claims, checkpoint writes,
+/// evaluation, publication), restarting each time: the experiment ends
+/// with exactly the uninterrupted parameters.
+#[test]
+fn twenty_random_sigkills_end_bit_identical() {
+    let db = common::temp_db("kills");
+    let db = db.to_str().unwrap();
+    // About 14 s of training on one core: long enough for 20 kills.
+    let spec = r#"{"map": "thesis-8x8", "runs": 2, "evaluation_episodes": 5000, "optimizer": {"max_updates": 12000, "gradient_tolerance": 0}}"#;
+    // Kills during evaluation make no progress; they must not use up attempts.
+    let flags = ["--max-attempts", "100"];
+    let mut server = start(db, &flags);
+    let id = post(&format!("{}/v1/experiments", server.http), spec)["id"].as_str().unwrap().to_string();
+    let mut seed: u64 = 0x5eed;
+    let mut kills = 0;
+    while kills < 20 {
+        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        // Some land while a restarted server waits out the dead one's 1 s
+        // lease, the rest while it trains, checkpoints, evaluates or publishes.
+        let delay = Duration::from_millis(300 + (seed >> 33) % 700);
+        std::thread::sleep(delay);
+        let state = get(&format!("{}/v1/experiments/{id}", server.http))["state"].clone();
+        if state == "succeeded" {
+            break;
+        }
+        server.kill();
+        kills += 1;
+        server = start(db, &flags);
+    }
+    let done = wait_for(&server, &id, "completion", |e| e["state"] == "succeeded" || e["state"] == "failed");
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert!(kills >= 15, "only {kills} kills landed before the end");
+    assert_eq!(final_shas(&server, &id), uninterrupted_shas(spec), "after {kills} kills");
+    server.kill();
+}
+
+/// Three crashes, each after the run made progress, with the default
+/// --max-attempts (3): progress is not a failure, so it still succeeds.
+#[test]
+fn three_sigkills_with_default_attempts_still_succeed() {
+    let db = common::temp_db("three");
+    let db = db.to_str().unwrap();
+    let spec = r#"{"map": "thesis-6x6", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 1500, "gradient_tolerance": 0}}"#;
+    let mut server = start(db, &[]);
+    let id = post(&format!("{}/v1/experiments", server.http), spec)["id"].as_str().unwrap().to_string();
+    let mut mark = 0;
+    for _ in 0..3 {
+        let e = wait_for(&server, &id, "new progress", |e| {
+            e["updates_done"].as_u64().unwrap_or(0) >= mark + 20 || e["state"] == "succeeded"
+        });
+        assert_eq!(e["state"], "running", "finished before three kills: {e}");
+        mark = e["updates_done"].as_u64().unwrap();
+        server.kill();
+        server = start(db, &[]);
+    }
+    let done = wait_for(&server, &id, "completion", |e| e["state"] == "succeeded" || e["state"] == "failed");
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(final_shas(&server, &id), uninterrupted_shas(spec));
+    server.kill();
+}
+
+/// A damaged newest checkpoint is skipped for the one before it, and the
+/// run still ends exactly as uninterrupted.
+#[test]
+fn corrupted_newest_checkpoint_falls_back_to_the_previous_one() {
+    let db_path = common::temp_db("corrupt");
+    let db = db_path.to_str().unwrap();
+    let spec = r#"{"map": "thesis-6x6", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 1500, "gradient_tolerance": 0}}"#;
+    let server = start(db, &[]);
+    let id = post(&format!("{}/v1/experiments", server.http), spec)["id"].as_str().unwrap().to_string();
+    wait_for(&server, &id, "two checkpoints", |e| e["checkpoints"].as_u64().unwrap_or(0) >= 2);
+    server.kill();
+    let newest: i64 = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap().block_on(async {
+        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{db}")).await.unwrap();
+        let newest: i64 = sqlx::query_scalar("SELECT MAX(updates) FROM checkpoints WHERE experiment_id = ?")
+            .bind(&id)
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        // Flip the bytes, keep the stored checksum: what a torn or rotted page looks like.
+        sqlx::query("UPDATE checkpoints SET state = zeroblob(length(state)) WHERE experiment_id = ? AND updates = ?")
+            .bind(&id)
+            .bind(newest)
+            .execute(&pool)
+            .await
+            .unwrap();
+        pool.close().await;
+        newest
+    });
+    let server = start(db, &[]);
+    let done = wait_for(&server, &id, "completion", |e| e["state"] == "succeeded" || e["state"] == "failed");
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let messages = server.messages();
+    assert!(messages.iter().any(|m| m["fields"]["message"] == "checkpoint checksum mismatch; trying an older one"));
+    let resumed = messages
+        .iter()
+        .find(|m| m["fields"]["message"] == "resuming from checkpoint")
+        .and_then(|m| m["fields"]["updates"].as_i64())
+        .expect("resumed from a checkpoint");
+    assert!(resumed < newest, "resumed at {resumed}, the damaged one was {newest}");
+    assert_eq!(final_shas(&server, &id), uninterrupted_shas(spec));
+    server.kill();
+}
