@@ -292,16 +292,17 @@ impl PolicyService for Api {
     async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<PolicyStream>, Status> {
         let channel = req.into_inner().channel;
         let mut published = BroadcastStream::new(self.app.published.subscribe());
+        // NOT_FOUND for a channel with nothing published (a typo must not
+        // look like a quiet channel); subscribed first, so nothing is missed.
+        let current = self.app.policy(&channel, "", 0).await?;
         let app = self.app.clone();
         let stream = async_stream(move |tx| async move {
             use tokio_stream::StreamExt;
-            let mut last = 0;
-            if let Ok(p) = app.policy(&channel, "", 0).await {
-                last = p.row.version;
-                if tx.send(Ok(policy_pb(&p))).await.is_err() {
-                    return;
-                }
+            let last = current.row.version;
+            if tx.send(Ok(policy_pb(&current))).await.is_err() {
+                return;
             }
+            let mut last = last;
             while let Some(item) = published.next().await {
                 let Ok((ch, version)) = item else { continue };
                 if (channel != "latest" && ch != channel) || (ch == channel && version <= last) {

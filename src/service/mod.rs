@@ -75,6 +75,17 @@ pub async fn serve(
         .context("building gRPC reflection")?;
 
     let mut http_stop = stop_rx.clone();
+    // TCP_NODELAY on every accepted connection of both ports: small
+    // request/response pairs must not wait for Nagle's algorithm.
+    let http_listener = axum::serve::ListenerExt::tap_io(http_listener, |tcp| {
+        let _ = tcp.set_nodelay(true);
+    });
+    let grpc_incoming = tokio_stream::StreamExt::map(TcpListenerStream::new(grpc_listener), |tcp| {
+        if let Ok(tcp) = &tcp {
+            let _ = tcp.set_nodelay(true);
+        }
+        tcp
+    });
     let http =
         axum::serve(http_listener, http::router(app.clone()).layer(tower_http::trace::TraceLayer::new_for_http()))
             .with_graceful_shutdown(async move {
@@ -82,12 +93,22 @@ pub async fn serve(
             });
     let mut grpc_stop = stop_rx.clone();
     let grpc = tonic::transport::Server::builder()
+        // Bounds per connection: concurrent streams, and a dead peer is
+        // noticed by keepalive pings instead of holding a stream forever.
+        .concurrency_limit_per_connection(256)
+        .http2_keepalive_interval(Some(Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
         .trace_fn(|req| tracing::info_span!("grpc", path = %req.uri().path()))
         .add_service(health_service)
         .add_service(reflection)
-        .add_service(ExperimentServiceServer::new(grpc::Api { app: app.clone() }))
-        .add_service(PolicyServiceServer::new(grpc::Api { app: app.clone() }))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
+        // Message caps equal REST's body limit.
+        .add_service(
+            ExperimentServiceServer::new(grpc::Api { app: app.clone() }).max_decoding_message_size(app::MAX_BODY_BYTES),
+        )
+        .add_service(
+            PolicyServiceServer::new(grpc::Api { app: app.clone() }).max_decoding_message_size(app::MAX_BODY_BYTES),
+        )
+        .serve_with_incoming_shutdown(grpc_incoming, async move {
             let _ = grpc_stop.wait_for(|s| *s).await;
         });
     let http_task = tokio::spawn(async move { http.await });

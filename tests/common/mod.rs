@@ -32,17 +32,25 @@ pub fn temp_db(tag: &str) -> PathBuf {
     dir.join("sweep.db")
 }
 
-pub async fn start(tag: &str, workers: usize) -> TestServer {
-    let db = temp_db(tag);
-    let store = Store::open(db.to_str().unwrap()).await.unwrap();
-    let settings = JobSettings {
+/// The settings tests run with (short lease, frequent checkpoints).
+pub fn test_settings(workers: usize) -> JobSettings {
+    JobSettings {
         workers,
         lease: Duration::from_secs(5),
         checkpoint_every: 10,
         checkpoints_kept: 3,
         max_attempts: 3,
         ..JobSettings::default()
-    };
+    }
+}
+
+pub async fn start(tag: &str, workers: usize) -> TestServer {
+    start_with(tag, test_settings(workers)).await
+}
+
+pub async fn start_with(tag: &str, settings: JobSettings) -> TestServer {
+    let db = temp_db(tag);
+    let store = Store::open(db.to_str().unwrap()).await.unwrap();
     let app = App::new(store, settings);
     let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
