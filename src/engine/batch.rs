@@ -3,7 +3,10 @@
 //! seed the run's own generator drew in order, and the pooled sums run in
 //! rollout order, so the estimate is the same whatever the thread count.
 
-use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate, per_step_baseline};
+use std::sync::atomic::AtomicBool;
+
+use super::Interrupted;
+use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate_with_stop, per_step_baseline};
 use super::problem::{Baseline, Problem};
 use super::rng::Rng;
 
@@ -25,6 +28,8 @@ struct Rollout {
     record: Record,
     grad: Vec<f64>,
     stats: EstimateStats,
+    /// The last simulation or estimate was given up on a stop request.
+    interrupted: bool,
 }
 
 /// Scratch space of batched estimates, reused between updates.
@@ -54,7 +59,8 @@ impl Batch {
     /// Simulates one rollout per seed at `theta` and writes the pooled
     /// estimate into `out`.
     /// Rollout r simulates `teams[r % teams.len()]` (team sizes that share
-    /// the network's shape), or `problem` when `teams` is empty.
+    /// the network's shape), or `problem` when `teams` is empty. Given up
+    /// (`out` then meaningless) once `stop` is raised.
     #[allow(clippy::too_many_arguments)] // one estimate's inputs; no natural grouping
     pub fn estimate(
         &mut self,
@@ -65,7 +71,8 @@ impl Batch {
         weights: EstimateWeights,
         threads: usize,
         out: &mut [f64],
-    ) -> EstimateStats {
+        stop: Option<&AtomicBool>,
+    ) -> Result<EstimateStats, Interrupted> {
         self.rollouts.resize_with(seeds.len(), Rollout::default);
         let problem_of = |r: usize| if teams.is_empty() { problem } else { &teams[r % teams.len()] };
         let mut work: Vec<(&mut Rollout, u64, &Problem)> = self
@@ -76,8 +83,14 @@ impl Batch {
             .map(|(i, (r, s))| (r, s, problem_of(i)))
             .collect();
         for_each(&mut work, threads, |(r, seed, p)| {
-            r.stats = r.record.simulate(p, theta, &mut Rng::new(*seed, ROLLOUT_STREAM));
+            match r.record.simulate_with_stop(p, theta, &mut Rng::new(*seed, ROLLOUT_STREAM), stop) {
+                Ok(stats) => (r.stats, r.interrupted) = (stats, false),
+                Err(Interrupted) => r.interrupted = true,
+            }
         });
+        if self.rollouts.iter().any(|r| r.interrupted) {
+            return Err(Interrupted);
+        }
         let rows: usize = self.rollouts.iter().map(|r| r.record.rows()).sum();
         let mut pooled = EstimateStats::default();
         let (mut reward, mut to_go) = (0.0, 0.0);
@@ -105,8 +118,12 @@ impl Batch {
             self.rollouts.iter_mut().enumerate().map(|(i, r)| (r, problem_of(i))).collect();
         for_each(&mut work, threads, |(r, p)| {
             r.grad.resize(k, 0.0);
-            fast_estimate(p, theta, &mut r.record, offset, weights.entropy, &mut r.grad);
+            r.interrupted =
+                fast_estimate_with_stop(p, theta, &mut r.record, offset, weights.entropy, &mut r.grad, stop).is_err();
         });
+        if self.rollouts.iter().any(|r| r.interrupted) {
+            return Err(Interrupted);
+        }
         out.fill(0.0);
         for r in &self.rollouts {
             let w = r.record.rows() as f64 / rows.max(1) as f64;
@@ -114,6 +131,6 @@ impl Batch {
                 *o += w * g;
             }
         }
-        pooled
+        Ok(pooled)
     }
 }

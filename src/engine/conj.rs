@@ -7,17 +7,24 @@
 //! collapse into saturated, looping policies); trial points are all measured
 //! from the same start point theta0; after `line_search_tries` bracketing
 //! evaluations without a bracket, no step is taken.
+//!
+//! Two ways an update can be abandoned, both restoring the state to what it
+//! was before that update: a non-finite number (estimate, projection, step,
+//! reward, parameter, direction) ends the run as [`StopReason::Diverged`];
+//! a raised stop flag ([`Trainer::with_stop`]) only pauses it, so that a run
+//! resumed from [`Trainer::state`] ends exactly as an uninterrupted one.
 
 use std::collections::VecDeque;
+use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
 
-use super::EngineError;
 use super::batch::{Batch, EstimateWeights};
-use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate, per_step_baseline};
+use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate_with_stop, per_step_baseline};
 use super::olpomdp::Online;
 use super::problem::{BASELINE_FILTER_ALPHA, Baseline, Problem};
 use super::rng::Rng;
+use super::{EngineError, Interrupted, check_stop};
 
 /// How a run turns gradient estimates into policy updates.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -124,6 +131,9 @@ pub enum StopReason {
     GradientTolerance,
     MaxUpdates,
     RewardConverged,
+    /// An update produced a non-finite number; the run keeps the parameters
+    /// of the update before (kept last: checkpoints store the variant index).
+    Diverged,
 }
 
 /// One point of a learning curve: what one policy update measured.
@@ -189,6 +199,12 @@ struct TrainingStateV1 {
 const STATE_VERSION: u8 = 2;
 
 impl TrainingState {
+    /// The update that produced a non-finite number when the run stopped
+    /// [`StopReason::Diverged`]: the one after the last counted update.
+    pub fn diverged_at_update(&self) -> Option<u64> {
+        (self.stopped == Some(StopReason::Diverged)).then_some(self.updates + 1)
+    }
+
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut out = vec![STATE_VERSION];
         // Serialising plain data into a Vec cannot fail.
@@ -223,6 +239,104 @@ impl TrainingState {
     }
 }
 
+/// What an update may change before it is counted: everything but `updates`,
+/// `reward_history` and `stopped`, which only change once an update has
+/// succeeded (or before any work). Kept apart so that an abandoned update
+/// can be undone without copying the (possibly long) reward history.
+#[derive(Clone, Debug)]
+struct Snapshot {
+    theta: Vec<f64>,
+    gradient: Vec<f64>,
+    direction: Vec<f64>,
+    rng: Rng,
+    steps_during_learning: u64,
+    gradient_evaluations: u64,
+    previous_baseline: f64,
+    filtered_baseline: Option<f64>,
+    moments: Vec<f64>,
+}
+
+impl Snapshot {
+    fn of(state: &TrainingState) -> Snapshot {
+        let mut s = Snapshot {
+            theta: Vec::new(),
+            gradient: Vec::new(),
+            direction: Vec::new(),
+            rng: state.rng.clone(),
+            steps_during_learning: 0,
+            gradient_evaluations: 0,
+            previous_baseline: 0.0,
+            filtered_baseline: None,
+            moments: Vec::new(),
+        };
+        s.save(state);
+        s
+    }
+
+    /// Copies into buffers of the last update's sizes (no allocation).
+    fn save(&mut self, state: &TrainingState) {
+        // Every field named, so that a new one must be placed on one side.
+        let TrainingState {
+            theta,
+            gradient,
+            direction,
+            rng,
+            updates: _,
+            steps_during_learning,
+            gradient_evaluations,
+            previous_baseline,
+            filtered_baseline,
+            reward_history: _,
+            stopped: _,
+            moments,
+        } = state;
+        self.theta.clone_from(theta);
+        self.gradient.clone_from(gradient);
+        self.direction.clone_from(direction);
+        self.rng.clone_from(rng);
+        self.steps_during_learning = *steps_during_learning;
+        self.gradient_evaluations = *gradient_evaluations;
+        self.previous_baseline = *previous_baseline;
+        self.filtered_baseline = *filtered_baseline;
+        self.moments.clone_from(moments);
+    }
+
+    fn restore(&self, state: &mut TrainingState) {
+        state.theta.clone_from(&self.theta);
+        state.gradient.clone_from(&self.gradient);
+        state.direction.clone_from(&self.direction);
+        state.rng.clone_from(&self.rng);
+        state.steps_during_learning = self.steps_during_learning;
+        state.gradient_evaluations = self.gradient_evaluations;
+        state.previous_baseline = self.previous_baseline;
+        state.filtered_baseline = self.filtered_baseline;
+        state.moments.clone_from(&self.moments);
+    }
+}
+
+/// Why an update was given up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Abandon {
+    Interrupted,
+    Diverged,
+}
+
+impl From<Interrupted> for Abandon {
+    fn from(_: Interrupted) -> Abandon {
+        Abandon::Interrupted
+    }
+}
+
+/// Err(Diverged) unless `x` is finite.
+fn finite(x: f64) -> Result<(), Abandon> {
+    if x.is_finite() { Ok(()) } else { Err(Abandon::Diverged) }
+}
+
+/// Err(Diverged) unless every entry is finite.
+fn all_finite(v: &[f64]) -> Result<(), Abandon> {
+    if v.iter().all(|x| x.is_finite()) { Ok(()) } else { Err(Abandon::Diverged) }
+}
+
 /// One training run: problem, settings, state and reusable scratch space.
 pub struct Trainer<'p> {
     problem: &'p Problem,
@@ -237,6 +351,12 @@ pub struct Trainer<'p> {
     threads: usize,
     trial: Vec<f64>,
     delta: Vec<f64>,
+    /// Raised by the caller to abandon the update in progress.
+    stop: Option<&'p AtomicBool>,
+    /// The last call to `update` was abandoned on `stop`.
+    interrupted: bool,
+    /// The state as the update in progress found it.
+    backup: Snapshot,
 }
 
 impl<'p> Trainer<'p> {
@@ -268,6 +388,7 @@ impl<'p> Trainer<'p> {
         Trainer {
             problem,
             settings,
+            backup: Snapshot::of(&state),
             state,
             record: Record::default(),
             batch: Batch::default(),
@@ -276,7 +397,19 @@ impl<'p> Trainer<'p> {
             threads: 1,
             trial: vec![0.0; k],
             delta: vec![0.0; k],
+            stop: None,
+            interrupted: false,
         }
+    }
+
+    /// Watches `stop` during every update: once it is raised, the update in
+    /// progress is abandoned within a fraction of a second, the state is put
+    /// back as it was before that update, `update` returns `None` and
+    /// [`Trainer::interrupted`] turns true (the run is not stopped: lowering
+    /// the flag, or resuming from the state, carries on bit-identically).
+    pub fn with_stop(mut self, stop: &'p AtomicBool) -> Trainer<'p> {
+        self.stop = Some(stop);
+        self
     }
 
     /// Trains on these team sizes (problems of one shape), rollout r on
@@ -320,9 +453,19 @@ impl<'p> Trainer<'p> {
     pub fn stopped(&self) -> Option<StopReason> {
         self.state.stopped
     }
+    /// The last call to [`Trainer::update`] was given up on the stop flag.
+    pub fn interrupted(&self) -> bool {
+        self.interrupted
+    }
+    /// The update that produced a non-finite number, when the run stopped
+    /// [`StopReason::Diverged`] (it was discarded: the state counts the ones
+    /// before it).
+    pub fn diverged_at_update(&self) -> Option<u64> {
+        self.state.diverged_at_update()
+    }
 
     /// GRAD(theta): one fresh simulation; writes Delta into `out`.
-    fn grad(&mut self, theta_is_trial: bool, out_is_delta: bool) -> EstimateStats {
+    fn grad(&mut self, theta_is_trial: bool, out_is_delta: bool) -> Result<EstimateStats, Interrupted> {
         let theta = if theta_is_trial { &self.trial } else { &self.state.theta };
         let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
         let tracked = match self.problem.baseline {
@@ -333,7 +476,7 @@ impl<'p> Trainer<'p> {
         let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
         let stats = if self.settings.rollouts <= 1 && self.teams.is_empty() {
             // One simulation on the run's own generator (the thesis's setting).
-            let stats = self.record.simulate(self.problem, theta, &mut self.state.rng);
+            let stats = self.record.simulate_with_stop(self.problem, theta, &mut self.state.rng, self.stop)?;
             let per_step;
             let offset = match self.problem.baseline {
                 Baseline::Current => Offset::Constant(stats.mean_return_to_go),
@@ -343,16 +486,16 @@ impl<'p> Trainer<'p> {
                 }
                 Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(tracked),
             };
-            fast_estimate(self.problem, theta, &mut self.record, offset, entropy, out);
+            fast_estimate_with_stop(self.problem, theta, &mut self.record, offset, entropy, out, self.stop)?;
             stats
         } else {
             let rollouts = self.settings.rollouts.max(self.teams.len());
             let seeds: Vec<u64> = (0..rollouts).map(|_| self.state.rng.next_u64()).collect();
             let weights = EstimateWeights { constant_baseline: tracked, entropy };
-            self.batch.estimate(self.problem, self.teams, theta, &seeds, weights, self.threads, out)
+            self.batch.estimate(self.problem, self.teams, theta, &seeds, weights, self.threads, out, self.stop)?
         };
         self.note_estimate(stats.mean_return_to_go, stats.steps);
-        stats
+        Ok(stats)
     }
 
     /// Books one estimate: its baseline quantity b for the `previous` and
@@ -368,20 +511,24 @@ impl<'p> Trainer<'p> {
     }
 
     /// Delta . h at theta0 + s h, with Delta written to `self.delta`.
-    fn projection_at(&mut self, step: f64) -> f64 {
+    fn projection_at(&mut self, step: f64) -> Result<f64, Abandon> {
         for ((t, th), h) in self.trial.iter_mut().zip(&self.state.theta).zip(&self.state.direction) {
             *t = th + step * h;
         }
-        self.grad(true, true);
-        dot(&self.delta, &self.state.direction)
+        self.grad(true, true)?;
+        // A non-finite projection would silently fail every comparison below
+        // and end the search with no step.
+        let p = dot(&self.delta, &self.state.direction);
+        finite(p)?;
+        Ok(p)
     }
 
     /// GSEARCH: returns the chosen step size, 0 if nothing was bracketed.
-    fn gsearch(&mut self) -> f64 {
+    fn gsearch(&mut self) -> Result<f64, Abandon> {
         let eps = self.settings.gradient_tolerance;
         let tries = self.settings.line_search_tries;
         let mut s = self.settings.initial_step;
-        let mut p = self.projection_at(s);
+        let mut p = self.projection_at(s)?;
         let (s_minus, p_minus, s_plus, p_plus);
         if p < 0.0 {
             // Step back to bracket the maximum.
@@ -390,14 +537,14 @@ impl<'p> Trainer<'p> {
             for _ in 0..tries {
                 (sp, pp) = (s, p);
                 s /= 2.0;
-                p = self.projection_at(s);
+                p = self.projection_at(s)?;
                 if p > -eps {
                     bracketed = true;
                     break;
                 }
             }
             if !bracketed {
-                return 0.0;
+                return Ok(0.0);
             }
             (s_minus, p_minus, s_plus, p_plus) = (s, p, sp, pp);
         } else {
@@ -407,56 +554,78 @@ impl<'p> Trainer<'p> {
             for _ in 0..tries {
                 (sm, pm) = (s, p);
                 s *= 2.0;
-                p = self.projection_at(s);
+                p = self.projection_at(s)?;
                 if p < eps {
                     bracketed = true;
                     break;
                 }
             }
             if !bracketed {
-                return 0.0;
+                return Ok(0.0);
             }
             (s_minus, p_minus, s_plus, p_plus) = (sm, pm, s, p);
         }
-        if p_minus > 0.0 && p_plus < 0.0 {
+        let step = if p_minus > 0.0 && p_plus < 0.0 {
             (s_minus * p_plus - s_plus * p_minus) / (p_plus - p_minus)
         } else {
             (s_minus + s_plus) / 2.0
-        }
+        };
+        finite(step)?;
+        Ok(step)
     }
 
-    /// One policy update; `None` once the run has stopped.
+    /// One policy update; `None` once the run has stopped, or when the
+    /// update was abandoned on the stop flag ([`Trainer::interrupted`]).
     pub fn update(&mut self) -> Option<CurvePoint> {
+        self.interrupted = false;
         if self.state.stopped.is_some() {
             return None;
         }
-        match self.settings.method {
+        if check_stop(self.stop).is_err() {
+            self.interrupted = true;
+            return None;
+        }
+        self.backup.save(&self.state);
+        let result = match self.settings.method {
             Method::Conjpomdp => self.conjpomdp_update(),
             Method::Adam => self.adam_update(),
             Method::Olpomdp => self.olpomdp_update(),
+        };
+        match result {
+            Ok(point) => point,
+            Err(abandon) => {
+                self.backup.restore(&mut self.state);
+                match abandon {
+                    Abandon::Interrupted => self.interrupted = true,
+                    Abandon::Diverged => self.state.stopped = Some(StopReason::Diverged),
+                }
+                None
+            }
         }
     }
 
     /// Adam ascent: one fresh estimate at theta, then
     /// theta += lr m_hat / (sqrt(v_hat) + eps). The curve point reports that
     /// estimate's simulation (at theta before the step).
-    fn adam_update(&mut self) -> Option<CurvePoint> {
+    fn adam_update(&mut self) -> Result<Option<CurvePoint>, Abandon> {
         const BETA1: f64 = 0.9;
         const BETA2: f64 = 0.999;
         const EPS: f64 = 1e-8;
         if self.state.updates >= self.settings.max_updates {
             self.state.stopped = Some(StopReason::MaxUpdates);
-            return None;
+            return Ok(None);
         }
         let k = self.problem.shape.params();
         if self.state.moments.len() != 2 * k {
             self.state.moments = vec![0.0; 2 * k];
         }
-        let stats = self.grad(false, true);
+        let stats = self.grad(false, true)?;
         let delta_norm = dot(&self.delta, &self.delta);
+        finite(delta_norm)?;
+        finite(stats.mean_reward)?;
         if delta_norm < self.settings.gradient_tolerance {
             self.state.stopped = Some(StopReason::GradientTolerance);
-            return None;
+            return Ok(None);
         }
         let t = (self.state.updates + 1) as i32;
         let (c1, c2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
@@ -467,17 +636,19 @@ impl<'p> Trainer<'p> {
             *v = BETA2 * *v + (1.0 - BETA2) * g * g;
             *th += lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
         }
-        Some(self.finish_update(&stats, delta_norm, lr))
+        all_finite(&self.state.theta)?;
+        all_finite(&self.state.moments)?;
+        Ok(Some(self.finish_update(&stats, delta_norm, lr)))
     }
 
     /// One OLPOMDP segment of T online steps. The baseline b is on the
     /// reward scale: the previous segment's mean reward per agent-step
     /// (`previous`) or its low-pass filter (`filtered`); the spec refuses the
     /// after-the-fact baselines (`current`, `per_step`).
-    fn olpomdp_update(&mut self) -> Option<CurvePoint> {
+    fn olpomdp_update(&mut self) -> Result<Option<CurvePoint>, Abandon> {
         if self.state.updates >= self.settings.max_updates {
             self.state.stopped = Some(StopReason::MaxUpdates);
-            return None;
+            return Ok(None);
         }
         let b = match self.problem.baseline {
             Baseline::Previous => self.state.previous_baseline,
@@ -486,48 +657,70 @@ impl<'p> Trainer<'p> {
         };
         let lr = self.settings.learning_rate;
         let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
-        let (stats, norm_sq) =
-            self.online.segment(self.problem, &mut self.state.theta, lr, b, entropy, &mut self.state.rng);
+        let (stats, norm_sq) = self.online.segment_with_stop(
+            self.problem,
+            &mut self.state.theta,
+            lr,
+            b,
+            entropy,
+            &mut self.state.rng,
+            self.stop,
+        )?;
+        // theta moved every step: one look at the end sees any step's overflow.
+        finite(norm_sq)?;
+        finite(stats.mean_reward)?;
+        all_finite(&self.state.theta)?;
         self.note_estimate(stats.mean_reward, stats.steps);
         let point = self.finish_update(&stats, norm_sq, lr);
         if norm_sq < self.settings.gradient_tolerance {
             self.state.stopped = Some(StopReason::GradientTolerance);
         }
-        Some(point)
+        Ok(Some(point))
     }
 
     /// One CONJPOMDP iteration.
-    fn conjpomdp_update(&mut self) -> Option<CurvePoint> {
+    fn conjpomdp_update(&mut self) -> Result<Option<CurvePoint>, Abandon> {
         if self.state.gradient.is_empty() {
             self.state.gradient = vec![0.0; self.problem.shape.params()];
-            self.grad(false, false);
+            let stats = self.grad(false, false)?;
+            finite(stats.mean_reward)?;
             self.state.direction = self.state.gradient.clone();
         }
-        if dot(&self.state.gradient, &self.state.gradient) < self.settings.gradient_tolerance {
+        let g_norm = dot(&self.state.gradient, &self.state.gradient);
+        finite(g_norm)?;
+        if g_norm < self.settings.gradient_tolerance {
             self.state.stopped = Some(StopReason::GradientTolerance);
-            return None;
+            return Ok(None);
         }
         if self.state.updates >= self.settings.max_updates {
             self.state.stopped = Some(StopReason::MaxUpdates);
-            return None;
+            return Ok(None);
         }
-        let step = self.gsearch();
+        let step = self.gsearch()?;
         for (th, h) in self.state.theta.iter_mut().zip(&self.state.direction) {
             *th += step * h;
         }
-        let stats = self.grad(false, true);
+        all_finite(&self.state.theta)?;
+        let stats = self.grad(false, true)?;
+        finite(stats.mean_reward)?;
         // Polak-Ribiere: gamma = (Delta - g).Delta / ||g||^2, h = Delta + gamma h.
-        let g_norm = dot(&self.state.gradient, &self.state.gradient);
         let delta_norm = dot(&self.delta, &self.delta);
+        finite(delta_norm)?;
+        // ||g||^2 can underflow to 0 once the softmax saturates (scores near
+        // 1e-303): gamma = 0/0 would turn h, and then theta, into NaN.
         let gamma = (delta_norm - dot(&self.state.gradient, &self.delta)) / g_norm;
+        finite(gamma)?;
         for (h, d) in self.state.direction.iter_mut().zip(&self.delta) {
             *h = d + gamma * *h;
         }
-        if dot(&self.state.direction, &self.delta) < 0.0 {
+        let along = dot(&self.state.direction, &self.delta);
+        // Any non-finite entry of h makes this non-finite (inf * 0 is NaN).
+        finite(along)?;
+        if along < 0.0 {
             self.state.direction.copy_from_slice(&self.delta);
         }
         self.state.gradient.copy_from_slice(&self.delta);
-        Some(self.finish_update(&stats, delta_norm, step))
+        Ok(Some(self.finish_update(&stats, delta_norm, step)))
     }
 
     /// Counts the update, feeds the convergence test, and reports it.

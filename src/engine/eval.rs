@@ -5,12 +5,19 @@
 //! agents. Episodes stop at the cap and are counted; a capped episode counts
 //! with its capped length.
 
+use std::sync::atomic::AtomicBool;
+
 use serde::{Deserialize, Serialize};
 
 use super::env::EnvState;
 use super::policy::{self, OUTPUTS, Policy};
 use super::problem::Problem;
 use super::rng::Rng;
+use super::{Interrupted, check_stop};
+
+/// Steps of one evaluation episode between two looks at a stop flag (long
+/// capped episodes of large teams).
+const EVAL_STOP_CHECK_STEPS: usize = 4096;
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalStats {
@@ -103,7 +110,13 @@ impl<'p> Evaluator<'p> {
 
     /// Plays one episode from the current start; returns (steps, mean
     /// discounted return over agents, capped).
-    fn play(&mut self, net: &Policy, choice: ActionChoice, rng: &mut Rng) -> (usize, f64, bool) {
+    fn play(
+        &mut self,
+        net: &Policy,
+        choice: ActionChoice,
+        rng: &mut Rng,
+        stop: Option<&AtomicBool>,
+    ) -> Result<(usize, f64, bool), Interrupted> {
         let p = self.problem;
         let n = p.world.agents;
         let mut ret = 0.0;
@@ -126,7 +139,10 @@ impl<'p> Evaluator<'p> {
         let mut remaining = self.env.remaining;
         while !self.env.done() {
             if self.env.steps >= p.max_episode_steps {
-                return (self.env.steps, ret, true);
+                return Ok((self.env.steps, ret, true));
+            }
+            if self.env.steps % EVAL_STOP_CHECK_STEPS == 0 {
+                check_stop(stop)?;
             }
             if track {
                 if self.env.remaining < remaining {
@@ -140,7 +156,7 @@ impl<'p> Evaluator<'p> {
                 });
                 let (word, bit) = (joint / 64, 1u64 << (joint % 64));
                 if self.seen[word] & bit != 0 {
-                    return (p.max_episode_steps, ret, true);
+                    return Ok((p.max_episode_steps, ret, true));
                 }
                 self.seen[word] |= bit;
             }
@@ -149,30 +165,60 @@ impl<'p> Evaluator<'p> {
             ret += discount * self.rewards.iter().sum::<f64>() / n as f64;
             discount *= p.beta;
         }
-        (self.env.steps, ret, false)
+        Ok((self.env.steps, ret, false))
     }
 
     /// `episodes` episodes from random starts drawn from `rng`.
     pub fn evaluate(&mut self, theta: &[f64], episodes: usize, choice: ActionChoice, rng: &mut Rng) -> EvalStats {
+        match self.evaluate_with_stop(theta, episodes, choice, rng, None) {
+            Ok(stats) => stats,
+            Err(Interrupted) => unreachable!("no stop flag to raise"),
+        }
+    }
+
+    /// [`Evaluator::evaluate`], given up once `stop` is raised (looked at
+    /// every episode start and every few thousand steps within one).
+    pub fn evaluate_with_stop(
+        &mut self,
+        theta: &[f64],
+        episodes: usize,
+        choice: ActionChoice,
+        rng: &mut Rng,
+        stop: Option<&AtomicBool>,
+    ) -> Result<EvalStats, Interrupted> {
         let net = Policy::new(self.problem.shape, theta);
         let mut tally = Tally::default();
         for _ in 0..episodes {
             self.env.reset_random(&self.problem.world, rng);
-            let (steps, ret, cap) = self.play(&net, choice, rng);
+            let (steps, ret, cap) = self.play(&net, choice, rng, stop)?;
             tally.add(steps, ret, cap);
         }
-        tally.finish(episodes)
+        Ok(tally.finish(episodes))
     }
 
     /// Greedy evaluation: from every start tuple when there are at most
     /// `EXHAUSTIVE_STARTS` of them (the exact average of a deterministic
     /// policy), else from `episodes` random starts.
     pub fn evaluate_greedy(&mut self, theta: &[f64], episodes: usize, rng: &mut Rng) -> EvalStats {
+        match self.evaluate_greedy_with_stop(theta, episodes, rng, None) {
+            Ok(stats) => stats,
+            Err(Interrupted) => unreachable!("no stop flag to raise"),
+        }
+    }
+
+    /// [`Evaluator::evaluate_greedy`], given up once `stop` is raised.
+    pub fn evaluate_greedy_with_stop(
+        &mut self,
+        theta: &[f64],
+        episodes: usize,
+        rng: &mut Rng,
+        stop: Option<&AtomicBool>,
+    ) -> Result<EvalStats, Interrupted> {
         let p = self.problem;
         let (cells, n) = (p.world.map.cells(), p.world.agents);
         let tuples = cells.checked_pow(n as u32).filter(|&t| t <= EXHAUSTIVE_STARTS);
         let Some(tuples) = tuples else {
-            return self.evaluate(theta, episodes, ActionChoice::Greedy, rng);
+            return self.evaluate_with_stop(theta, episodes, ActionChoice::Greedy, rng, stop);
         };
         let net = Policy::new(p.shape, theta);
         let mut tally = Tally::default();
@@ -182,10 +228,10 @@ impl<'p> Evaluator<'p> {
                 *s = (t / cells.pow(a as u32)) % cells;
             }
             self.env.reset_at(&p.world, &starts);
-            let (steps, ret, cap) = self.play(&net, ActionChoice::Greedy, rng);
+            let (steps, ret, cap) = self.play(&net, ActionChoice::Greedy, rng, stop)?;
             tally.add(steps, ret, cap);
         }
-        tally.finish(tuples)
+        Ok(tally.finish(tuples))
     }
 
     /// One episode from given start cells; the cells visited step by step

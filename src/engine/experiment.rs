@@ -5,7 +5,7 @@
 //! whatever the thread count.
 
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -16,7 +16,7 @@ use super::eval::{ActionChoice, EvalStats, Evaluator};
 use super::problem::Problem;
 use super::rng::Rng;
 use super::spec::Experiment;
-use super::{generate, optimal};
+use super::{Interrupted, generate, optimal};
 
 /// A run is *bad* when its s is more than this times the best run's s...
 pub const BAD_RUN_FACTOR: f64 = 1.5;
@@ -39,6 +39,11 @@ pub struct RunOutcome {
     pub steps_during_learning: u64,
     pub gradient_evaluations: u64,
     pub stop_reason: StopReason,
+    /// With `stop_reason` `diverged`: the update that produced a non-finite
+    /// number (discarded, so `policy_updates + 1`); the final parameters are
+    /// those of the update before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diverged_at_update: Option<u64>,
     /// sha256 of the final parameters as little-endian f64s.
     pub parameters_sha256: String,
     #[serde(skip)]
@@ -111,28 +116,38 @@ pub fn parameters_sha256(theta: &[f64]) -> String {
     hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Evaluates final parameters the way every run is evaluated.
-pub fn evaluate_policy(problem: &Problem, experiment: &Experiment, seed: u64, theta: &[f64]) -> (EvalStats, EvalStats) {
+/// Evaluates final parameters the way every run is evaluated (sampled, then
+/// greedy); given up once `stop` is raised.
+pub fn evaluate_policy(
+    problem: &Problem,
+    experiment: &Experiment,
+    seed: u64,
+    theta: &[f64],
+    stop: Option<&AtomicBool>,
+) -> Result<(EvalStats, EvalStats), Interrupted> {
     let mut evaluator = Evaluator::new(problem);
     let episodes = experiment.evaluation_episodes;
-    let sampled = evaluator.evaluate(theta, episodes, ActionChoice::Sampled, &mut Rng::new(seed, 1));
-    let greedy = evaluator.evaluate_greedy(theta, episodes, &mut Rng::new(seed, 2));
-    (sampled, greedy)
+    let sampled = evaluator.evaluate_with_stop(theta, episodes, ActionChoice::Sampled, &mut Rng::new(seed, 1), stop)?;
+    let greedy = evaluator.evaluate_greedy_with_stop(theta, episodes, &mut Rng::new(seed, 2), stop)?;
+    Ok((sampled, greedy))
 }
 
-/// Builds a run's outcome from its final trainer state.
+/// Builds a run's outcome from its final trainer state; `Err` when `stop`
+/// was raised during the evaluation (the trainer's state, taken before,
+/// still resumes the run).
 pub fn finish_run(
     problem: &Problem,
     experiment: &Experiment,
     index: usize,
     trainer: Trainer<'_>,
     curve: Vec<CurvePoint>,
-) -> RunOutcome {
+    stop: Option<&AtomicBool>,
+) -> Result<RunOutcome, Interrupted> {
     let seed = experiment.run_seed(index);
     let stop_reason = trainer.stopped().unwrap_or(StopReason::MaxUpdates);
     let state = trainer.into_state();
-    let (sampled, greedy) = evaluate_policy(problem, experiment, seed, &state.theta);
-    RunOutcome {
+    let (sampled, greedy) = evaluate_policy(problem, experiment, seed, &state.theta, stop)?;
+    Ok(RunOutcome {
         index,
         seed,
         mean_steps: sampled.mean_steps,
@@ -146,10 +161,11 @@ pub fn finish_run(
         steps_during_learning: state.steps_during_learning,
         gradient_evaluations: state.gradient_evaluations,
         stop_reason,
+        diverged_at_update: state.diverged_at_update(),
         parameters_sha256: parameters_sha256(&state.theta),
         theta: state.theta,
         curve,
-    }
+    })
 }
 
 /// Trains and evaluates run `index` of an experiment from scratch.
@@ -164,7 +180,10 @@ pub fn train_run(problem: &Problem, experiment: &Experiment, index: usize, hooks
         },
         || !hooks.cancelled(),
     );
-    finish_run(problem, experiment, index, trainer, curve)
+    match finish_run(problem, experiment, index, trainer, curve, None) {
+        Ok(outcome) => outcome,
+        Err(Interrupted) => unreachable!("no stop flag to raise"),
+    }
 }
 
 /// Marks bad runs (documented rule) and computes the summary row.
@@ -243,7 +262,7 @@ pub fn evaluate_with_agents(
             ),
         }));
     }
-    Ok(evaluate_policy(&other.problem(), &other, seed, theta))
+    Ok(evaluate_policy(&other.problem(), &other, seed, theta, None)?)
 }
 
 /// Runs a whole experiment on `threads` threads.

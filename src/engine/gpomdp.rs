@@ -9,10 +9,13 @@
 //!
 //! They agree to rounding (tested to 1e-9).
 
+use std::sync::atomic::AtomicBool;
+
 use super::env::EnvState;
 use super::policy::{self, OUTPUTS, Policy};
 use super::problem::{EpisodeMode, Problem};
 use super::rng::Rng;
+use super::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
 /// What one gradient estimate measured besides the gradient itself.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -95,6 +98,22 @@ impl Record {
 
     /// Simulates up to T steps of `theta` and records them.
     pub fn simulate(&mut self, problem: &Problem, theta: &[f64], rng: &mut Rng) -> EstimateStats {
+        match self.simulate_with_stop(problem, theta, rng, None) {
+            Ok(stats) => stats,
+            Err(Interrupted) => unreachable!("no stop flag to raise"),
+        }
+    }
+
+    /// [`Record::simulate`], given up once `stop` is raised (looked at every
+    /// episode start and every [`STOP_CHECK_STEPS`] steps); the record is then
+    /// empty and `rng` half-way, both to be discarded.
+    pub fn simulate_with_stop(
+        &mut self,
+        problem: &Problem,
+        theta: &[f64],
+        rng: &mut Rng,
+        stop: Option<&AtomicBool>,
+    ) -> Result<EstimateStats, Interrupted> {
         self.prepare(problem);
         let Some(mut env) = self.env.take() else { unreachable!("prepared above") };
         let net = match self.policy.take() {
@@ -104,19 +123,39 @@ impl Record {
             }
             _ => Policy::new(problem.shape, theta),
         };
+        let result = self.record_steps(problem, &mut env, &net, rng, stop);
+        self.env = Some(env);
+        self.policy = Some(net);
+        result
+    }
+
+    /// The simulation loop of [`Record::simulate_with_stop`].
+    fn record_steps(
+        &mut self,
+        problem: &Problem,
+        env: &mut EnvState,
+        net: &Policy,
+        rng: &mut Rng,
+        stop: Option<&AtomicBool>,
+    ) -> Result<EstimateStats, Interrupted> {
         let (n, ni, nh) = (self.agents, self.inputs, self.hidden);
         let t_max = problem.steps_per_estimate;
         let mut stats = EstimateStats::default();
         let mut reward_sum = 0.0;
         let mut episode_start = 0;
+        check_stop(stop)?;
         env.reset_random(&problem.world, rng);
         let mut t = 0;
         while t < t_max {
             if env.done() {
+                check_stop(stop)?;
                 // A start that searched every target: nothing to learn from.
                 stats.episodes_completed += 1;
                 env.reset_random(&problem.world, rng);
                 continue;
+            }
+            if t % STOP_CHECK_STEPS == 0 {
+                check_stop(stop)?;
             }
             for a in 0..n {
                 let k = t * n + a;
@@ -145,6 +184,7 @@ impl Record {
                 if problem.episodes == EpisodeMode::NonRepeating {
                     break;
                 }
+                check_stop(stop)?;
                 env.reset_random(&problem.world, rng);
             }
         }
@@ -153,9 +193,7 @@ impl Record {
         let agent_steps = (t * n).max(1) as f64;
         stats.mean_reward = reward_sum / agent_steps;
         stats.mean_return_to_go = self.returns[..t * n].iter().sum::<f64>() / agent_steps;
-        self.env = Some(env);
-        self.policy = Some(net);
-        stats
+        Ok(stats)
     }
 
     /// J(t+1) = r_{t+1} + beta J(t+2) within the episode [start, end).
@@ -247,6 +285,26 @@ pub fn fast_estimate(
     entropy: f64,
     grad: &mut [f64],
 ) {
+    match fast_estimate_with_stop(problem, theta, record, baseline, entropy, grad, None) {
+        Ok(()) => {}
+        Err(Interrupted) => unreachable!("no stop flag to raise"),
+    }
+}
+
+/// [`fast_estimate`], given up (`grad` then meaningless) once `stop` is
+/// raised: looked at every [`STOP_CHECK_STEPS`] rows and every column block
+/// of the two products, as on long records each takes as long as the
+/// simulation.
+#[allow(clippy::too_many_arguments)] // fast_estimate's inputs and the flag
+pub fn fast_estimate_with_stop(
+    problem: &Problem,
+    theta: &[f64],
+    record: &mut Record,
+    baseline: Offset,
+    entropy: f64,
+    grad: &mut [f64],
+    stop: Option<&AtomicBool>,
+) -> Result<(), Interrupted> {
     let shape = problem.shape;
     let (ni, nh) = (record.inputs, record.hidden);
     let rows = record.steps * record.agents;
@@ -259,6 +317,9 @@ pub fn fast_estimate(
     g_b1.fill(0.0);
     g_b2.fill(0.0);
     for k in 0..rows {
+        if k % STOP_CHECK_STEPS == 0 {
+            check_stop(stop)?;
+        }
         let b = match baseline {
             Offset::Constant(b) => b,
             Offset::ByEpisodeStep(bs) => {
@@ -291,10 +352,11 @@ pub fn fast_estimate(
             *g += *d;
         }
     }
-    outer_sum(g_w2, &record.dlogits, &record.hs[..rows * nh], rows, OUTPUTS, nh);
-    outer_sum(g_w1, &record.dhs, &record.xs[..rows * ni], rows, nh, ni);
+    outer_sum(g_w2, &record.dlogits, &record.hs[..rows * nh], (rows, OUTPUTS, nh), stop)?;
+    outer_sum(g_w1, &record.dhs, &record.xs[..rows * ni], (rows, nh, ni), stop)?;
     let scale = 1.0 / (record.steps.max(1) * record.agents) as f64;
     grad.iter_mut().for_each(|g| *g *= scale);
+    Ok(())
 }
 
 /// p ln p, taken as 0 at p = 0 (its limit).
@@ -318,9 +380,16 @@ pub(crate) fn add_entropy_logit_gradient(probs: &[f64; OUTPUTS], c: f64, dl: &mu
 
 /// out[r][c] = sum_k a[k][r] b[k][c] for a (n x rows), b (n x cols); the
 /// accumulators of 8 columns stay in registers over k.
-fn outer_sum(out: &mut [f64], a: &[f64], b: &[f64], n: usize, rows: usize, cols: usize) {
+fn outer_sum(
+    out: &mut [f64],
+    a: &[f64],
+    b: &[f64],
+    (n, rows, cols): (usize, usize, usize),
+    stop: Option<&AtomicBool>,
+) -> Result<(), Interrupted> {
     for r in 0..rows {
         for c0 in (0..cols).step_by(8) {
+            check_stop(stop)?;
             let width = (cols - c0).min(8);
             let mut acc = [0.0f64; 8];
             for k in 0..n {
@@ -339,6 +408,7 @@ fn outer_sum(out: &mut [f64], a: &[f64], b: &[f64], n: usize, rows: usize, cols:
             out[r * cols + c0..r * cols + c0 + width].copy_from_slice(&acc[..width]);
         }
     }
+    Ok(())
 }
 
 /// Reference form: Algorithm 1 with one trace per agent and eq. 4.12; the

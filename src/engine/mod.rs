@@ -33,7 +33,30 @@ pub mod sensor;
 pub mod spec;
 pub mod sweep;
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 pub use spec::SpecError;
+
+/// Work given up because its caller raised a stop flag (cancel, shutdown);
+/// nothing it would have produced was kept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("interrupted by a stop request")]
+pub struct Interrupted;
+
+/// Err once `stop` is raised. A relaxed load: the flag orders no other data,
+/// and seeing it a few steps late is harmless.
+#[inline]
+pub(crate) fn check_stop(stop: Option<&AtomicBool>) -> Result<(), Interrupted> {
+    match stop {
+        Some(flag) if flag.load(Ordering::Relaxed) => Err(Interrupted),
+        _ => Ok(()),
+    }
+}
+
+/// Time steps (or estimate rows) between two looks at a stop flag: few enough
+/// that even the largest spec (8 agents, 512 hidden nodes, a wide window)
+/// looks well within a second, many enough that the load is noise.
+pub(crate) const STOP_CHECK_STEPS: usize = 64;
 
 /// Errors of the engine.
 #[derive(Debug, thiserror::Error)]
@@ -44,4 +67,6 @@ pub enum EngineError {
     OptimumUnavailable(String),
     #[error("bad checkpoint: {0}")]
     BadCheckpoint(String),
+    #[error(transparent)]
+    Interrupted(#[from] Interrupted),
 }

@@ -10,11 +10,14 @@
 //! episode with zero traces, and the state between segments is theta and the
 //! run's generator only.
 
+use std::sync::atomic::AtomicBool;
+
 use super::env::EnvState;
 use super::gpomdp::{EstimateStats, add_entropy_logit_gradient};
 use super::policy::{self, OUTPUTS, Policy};
 use super::problem::Problem;
 use super::rng::Rng;
+use super::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
 /// Scratch space of online segments, reused between updates.
 #[derive(Default)]
@@ -47,6 +50,26 @@ impl Online {
         entropy: f64,
         rng: &mut Rng,
     ) -> (EstimateStats, f64) {
+        match self.segment_with_stop(problem, theta, learning_rate, baseline, entropy, rng, None) {
+            Ok(result) => result,
+            Err(Interrupted) => unreachable!("no stop flag to raise"),
+        }
+    }
+
+    /// [`Online::segment`], given up once `stop` is raised (looked at every
+    /// episode start and every [`STOP_CHECK_STEPS`] steps); `theta` and `rng`
+    /// are then half-way, for the caller to restore.
+    #[allow(clippy::too_many_arguments)] // segment's inputs and the flag
+    pub fn segment_with_stop(
+        &mut self,
+        problem: &Problem,
+        theta: &mut [f64],
+        learning_rate: f64,
+        baseline: f64,
+        entropy: f64,
+        rng: &mut Rng,
+        stop: Option<&AtomicBool>,
+    ) -> Result<(EstimateStats, f64), Interrupted> {
         let (n, ni, nh) = (problem.world.agents, problem.shape.inputs, problem.shape.hidden);
         let k = problem.shape.params();
         self.traces.clear();
@@ -60,6 +83,7 @@ impl Online {
         self.actions.resize(n, 0);
         self.rewards.resize(n, 0.0);
         let mut env = EnvState::new(&problem.world);
+        check_stop(stop)?;
         env.reset_random(&problem.world, rng);
         let mut net = Policy::new(problem.shape, theta);
         let mut stats = EstimateStats::default();
@@ -68,9 +92,13 @@ impl Online {
         let mut t = 0;
         while t < t_max {
             if env.done() {
+                check_stop(stop)?;
                 stats.episodes_completed += 1;
                 env.reset_random(&problem.world, rng);
                 continue;
+            }
+            if t % STOP_CHECK_STEPS == 0 {
+                check_stop(stop)?;
             }
             for a in 0..n {
                 let x = &mut self.xs[a * ni..(a + 1) * ni];
@@ -114,6 +142,7 @@ impl Online {
                 stats.episodes_completed += 1;
                 stats.completed_steps += env.steps;
                 self.traces.fill(0.0);
+                check_stop(stop)?;
                 env.reset_random(&problem.world, rng);
             }
         }
@@ -122,7 +151,7 @@ impl Online {
         stats.mean_reward = reward_sum / (t * n).max(1) as f64;
         stats.mean_return_to_go = stats.mean_reward;
         let norm_sq = self.implied_estimate().map(|d| d * d).sum();
-        (stats, norm_sq)
+        Ok((stats, norm_sq))
     }
 
     /// The last segment's (1/T) sum_t (r_t - b) z_t (plus the entropy term):

@@ -64,7 +64,7 @@ fn train_blocking(
     let exp = &claim.experiment;
     let problem = exp.problem();
     let teams = exp.team_problems();
-    let mut trainer = match checkpoint {
+    let trainer = match checkpoint {
         Some(bytes) => match Trainer::from_bytes(&problem, exp.optimizer, &bytes) {
             Ok(t) => t.with_teams(&teams),
             Err(e) => {
@@ -74,6 +74,7 @@ fn train_blocking(
         },
         None => Trainer::new(&problem, exp.optimizer, exp.run_seed(claim.run_index)).with_teams(&teams),
     };
+    let mut trainer = trainer.with_stop(&stop);
     loop {
         if stop.load(Ordering::Relaxed) {
             let state = trainer.state();
@@ -88,8 +89,14 @@ fn train_blocking(
             let _ = tx.blocking_send(Report::Checkpoint(point.update, trainer.state().to_bytes()));
         }
     }
+    let updates = trainer.state().updates;
     let final_state = trainer.state().to_bytes();
-    let outcome = finish_run(&problem, exp, claim.run_index, trainer, Vec::new());
+    // An update abandoned on the flag breaks the loop too: finish_run then
+    // sees the flag at once.
+    let Ok(outcome) = finish_run(&problem, exp, claim.run_index, trainer, Vec::new(), Some(&*stop)) else {
+        let _ = tx.blocking_send(Report::Stopped(updates, final_state));
+        return;
+    };
     // Computed here, on the blocking thread: the two-agent solver can take a while.
     let optima = crate::engine::experiment::optima(exp);
     let _ = tx.blocking_send(Report::Finished(Box::new(outcome), final_state, optima));
