@@ -3,8 +3,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use sweep::engine::conj::{CurvePoint, Trainer, TrainingState};
-use sweep::engine::experiment::{Quiet, run_experiment};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use sweep::engine::Interrupted;
+use sweep::engine::conj::{CurvePoint, StopReason, Trainer, TrainingState};
+use sweep::engine::experiment::{Quiet, finish_run, run_experiment, train_run};
 use sweep::engine::gpomdp::{Offset, Record, fast_estimate, trace_estimate};
 use sweep::engine::rng::Rng;
 use sweep::engine::spec::Experiment;
@@ -406,4 +410,198 @@ fn olpomdp_follows_the_online_rule() {
         let diff = moved.iter().zip(&theta).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
         assert!(size > 1e-3 && diff <= 1e-9 * size, "{spec}: theta differs by {diff:e} (moved {size:e})");
     }
+}
+
+fn all_finite(v: &[f64]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+fn state_is_finite(s: &TrainingState) -> bool {
+    all_finite(&s.theta)
+        && all_finite(&s.gradient)
+        && all_finite(&s.direction)
+        && all_finite(&s.moments)
+        && s.previous_baseline.is_finite()
+        && s.filtered_baseline.is_none_or(f64::is_finite)
+}
+
+fn point_is_finite(p: &CurvePoint) -> bool {
+    [p.mean_steps, p.mean_reward, p.gradient_norm_sq, p.step_size].iter().all(|x| x.is_finite())
+}
+
+/// With gradient_tolerance 0 this run goes on after converging: ||g||^2
+/// underflows to 0 once the softmax saturates (update 2947), and at 2948 the
+/// Polak-Ribiere gamma is 0/0. The guard ends the run there, keeping
+/// update 2947's parameters; before it, theta was NaN from 2949 on.
+#[test]
+fn conjpomdp_divergence_stops_with_the_last_finite_parameters() {
+    let exp = experiment(
+        r#"{"map": "thesis-3x3", "runs": 1, "seed": 101, "evaluation_episodes": 100, "optimizer": {"max_updates": 3500, "gradient_tolerance": 0}}"#,
+    );
+    let problem = exp.problem();
+    let mut trainer = Trainer::new(&problem, exp.optimizer, exp.run_seed(0));
+    let curve = run_to_end(&mut trainer);
+    assert_eq!(trainer.stopped(), Some(StopReason::Diverged));
+    assert_eq!(trainer.diverged_at_update(), Some(2948));
+    assert!(!trainer.interrupted());
+    assert_eq!(curve.len(), 2947);
+    assert_eq!(curve.last().map(|p| p.update), Some(2947));
+    assert!(curve.iter().all(point_is_finite));
+    assert!(state_is_finite(trainer.state()));
+    assert_eq!(trainer.state().updates, 2947);
+    // A stopped run stays stopped, also after a round trip through bytes.
+    assert!(trainer.update().is_none());
+    let bytes = trainer.state().to_bytes();
+    let mut resumed = Trainer::from_bytes(&problem, exp.optimizer, &bytes).expect("valid state");
+    assert!(resumed.update().is_none());
+    assert_eq!(resumed.stopped(), Some(StopReason::Diverged));
+
+    let outcome = train_run(&problem, &exp, 0, &Quiet);
+    assert_eq!(outcome.stop_reason, StopReason::Diverged);
+    assert_eq!((outcome.policy_updates, outcome.diverged_at_update), (2947, Some(2948)));
+    assert_eq!(outcome.theta, trainer.state().theta);
+    assert!(outcome.mean_steps.is_finite() && outcome.mean_discounted_return.is_finite());
+    let json = serde_json::to_value(&outcome).expect("serialisable");
+    assert_eq!(json["stop_reason"], "diverged");
+    assert_eq!(json["diverged_at_update"], 2948);
+}
+
+/// Learning rates far beyond the spec's limit overflow theta: Adam at its
+/// second update, OLPOMDP within its first segment (so the run keeps the
+/// initial parameters). At 1e300 both merely saturate the softmax, with
+/// finite numbers, and run to max_updates.
+#[test]
+fn absurd_learning_rates_stop_diverged_with_finite_parameters() {
+    for (method, diverges_at) in [("adam", 2), ("olpomdp", 1)] {
+        let exp = experiment(&format!(
+            r#"{{"map": "thesis-3x3", "seed": 101, "optimizer": {{"method": "{method}", "max_updates": 50, "gradient_tolerance": 0}}}}"#
+        ));
+        let problem = exp.problem();
+        let mut settings = exp.optimizer;
+        settings.learning_rate = 1e308;
+        let mut trainer = Trainer::new(&problem, settings, exp.run_seed(0));
+        let before = trainer.state().theta.clone();
+        let curve = run_to_end(&mut trainer);
+        assert_eq!(trainer.stopped(), Some(StopReason::Diverged), "{method}");
+        assert_eq!(trainer.diverged_at_update(), Some(diverges_at), "{method}");
+        assert_eq!(curve.len() as u64, diverges_at - 1, "{method}");
+        assert!(curve.iter().all(point_is_finite), "{method}");
+        assert!(state_is_finite(trainer.state()), "{method}");
+        if diverges_at == 1 {
+            assert_eq!(trainer.state().theta, before, "{method}");
+        }
+        settings.learning_rate = 1e300;
+        let mut saturated = Trainer::new(&problem, settings, exp.run_seed(0));
+        let curve = run_to_end(&mut saturated);
+        assert_eq!(saturated.stopped(), Some(StopReason::MaxUpdates), "{method}");
+        assert!(curve.iter().all(point_is_finite) && state_is_finite(saturated.state()), "{method}");
+    }
+}
+
+/// Raises `stop` after `delay` on another thread while `trainer` runs;
+/// returns the points of the updates that completed.
+fn run_until_raised(trainer: &mut Trainer<'_>, stop: &AtomicBool, delay: Duration) -> Vec<CurvePoint> {
+    let mut curve = Vec::new();
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            std::thread::sleep(delay);
+            stop.store(true, Ordering::Relaxed);
+        });
+        loop {
+            let before = trainer.state().clone();
+            match trainer.update() {
+                Some(p) => curve.push(p),
+                None => {
+                    if trainer.interrupted() {
+                        // The abandoned update left no trace.
+                        assert_eq!(trainer.state(), &before);
+                        assert_eq!(trainer.stopped(), None);
+                    }
+                    break;
+                }
+            }
+        }
+    });
+    curve
+}
+
+/// Updates interrupted mid-way by a stop flag (raised from another thread
+/// at several delays, within long updates) leave the state as before the
+/// update; resuming from its bytes ends bit-identically with the run never
+/// interrupted, for CONJPOMDP, batched Adam and OLPOMDP.
+#[test]
+fn interrupted_updates_resume_bit_identically() {
+    for spec in [
+        r#"{"map": "thesis-6x6", "steps_per_estimate": 3000, "optimizer": {"max_updates": 4}}"#,
+        r#"{"map": "thesis-6x6", "agents": 2, "baseline": "per_step", "steps_per_estimate": 1500, "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 5}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "filtered", "steps_per_estimate": 6000, "optimizer": {"method": "olpomdp", "max_updates": 5, "gradient_tolerance": 0}}"#,
+    ] {
+        let exp = experiment(spec);
+        let problem = exp.problem();
+        let mut whole = Trainer::new(&problem, exp.optimizer, 3).with_threads(2);
+        let started = Instant::now();
+        let full_curve = run_to_end(&mut whole);
+        let per_update = started.elapsed() / full_curve.len().max(1) as u32;
+        let mut interruptions = 0;
+        for fraction in [0.1, 0.45, 0.8] {
+            let stop = AtomicBool::new(false);
+            let mut bytes = Trainer::new(&problem, exp.optimizer, 3).state().to_bytes();
+            let mut curve = Vec::new();
+            for attempt in 1.. {
+                stop.store(false, Ordering::Relaxed);
+                let mut t = Trainer::from_bytes(&problem, exp.optimizer, &bytes).expect("valid state").with_threads(2);
+                t = t.with_stop(&stop);
+                // Later attempts wait longer, so that every attempt can make progress.
+                let delay = per_update.mul_f64(fraction * attempt as f64);
+                curve.extend(run_until_raised(&mut t, &stop, delay));
+                interruptions += usize::from(t.interrupted());
+                bytes = t.state().to_bytes();
+                if t.stopped().is_some() {
+                    assert_eq!(t.state(), whole.state(), "{spec}: raised at {fraction} of an update");
+                    break;
+                }
+            }
+            assert_eq!(curve, full_curve, "{spec}: raised at {fraction} of an update");
+        }
+        assert!(interruptions > 0, "{spec}: no update was interrupted");
+    }
+}
+
+/// A raised flag ends the final evaluation promptly with `Interrupted`; an
+/// unraised one changes nothing.
+#[test]
+fn evaluation_stops_on_the_flag() {
+    let exp = experiment(
+        r#"{"map": "thesis-8x8", "runs": 1, "evaluation_episodes": 100000, "max_episode_steps": 1000000, "optimizer": {"max_updates": 1}}"#,
+    );
+    let problem = exp.problem();
+    let trained = || {
+        let mut t = Trainer::new(&problem, exp.optimizer, exp.run_seed(0));
+        run_to_end(&mut t);
+        t
+    };
+    let stop = AtomicBool::new(true);
+    assert_eq!(finish_run(&problem, &exp, 0, trained(), Vec::new(), Some(&stop)).err(), Some(Interrupted));
+    // Raised during the evaluation (of a near-random policy: far more than
+    // the wait of work): it returns within a fraction of a second.
+    stop.store(false, Ordering::Relaxed);
+    let started = Instant::now();
+    let result = std::thread::scope(|scope| {
+        scope.spawn(|| {
+            std::thread::sleep(Duration::from_millis(200));
+            stop.store(true, Ordering::Relaxed);
+        });
+        finish_run(&problem, &exp, 0, trained(), Vec::new(), Some(&stop))
+    });
+    assert_eq!(result.err(), Some(Interrupted));
+    assert!(started.elapsed() < Duration::from_secs(2), "{:?}", started.elapsed());
+
+    let small =
+        experiment(r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 200, "optimizer": {"max_updates": 20}}"#);
+    let problem = small.problem();
+    let lowered = AtomicBool::new(false);
+    let mut t = Trainer::new(&problem, small.optimizer, small.run_seed(0)).with_stop(&lowered);
+    let curve = run_to_end(&mut t);
+    let with_flag = finish_run(&problem, &small, 0, t, curve, Some(&lowered)).expect("not raised");
+    assert_eq!(with_flag, train_run(&problem, &small, 0, &Quiet));
 }

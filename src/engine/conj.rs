@@ -788,6 +788,18 @@ mod tests {
         assert_eq!(constant.at(1_000), 2.0);
     }
 
+    /// `Diverged` came last, so the variant indices that older checkpoints
+    /// store keep their meaning; it serialises as "diverged".
+    #[test]
+    fn diverged_is_the_last_stop_reason() {
+        let reasons =
+            [StopReason::GradientTolerance, StopReason::MaxUpdates, StopReason::RewardConverged, StopReason::Diverged];
+        for (i, r) in reasons.iter().enumerate() {
+            assert_eq!(postcard::to_allocvec(r).ok(), Some(vec![i as u8]));
+        }
+        assert_eq!(serde_json::to_string(&StopReason::Diverged).ok().as_deref(), Some("\"diverged\""));
+    }
+
     /// A version-1 checkpoint (written before Adam's moments existed) still
     /// resumes: its bytes are version 2's without the trailing empty vector.
     #[test]
