@@ -499,9 +499,11 @@ fn absurd_learning_rates_stop_diverged_with_finite_parameters() {
 }
 
 /// Raises `stop` after `delay` on another thread while `trainer` runs;
-/// returns the points of the updates that completed.
-fn run_until_raised(trainer: &mut Trainer<'_>, stop: &AtomicBool, delay: Duration) -> Vec<CurvePoint> {
+/// returns the points of the updates that completed, and whether the flag
+/// rose while an update was under way.
+fn run_until_raised(trainer: &mut Trainer<'_>, stop: &AtomicBool, delay: Duration) -> (Vec<CurvePoint>, bool) {
     let mut curve = Vec::new();
+    let mut mid_update = false;
     std::thread::scope(|scope| {
         scope.spawn(|| {
             std::thread::sleep(delay);
@@ -509,6 +511,7 @@ fn run_until_raised(trainer: &mut Trainer<'_>, stop: &AtomicBool, delay: Duratio
         });
         loop {
             let before = trainer.state().clone();
+            let raised_before = stop.load(Ordering::Relaxed);
             match trainer.update() {
                 Some(p) => curve.push(p),
                 None => {
@@ -516,13 +519,14 @@ fn run_until_raised(trainer: &mut Trainer<'_>, stop: &AtomicBool, delay: Duratio
                         // The abandoned update left no trace.
                         assert_eq!(trainer.state(), &before);
                         assert_eq!(trainer.stopped(), None);
+                        mid_update = !raised_before;
                     }
                     break;
                 }
             }
         }
     });
-    curve
+    (curve, mid_update)
 }
 
 /// Updates interrupted mid-way by a stop flag (raised from another thread
@@ -542,7 +546,7 @@ fn interrupted_updates_resume_bit_identically() {
         let started = Instant::now();
         let full_curve = run_to_end(&mut whole);
         let per_update = started.elapsed() / full_curve.len().max(1) as u32;
-        let mut interruptions = 0;
+        let mut mid_update = 0;
         for fraction in [0.1, 0.45, 0.8] {
             let stop = AtomicBool::new(false);
             let mut bytes = Trainer::new(&problem, exp.optimizer, 3).state().to_bytes();
@@ -553,8 +557,9 @@ fn interrupted_updates_resume_bit_identically() {
                 t = t.with_stop(&stop);
                 // Later attempts wait longer, so that every attempt can make progress.
                 let delay = per_update.mul_f64(fraction * attempt as f64);
-                curve.extend(run_until_raised(&mut t, &stop, delay));
-                interruptions += usize::from(t.interrupted());
+                let (points, mid) = run_until_raised(&mut t, &stop, delay);
+                curve.extend(points);
+                mid_update += usize::from(mid);
                 bytes = t.state().to_bytes();
                 if t.stopped().is_some() {
                     assert_eq!(t.state(), whole.state(), "{spec}: raised at {fraction} of an update");
@@ -563,7 +568,8 @@ fn interrupted_updates_resume_bit_identically() {
             }
             assert_eq!(curve, full_curve, "{spec}: raised at {fraction} of an update");
         }
-        assert!(interruptions > 0, "{spec}: no update was interrupted");
+        // Timing decides where each flag lands; dozens land inside updates.
+        assert!(mid_update > 0, "{spec}: no update was interrupted under way");
     }
 }
 
@@ -572,7 +578,7 @@ fn interrupted_updates_resume_bit_identically() {
 #[test]
 fn evaluation_stops_on_the_flag() {
     let exp = experiment(
-        r#"{"map": "thesis-8x8", "runs": 1, "evaluation_episodes": 100000, "max_episode_steps": 1000000, "optimizer": {"max_updates": 1}}"#,
+        r#"{"map": "thesis-8x8", "runs": 1, "evaluation_episodes": 100000, "optimizer": {"max_updates": 1}}"#,
     );
     let problem = exp.problem();
     let trained = || {
