@@ -189,6 +189,8 @@ impl<'p> Evaluator<'p> {
         let net = Policy::new(self.problem.shape, theta);
         let mut tally = Tally::default();
         for _ in 0..episodes {
+            // Also here: an episode that starts finished plays no step.
+            check_stop(stop)?;
             self.env.reset_random(&self.problem.world, rng);
             let (steps, ret, cap) = self.play(&net, choice, rng, stop)?;
             tally.add(steps, ret, cap);
@@ -227,6 +229,7 @@ impl<'p> Evaluator<'p> {
             for (a, s) in starts.iter_mut().enumerate() {
                 *s = (t / cells.pow(a as u32)) % cells;
             }
+            check_stop(stop)?;
             self.env.reset_at(&p.world, &starts);
             let (steps, ret, cap) = self.play(&net, ActionChoice::Greedy, rng, stop)?;
             tally.add(steps, ret, cap);

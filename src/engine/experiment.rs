@@ -16,7 +16,7 @@ use super::eval::{ActionChoice, EvalStats, Evaluator};
 use super::problem::Problem;
 use super::rng::Rng;
 use super::spec::Experiment;
-use super::{Interrupted, generate, optimal};
+use super::{Interrupted, check_stop, generate, optimal};
 
 /// A run is *bad* when its s is more than this times the best run's s...
 pub const BAD_RUN_FACTOR: f64 = 1.5;
@@ -143,6 +143,9 @@ pub fn finish_run(
     curve: Vec<CurvePoint>,
     stop: Option<&AtomicBool>,
 ) -> Result<RunOutcome, Interrupted> {
+    // Raised already (an update abandoned on it): no outcome, however short
+    // the evaluation would be.
+    check_stop(stop)?;
     let seed = experiment.run_seed(index);
     let stop_reason = trainer.stopped().unwrap_or(StopReason::MaxUpdates);
     let state = trainer.into_state();
