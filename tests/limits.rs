@@ -117,3 +117,72 @@ async fn full_queue_and_idempotency_keys() {
     assert_eq!(a.id, b.id);
     server.stop().await;
 }
+
+async fn submit(server: &common::TestServer, spec: &str) -> String {
+    let (status, created, _) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    assert_eq!(status, 201, "{created}");
+    created["id"].as_str().unwrap().to_string()
+}
+
+async fn state_of(server: &common::TestServer, id: &str) -> Value {
+    reqwest::get(format!("{}/v1/experiments/{id}", server.http)).await.unwrap().json().await.unwrap()
+}
+
+/// Time from cancel until no training thread of the experiment is left.
+async fn cancel_latency(server: &common::TestServer, id: &str) -> std::time::Duration {
+    let started = std::time::Instant::now();
+    let (status, body, _) = post(&format!("{}/v1/experiments/{id}/cancel", server.http), "").await;
+    assert_eq!(status, 200, "{body}");
+    while server.app.running.lock().unwrap().contains_key(id) {
+        assert!(started.elapsed() < std::time::Duration::from_secs(30), "cancel never took effect");
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    started.elapsed()
+}
+
+/// Cancel takes effect within about a second inside one long policy update
+/// (an estimate of 10^6 steps) and inside a long final evaluation.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancel_interrupts_a_long_update_and_the_final_evaluation() {
+    let server = start_with("interrupt", test_settings(1)).await;
+    let long_update =
+        r#"{"map": "thesis-8x8", "runs": 1, "steps_per_estimate": 1000000, "optimizer": {"max_updates": 3}}"#;
+    let id = submit(&server, long_update).await;
+    while state_of(&server, &id).await["state"] != "running" {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(700)).await;
+    let took = cancel_latency(&server, &id).await;
+    eprintln!("cancel inside an update took {took:?}");
+    assert!(took < std::time::Duration::from_secs(2), "{took:?}");
+
+    let long_evaluation = r#"{"map": "thesis-8x8", "runs": 1, "evaluation_episodes": 100000, "max_episode_steps": 20000, "optimizer": {"max_updates": 1}}"#;
+    let id = submit(&server, long_evaluation).await;
+    while state_of(&server, &id).await["updates_done"].as_u64().unwrap_or(0) < 1 {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+    let took = cancel_latency(&server, &id).await;
+    eprintln!("cancel inside the final evaluation took {took:?}");
+    assert!(took < std::time::Duration::from_secs(2), "{took:?}");
+    server.stop().await;
+}
+
+/// A run past its wall-time budget fails with that reason, and a retry
+/// queues it again from its checkpoint.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_past_its_wall_budget_fails_with_that_reason_and_can_be_retried() {
+    let settings = sweep::service::JobSettings { lease: std::time::Duration::from_secs(1), ..test_settings(1) };
+    let server = start_with("budget", settings).await;
+    let spec = r#"{"map": "thesis-8x8", "runs": 1, "max_wall_seconds": 1, "optimizer": {"max_updates": 1000000, "gradient_tolerance": 0}}"#;
+    let id = submit(&server, spec).await;
+    let end = watch_to_end(&server, &id).await;
+    assert_eq!(end.state_name, "failed");
+    assert!(end.error.contains("wall-time budget of 1 s"), "{}", end.error);
+    let (status, body, _) = post(&format!("{}/v1/experiments/{id}/retry", server.http), "").await;
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["state"], "queued");
+    let (status, body, _) = post(&format!("{}/v1/experiments/{id}/retry", server.http), "").await;
+    assert_eq!(status, 409, "only failed or cancelled experiments: {body}");
+    server.stop().await;
+}

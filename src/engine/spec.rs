@@ -507,7 +507,7 @@ impl ExperimentSpec {
             None => None,
             Some(v) => {
                 let v = check_finite("max_wall_seconds", v)?;
-                if !(v >= 1.0 && v <= MAX_WALL_SECONDS) {
+                if !(1.0..=MAX_WALL_SECONDS).contains(&v) {
                     return Err(err(
                         "max_wall_seconds",
                         v,

@@ -221,11 +221,11 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
                         app.notify(&claim.experiment_id, Some(claim.run_index), None);
                     }
                     Some(StopCause::LeaseLost) => {}
-                    None if app.shutting_down.load(Ordering::Relaxed) => {
-                        if saver.save(app, train_ms(started), Some(&state)).await == Saved::Yes {
-                            info!(updates, "checkpointed for shutdown");
-                            let _ = app.store.release(&claim).await;
-                        }
+                    None if app.shutting_down.load(Ordering::Relaxed)
+                        && saver.save(app, train_ms(started), Some(&state)).await == Saved::Yes =>
+                    {
+                        info!(updates, "checkpointed for shutdown");
+                        let _ = app.store.release(&claim).await;
                     }
                     None => {}
                 }
