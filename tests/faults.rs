@@ -50,6 +50,9 @@ impl Mount {
         run("mkfs.ext4", &["-q", "-F", image.to_str().unwrap()])?;
         let mount = Mount { dir, image: Some(image) };
         mount.mount_image()?;
+        if !std::path::Path::new(&mount.error_trigger()).exists() {
+            return Err("this kernel has no ext4 trigger_fs_error".into());
+        }
         Ok(mount)
     }
 
@@ -68,10 +71,14 @@ impl Mount {
     /// What the kernel does on an ext4 error with errors=remount-ro: the
     /// filesystem turns read-only at once, open files or not.
     fn trigger_ext4_error(&self) {
-        let out = Command::new("findmnt").args(["-n", "-o", "SOURCE"]).arg(&self.dir).output().unwrap();
-        let source = String::from_utf8_lossy(&out.stdout).trim().to_string();
-        let device = source.rsplit('/').next().unwrap().to_string();
-        std::fs::write(format!("/sys/fs/ext4/{device}/trigger_fs_error"), "sweep fault test").unwrap();
+        std::fs::write(self.error_trigger(), "sweep fault test").unwrap();
+    }
+
+    fn error_trigger(&self) -> String {
+        let out = Command::new("findmnt").args(["-n", "-o", "SOURCE"]).arg(&self.dir).output();
+        let source = out.map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string()).unwrap_or_default();
+        let device = source.rsplit('/').next().unwrap_or_default().to_string();
+        format!("/sys/fs/ext4/{device}/trigger_fs_error")
     }
 
     /// An operator's repair: unmount, fsck, mount again.

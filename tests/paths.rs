@@ -9,7 +9,7 @@
 mod common;
 
 use proptest::prelude::*;
-use proptest::test_runner::{Config, TestRunner};
+use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 use serde_json::Value;
 use sweep::engine::experiment::{Quiet, run_experiment};
 use sweep::engine::spec::Experiment;
@@ -73,8 +73,8 @@ fn small_spec() -> impl Strategy<Value = String> {
         // The largest rates and steps a spec allows: s0 = 1000 saturates the
         // softmax at once and, with tolerance 0, diverges within a few updates.
         prop_oneof![Just(0.01), Just(10.0)],
-        prop_oneof![Just(0.01), Just(1000.0)],
-        prop_oneof![Just(0.0), Just(1e-6)],
+        prop_oneof![1 => Just(0.01), 2 => Just(1000.0)],
+        prop_oneof![3 => Just(0.0), 1 => Just(1e-6)],
         5u64..60,
         1usize..3,
         any::<u32>(),
@@ -90,7 +90,10 @@ fn small_spec() -> impl Strategy<Value = String> {
 fn random_specs_give_the_same_outcome_on_both_paths() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let server = rt.block_on(common::start("paths", 2));
-    let mut runner = TestRunner::new(Config { cases: 12, failure_persistence: None, ..Config::default() });
+    // A fixed seed: the same specs on every machine, so the check that some
+    // of them diverge cannot flake.
+    let config = Config { cases: 16, failure_persistence: None, ..Config::default() };
+    let mut runner = TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &[7; 32]));
     let reasons = std::sync::Mutex::new(std::collections::BTreeSet::new());
     runner
         .run(&small_spec(), |spec| {
