@@ -7,6 +7,7 @@
 pub mod act;
 pub mod app;
 pub mod clock;
+pub mod codec;
 pub mod dashboard;
 pub mod error;
 pub mod grpc;
