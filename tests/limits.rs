@@ -239,3 +239,37 @@ async fn malformed_protobuf_is_invalid_argument() {
     assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
     server.stop().await;
 }
+
+/// A spec whose worst case exceeds the server's cost limits is refused at
+/// submission with the field, the estimate and the flag, over REST and gRPC;
+/// a sweep names the child.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn costly_specs_are_refused_at_submission() {
+    let limits = sweep::engine::cost::CostLimits { run_agent_steps: 50_000_000, ..Default::default() };
+    let settings = sweep::service::JobSettings { cost_limits: limits, ..test_settings(0) };
+    let server = start_with("cost", settings).await;
+    let url = format!("{}/v1/experiments", server.http);
+    // 100 000 updates x 6 estimates x 100 steps = 6e7 agent-steps.
+    let big = r#"{"map": "thesis-3x3", "runs": 1, "optimizer": {"max_updates": 100000}}"#;
+    let (status, body, _) = post(&url, big).await;
+    assert_eq!(status, 400, "{body}");
+    assert_eq!(body["error"]["field"], "optimizer.max_updates", "{body}");
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(message.contains("--max-run-agent-steps") && message.contains("60"), "{message}");
+    let (status, body, _) = post(&url, r#"{"map": "thesis-3x3", "runs": 1, "optimizer": {"max_updates": 1000}}"#).await;
+    assert_eq!(status, 201, "{body}");
+
+    let sweep = r#"{"map": "thesis-3x3", "runs": 1, "sweep": {"grid": {"optimizer.max_updates": [1000, 100000]}}}"#;
+    let (status, body, _) = post(&format!("{}/v1/sweeps", server.http), sweep).await;
+    assert_eq!(status, 400, "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().starts_with("sweep child 1:"), "{body}");
+
+    let mut grpc = server.experiments().await;
+    let status = grpc
+        .create_experiment(pb::CreateExperimentRequest { spec_json: big.into(), ..Default::default() })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("optimizer.max_updates"), "{}", status.message());
+    server.stop().await;
+}

@@ -3,6 +3,7 @@
 
 mod bench;
 mod client;
+mod net;
 mod serve;
 mod table;
 
@@ -112,7 +113,7 @@ enum Command {
         compute: Compute,
     },
     /// Run the service: REST + gRPC, durable queue, worker pool.
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
     /// Submit a spec to a running server.
     Submit {
         spec: PathBuf,
@@ -189,7 +190,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             BenchCommand::Submit { clients, count, server } => bench::submit(&server, clients.max(1), count)?,
         }),
-        Command::Serve(args) => serve::run(args),
+        Command::Serve(args) => serve::run(*args),
         Command::Submit { spec, remote } => client::submit(&remote.server, &spec, remote.json),
         Command::Status { id, state, remote } => client::status(&remote.server, id, state, remote.json),
         Command::Watch { id, remote } => client::watch(&remote.server, id, remote.json),

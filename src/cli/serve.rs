@@ -7,6 +7,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 
+use crate::engine::cost::CostLimits;
 use crate::service::store::Store;
 use crate::service::{App, JobSettings, serve};
 
@@ -59,11 +60,26 @@ pub struct ServeArgs {
     /// Bound on the memory of Act's cached sensor tables, in MiB.
     #[arg(long, env = "SWEEP_SENSOR_CACHE_MIB", default_value_t = 64)]
     pub sensor_cache_mib: usize,
+    /// Most agent-steps one run may simulate in the worst case (all updates,
+    /// every line-search trial, the full evaluation); larger specs are
+    /// refused at submission.
+    #[arg(long, env = "SWEEP_MAX_RUN_AGENT_STEPS", default_value_t = 20_000_000_000)]
+    pub max_run_agent_steps: u64,
+    /// Largest record of one gradient estimate a spec may ask for, in MiB.
+    #[arg(long, env = "SWEEP_MAX_RECORD_MIB", default_value_t = 1024)]
+    pub max_record_mib: u64,
+    /// Most database space one experiment may take (checkpoints, curves,
+    /// policies of all its runs), in MiB.
+    #[arg(long, env = "SWEEP_MAX_STORED_MIB", default_value_t = 2048)]
+    pub max_stored_mib: u64,
     /// Time allowed for checkpointing and draining on SIGTERM.
     #[arg(long, env = "SWEEP_GRACE_SECONDS", default_value_t = 20.0)]
     pub grace_seconds: f64,
     #[arg(long, env = "SWEEP_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub net: super::net::NetArgs,
     /// Print the effective configuration as JSON and exit.
     #[arg(long, env = "SWEEP_PRINT_CONFIG")]
     pub print_config: bool,
@@ -102,6 +118,15 @@ impl ServeArgs {
         if !(1..=65_536).contains(&self.sensor_cache_mib) {
             bail!("--sensor-cache-mib {}: must be between 1 and 65536", self.sensor_cache_mib);
         }
+        if self.max_run_agent_steps == 0 {
+            bail!("--max-run-agent-steps 0: must be at least 1");
+        }
+        if !(1..=1024).contains(&self.max_record_mib) {
+            bail!("--max-record-mib {}: must be between 1 and 1024", self.max_record_mib);
+        }
+        if !(1..=1 << 30).contains(&self.max_stored_mib) {
+            bail!("--max-stored-mib {}: must be between 1 and 2^30", self.max_stored_mib);
+        }
         Ok(JobSettings {
             workers,
             lease: Duration::from_secs_f64(self.lease_seconds),
@@ -112,6 +137,11 @@ impl ServeArgs {
             max_queued_runs: self.max_queued_runs,
             act_max_side: self.act_max_side,
             sensor_cache_bytes: self.sensor_cache_mib << 20,
+            cost_limits: CostLimits {
+                run_agent_steps: self.max_run_agent_steps,
+                record_bytes: self.max_record_mib << 20,
+                stored_bytes: self.max_stored_mib << 20,
+            },
         })
     }
 }
@@ -149,6 +179,7 @@ async fn signals() {
 
 pub fn run(args: ServeArgs) -> Result<()> {
     let settings = args.settings()?;
+    let net = args.net.settings()?;
     if args.print_config {
         let mut doc = serde_json::to_value(&args)?;
         doc["workers"] = settings.workers.into();
@@ -160,7 +191,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let grace = Duration::from_secs_f64(args.grace_seconds);
     let result = runtime.block_on(async {
         let store = Store::open(&args.db).await?;
-        let app = App::new(store, settings);
+        let app = App::with_net(store, settings, net);
         let http = tokio::net::TcpListener::bind(args.http).await.with_context(|| format!("binding REST to {}", args.http))?;
         let grpc = tokio::net::TcpListener::bind(args.grpc).await.with_context(|| format!("binding gRPC to {}", args.grpc))?;
         tracing::info!(http = %http.local_addr()?, grpc = %grpc.local_addr()?, db = %args.db, workers = app.settings.workers, "sweep serving");

@@ -17,6 +17,7 @@
 
 pub mod batch;
 pub mod conj;
+pub mod cost;
 pub mod env;
 pub mod eval;
 pub mod experiment;

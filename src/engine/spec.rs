@@ -179,9 +179,9 @@ pub const MAX_AGENTS: usize = 8;
 /// Upper bound on one gradient estimate's record (keeps a spec from asking
 /// the server for tens of GB).
 pub const MAX_RECORD_BYTES: usize = 1 << 30;
-/// Upper bound on the agent-steps one run's evaluation may take.
 /// Longest wall-time budget a spec may ask for (30 days).
 pub const MAX_WALL_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
+/// Upper bound on the agent-steps one run's evaluation may take.
 pub const MAX_EVALUATION_AGENT_STEPS: usize = 2_000_000_000;
 
 fn size_class(map: &Map) -> usize {

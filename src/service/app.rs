@@ -11,10 +11,13 @@ use tokio::sync::{Notify, broadcast};
 
 pub use super::act::{ActInput, ActOutput, LoadedPolicy};
 use super::act::{SensorCache, act};
+use super::conn::{ConnCounters, ConnLimits};
 use super::error::{Result, ServiceError, short};
 use super::metrics::Metrics;
 use super::store::{Admission, ExperimentRow, Idempotency, State, Store, SweepRow, sha256_hex};
+use super::tls::TlsFiles;
 use crate::engine::conj::CurvePoint;
+use crate::engine::cost::CostLimits;
 use crate::engine::policy::Policy;
 use crate::engine::spec::Experiment;
 
@@ -37,6 +40,8 @@ pub struct JobSettings {
     pub act_max_side: usize,
     /// Bound on the bytes of cached sensor tables.
     pub sensor_cache_bytes: usize,
+    /// What one submitted experiment may cost at most (checked at submission).
+    pub cost_limits: CostLimits,
 }
 
 impl Default for JobSettings {
@@ -51,8 +56,17 @@ impl Default for JobSettings {
             max_queued_runs: 10_000,
             act_max_side: 32,
             sensor_cache_bytes: 64 << 20,
+            cost_limits: CostLimits::default(),
         }
     }
+}
+
+/// How the two ports talk to the network (validated at start-up).
+#[derive(Clone, Debug, Default)]
+pub struct NetSettings {
+    pub limits: ConnLimits,
+    /// TLS on both ports when set.
+    pub tls: Option<TlsFiles>,
 }
 
 /// Something happened to an experiment (watchers re-read it).
@@ -67,6 +81,9 @@ pub struct Event {
 pub struct App {
     pub store: Store,
     pub settings: JobSettings,
+    pub net: NetSettings,
+    /// Open and refused connections of the HTTP and the gRPC port.
+    pub connections: [Arc<ConnCounters>; 2],
     pub metrics: Metrics,
     /// Progress of experiments, for WatchExperiment and the SSE feed.
     pub events: broadcast::Sender<Event>,
@@ -112,8 +129,14 @@ fn valid_channel(name: &str) -> bool {
 
 impl App {
     pub fn new(store: Store, settings: JobSettings) -> Arc<App> {
+        App::with_net(store, settings, NetSettings::default())
+    }
+
+    pub fn with_net(store: Store, settings: JobSettings, net: NetSettings) -> Arc<App> {
         Arc::new(App {
             store,
+            net,
+            connections: Default::default(),
             sensors: SensorCache::new(settings.sensor_cache_bytes),
             settings,
             metrics: Metrics::default(),
@@ -152,6 +175,12 @@ impl App {
 
     pub fn notify(&self, experiment_id: &str, run: Option<usize>, point: Option<CurvePoint>) {
         let _ = self.events.send(Event { experiment_id: experiment_id.to_string(), run, point });
+    }
+
+    /// Refuses an experiment whose worst case exceeds the server's limits.
+    fn admit_cost(&self, experiment: &Experiment) -> Result<()> {
+        let cost = experiment.cost(self.settings.checkpoints_kept.max(0) as u64);
+        Ok(self.settings.cost_limits.check(&cost)?)
     }
 
     fn admission(&self) -> Admission {
@@ -206,6 +235,7 @@ impl App {
             ));
         }
         let experiment = Experiment::from_json(&doc.to_string())?;
+        self.admit_cost(&experiment)?;
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
         let (row, created) = self
             .store
@@ -244,6 +274,14 @@ impl App {
             ServiceError::invalid("sweep", "sweep: is required here, e.g. {\"grid\": {\"beta\": [0.9, 0.95]}}")
         })?;
         let experiments: Vec<Experiment> = children.into_iter().map(|c| c.experiment).collect();
+        for (i, e) in experiments.iter().enumerate() {
+            self.admit_cost(e).map_err(|err| match err {
+                ServiceError::InvalidArgument { field, message } => {
+                    ServiceError::InvalidArgument { field, message: format!("sweep child {i}: {message}") }
+                }
+                other => other,
+            })?;
+        }
         let name = doc.get("name").and_then(Value::as_str);
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
         let (row, created) =

@@ -31,6 +31,18 @@ pub enum ServiceError {
     /// A server limit (queue length, rate) refuses the request for now.
     #[error("{message}")]
     ResourceExhausted { message: String, retry_after_seconds: u64 },
+    /// No credentials, or ones the server does not know (or has revoked).
+    #[error("{0}")]
+    Unauthenticated(String),
+    /// Known credentials whose role or channels do not allow the request.
+    #[error("{0}")]
+    PermissionDenied(String),
+    /// The client took longer than the server allows to send its request.
+    #[error("the request was not received within {seconds} s")]
+    RequestTimeout { seconds: u64 },
+    /// A JSON endpoint called with another content type.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
     #[error("internal error")]
     Internal(#[source] anyhow::Error),
 }
@@ -50,6 +62,10 @@ impl ServiceError {
             ServiceError::PayloadTooLarge { .. } => "payload_too_large",
             ServiceError::Unavailable | ServiceError::StorageUnavailable(_) => "unavailable",
             ServiceError::ResourceExhausted { .. } => "resource_exhausted",
+            ServiceError::Unauthenticated(_) => "unauthenticated",
+            ServiceError::PermissionDenied(_) => "permission_denied",
+            ServiceError::RequestTimeout { .. } => "request_timeout",
+            ServiceError::UnsupportedMediaType(_) => "unsupported_media_type",
             ServiceError::Internal(_) => "internal",
         }
     }
@@ -63,6 +79,10 @@ impl ServiceError {
             | ServiceError::Unavailable
             | ServiceError::StorageUnavailable(_)
             | ServiceError::ResourceExhausted { .. }
+            | ServiceError::Unauthenticated(_)
+            | ServiceError::PermissionDenied(_)
+            | ServiceError::RequestTimeout { .. }
+            | ServiceError::UnsupportedMediaType(_)
             | ServiceError::Internal(_) => None,
         }
     }
@@ -77,6 +97,10 @@ impl ServiceError {
             | ServiceError::FailedPrecondition(_)
             | ServiceError::PayloadTooLarge { .. }
             | ServiceError::Unavailable
+            | ServiceError::Unauthenticated(_)
+            | ServiceError::PermissionDenied(_)
+            | ServiceError::RequestTimeout { .. }
+            | ServiceError::UnsupportedMediaType(_)
             | ServiceError::Internal(_) => None,
         }
     }
@@ -124,12 +148,26 @@ impl IntoResponse for ServiceError {
             ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::Unavailable | ServiceError::StorageUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::ResourceExhausted { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ServiceError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
+            ServiceError::PermissionDenied(_) => StatusCode::FORBIDDEN,
+            ServiceError::RequestTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
+            ServiceError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         let body = json!({ "error": { "code": self.code(), "message": self.to_string(), "field": self.field() } });
         let mut response = (status, Json(body)).into_response();
         if let Some(seconds) = self.retry_after() {
             response.headers_mut().insert(axum::http::header::RETRY_AFTER, seconds.into());
+        }
+        if matches!(self, ServiceError::Unauthenticated(_)) {
+            response
+                .headers_mut()
+                .insert(axum::http::header::WWW_AUTHENTICATE, axum::http::HeaderValue::from_static("Bearer"));
+        }
+        if matches!(self, ServiceError::RequestTimeout { .. }) {
+            response
+                .headers_mut()
+                .insert(axum::http::header::CONNECTION, axum::http::HeaderValue::from_static("close"));
         }
         response
     }
@@ -152,6 +190,10 @@ impl From<ServiceError> for tonic::Status {
                 }
                 status
             }
+            ServiceError::Unauthenticated(_) => tonic::Status::unauthenticated(message),
+            ServiceError::PermissionDenied(_) => tonic::Status::permission_denied(message),
+            ServiceError::RequestTimeout { .. } => tonic::Status::deadline_exceeded(message),
+            ServiceError::UnsupportedMediaType(_) => tonic::Status::invalid_argument(message),
             ServiceError::Internal(_) => tonic::Status::internal(message),
         }
     }

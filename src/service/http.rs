@@ -48,6 +48,28 @@ pub fn router(app: Arc<App>) -> Router {
         .with_state(app)
 }
 
+/// Reads every request body in full before its handler runs, within the
+/// port's body timeout (408) and the size limit (413): a client that sends
+/// slowly cannot hold a handler, and handlers see a complete body.
+pub async fn read_body_in_time(
+    State(limits): State<super::conn::ConnLimits>,
+    request: Request,
+    next: axum::middleware::Next,
+) -> Response {
+    use axum::http::Method;
+    if matches!(*request.method(), Method::GET | Method::HEAD | Method::OPTIONS) {
+        return next.run(request).await;
+    }
+    let (parts, body) = request.into_parts();
+    let seconds = limits.body_timeout.as_secs().max(1);
+    let bytes = match tokio::time::timeout(limits.body_timeout, to_bytes(body, MAX_BODY_BYTES)).await {
+        Err(_) => return ServiceError::RequestTimeout { seconds }.into_response(),
+        Ok(Err(_)) => return ServiceError::PayloadTooLarge { limit: MAX_BODY_BYTES }.into_response(),
+        Ok(Ok(bytes)) => bytes,
+    };
+    next.run(Request::from_parts(parts, Body::from(bytes))).await
+}
+
 /// Reads the body with a size limit, answering 413 in the JSON error form.
 async fn body_text(body: Body) -> Result<String> {
     let bytes =
@@ -211,6 +233,9 @@ async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
         store_writable: app.store.writable(),
         store_write_failures: app.store.write_failures(),
         sensor_cache_bytes: app.sensors.bytes(),
+        connections: app.connections.each_ref().map(|c| {
+            (c.open.load(std::sync::atomic::Ordering::Relaxed), c.refused.load(std::sync::atomic::Ordering::Relaxed))
+        }),
     };
     let text = app.metrics.render(&states, app.store.queued_runs().await?, running, &gauges);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())

@@ -12,6 +12,8 @@ pub struct Gauges {
     pub store_writable: bool,
     pub store_write_failures: u64,
     pub sensor_cache_bytes: usize,
+    /// (open, refused) connections of the HTTP and the gRPC port.
+    pub connections: [(u64, u64); 2],
 }
 
 #[derive(Default)]
@@ -80,6 +82,20 @@ impl Metrics {
             ("sweep_policy_updates_total", "Policy updates, every optimizer.", get(&self.policy_updates)),
         ] {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
+        }
+        let _ = writeln!(
+            out,
+            "# HELP sweep_connections_open Open connections by port.\n# TYPE sweep_connections_open gauge"
+        );
+        for (port, (open, _)) in ["http", "grpc"].iter().zip(gauges.connections) {
+            let _ = writeln!(out, "sweep_connections_open{{port=\"{port}\"}} {open}");
+        }
+        let _ = writeln!(
+            out,
+            "# HELP sweep_connections_refused_total Connections closed at once because the port had --max-connections open.\n# TYPE sweep_connections_refused_total counter"
+        );
+        for (port, (_, refused)) in ["http", "grpc"].iter().zip(gauges.connections) {
+            let _ = writeln!(out, "sweep_connections_refused_total{{port=\"{port}\"}} {refused}");
         }
         let _ = writeln!(out, "# HELP sweep_act_seconds Act latency.\n# TYPE sweep_act_seconds histogram");
         for (bound, bucket) in ACT_BUCKETS.iter().zip(&self.act_buckets) {

@@ -8,6 +8,7 @@ pub mod act;
 pub mod app;
 pub mod clock;
 pub mod codec;
+pub mod conn;
 pub mod dashboard;
 pub mod error;
 pub mod grpc;
@@ -15,6 +16,7 @@ pub mod http;
 pub mod live;
 pub mod metrics;
 pub mod store;
+pub mod tls;
 pub mod worker;
 
 use std::future::Future;
@@ -25,10 +27,9 @@ use std::time::Duration;
 use anyhow::Context;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::wrappers::TcpListenerStream;
 use tracing::info;
 
-pub use app::{App, JobSettings};
+pub use app::{App, JobSettings, NetSettings};
 use grpc::pb::experiment_service_server::ExperimentServiceServer;
 use grpc::pb::policy_service_server::PolicyServiceServer;
 
@@ -75,32 +76,17 @@ pub async fn serve(
         .build_v1()
         .context("building gRPC reflection")?;
 
-    let mut http_stop = stop_rx.clone();
-    // TCP_NODELAY on every accepted connection of both ports: small
-    // request/response pairs must not wait for Nagle's algorithm.
-    let http_listener = axum::serve::ListenerExt::tap_io(http_listener, |tcp| {
-        let _ = tcp.set_nodelay(true);
-    });
-    let grpc_incoming = tokio_stream::StreamExt::map(TcpListenerStream::new(grpc_listener), |tcp| {
-        if let Ok(tcp) = &tcp {
-            let _ = tcp.set_nodelay(true);
+    let net = app.net.clone();
+    let (http_tls, grpc_tls) = match &net.tls {
+        Some(files) => {
+            (Some(tls::acceptor(files, conn::Protocol::Http)?), Some(tls::acceptor(files, conn::Protocol::Grpc)?))
         }
-        tcp
-    });
-    let http =
-        axum::serve(http_listener, http::router(app.clone()).layer(tower_http::trace::TraceLayer::new_for_http()))
-            .with_graceful_shutdown(async move {
-                let _ = http_stop.wait_for(|s| *s).await;
-            });
-    let mut grpc_stop = stop_rx.clone();
-    let grpc = tonic::transport::Server::builder()
-        // Bounds per connection: concurrent streams, and a dead peer is
-        // noticed by keepalive pings instead of holding a stream forever.
-        .concurrency_limit_per_connection(256)
-        .http2_keepalive_interval(Some(Duration::from_secs(30)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
-        .trace_fn(|req| tracing::info_span!("grpc", path = %req.uri().path()))
-        .add_service(health_service)
+        None => (None, None),
+    };
+    let http_router = http::router(app.clone())
+        .layer(axum::middleware::from_fn_with_state(net.limits, http::read_body_in_time))
+        .layer(tower_http::trace::TraceLayer::new_for_http());
+    let grpc_router = tonic::service::Routes::new(health_service)
         .add_service(reflection)
         // Message caps equal REST's body limit.
         .add_service(
@@ -109,11 +95,29 @@ pub async fn serve(
         .add_service(
             PolicyServiceServer::new(grpc::Api { app: app.clone() }).max_decoding_message_size(app::MAX_BODY_BYTES),
         )
-        .serve_with_incoming_shutdown(grpc_incoming, async move {
-            let _ = grpc_stop.wait_for(|s| *s).await;
-        });
-    let http_task = tokio::spawn(async move { http.await });
-    let grpc_task = tokio::spawn(grpc);
+        .prepare()
+        .into_axum_router()
+        // A stalled request stream ends; server streams are not affected.
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(net.limits.body_timeout))
+        .layer(tower_http::trace::TraceLayer::new_for_grpc());
+    let http_task = tokio::spawn(conn::serve_port(
+        http_listener,
+        http_router,
+        conn::Protocol::Http,
+        net.limits,
+        http_tls,
+        app.connections[0].clone(),
+        stop_rx.clone(),
+    ));
+    let grpc_task = tokio::spawn(conn::serve_port(
+        grpc_listener,
+        grpc_router,
+        conn::Protocol::Grpc,
+        net.limits,
+        grpc_tls,
+        app.connections[1].clone(),
+        stop_rx.clone(),
+    ));
 
     shutdown.await;
     info!("shutting down: no new claims, checkpointing running runs");

@@ -49,9 +49,13 @@ pub async fn start(tag: &str, workers: usize) -> TestServer {
 }
 
 pub async fn start_with(tag: &str, settings: JobSettings) -> TestServer {
+    start_with_net(tag, settings, sweep::service::NetSettings::default()).await
+}
+
+pub async fn start_with_net(tag: &str, settings: JobSettings, net: sweep::service::NetSettings) -> TestServer {
     let db = temp_db(tag);
     let store = Store::open(db.to_str().unwrap()).await.unwrap();
-    let app = App::new(store, settings);
+    let app = App::with_net(store, settings, net);
     let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let (http_addr, grpc_addr) = (http.local_addr().unwrap(), grpc.local_addr().unwrap());

@@ -1,0 +1,354 @@
+//! Both ports accept connections here: a cap on open connections, optional
+//! TLS (client certificates included), header and idle timeouts, and a drain
+//! on shutdown. Each connection is served by hyper with the port's router;
+//! requests carry a [`Peer`] extension (address, TLS client identity).
+
+use std::io;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
+
+use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{Semaphore, watch};
+use tokio_rustls::TlsAcceptor;
+use tower::ServiceExt;
+use tracing::debug;
+
+/// Bounds of one port's connections.
+#[derive(Clone, Copy, Debug)]
+pub struct ConnLimits {
+    /// Open connections at most; further ones are closed at once.
+    pub max_connections: usize,
+    /// Time for a TLS handshake, and for an HTTP/1 request's headers.
+    pub header_timeout: Duration,
+    /// A connection with no bytes read or written for this long is closed.
+    pub idle_timeout: Duration,
+    /// Time for a whole request body to arrive.
+    pub body_timeout: Duration,
+}
+
+impl Default for ConnLimits {
+    fn default() -> Self {
+        ConnLimits {
+            max_connections: 1024,
+            header_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(300),
+            body_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// Who is on the other end of a request's connection.
+#[derive(Clone, Debug)]
+pub struct Peer {
+    pub addr: SocketAddr,
+    /// The common name of the client certificate verified by mutual TLS.
+    pub client_name: Option<String>,
+}
+
+/// Connections of one port, for the metrics.
+#[derive(Debug, Default)]
+pub struct ConnCounters {
+    pub open: AtomicU64,
+    pub refused: AtomicU64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Protocol {
+    /// HTTP/1.1 and HTTP/2 (REST, dashboard).
+    Http,
+    /// HTTP/2 only (gRPC).
+    Grpc,
+}
+
+/// Accepts and serves connections until `stop` turns true, then asks every
+/// open connection to finish and waits for them.
+pub async fn serve_port(
+    listener: TcpListener,
+    router: axum::Router,
+    protocol: Protocol,
+    limits: ConnLimits,
+    tls: Option<TlsAcceptor>,
+    counters: Arc<ConnCounters>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let slots = Arc::new(Semaphore::new(limits.max_connections));
+    loop {
+        let (tcp, addr) = tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok(pair) => pair,
+                Err(e) => {
+                    // Out of file descriptors and the like: back off, go on.
+                    debug!(error = %e, "accept failed");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            _ = stopped(&mut stop) => break,
+        };
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            counters.refused.fetch_add(1, Ordering::Relaxed);
+            drop(tcp);
+            continue;
+        };
+        // Small request/response pairs must not wait for Nagle's algorithm.
+        let _ = tcp.set_nodelay(true);
+        let (router, tls, counters, stop) = (router.clone(), tls.clone(), counters.clone(), stop.clone());
+        tokio::spawn(async move {
+            counters.open.fetch_add(1, Ordering::Relaxed);
+            serve_connection(tcp, addr, router, protocol, limits, tls, stop).await;
+            counters.open.fetch_sub(1, Ordering::Relaxed);
+            drop(slot);
+        });
+    }
+    // Every slot back means every connection has ended.
+    let _ = slots.acquire_many(limits.max_connections as u32).await;
+}
+
+async fn serve_connection(
+    tcp: TcpStream,
+    addr: SocketAddr,
+    router: axum::Router,
+    protocol: Protocol,
+    limits: ConnLimits,
+    tls: Option<TlsAcceptor>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let (stream, client_name) = match tls {
+        None => (Stream::Plain(tcp), None),
+        Some(acceptor) => match tokio::time::timeout(limits.header_timeout, acceptor.accept(tcp)).await {
+            Ok(Ok(tls)) => {
+                let name = tls.get_ref().1.peer_certificates().and_then(|c| c.first()).and_then(|c| common_name(c));
+                (Stream::Tls(Box::new(tls)), name)
+            }
+            Ok(Err(e)) => {
+                debug!(%addr, error = %e, "TLS handshake failed");
+                return;
+            }
+            Err(_) => {
+                debug!(%addr, "TLS handshake timed out");
+                return;
+            }
+        },
+    };
+    let activity = Arc::new(Activity::new());
+    let io = TokioIo::new(Tracked { inner: stream, activity: activity.clone() });
+    let peer = Peer { addr, client_name };
+    let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+        req.extensions_mut().insert(peer.clone());
+        router.clone().oneshot(req)
+    });
+    let mut builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new());
+    if protocol == Protocol::Grpc {
+        builder = builder.http2_only();
+    }
+    builder.http1().timer(TokioTimer::new()).header_read_timeout(limits.header_timeout);
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        // Bounds per connection: concurrent streams, and a dead peer is
+        // noticed by keepalive pings instead of holding a stream forever.
+        .max_concurrent_streams(256)
+        .keep_alive_interval(Duration::from_secs(30))
+        .keep_alive_timeout(Duration::from_secs(10));
+    let conn = builder.serve_connection_with_upgrades(io, service);
+    tokio::pin!(conn);
+    let mut closing = false;
+    loop {
+        tokio::select! {
+            result = conn.as_mut() => {
+                if let Err(e) = result {
+                    debug!(%addr, error = %e, "connection ended with an error");
+                }
+                break;
+            }
+            _ = activity.idle_for(limits.idle_timeout), if !closing => {
+                debug!(%addr, "closing an idle connection");
+                closing = true;
+                conn.as_mut().graceful_shutdown();
+            }
+            _ = stopped(&mut stop), if !closing => {
+                closing = true;
+                conn.as_mut().graceful_shutdown();
+            }
+        }
+    }
+}
+
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+/// When bytes last moved on a connection.
+struct Activity {
+    epoch: Instant,
+    last_millis: AtomicU64,
+}
+
+impl Activity {
+    fn new() -> Activity {
+        Activity { epoch: Instant::now(), last_millis: AtomicU64::new(0) }
+    }
+
+    fn touch(&self) {
+        self.last_millis.store(self.epoch.elapsed().as_millis() as u64, Ordering::Relaxed);
+    }
+
+    /// Resolves once nothing has moved for `limit`.
+    async fn idle_for(&self, limit: Duration) {
+        loop {
+            let last = self.epoch + Duration::from_millis(self.last_millis.load(Ordering::Relaxed));
+            let deadline = last + limit;
+            if Instant::now() >= deadline {
+                return;
+            }
+            tokio::time::sleep_until(deadline.into()).await;
+        }
+    }
+}
+
+enum Stream {
+    Plain(TcpStream),
+    Tls(Box<tokio_rustls::server::TlsStream<TcpStream>>),
+}
+
+/// A stream that records when it last read or wrote a byte.
+struct Tracked {
+    inner: Stream,
+    activity: Arc<Activity>,
+}
+
+impl AsyncRead for Tracked {
+    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
+        let before = buf.filled().len();
+        let this = &mut *self;
+        let result = match &mut this.inner {
+            Stream::Plain(s) => Pin::new(s).poll_read(cx, buf),
+            Stream::Tls(s) => Pin::new(s.as_mut()).poll_read(cx, buf),
+        };
+        if buf.filled().len() > before {
+            this.activity.touch();
+        }
+        result
+    }
+}
+
+impl AsyncWrite for Tracked {
+    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, data: &[u8]) -> Poll<io::Result<usize>> {
+        let this = &mut *self;
+        let result = match &mut this.inner {
+            Stream::Plain(s) => Pin::new(s).poll_write(cx, data),
+            Stream::Tls(s) => Pin::new(s.as_mut()).poll_write(cx, data),
+        };
+        if matches!(result, Poll::Ready(Ok(n)) if n > 0) {
+            this.activity.touch();
+        }
+        result
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        match &mut self.inner {
+            Stream::Plain(s) => Pin::new(s).poll_flush(cx),
+            Stream::Tls(s) => Pin::new(s.as_mut()).poll_flush(cx),
+        }
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        match &mut self.inner {
+            Stream::Plain(s) => Pin::new(s).poll_shutdown(cx),
+            Stream::Tls(s) => Pin::new(s.as_mut()).poll_shutdown(cx),
+        }
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[io::IoSlice<'_>],
+    ) -> Poll<io::Result<usize>> {
+        let this = &mut *self;
+        let result = match &mut this.inner {
+            Stream::Plain(s) => Pin::new(s).poll_write_vectored(cx, bufs),
+            Stream::Tls(s) => Pin::new(s.as_mut()).poll_write_vectored(cx, bufs),
+        };
+        if matches!(result, Poll::Ready(Ok(n)) if n > 0) {
+            this.activity.touch();
+        }
+        result
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        match &self.inner {
+            Stream::Plain(s) => s.is_write_vectored(),
+            Stream::Tls(s) => s.is_write_vectored(),
+        }
+    }
+}
+
+/// The subject's common name (OID 2.5.4.3) of a DER certificate that TLS
+/// has already verified; `None` if it has none or is not a UTF-8 string.
+pub fn common_name(der: &[u8]) -> Option<String> {
+    let (_, cert, _) = tlv(der)?;
+    let (_, mut tbs, _) = tlv(cert)?;
+    // version [0] is optional; then serial, signature, issuer, validity.
+    if tbs.first() == Some(&0xA0) {
+        tbs = tlv(tbs)?.2;
+    }
+    for _ in 0..4 {
+        tbs = tlv(tbs)?.2;
+    }
+    let (_, mut subject, _) = tlv(tbs)?;
+    const CN: &[u8] = &[0x55, 0x04, 0x03];
+    while !subject.is_empty() {
+        let (_, mut rdn, rest) = tlv(subject)?;
+        subject = rest;
+        while !rdn.is_empty() {
+            let (_, attribute, rest) = tlv(rdn)?;
+            rdn = rest;
+            let (tag, oid, value) = tlv(attribute)?;
+            if tag == 0x06 && oid == CN {
+                let (_, text, _) = tlv(value)?;
+                return String::from_utf8(text.to_vec()).ok();
+            }
+        }
+    }
+    None
+}
+
+/// One DER element: (tag, contents, what follows). Single-byte tags only,
+/// which is all a certificate's outer structure and names use.
+fn tlv(input: &[u8]) -> Option<(u8, &[u8], &[u8])> {
+    let (&tag, rest) = input.split_first()?;
+    let (&first, rest) = rest.split_first()?;
+    let (len, rest) = if first < 0x80 {
+        (first as usize, rest)
+    } else {
+        let n = (first & 0x7f) as usize;
+        if n == 0 || n > 4 || rest.len() < n {
+            return None;
+        }
+        let len = rest[..n].iter().fold(0usize, |acc, b| (acc << 8) | *b as usize);
+        (len, &rest[n..])
+    };
+    (rest.len() >= len).then(|| (tag, &rest[..len], &rest[len..]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tlv;
+
+    #[test]
+    fn der_lengths_short_and_long() {
+        assert_eq!(tlv(&[0x04, 0x02, 1, 2, 9]), Some((0x04, &[1u8, 2][..], &[9u8][..])));
+        let mut long = vec![0x04, 0x81, 200];
+        long.extend(std::iter::repeat_n(7, 200));
+        assert_eq!(tlv(&long).map(|(_, c, r)| (c.len(), r.len())), Some((200, 0)));
+        assert_eq!(tlv(&[0x04, 0x05, 1]), None, "truncated");
+        assert_eq!(tlv(&[0x04, 0x85, 1, 1, 1, 1, 1]), None, "length of 5 bytes");
+        assert_eq!(tlv(&[]), None);
+    }
+}
