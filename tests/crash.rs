@@ -103,6 +103,31 @@ fn sigterm_checkpoints_and_exits_promptly() {
     again.child.wait().unwrap();
 }
 
+/// SIGTERM inside one long policy update (an estimate of 10^6 agent-steps,
+/// several seconds each): the training thread notices its stop flag, the
+/// update is rolled back and the process exits at once.
+#[test]
+fn sigterm_inside_a_long_update_exits_within_two_seconds() {
+    let db = common::temp_db("term-long");
+    let db = db.to_str().unwrap();
+    let spec = r#"{"map": "thesis-8x8", "runs": 1, "steps_per_estimate": 1000000, "optimizer": {"max_updates": 3}}"#;
+    let mut server = start(db, &[]);
+    let id = post(&format!("{}/v1/experiments", server.http), spec)["id"].as_str().unwrap().to_string();
+    wait_for(&server, &id, "running", |e| e["state"] == "running");
+    // Well inside the first update: its first estimate alone takes longer.
+    std::thread::sleep(Duration::from_millis(1500));
+    let before = get(&format!("{}/v1/experiments/{id}", server.http));
+    assert_eq!(before["updates_done"].as_u64(), Some(0), "{before}");
+    let started = Instant::now();
+    let pid = server.child.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let status = server.child.wait().unwrap();
+    let took = started.elapsed();
+    assert!(status.success(), "{status:?}");
+    println!("SIGTERM inside an update: exited after {took:?}");
+    assert!(took < Duration::from_secs(2), "took {took:?}");
+}
+
 /// The final parameters of every run of `spec` trained uninterrupted.
 fn uninterrupted_shas(spec: &str) -> Vec<String> {
     let exp = Experiment::from_json(spec).unwrap();

@@ -42,8 +42,18 @@ async fn gather(tasks: Vec<tokio::task::JoinHandle<ClientResult>>) -> Result<Cli
 }
 
 /// N concurrent gRPC clients (one HTTP/2 connection each) calling Act with
-/// the policy's own training map for `seconds`.
-pub fn act(server: &str, channel: &str, clients: usize, seconds: f64) -> Result<serde_json::Value> {
+/// the policy's own training map for `seconds`; meanwhile `flood` more
+/// clients ask with a new grid size each time (2x2 up to `flood_side`
+/// square, in turn), which the server must build sensor tables for. Only
+/// the first N clients' latencies are reported.
+pub fn act(
+    server: &str,
+    channel: &str,
+    clients: usize,
+    seconds: f64,
+    flood: usize,
+    flood_side: usize,
+) -> Result<serde_json::Value> {
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async {
         let endpoint = tonic::transport::Endpoint::from_shared(server.to_string())?;
@@ -85,8 +95,40 @@ pub fn act(server: &str, channel: &str, clients: usize, seconds: f64) -> Result<
                 (lat, errors)
             }));
         }
+        let mut flooders = Vec::new();
+        let sides = flood_side.max(2) - 1;
+        for f in 0..flood {
+            let channel = endpoint.connect().await?;
+            let mut req = request.clone();
+            flooders.push(tokio::spawn(async move {
+                let mut client = PolicyServiceClient::new(channel);
+                let (mut sent, mut errors) = (0usize, 0usize);
+                let mut i = f * 7919;
+                while Instant::now() < deadline {
+                    let (w, h) = (2 + i % sides, 2 + (i / sides) % sides);
+                    i += 1;
+                    req.rows = (0..h).map(|_| ".".repeat(w)).collect();
+                    req.positions = req.positions.iter().map(|_| pb::Position { x: 0, y: 0 }).collect();
+                    match client.act(req.clone()).await {
+                        Ok(_) => sent += 1,
+                        Err(_) => errors += 1,
+                    }
+                }
+                (sent, errors)
+            }));
+        }
         let (all, errors) = gather(tasks).await?;
-        Ok(report("act", clients, started.elapsed(), all, errors))
+        let mut doc = report("act", clients, started.elapsed(), all, errors);
+        if flood > 0 {
+            let (mut sent, mut refused) = (0, 0);
+            for f in flooders {
+                let (s, e) = f.await?;
+                sent += s;
+                refused += e;
+            }
+            doc["flood"] = json!({"clients": flood, "max_side": flood_side, "requests": sent, "errors": refused});
+        }
+        Ok(doc)
     })
 }
 

@@ -65,6 +65,12 @@ enum BenchCommand {
         clients: usize,
         #[arg(long, env = "SWEEP_BENCH_SECONDS", default_value_t = 10.0)]
         seconds: f64,
+        /// Extra clients asking with a new grid size every time (not measured).
+        #[arg(long, env = "SWEEP_BENCH_FLOOD", default_value_t = 0)]
+        flood: usize,
+        /// Largest grid side the flood asks for.
+        #[arg(long, env = "SWEEP_BENCH_FLOOD_SIDE", default_value_t = 32)]
+        flood_side: usize,
         #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
         server: String,
     },
@@ -185,8 +191,8 @@ pub fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Bench { what } => print_json(&match what {
-            BenchCommand::Act { channel, clients, seconds, server } => {
-                bench::act(&server, &channel, clients.max(1), seconds)?
+            BenchCommand::Act { channel, clients, seconds, flood, flood_side, server } => {
+                bench::act(&server, &channel, clients.max(1), seconds, flood, flood_side)?
             }
             BenchCommand::Submit { clients, count, server } => bench::submit(&server, clients.max(1), count)?,
         }),
