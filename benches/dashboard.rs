@@ -18,13 +18,21 @@ async fn seed(db: &str, app: &App) -> String {
     // One real submission of each kind; SQL clones them, so every row has
     // what the server itself writes (resolved spec, runs).
     let template = app
-        .submit(r#"{"name": "template", "map": "thesis-6x6", "agents": 2, "runs": 4}"#, None)
+        .submit(
+            &sweep::service::auth::Identity::open(),
+            r#"{"name": "template", "map": "thesis-6x6", "agents": 2, "runs": 4}"#,
+            None,
+        )
         .await
         .expect("template")
         .0
         .id;
     let curve_id = app
-        .submit(r#"{"name": "long curve", "map": "thesis-6x6", "runs": 10, "optimizer": {"max_updates": 10000}}"#, None)
+        .submit(
+            &sweep::service::auth::Identity::open(),
+            r#"{"name": "long curve", "map": "thesis-6x6", "runs": 10, "optimizer": {"max_updates": 10000}}"#,
+            None,
+        )
         .await
         .expect("curve experiment")
         .0

@@ -12,6 +12,7 @@ use serde_json::Value;
 async fn submit(http: &str, spec: &str) -> String {
     let created: Value = reqwest::Client::new()
         .post(format!("{http}/v1/experiments"))
+        .header("content-type", "application/json")
         .body(spec.to_string())
         .send()
         .await
@@ -68,6 +69,14 @@ async fn pages_show_the_api_numbers_and_escape_user_text() {
     server.stop().await;
 }
 
+const SMALL: &str = r#"{"map": "thesis-3x3", "runs": 1, "optimizer": {"max_updates": 5}}"#;
+
+/// The CSRF token a page's forms carry.
+fn csrf_of(page: &str) -> String {
+    let at = page.find("name=csrf value=\"").expect("a CSRF field") + "name=csrf value=\"".len();
+    page[at..].split('"').next().unwrap().to_string()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn submit_form_shows_field_errors_and_compare_lists_both() {
     let server = start("form", 2).await;
@@ -75,9 +84,13 @@ async fn submit_form_shows_field_errors_and_compare_lists_both() {
     let (status, form) = text(&format!("{}/submit", server.http)).await;
     assert_eq!(status, 200);
     assert!(form.contains("<textarea name=spec"));
+    let csrf = csrf_of(&form);
+    // Without the page's CSRF token a form post is refused.
+    let forged = client.post(format!("{}/submit", server.http)).form(&[("spec", SMALL)]).send().await.unwrap();
+    assert_eq!(forged.status().as_u16(), 403);
     let bad = client
         .post(format!("{}/submit", server.http))
-        .form(&[("spec", r#"{"map": "thesis-3x3", "beta": 7}"#)])
+        .form(&[("spec", r#"{"map": "thesis-3x3", "beta": 7}"#), ("csrf", &csrf)])
         .send()
         .await
         .unwrap();
@@ -90,7 +103,12 @@ async fn submit_form_shows_field_errors_and_compare_lists_both() {
         let spec = format!(
             r#"{{"name": "{name}", "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {{"max_updates": 20}}}}"#
         );
-        let ok = client.post(format!("{}/submit", server.http)).form(&[("spec", spec.as_str())]).send().await.unwrap();
+        let ok = client
+            .post(format!("{}/submit", server.http))
+            .form(&[("spec", spec.as_str()), ("csrf", &csrf)])
+            .send()
+            .await
+            .unwrap();
         assert_eq!(ok.status().as_u16(), 303);
         let location = ok.headers()["location"].to_str().unwrap().to_string();
         ids.push(location.trim_start_matches("/experiments/").to_string());

@@ -11,7 +11,13 @@ use sweep::service::grpc::pb;
 use tonic::Code;
 
 async fn post(url: &str, body: &str) -> (u16, Value, reqwest::header::HeaderMap) {
-    let r = reqwest::Client::new().post(url).body(body.to_string()).send().await.unwrap();
+    let r = reqwest::Client::new()
+        .post(url)
+        .header("content-type", "application/json")
+        .body(body.to_string())
+        .send()
+        .await
+        .unwrap();
     let (status, headers) = (r.status().as_u16(), r.headers().clone());
     (status, r.json().await.unwrap_or(Value::Null), headers)
 }
@@ -84,7 +90,14 @@ async fn full_queue_and_idempotency_keys() {
     let keyed = |key: &'static str, body: &'static str| {
         let url = url.clone();
         async move {
-            let r = reqwest::Client::new().post(&url).header("Idempotency-Key", key).body(body).send().await.unwrap();
+            let r = reqwest::Client::new()
+                .post(&url)
+                .header("Idempotency-Key", key)
+                .header("content-type", "application/json")
+                .body(body)
+                .send()
+                .await
+                .unwrap();
             let status = r.status().as_u16();
             (status, r.json::<Value>().await.unwrap())
         }

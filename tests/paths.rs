@@ -22,6 +22,7 @@ async fn get(url: &str) -> Value {
 async fn same_on_both_paths(server: &common::TestServer, spec: &str) -> Vec<String> {
     let created: Value = reqwest::Client::new()
         .post(format!("{}/v1/experiments", server.http))
+        .header("content-type", "application/json")
         .body(spec.to_string())
         .send()
         .await

@@ -12,7 +12,13 @@ use sweep::service::grpc::pb;
 use tonic::Code;
 
 async fn post(url: &str, body: &str) -> (u16, Value) {
-    let r = reqwest::Client::new().post(url).body(body.to_string()).send().await.unwrap();
+    let r = reqwest::Client::new()
+        .post(url)
+        .header("content-type", "application/json")
+        .body(body.to_string())
+        .send()
+        .await
+        .unwrap();
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(Value::Null))
 }

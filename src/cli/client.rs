@@ -5,18 +5,70 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
 use crate::service::grpc::pb;
 use pb::experiment_service_client::ExperimentServiceClient;
 use pb::policy_service_client::PolicyServiceClient;
 
-async fn connect(server: &str) -> Result<Channel> {
-    Channel::from_shared(server.to_string())
-        .with_context(|| format!("bad --server {server:?}"))?
+/// Where the server is and how to prove who we are.
+#[derive(Clone, Debug)]
+pub struct Target {
+    pub server: String,
+    /// Sent as `authorization: Bearer TOKEN` on every call.
+    pub token: Option<String>,
+    /// PEM CA certificate to trust for an `https://` server.
+    pub ca: Option<PathBuf>,
+}
+
+/// Adds the bearer token to every call.
+#[derive(Clone)]
+pub struct Bearer(Option<MetadataValue<Ascii>>);
+
+impl Interceptor for Bearer {
+    fn call(&mut self, mut request: tonic::Request<()>) -> std::result::Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+type Experiments = ExperimentServiceClient<InterceptedService<Channel, Bearer>>;
+type Policies = PolicyServiceClient<InterceptedService<Channel, Bearer>>;
+
+async fn connect(target: &Target) -> Result<(Channel, Bearer)> {
+    let server = &target.server;
+    let mut endpoint = Channel::from_shared(server.to_string()).with_context(|| format!("bad --server {server:?}"))?;
+    if let Some(ca) = &target.ca {
+        let pem = std::fs::read(ca).with_context(|| format!("cannot read --ca {}", ca.display()))?;
+        let tls = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(pem));
+        endpoint = endpoint.tls_config(tls).context("TLS settings")?;
+    }
+    let channel = endpoint
         .connect()
         .await
-        .with_context(|| format!("cannot reach the sweep server at {server} (is `sweep serve` running?)"))
+        .with_context(|| format!("cannot reach the sweep server at {server} (is `sweep serve` running?)"))?;
+    let bearer = match &target.token {
+        None => Bearer(None),
+        Some(t) => Bearer(Some(
+            format!("Bearer {t}").parse().map_err(|_| anyhow::anyhow!("--token: must be printable ASCII"))?,
+        )),
+    };
+    Ok((channel, bearer))
+}
+
+async fn experiments(target: &Target) -> Result<Experiments> {
+    let (channel, bearer) = connect(target).await?;
+    Ok(ExperimentServiceClient::with_interceptor(channel, bearer))
+}
+
+async fn policies(target: &Target) -> Result<Policies> {
+    let (channel, bearer) = connect(target).await?;
+    Ok(PolicyServiceClient::with_interceptor(channel, bearer))
 }
 
 fn status_error(e: tonic::Status) -> anyhow::Error {
@@ -62,7 +114,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
 }
 
-pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
+pub fn submit(target: &Target, spec: &PathBuf, json: bool) -> Result<()> {
     let text = if spec.as_os_str() == "-" {
         std::io::read_to_string(std::io::stdin())?
     } else {
@@ -73,7 +125,7 @@ pub fn submit(server: &str, spec: &PathBuf, json: bool) -> Result<()> {
     // One key per invocation: the retries below cannot submit twice.
     let request_id = format!("cli-{}-{}", std::process::id(), crate::service::clock::now_ms());
     runtime()?.block_on(async {
-        let c = ExperimentServiceClient::new(connect(server).await?);
+        let c = experiments(target).await?;
         if is_sweep {
             let req = pb::CreateSweepRequest { spec_json: text, request_id };
             let s = retry_unavailable(|| {
@@ -124,9 +176,9 @@ where
     call().await
 }
 
-pub fn status(server: &str, id: Option<String>, state: Option<String>, json: bool) -> Result<()> {
+pub fn status(target: &Target, id: Option<String>, state: Option<String>, json: bool) -> Result<()> {
     runtime()?.block_on(async {
-        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        let mut c = experiments(target).await?;
         match id {
             Some(id) => {
                 let e = c.get_experiment(pb::GetExperimentRequest { id }).await.map_err(status_error)?.into_inner();
@@ -149,9 +201,9 @@ pub fn status(server: &str, id: Option<String>, state: Option<String>, json: boo
     })
 }
 
-pub fn watch(server: &str, id: String, json: bool) -> Result<()> {
+pub fn watch(target: &Target, id: String, json: bool) -> Result<()> {
     runtime()?.block_on(async {
-        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        let mut c = experiments(target).await?;
         let mut stream =
             c.watch_experiment(pb::WatchExperimentRequest { id }).await.map_err(status_error)?.into_inner();
         let bar = ProgressBar::with_draw_target(Some(1000), ProgressDrawTarget::stderr());
@@ -179,17 +231,17 @@ pub fn watch(server: &str, id: String, json: bool) -> Result<()> {
     })
 }
 
-pub fn cancel(server: &str, id: String, json: bool) -> Result<()> {
+pub fn cancel(target: &Target, id: String, json: bool) -> Result<()> {
     runtime()?.block_on(async {
-        let mut c = ExperimentServiceClient::new(connect(server).await?);
+        let mut c = experiments(target).await?;
         let e = c.cancel_experiment(pb::CancelExperimentRequest { id }).await.map_err(status_error)?.into_inner();
         print_experiment(&e, json)
     })
 }
 
-pub fn policy(server: &str, channel: String, out: Option<PathBuf>) -> Result<()> {
+pub fn policy(target: &Target, channel: String, out: Option<PathBuf>) -> Result<()> {
     runtime()?.block_on(async {
-        let mut c = PolicyServiceClient::new(connect(server).await?);
+        let mut c = policies(target).await?;
         let target = Some(pb::get_policy_request::Target::Channel(channel));
         let p = c.get_policy(pb::GetPolicyRequest { target, version: 0 }).await.map_err(status_error)?.into_inner();
         let doc = crate::service::grpc::policy_json(&p);

@@ -6,6 +6,7 @@ mod client;
 mod net;
 mod serve;
 mod table;
+mod token;
 
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -47,11 +48,23 @@ impl Compute {
 
 #[derive(Args, Debug)]
 struct Remote {
-    /// gRPC address of the sweep server.
+    /// gRPC address of the sweep server (https:// with TLS).
     #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
     server: String,
+    /// Access token (`sweep token create`), sent as a bearer token.
+    #[arg(long, env = "SWEEP_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// PEM CA certificate that signed the server's TLS certificate.
+    #[arg(long, env = "SWEEP_CA")]
+    ca: Option<PathBuf>,
     #[arg(long, env = "SWEEP_JSON")]
     json: bool,
+}
+
+impl Remote {
+    fn target(&self) -> client::Target {
+        client::Target { server: self.server.clone(), token: self.token.clone(), ca: self.ca.clone() }
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -117,6 +130,11 @@ enum Command {
         curves: bool,
         #[command(flatten)]
         compute: Compute,
+    },
+    /// Manage access tokens in the server's database (admin's tool).
+    Token {
+        #[command(subcommand)]
+        what: token::TokenCommand,
     },
     /// Run the service: REST + gRPC, durable queue, worker pool.
     Serve(Box<serve::ServeArgs>),
@@ -197,11 +215,12 @@ fn run(cli: Cli) -> Result<()> {
             BenchCommand::Submit { clients, count, server } => bench::submit(&server, clients.max(1), count)?,
         }),
         Command::Serve(args) => serve::run(*args),
-        Command::Submit { spec, remote } => client::submit(&remote.server, &spec, remote.json),
-        Command::Status { id, state, remote } => client::status(&remote.server, id, state, remote.json),
-        Command::Watch { id, remote } => client::watch(&remote.server, id, remote.json),
-        Command::Cancel { id, remote } => client::cancel(&remote.server, id, remote.json),
-        Command::Policy { channel, out, remote } => client::policy(&remote.server, channel, out),
+        Command::Submit { spec, remote } => client::submit(&remote.target(), &spec, remote.json),
+        Command::Status { id, state, remote } => client::status(&remote.target(), id, state, remote.json),
+        Command::Watch { id, remote } => client::watch(&remote.target(), id, remote.json),
+        Command::Cancel { id, remote } => client::cancel(&remote.target(), id, remote.json),
+        Command::Policy { channel, out, remote } => client::policy(&remote.target(), channel, out),
+        Command::Token { what } => token::run(what),
         Command::Maps { json } => maps(json),
         Command::Optimal { map, agents, beta, json } => optimal_cmd(&map, agents, beta, json),
         Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),

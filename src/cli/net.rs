@@ -1,6 +1,7 @@
 //! `sweep serve`'s network flags: connection limits and TLS (every flag has
 //! a SWEEP_* variable).
 
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -8,6 +9,8 @@ use anyhow::{Result, bail};
 use clap::Args;
 
 use crate::service::NetSettings;
+use crate::service::access::RateLimits;
+use crate::service::auth::AuthMode;
 use crate::service::conn::ConnLimits;
 use crate::service::tls::TlsFiles;
 
@@ -37,6 +40,39 @@ pub struct NetArgs {
     /// certificate's common name instead of a bearer token.
     #[arg(long, env = "SWEEP_TLS_CLIENT_CA", requires = "tls_cert")]
     pub tls_client_ca: Option<PathBuf>,
+    /// auto: tokens required unless both ports bind to loopback; required;
+    /// off (refused on a non-loopback bind unless --insecure).
+    #[arg(long, env = "SWEEP_AUTH", value_enum, default_value = "auto")]
+    pub auth: AuthMode,
+    /// Allow `--auth off` on a non-loopback bind (anyone on the network may
+    /// then submit, cancel and publish policies).
+    #[arg(long, env = "SWEEP_INSECURE")]
+    pub insecure: bool,
+    /// Host names the REST port answers for (Host and Origin headers),
+    /// comma-separated; `*` = any. Default: localhost, 127.0.0.1, ::1, this
+    /// machine's hostname and the bind address.
+    #[arg(long, env = "SWEEP_ALLOWED_HOSTS", value_delimiter = ',')]
+    pub allowed_hosts: Vec<String>,
+    /// Submissions per second per caller (a token, or an address when open).
+    #[arg(long, env = "SWEEP_RATE_SUBMIT", default_value_t = 200.0)]
+    pub rate_submit: f64,
+    /// Act requests per second per caller.
+    #[arg(long, env = "SWEEP_RATE_ACT", default_value_t = 100_000.0)]
+    pub rate_act: f64,
+}
+
+/// Whether `--auth` asks for tokens on these binds, or refuses to start.
+pub fn auth_required(mode: AuthMode, insecure: bool, binds: &[SocketAddr]) -> Result<bool> {
+    let exposed = binds.iter().any(|a| !a.ip().is_loopback());
+    match mode {
+        AuthMode::Required => Ok(true),
+        AuthMode::Auto => Ok(exposed),
+        AuthMode::Off if exposed && !insecure => bail!(
+            "--auth off on a non-loopback address ({}) would let anyone on the network submit, cancel and publish the policies robots follow; create tokens (`sweep token create`) and use --auth auto, or pass --insecure as well",
+            binds.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")
+        ),
+        AuthMode::Off => Ok(false),
+    }
 }
 
 fn seconds(flag: &str, v: f64, max: f64) -> Result<Duration> {
@@ -47,7 +83,7 @@ fn seconds(flag: &str, v: f64, max: f64) -> Result<Duration> {
 }
 
 impl NetArgs {
-    pub fn settings(&self) -> Result<NetSettings> {
+    pub fn settings(&self, http: SocketAddr, grpc: SocketAddr) -> Result<NetSettings> {
         if !(1..=1_000_000).contains(&self.max_connections) {
             bail!("--max-connections {}: must be between 1 and 1000000", self.max_connections);
         }
@@ -67,6 +103,30 @@ impl NetArgs {
             // Fail at start-up, not at the first connection.
             crate::service::tls::acceptor(files, crate::service::conn::Protocol::Http)?;
         }
-        Ok(NetSettings { limits, tls })
+        for (flag, v) in [("rate-submit", self.rate_submit), ("rate-act", self.rate_act)] {
+            if !(v.is_finite() && v > 0.0 && v <= 1e9) {
+                bail!("--{flag} {v}: must be above 0 and at most 1e9");
+            }
+        }
+        let allowed_hosts = if self.allowed_hosts.iter().any(|h| h == "*") {
+            None
+        } else {
+            let mut hosts: Vec<String> = ["localhost", "127.0.0.1", "::1"].map(String::from).to_vec();
+            if let Ok(name) = std::fs::read_to_string("/etc/hostname") {
+                hosts.push(name.trim().to_string());
+            }
+            if !http.ip().is_unspecified() {
+                hosts.push(http.ip().to_string());
+            }
+            hosts.extend(self.allowed_hosts.iter().map(|h| h.trim().to_string()).filter(|h| !h.is_empty()));
+            Some(hosts)
+        };
+        Ok(NetSettings {
+            limits,
+            tls,
+            auth_required: auth_required(self.auth, self.insecure, &[http, grpc])?,
+            allowed_hosts,
+            rates: RateLimits { submit_per_second: self.rate_submit, act_per_second: self.rate_act },
+        })
     }
 }

@@ -179,7 +179,7 @@ async fn signals() {
 
 pub fn run(args: ServeArgs) -> Result<()> {
     let settings = args.settings()?;
-    let net = args.net.settings()?;
+    let net = args.net.settings(args.http, args.grpc)?;
     if args.print_config {
         let mut doc = serde_json::to_value(&args)?;
         doc["workers"] = settings.workers.into();
@@ -191,6 +191,17 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let grace = Duration::from_secs_f64(args.grace_seconds);
     let result = runtime.block_on(async {
         let store = Store::open(&args.db).await?;
+        if net.auth_required && !store.has_admin_token().await.unwrap_or(true) {
+            tracing::warn!(
+                "tokens are required and none is an admin's: create one with `sweep token create --db {} --role admin` (it prints the secret once)",
+                args.db
+            );
+        }
+        if !net.auth_required && [args.http, args.grpc].iter().any(|a| !a.ip().is_loopback()) {
+            tracing::warn!(
+                "AUTHENTICATION IS OFF on a network address: anyone who can reach these ports may submit, cancel and publish the policies robots follow"
+            );
+        }
         let app = App::with_net(store, settings, net);
         let http = tokio::net::TcpListener::bind(args.http).await.with_context(|| format!("binding REST to {}", args.http))?;
         let grpc = tokio::net::TcpListener::bind(args.grpc).await.with_context(|| format!("binding gRPC to {}", args.grpc))?;

@@ -9,8 +9,10 @@ use std::time::Duration;
 use serde_json::Value;
 use tokio::sync::{Notify, broadcast};
 
+use super::access::{Access, RateLimits};
 pub use super::act::{ActInput, ActOutput, LoadedPolicy};
 use super::act::{SensorCache, act};
+use super::auth::Identity;
 use super::conn::{ConnCounters, ConnLimits};
 use super::error::{Result, ServiceError, short};
 use super::metrics::Metrics;
@@ -67,6 +69,11 @@ pub struct NetSettings {
     pub limits: ConnLimits,
     /// TLS on both ports when set.
     pub tls: Option<TlsFiles>,
+    /// Every request but health needs a token (`--auth`, resolved).
+    pub auth_required: bool,
+    /// Hosts the REST port answers for (`Host`, `Origin`); `None` = any.
+    pub allowed_hosts: Option<Vec<String>>,
+    pub rates: RateLimits,
 }
 
 /// Something happened to an experiment (watchers re-read it).
@@ -84,6 +91,8 @@ pub struct App {
     pub net: NetSettings,
     /// Open and refused connections of the HTTP and the gRPC port.
     pub connections: [Arc<ConnCounters>; 2],
+    /// Authentication, CSRF tokens, rate limits.
+    pub access: Access,
     pub metrics: Metrics,
     /// Progress of experiments, for WatchExperiment and the SSE feed.
     pub events: broadcast::Sender<Event>,
@@ -135,6 +144,7 @@ impl App {
     pub fn with_net(store: Store, settings: JobSettings, net: NetSettings) -> Arc<App> {
         Arc::new(App {
             store,
+            access: Access::new(net.auth_required, net.rates),
             net,
             connections: Default::default(),
             sensors: SensorCache::new(settings.sensor_cache_bytes),
@@ -191,7 +201,12 @@ impl App {
     /// and `priority`) and commits it before answering. A retry with the
     /// same `idempotency_key` and body returns the first submission's
     /// experiment (`false`: nothing new was created).
-    pub async fn submit(&self, body: &str, idempotency_key: Option<&str>) -> Result<(ExperimentRow, bool)> {
+    pub async fn submit(
+        &self,
+        identity: &Identity,
+        body: &str,
+        idempotency_key: Option<&str>,
+    ) -> Result<(ExperimentRow, bool)> {
         if self.shutting_down.load(Ordering::Relaxed) {
             return Err(ServiceError::Unavailable);
         }
@@ -233,6 +248,9 @@ impl App {
                 "sweep",
                 "sweep: a spec with a sweep becomes several experiments; submit it to POST /v1/sweeps (gRPC CreateSweep)",
             ));
+        }
+        if let Some(channel) = &channel {
+            identity.require_channel(channel)?;
         }
         let experiment = Experiment::from_json(&doc.to_string())?;
         self.admit_cost(&experiment)?;

@@ -9,6 +9,7 @@ use tokio_stream::wrappers::BroadcastStream;
 use tonic::{Request, Response, Status};
 
 use super::app::{ActInput, ActOutput, App, LoadedPolicy};
+use super::auth::Identity;
 use super::error::ServiceError;
 use super::store::{ExperimentRow, State};
 use crate::engine::conj::CurvePoint;
@@ -154,8 +155,9 @@ impl ExperimentService for Api {
         &self,
         req: Request<pb::CreateExperimentRequest>,
     ) -> Result<Response<pb::Experiment>, Status> {
+        let identity = identity(&req)?;
         let r = req.into_inner();
-        let (row, _) = self.app.submit(&r.spec_json, Some(&r.request_id)).await?;
+        let (row, _) = self.app.submit(&identity, &r.spec_json, Some(&r.request_id)).await?;
         Ok(Response::new(experiment_pb(&row)))
     }
 
@@ -276,12 +278,17 @@ impl ExperimentService for Api {
 #[tonic::async_trait]
 impl PolicyService for Api {
     async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
+        let identity = identity(&req)?;
         let r = req.into_inner();
         let policy = match r.target {
             Some(pb::get_policy_request::Target::Channel(ch)) => {
+                identity.require_channel(&ch)?;
                 self.app.policy(&ch, "", i64::try_from(r.version).unwrap_or(i64::MAX)).await?
             }
-            Some(pb::get_policy_request::Target::ExperimentId(id)) => self.app.policy("", &id, 0).await?,
+            Some(pb::get_policy_request::Target::ExperimentId(id)) => {
+                identity.require_any_channel()?;
+                self.app.policy("", &id, 0).await?
+            }
             None => return Err(ServiceError::invalid("target", "target: give a channel or an experiment_id").into()),
         };
         Ok(Response::new(policy_pb(&policy)))
@@ -290,7 +297,9 @@ impl PolicyService for Api {
     type WatchPolicyStream = PolicyStream;
 
     async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<PolicyStream>, Status> {
+        let identity = identity(&req)?;
         let channel = req.into_inner().channel;
+        identity.require_channel(&channel)?;
         let mut published = BroadcastStream::new(self.app.published.subscribe());
         // NOT_FOUND for a channel with nothing published (a typo must not
         // look like a quiet channel); subscribed first, so nothing is missed.
@@ -325,12 +334,17 @@ impl PolicyService for Api {
     }
 
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
-        Ok(Response::new(act_pb(self.app.act(&act_input(&req.into_inner())).await?)))
+        let identity = identity(&req)?;
+        let r = req.into_inner();
+        identity.require_channel(&r.channel)?;
+        Ok(Response::new(act_pb(self.app.act(&act_input(&r)).await?)))
     }
 
     async fn act_batch(&self, req: Request<pb::ActBatchRequest>) -> Result<Response<pb::ActBatchResponse>, Status> {
+        let identity = identity(&req)?;
         let mut responses = Vec::new();
         for r in req.into_inner().requests {
+            identity.require_channel(&r.channel)?;
             responses.push(act_pb(self.app.act(&act_input(&r)).await?));
         }
         Ok(Response::new(pb::ActBatchResponse { responses }))
@@ -339,11 +353,15 @@ impl PolicyService for Api {
     type ActStreamStream = ActStream;
 
     async fn act_stream(&self, req: Request<tonic::Streaming<pb::ActRequest>>) -> Result<Response<ActStream>, Status> {
+        let identity = identity(&req)?;
         let mut incoming = req.into_inner();
         let app = self.app.clone();
         let stream = async_stream(move |tx| async move {
             while let Ok(Some(r)) = incoming.message().await {
-                let out = app.act(&act_input(&r)).await.map(act_pb).map_err(Status::from);
+                let out = match identity.require_channel(&r.channel) {
+                    Ok(()) => app.act(&act_input(&r)).await.map(act_pb).map_err(Status::from),
+                    Err(e) => Err(Status::from(e)),
+                };
                 if tx.send(out).await.is_err() {
                     break;
                 }
@@ -351,6 +369,15 @@ impl PolicyService for Api {
         });
         Ok(Response::new(stream))
     }
+}
+
+/// The caller `guard::grpc_guard` authenticated; every method it lets
+/// through has one.
+fn identity<T>(req: &Request<T>) -> Result<Identity, Status> {
+    req.extensions()
+        .get::<Identity>()
+        .cloned()
+        .ok_or_else(|| Status::internal("the request passed no authentication layer"))
 }
 
 /// A stream fed by a task through a channel (no macro crate needed).

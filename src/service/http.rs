@@ -4,17 +4,18 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use axum::Json;
 use axum::Router;
 use axum::body::{Body, to_bytes};
 use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use axum::{Extension, Json};
 use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::app::{ActInput, App, MAX_BODY_BYTES};
+use super::auth::Identity;
 use super::error::{Result, ServiceError};
 
 const OPENAPI: &str = include_str!("openapi.json");
@@ -44,6 +45,9 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/readyz", get(ready))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }))
+        .route("/login", get(super::dashboard::login_page).post(super::dashboard::login))
+        .route("/logout", post(super::dashboard::logout))
+        .route_layer(axum::middleware::from_fn_with_state(app.clone(), super::guard::auth_guard))
         .fallback(|| async { ServiceError::NotFound { what: "route", id: String::new() } })
         .with_state(app)
 }
@@ -93,10 +97,14 @@ fn created(is_new: bool) -> StatusCode {
     if is_new { StatusCode::CREATED } else { StatusCode::OK }
 }
 
-async fn create(State(app): State<Arc<App>>, req: Request) -> Result<Response> {
+async fn create(
+    State(app): State<Arc<App>>,
+    Extension(identity): Extension<Identity>,
+    req: Request,
+) -> Result<Response> {
     let key = idempotency_key(req.headers())?;
     let text = body_text(req.into_body()).await?;
-    let (row, is_new) = app.submit(&text, key.as_deref()).await?;
+    let (row, is_new) = app.submit(&identity, &text, key.as_deref()).await?;
     Ok((created(is_new), Json(row)).into_response())
 }
 

@@ -4,14 +4,17 @@
 //! [`serve`] takes its listeners and its shutdown signal from the caller, so
 //! tests bind 127.0.0.1:0 and drive the very entry point the binary uses.
 
+pub mod access;
 pub mod act;
 pub mod app;
+pub mod auth;
 pub mod clock;
 pub mod codec;
 pub mod conn;
 pub mod dashboard;
 pub mod error;
 pub mod grpc;
+pub mod guard;
 pub mod http;
 pub mod live;
 pub mod metrics;
@@ -84,6 +87,7 @@ pub async fn serve(
         None => (None, None),
     };
     let http_router = http::router(app.clone())
+        .layer(axum::middleware::from_fn_with_state(app.clone(), guard::browser_guard))
         .layer(axum::middleware::from_fn_with_state(net.limits, http::read_body_in_time))
         .layer(tower_http::trace::TraceLayer::new_for_http());
     let grpc_router = tonic::service::Routes::new(health_service)
@@ -97,6 +101,7 @@ pub async fn serve(
         )
         .prepare()
         .into_axum_router()
+        .layer(axum::middleware::from_fn_with_state(app.clone(), guard::grpc_guard))
         // A stalled request stream ends; server streams are not affected.
         .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(net.limits.body_timeout))
         .layer(tower_http::trace::TraceLayer::new_for_grpc());

@@ -39,7 +39,7 @@ function startServer() {
 }
 
 async function api(path, body) {
-  const r = await fetch(base + path, body === undefined ? {} : { method: 'POST', body });
+  const r = await fetch(base + path, body === undefined ? {} : { method: 'POST', body, headers: { 'content-type': 'application/json' } });
   return [r.status, await r.json()];
 }
 

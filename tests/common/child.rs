@@ -76,7 +76,7 @@ pub fn request(method: &str, url: &str, body: Option<&str>, headers: &[(&str, &s
     block_on(async {
         let client = reqwest::Client::builder().timeout(Duration::from_secs(30)).build().unwrap();
         let mut req = match method {
-            "POST" => client.post(url).body(body.unwrap_or("").to_string()),
+            "POST" => client.post(url).header("content-type", "application/json").body(body.unwrap_or("").to_string()),
             _ => client.get(url),
         };
         for (k, v) in headers {

@@ -118,7 +118,11 @@ async fn storage_tables(b: &mut String, app: &App, r: &ExperimentRow) -> Result<
 }
 
 /// `/experiments/{id}`.
-pub async fn experiment(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> Result<Html<String>> {
+pub async fn experiment(
+    AxState(app): AxState<Arc<App>>,
+    axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,
+    Path(id): Path<String>,
+) -> Result<Html<String>> {
     let r = app.store.get_experiment(&id).await?;
     let exp = parse_spec(&r)?;
     let title = r.name.clone().unwrap_or_else(|| r.id.clone());
@@ -144,8 +148,9 @@ pub async fn experiment(AxState(app): AxState<Arc<App>>, Path(id): Path<String>)
     if !r.state.is_final() {
         let _ = write!(
             b,
-            "<form method=post action=\"/experiments/{}/cancel\"><button id=cancel>cancel</button></form>",
-            escape(&r.id)
+            "<form method=post action=\"/experiments/{}/cancel\">{}<button id=cancel>cancel</button></form>",
+            escape(&r.id),
+            super::csrf_field(&app, &identity)
         );
     }
     if let Ok(eval) = app.store.evaluation(&id).await {

@@ -6,11 +6,13 @@
 mod compare;
 mod curve;
 mod experiment;
+mod login;
 mod replay;
 mod submit;
 
 pub use compare::{compare, sweep};
 pub use experiment::{cancel, curve_fragment, experiment};
+pub use login::{login, login_page, logout};
 pub use replay::replay;
 pub use submit::{submit, submit_form};
 
@@ -24,6 +26,12 @@ use serde_json::Value;
 use super::app::App;
 use super::error::Result;
 use super::store::State;
+
+/// The hidden field every form that changes something carries: the
+/// caller's CSRF token (`guard::auth_guard` checks it).
+pub fn csrf_field(app: &App, identity: &crate::service::auth::Identity) -> String {
+    format!("<input type=hidden name=csrf value=\"{}\">", app.access.csrf_token(identity))
+}
 
 /// Escapes text for HTML element content and attribute values.
 pub fn escape(s: &str) -> String {
@@ -63,7 +71,7 @@ fn page(title: &str, live: Live, body: &str) -> Html<String> {
     };
     Html(format!(
         "<!doctype html><html lang=en><head><meta charset=\"utf-8\">{meta}<title>{} · sweep</title><style>{STYLE}</style></head>\
-         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/openapi.json\">API</a></nav>\
+         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/openapi.json\">API</a><a href=\"/login\">sign in</a></nav>\
          <main id=main>{body}</main></body></html>",
         escape(title)
     ))

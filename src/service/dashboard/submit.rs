@@ -12,6 +12,7 @@ use serde_json::{Map, Value};
 
 use super::{Live, escape, page};
 use crate::service::app::App;
+use crate::service::auth::Identity;
 use crate::service::error::ServiceError;
 
 const DEFAULT_SPEC: &str =
@@ -92,7 +93,7 @@ fn error_text(error: &ServiceError) -> (String, String) {
     (field, error.to_string())
 }
 
-fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>) -> String {
+fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>, csrf: &str) -> String {
     let (bad_field, message) = error.map(error_text).unwrap_or_default();
     let from_json = form.contains_key("spec");
     let mut b = String::from("<h1>Submit an experiment</h1>");
@@ -100,6 +101,7 @@ fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>) -> 
         let _ = write!(b, "<p class=error id=error data-field=\"{}\">{}</p>", escape(&bad_field), escape(&message));
     }
     b.push_str("<h2>With fields</h2><form method=post action=\"/submit\" id=fields-form><table>");
+    b.push_str(csrf);
     let mut placed = false;
     for f in FIELDS {
         let value = if from_json { "" } else { form.get(f.path).map_or("", String::as_str) };
@@ -136,7 +138,7 @@ fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>) -> 
         "<h2>As JSON</h2><form method=post action=\"/submit\" id=json-form>\
          <p>Every field of the spec: see the README or <a href=\"/openapi.json\">the API</a>. \
          Maps: thesis-3x3, thesis-6x6, thesis-8x8, or {{\"rows\": [\"#..\", ...]}}.</p>\
-         <textarea name=spec rows=14 cols=70>{}</textarea>",
+         {csrf}<textarea name=spec rows=14 cols=70>{}</textarea>",
         escape(json)
     );
     if error.is_some() && (from_json || !placed) {
@@ -148,26 +150,31 @@ fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>) -> 
 }
 
 /// `GET /submit`.
-pub async fn submit_form() -> Html<String> {
-    page("submit", Live::No, &submit_page(&HashMap::new(), None))
+pub async fn submit_form(
+    AxState(app): AxState<Arc<App>>,
+    axum::Extension(identity): axum::Extension<Identity>,
+) -> Html<String> {
+    page("submit", Live::No, &submit_page(&HashMap::new(), None, &super::csrf_field(&app, &identity)))
 }
 
 /// `POST /submit`: a `spec` (JSON) or the fields. On success to the new
 /// experiment's page; on a bad spec the form again with the error (400).
 pub async fn submit(
     AxState(app): AxState<Arc<App>>,
+    axum::Extension(identity): axum::Extension<Identity>,
     axum::Form(form): axum::Form<HashMap<String, String>>,
 ) -> Response {
     let body = match form.get("spec") {
         Some(spec) => spec.clone(),
         None => spec_from_fields(&form),
     };
-    match app.submit(&body, None).await {
+    match app.submit(&identity, &body, None).await {
         Ok((row, _)) => Redirect::to(&format!("/experiments/{}", row.id)).into_response(),
-        Err(e @ ServiceError::InvalidArgument { .. }) => {
-            (axum::http::StatusCode::BAD_REQUEST, page("submit", Live::No, &submit_page(&form, Some(&e))))
-                .into_response()
-        }
+        Err(e @ ServiceError::InvalidArgument { .. }) => (
+            axum::http::StatusCode::BAD_REQUEST,
+            page("submit", Live::No, &submit_page(&form, Some(&e), &super::csrf_field(&app, &identity))),
+        )
+            .into_response(),
         Err(e) => e.into_response(),
     }
 }

@@ -15,6 +15,7 @@
 mod policies;
 mod queue;
 mod results;
+mod tokens;
 
 use std::str::FromStr;
 use std::sync::Mutex;

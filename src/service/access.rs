@@ -1,0 +1,221 @@
+//! Authentication and rate limits shared by both transports: a request's
+//! credentials become an [`Identity`] (token lookups cached for a second,
+//! so a revoked token stops working within about a second), CSRF tokens for
+//! the dashboard's forms, and per-caller token buckets.
+
+use std::collections::HashMap;
+use std::net::IpAddr;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use sha2::{Digest, Sha256};
+
+use super::auth::{Identity, Need};
+use super::conn::Peer;
+use super::error::{Result, ServiceError};
+use super::store::{Store, sha256_hex};
+
+/// Requests per second allowed to one caller (a token, or an address when
+/// the server is open), with bursts of two seconds' worth.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RateLimits {
+    pub submit_per_second: f64,
+    pub act_per_second: f64,
+}
+
+impl Default for RateLimits {
+    fn default() -> Self {
+        // Far above what this machine can serve (about 70 k Act/s): a
+        // safety net against one runaway caller, not a quota.
+        RateLimits { submit_per_second: 200.0, act_per_second: 100_000.0 }
+    }
+}
+
+/// What a rate limit counts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Metered {
+    Submit,
+    Act,
+}
+
+const CACHE_TTL: Duration = Duration::from_secs(1);
+const MAX_CACHED: usize = 4096;
+const MAX_BUCKETS: usize = 16_384;
+
+pub struct Access {
+    pub required: bool,
+    pub rates: RateLimits,
+    csrf_key: [u8; 32],
+    /// sha256(secret) -> (when looked up, the identity or None if unknown).
+    cache: Mutex<HashMap<String, (Instant, Option<Identity>)>>,
+    buckets: Mutex<HashMap<(String, Metered), Bucket>>,
+}
+
+struct Bucket {
+    tokens: f64,
+    at: Instant,
+}
+
+impl Access {
+    pub fn new(required: bool, rates: RateLimits) -> Access {
+        let mut csrf_key = [0u8; 32];
+        // Without OS randomness the key stays zero: forms still need a token,
+        // it is merely guessable; the Origin check still applies.
+        if getrandom::fill(&mut csrf_key).is_err() {
+            tracing::warn!("no randomness from the OS; CSRF tokens are predictable");
+        }
+        Access { required, rates, csrf_key, cache: Mutex::new(HashMap::new()), buckets: Mutex::new(HashMap::new()) }
+    }
+
+    /// The caller of a request: a bearer token if one was sent (an unknown
+    /// or revoked one is refused even on an open server), else a client
+    /// certificate's robot, else the open identity where auth is off.
+    pub async fn authenticate(&self, store: &Store, secret: Option<&str>, peer: Option<&Peer>) -> Result<Identity> {
+        if let Some(secret) = secret {
+            return match self.lookup(store, secret).await? {
+                Some(identity) => Ok(identity),
+                None => Err(ServiceError::Unauthenticated("the token is unknown or revoked".into())),
+            };
+        }
+        if let Some(name) = peer.and_then(|p| p.client_name.as_deref()) {
+            return match store.robot_token_by_name(name).await? {
+                Some(token) => Ok(Identity::from_token(&token)),
+                None => Err(ServiceError::Unauthenticated(format!(
+                    "the client certificate's common name {name:?} is no robot token's name (sweep token create --role robot --name ...)"
+                ))),
+            };
+        }
+        if self.required {
+            return Err(ServiceError::Unauthenticated(
+                "this server requires a token: send Authorization: Bearer TOKEN (gRPC: authorization metadata); an admin creates one with `sweep token create`".into(),
+            ));
+        }
+        Ok(Identity::open())
+    }
+
+    async fn lookup(&self, store: &Store, secret: &str) -> Result<Option<Identity>> {
+        let key = sha256_hex(secret.as_bytes());
+        if let Ok(cache) = self.cache.lock()
+            && let Some((at, identity)) = cache.get(&key)
+            && at.elapsed() < CACHE_TTL
+        {
+            return Ok(identity.clone());
+        }
+        let identity = store.token_by_secret(secret).await?.map(|t| Identity::from_token(&t));
+        if let Ok(mut cache) = self.cache.lock() {
+            if cache.len() >= MAX_CACHED {
+                cache.retain(|_, (at, _)| at.elapsed() < CACHE_TTL);
+                if cache.len() >= MAX_CACHED {
+                    cache.clear();
+                }
+            }
+            cache.insert(key, (Instant::now(), identity.clone()));
+        }
+        Ok(identity)
+    }
+
+    /// Forgets cached lookups (after a revocation in this process).
+    pub fn forget_tokens(&self) {
+        if let Ok(mut cache) = self.cache.lock() {
+            cache.clear();
+        }
+    }
+
+    /// The CSRF token the dashboard's forms carry for `identity`: a keyed
+    /// hash a page from another origin cannot read or compute.
+    pub fn csrf_token(&self, identity: &Identity) -> String {
+        let mut h = Sha256::new();
+        h.update(self.csrf_key);
+        h.update(identity.id.as_bytes());
+        h.update(self.csrf_key);
+        h.finalize().iter().take(16).map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// Takes `cost` from the caller's bucket, or says how long to wait.
+    pub fn meter(&self, identity: &Identity, peer: Option<IpAddr>, what: Metered, cost: f64) -> Result<()> {
+        let rate = match what {
+            Metered::Submit => self.rates.submit_per_second,
+            Metered::Act => self.rates.act_per_second,
+        };
+        let who = match (identity.id.as_str(), peer) {
+            ("open", Some(ip)) => format!("ip:{ip}"),
+            (id, _) => id.to_string(),
+        };
+        let burst = (rate * 2.0).max(1.0);
+        let Ok(mut buckets) = self.buckets.lock() else { return Ok(()) };
+        if buckets.len() >= MAX_BUCKETS {
+            // Full buckets are the same as absent ones.
+            buckets.retain(|(_, w), b| {
+                b.tokens + b.at.elapsed().as_secs_f64() * rate_of(&self.rates, *w) < burst_of(&self.rates, *w)
+            });
+            if buckets.len() >= MAX_BUCKETS {
+                buckets.clear();
+            }
+        }
+        let now = Instant::now();
+        let bucket = buckets.entry((who, what)).or_insert(Bucket { tokens: burst, at: now });
+        bucket.tokens = (bucket.tokens + now.duration_since(bucket.at).as_secs_f64() * rate).min(burst);
+        bucket.at = now;
+        if bucket.tokens >= cost {
+            bucket.tokens -= cost;
+            return Ok(());
+        }
+        let wait = ((cost - bucket.tokens) / rate).ceil().max(1.0) as u64;
+        Err(ServiceError::ResourceExhausted {
+            message: format!(
+                "rate limit: at most {rate} {} per second for this caller (--rate-{}); retry in {wait} s",
+                match what {
+                    Metered::Submit => "submissions",
+                    Metered::Act => "Act requests",
+                },
+                match what {
+                    Metered::Submit => "submit",
+                    Metered::Act => "act",
+                }
+            ),
+            retry_after_seconds: wait,
+        })
+    }
+}
+
+fn rate_of(rates: &RateLimits, what: Metered) -> f64 {
+    match what {
+        Metered::Submit => rates.submit_per_second,
+        Metered::Act => rates.act_per_second,
+    }
+}
+
+fn burst_of(rates: &RateLimits, what: Metered) -> f64 {
+    (rate_of(rates, what) * 2.0).max(1.0)
+}
+
+/// The rate-limited class of a route, if any.
+pub fn metered(need: Need, is_act: bool, is_submit: bool) -> Option<Metered> {
+    match (need, is_act, is_submit) {
+        (_, true, _) => Some(Metered::Act),
+        (_, _, true) => Some(Metered::Submit),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn buckets_refill_at_their_rate() {
+        let access = Access::new(false, RateLimits { submit_per_second: 2.0, act_per_second: 1000.0 });
+        let me = Identity::open();
+        let ip = Some(IpAddr::from([10, 0, 0, 1]));
+        for _ in 0..4 {
+            access.meter(&me, ip, Metered::Submit, 1.0).expect("within the burst");
+        }
+        let e = access.meter(&me, ip, Metered::Submit, 1.0).expect_err("over");
+        assert!(matches!(e, ServiceError::ResourceExhausted { retry_after_seconds: 1, .. }), "{e:?}");
+        // Another address has its own bucket; Act is counted apart.
+        access.meter(&me, Some(IpAddr::from([10, 0, 0, 2])), Metered::Submit, 1.0).expect("other caller");
+        access.meter(&me, ip, Metered::Act, 1.0).expect("other class");
+        std::thread::sleep(Duration::from_millis(600));
+        access.meter(&me, ip, Metered::Submit, 1.0).expect("refilled");
+    }
+}

@@ -1,0 +1,73 @@
+//! Signing in to the dashboard: a token typed once becomes an `HttpOnly`,
+//! `SameSite=Strict` session cookie (a page of another site can neither
+//! read it nor make the browser send it).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use axum::extract::{Query, State as AxState};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{Html, IntoResponse, Redirect, Response};
+
+use super::{Live, escape, page};
+use crate::service::app::App;
+use crate::service::guard::SESSION_COOKIE;
+
+/// Only paths of this server: `next` must not send the browser elsewhere.
+fn safe_next(next: Option<&String>) -> String {
+    match next {
+        Some(n) if n.starts_with('/') && !n.starts_with("//") && !n.contains('\\') => n.clone(),
+        _ => "/".into(),
+    }
+}
+
+fn login_html(next: &str, error: Option<&str>) -> Html<String> {
+    let error = error.map_or(String::new(), |e| format!("<p class=error id=error>{}</p>", escape(e)));
+    page(
+        "sign in",
+        Live::No,
+        &format!(
+            "<h1>Sign in</h1>{error}<form method=post action=\"/login\" id=login-form>\
+             <p><label>Token <input type=password name=token size=72 autocomplete=off autofocus></label></p>\
+             <input type=hidden name=next value=\"{}\"><p><button id=login>sign in</button></p></form>\
+             <p>An admin creates tokens with <code>sweep token create</code>.</p>",
+            escape(next)
+        ),
+    )
+}
+
+/// `GET /login`.
+pub async fn login_page(Query(q): Query<HashMap<String, String>>) -> Html<String> {
+    login_html(&safe_next(q.get("next")), None)
+}
+
+/// `POST /login`: checks the token, sets the session cookie, goes on.
+pub async fn login(AxState(app): AxState<Arc<App>>, axum::Form(form): axum::Form<HashMap<String, String>>) -> Response {
+    let next = safe_next(form.get("next"));
+    let token = form.get("token").map(|t| t.trim()).unwrap_or_default();
+    if token.is_empty() || token.contains(|c: char| !c.is_ascii_graphic()) {
+        return (StatusCode::UNAUTHORIZED, login_html(&next, Some("enter a token"))).into_response();
+    }
+    match app.access.authenticate(&app.store, Some(token), None).await {
+        Ok(_) => {
+            let secure = if app.net.tls.is_some() { "; Secure" } else { "" };
+            let cookie = format!("{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/{secure}");
+            let mut response = Redirect::to(&next).into_response();
+            if let Ok(value) = HeaderValue::from_str(&cookie) {
+                response.headers_mut().insert(header::SET_COOKIE, value);
+            }
+            response
+        }
+        Err(e) => (StatusCode::UNAUTHORIZED, login_html(&next, Some(&e.to_string()))).into_response(),
+    }
+}
+
+/// `POST /logout`: forgets the session cookie.
+pub async fn logout() -> Response {
+    let mut response = Redirect::to("/login").into_response();
+    let cookie = format!("{SESSION_COOKIE}=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0");
+    if let Ok(value) = HeaderValue::from_str(&cookie) {
+        response.headers_mut().insert(header::SET_COOKIE, value);
+    }
+    response
+}
