@@ -13,7 +13,8 @@
 //! - [`optimal`]: exact single- and two-agent optima;
 //! - [`eval`]: evaluation of final policies;
 //! - [`spec`]: the experiment spec and its validation;
-//! - [`experiment`]: runs in parallel and the thesis-style summary.
+//! - [`experiment`]: runs in parallel and the thesis-style summary;
+//! - [`signing`]: the signed byte string of a published policy.
 
 pub mod batch;
 pub mod conj;
@@ -30,6 +31,7 @@ pub mod policy;
 pub mod problem;
 pub mod rng;
 pub mod sensor;
+pub mod signing;
 pub mod spec;
 pub mod sweep;
 

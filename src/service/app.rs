@@ -103,7 +103,7 @@ const MAX_LOADED: usize = 64;
 
 pub const MAX_BODY_BYTES: usize = 1 << 20;
 
-fn valid_channel(name: &str) -> bool {
+pub(crate) fn valid_channel(name: &str) -> bool {
     !name.is_empty()
         && name.len() <= 100
         && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
@@ -313,8 +313,9 @@ impl App {
         Ok(row)
     }
 
-    /// Resolves `channel` ("name", "name@7", or "latest" for the newest
-    /// version of any channel) to a loaded policy.
+    /// Resolves `channel` ("name": what it serves, its pinned version, else
+    /// its current one; "name@7"; or "latest": what the channel changed last
+    /// serves) to a loaded policy.
     pub async fn policy(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
         let key = (channel.to_string(), experiment_id.to_string(), version);
         if let Some((at, p)) = self.resolved.lock().ok().and_then(|m| m.get(&key).cloned())
@@ -332,7 +333,14 @@ impl App {
         Ok(loaded)
     }
 
-    /// A new version was published here: forget every resolution.
+    /// Like [`App::policy`], but always asks the store: a watcher must see a
+    /// change the moment it is announced, never a resolution cached before it.
+    pub async fn policy_uncached(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
+        self.resolve_policy(channel, experiment_id, version).await
+    }
+
+    /// What a channel serves changed here (a new version, a pin, an unpin):
+    /// forget every resolution and tell the watchers.
     pub fn on_published(&self, channel: String, version: i64) {
         if let Ok(mut m) = self.resolved.lock() {
             m.clear();

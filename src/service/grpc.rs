@@ -5,14 +5,14 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use tokio_stream::Stream;
-use tokio_stream::wrappers::BroadcastStream;
 use tonic::{Request, Response, Status};
 
 use super::app::{ActInput, ActOutput, App, LoadedPolicy};
 use super::error::ServiceError;
-use super::store::{ExperimentRow, State};
+use super::store::{ExperimentRow, State, policy_fields};
 use crate::engine::conj::CurvePoint;
-use crate::engine::env::ACTIONS;
+
+mod admin;
 
 pub mod pb {
     tonic::include_proto!("sweep.v1");
@@ -82,34 +82,36 @@ fn point_pb(p: &CurvePoint) -> pb::CurvePoint {
 }
 
 pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
-    let (row, exp) = (&p.row, &p.row.experiment);
-    let shape = p.net.shape();
+    let row = &p.row;
+    // The signed fields come from the one function signing uses, so what is
+    // served is exactly what was signed.
+    let f = policy_fields(row);
     pb::Policy {
-        channel: row.channel.clone(),
-        version: row.version as u64,
-        experiment_id: row.experiment_id.clone(),
-        run: row.run_index as u32,
+        channel: f.channel,
+        version: f.version,
+        experiment_id: f.experiment_id,
+        run: f.run,
         sha256: row.sha256.clone(),
-        inputs: shape.inputs as u32,
-        hidden: shape.hidden as u32,
-        weights: row.theta.clone(),
-        sensor_layers: exp.sensor_layers.iter().map(|&l| l as u32).collect(),
-        sensor_window: exp.sensor_window as u32,
-        observe_last_move: exp.observe_last_move,
-        observe_others: serde_json::to_value(exp.observe_others)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default(),
-        agents: exp.agents as u32,
+        inputs: f.inputs,
+        hidden: f.hidden,
+        weights: f.weights,
+        sensor_layers: f.sensor_layers,
+        sensor_window: f.sensor_window,
+        observe_last_move: f.observe_last_move,
+        observe_others: f.observe_others,
+        agents: f.agents,
         max_width: crate::engine::map::MAX_SIDE as u32,
         max_height: crate::engine::map::MAX_SIDE as u32,
-        actions: ACTIONS.iter().map(|a| a.to_string()).collect(),
-        spec_json: serde_json::to_string(exp).unwrap_or_default(),
+        actions: f.actions,
+        spec_json: f.spec_json,
         created_at: row.created_at.clone(),
+        signature: row.signature.clone().unwrap_or_default(),
+        key_id: row.key_id.clone().unwrap_or_default(),
     }
 }
 
-/// The policy as JSON (REST `GET /v1/policies/{channel}`, `sweep policy`).
+/// The policy as JSON (REST `GET /v1/policies/{channel}`, `sweep policy`):
+/// every signed field, `spec_json` as the exact signed text, `spec` parsed.
 pub fn policy_json(p: &pb::Policy) -> serde_json::Value {
     serde_json::json!({
         "channel": p.channel, "version": p.version, "experiment_id": p.experiment_id, "run": p.run,
@@ -117,7 +119,9 @@ pub fn policy_json(p: &pb::Policy) -> serde_json::Value {
         "sensor_layers": p.sensor_layers, "sensor_window": p.sensor_window, "observe_last_move": p.observe_last_move, "observe_others": p.observe_others, "agents": p.agents,
         "max_width": p.max_width, "max_height": p.max_height, "actions": p.actions,
         "spec": serde_json::from_str::<serde_json::Value>(&p.spec_json).unwrap_or(serde_json::Value::Null),
+        "spec_json": p.spec_json,
         "created_at": p.created_at,
+        "signature": p.signature, "key_id": p.key_id,
     })
 }
 
@@ -291,32 +295,33 @@ impl PolicyService for Api {
 
     async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<PolicyStream>, Status> {
         let channel = req.into_inner().channel;
-        let mut published = BroadcastStream::new(self.app.published.subscribe());
+        let mut published = self.app.published.subscribe();
         // NOT_FOUND for a channel with nothing published (a typo must not
         // look like a quiet channel); subscribed first, so nothing is missed.
-        let current = self.app.policy(&channel, "", 0).await?;
+        let current = self.app.policy_uncached(&channel, "", 0).await?;
         let app = self.app.clone();
         let stream = async_stream(move |tx| async move {
-            use tokio_stream::StreamExt;
-            let last = current.row.version;
+            use tokio::sync::broadcast::error::RecvError;
+            let mut last = (current.row.channel.clone(), current.row.version);
             if tx.send(Ok(policy_pb(&current))).await.is_err() {
                 return;
             }
-            let mut last = last;
-            while let Some(item) = published.next().await {
-                let Ok((ch, version)) = item else { continue };
-                if (channel != "latest" && ch != channel) || (ch == channel && version <= last) {
-                    continue;
+            loop {
+                match published.recv().await {
+                    Ok((ch, _)) if channel != "latest" && ch != channel => continue,
+                    Ok(_) | Err(RecvError::Lagged(_)) => {}
+                    Err(RecvError::Closed) => break,
                 }
-                let target =
-                    if channel == "latest" { format!("{ch}@{version}") } else { format!("{channel}@{version}") };
-                match app.policy(&target, "", 0).await {
-                    Ok(p) => {
-                        last = version;
+                // What the channel serves now: a promotion, a pin or an
+                // unpin (which may go back to an older version).
+                match app.policy_uncached(&channel, "", 0).await {
+                    Ok(p) if (p.row.channel.as_str(), p.row.version) != (last.0.as_str(), last.1) => {
+                        last = (p.row.channel.clone(), p.row.version);
                         if tx.send(Ok(policy_pb(&p))).await.is_err() {
                             break;
                         }
                     }
+                    Ok(_) => {}
                     Err(e) => tracing::warn!(error = %e, "loading a published policy failed"),
                 }
             }
@@ -350,6 +355,38 @@ impl PolicyService for Api {
             }
         });
         Ok(Response::new(stream))
+    }
+
+    async fn list_keys(&self, _req: Request<pb::ListKeysRequest>) -> Result<Response<pb::ListKeysResponse>, Status> {
+        Ok(Response::new(pb::ListKeysResponse { keys: self.app.keys().await?.iter().map(admin::key_pb).collect() }))
+    }
+
+    async fn get_channel(&self, req: Request<pb::GetChannelRequest>) -> Result<Response<pb::Channel>, Status> {
+        Ok(Response::new(admin::channel_pb(&self.app.channel_info(&req.into_inner().channel).await?)))
+    }
+
+    async fn set_publish_rule(&self, req: Request<pb::SetPublishRuleRequest>) -> Result<Response<pb::Channel>, Status> {
+        let r = req.into_inner();
+        Ok(Response::new(admin::channel_pb(&self.app.set_rule(admin::ACTOR, &r.channel, &r.rule).await?)))
+    }
+
+    async fn pin_policy(&self, req: Request<pb::PinPolicyRequest>) -> Result<Response<pb::Channel>, Status> {
+        let r = req.into_inner();
+        let version = i64::try_from(r.version).unwrap_or(i64::MAX);
+        Ok(Response::new(admin::channel_pb(&self.app.pin(admin::ACTOR, &r.channel, version).await?)))
+    }
+
+    async fn unpin_policy(&self, req: Request<pb::UnpinPolicyRequest>) -> Result<Response<pb::Channel>, Status> {
+        Ok(Response::new(admin::channel_pb(&self.app.unpin(admin::ACTOR, &req.into_inner().channel).await?)))
+    }
+
+    async fn list_audit(&self, req: Request<pb::ListAuditRequest>) -> Result<Response<pb::ListAuditResponse>, Status> {
+        let r = req.into_inner();
+        let (rows, next) = self.app.audit(&r.channel, r.page_size, &r.page_token).await?;
+        Ok(Response::new(pb::ListAuditResponse {
+            entries: rows.iter().map(admin::audit_pb).collect(),
+            next_page_token: next,
+        }))
     }
 }
 

@@ -6,6 +6,7 @@
 
 pub mod act;
 pub mod app;
+pub mod channels;
 pub mod clock;
 pub mod codec;
 pub mod dashboard;

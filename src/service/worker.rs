@@ -282,9 +282,9 @@ async fn store_finished(
             Ok(published) => {
                 app.metrics.checkpoint_writes.fetch_add(1, Ordering::Relaxed);
                 match published {
-                    Some((channel, version)) => {
-                        info!(%channel, version, "experiment succeeded; policy published");
-                        app.on_published(channel, version);
+                    Some(p) => {
+                        info!(channel = %p.channel, version = p.version, promoted = p.promoted, "experiment succeeded; policy published");
+                        app.on_published(p.channel, p.version);
                     }
                     None => info!(mean_steps = outcome.mean_steps, "run finished"),
                 }

@@ -10,11 +10,19 @@
 //! a rows-affected check.
 //!
 //! By concern: `queue` (submissions, claims, leases, retries), `results`
-//! (finished runs, curves, evaluations), `policies` (published versions).
+//! (finished runs, curves, evaluations), `policies` (published versions),
+//! `keys` (signing keys and signatures), `channels` (publish rules, pins and
+//! the audit trail).
 
+mod channels;
+mod keys;
 mod policies;
 mod queue;
 mod results;
+
+pub use channels::{AuditEntry, ChannelRow, Rule};
+pub use keys::{KeyInfo, policy_fields};
+pub use results::Published;
 
 use std::str::FromStr;
 use std::sync::Mutex;
@@ -124,6 +132,8 @@ pub struct PolicyVersion {
     pub run_index: i64,
     pub sha256: String,
     pub created_at: String,
+    /// The published run's evaluated mean steps (what `if_better` compares).
+    pub mean_steps: Option<f64>,
 }
 
 /// A run claimed by a worker, with its lease.
@@ -148,7 +158,12 @@ pub struct PolicyRow {
     pub theta: Vec<f64>,
     pub sha256: String,
     pub experiment: Experiment,
+    /// The resolved spec exactly as stored (and signed).
+    pub spec_json: String,
     pub created_at: String,
+    /// Ed25519 signature over the canonical byte string, hex; None if unsigned.
+    pub signature: Option<String>,
+    pub key_id: Option<String>,
 }
 
 /// What a submission is (for idempotency: a retried request is the same
@@ -335,7 +350,13 @@ impl Store {
             .connect_with(options.read_only(true))
             .await?;
         let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
-        Ok(Store { writer, reader, health: std::sync::Arc::new(health) })
+        let store = Store { writer, reader, health: std::sync::Arc::new(health) };
+        store.ensure_signing_key().await.context("creating the signing key")?;
+        let signed = store.sign_unsigned().await.context("signing stored policies")?;
+        if signed > 0 {
+            tracing::info!(signed, "signed policy versions stored without a signature");
+        }
+        Ok(store)
     }
 
     /// Runs `body` in one write transaction and commits it. Any error, in

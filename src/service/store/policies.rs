@@ -1,57 +1,82 @@
 //! Published policy versions: lookup by channel, version or experiment.
+//! A channel name alone resolves to what the channel serves (its pinned
+//! version, else its current one), never simply to its newest version.
 
 use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
 
-use super::{PolicyRow, PolicyVersion, Store, parse_experiment, theta_from};
+use super::{Db, PolicyRow, PolicyVersion, Store, parse_experiment, theta_from};
+use crate::engine::signing;
 use crate::service::error::{Result, ServiceError};
 
+const COLS: &str = "p.channel, p.version, p.experiment_id, p.run_index, p.theta, p.sha256, p.spec_json, p.created_at, \
+                    p.signature, p.key_id";
+
+fn policy_row(row: &SqliteRow) -> Result<PolicyRow> {
+    let spec_json: String = row.try_get(6)?;
+    Ok(PolicyRow {
+        channel: row.try_get(0)?,
+        version: row.try_get(1)?,
+        experiment_id: row.try_get(2)?,
+        run_index: row.try_get(3)?,
+        theta: theta_from(&row.try_get::<Vec<u8>, _>(4)?),
+        sha256: row.try_get(5)?,
+        experiment: parse_experiment(&spec_json)?,
+        spec_json,
+        created_at: row.try_get(7)?,
+        signature: row.try_get::<Option<Vec<u8>>, _>(8)?.map(|s| signing::hex(&s)),
+        key_id: row.try_get(9)?,
+    })
+}
+
 impl Store {
-    /// A policy by channel (version 0 = newest) or by experiment id.
+    /// A policy by channel (version 0 = what the channel serves) or by
+    /// experiment id.
     pub async fn policy(&self, channel: Option<&str>, experiment_id: Option<&str>, version: i64) -> Result<PolicyRow> {
-        let cols = "channel, version, experiment_id, run_index, theta, sha256, spec_json, created_at";
         let row = match (channel, experiment_id) {
+            (Some(ch), _) if version != 0 => {
+                sqlx::query(&format!("SELECT {COLS} FROM policies p WHERE p.channel = ? AND p.version = ?"))
+                    .bind(ch)
+                    .bind(version)
+                    .fetch_optional(&self.reader)
+                    .await
+                    .db("SELECT policy version")?
+            }
             (Some(ch), _) => sqlx::query(&format!(
-                "SELECT {cols} FROM policies WHERE channel = ? AND (? = 0 OR version = ?) ORDER BY version DESC LIMIT 1"
+                "SELECT {COLS} FROM policies p JOIN channels c ON c.channel = p.channel \
+                 WHERE p.channel = ? AND p.version = COALESCE(c.pinned_version, c.current_version)"
             ))
             .bind(ch)
-            .bind(version)
-            .bind(version)
             .fetch_optional(&self.reader)
-            .await?,
-            (None, Some(id)) => {
-                sqlx::query(&format!(
-                    "SELECT {cols} FROM policies WHERE experiment_id = ? ORDER BY version DESC LIMIT 1"
-                ))
-                .bind(id)
-                .fetch_optional(&self.reader)
-                .await?
-            }
+            .await
+            .db("SELECT served policy")?,
+            (None, Some(id)) => sqlx::query(&format!(
+                "SELECT {COLS} FROM policies p WHERE p.experiment_id = ? ORDER BY p.version DESC LIMIT 1"
+            ))
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await
+            .db("SELECT policy of experiment")?,
             (None, None) => return Err(ServiceError::invalid("channel", "give a channel name or an experiment id")),
         };
         let what = if channel.is_some() { "policy channel" } else { "policy of experiment" };
-        let row = row.ok_or_else(|| ServiceError::NotFound {
-            what,
-            id: channel.or(experiment_id).unwrap_or_default().to_string(),
-        })?;
-        let spec_json: String = row.try_get(6)?;
-        Ok(PolicyRow {
-            channel: row.try_get(0)?,
-            version: row.try_get(1)?,
-            experiment_id: row.try_get(2)?,
-            run_index: row.try_get(3)?,
-            theta: theta_from(&row.try_get::<Vec<u8>, _>(4)?),
-            sha256: row.try_get(5)?,
-            experiment: parse_experiment(&spec_json)?,
-            created_at: row.try_get(7)?,
-        })
+        let id = match (channel, version) {
+            (Some(ch), v) if v != 0 => format!("{ch}@{v}"),
+            _ => channel.or(experiment_id).unwrap_or_default().to_string(),
+        };
+        policy_row(&row.ok_or(ServiceError::NotFound { what, id })?)
     }
 
-    /// The most recently published version of any channel (alias `latest`).
+    /// What the most recently changed channel serves (alias `latest`): the
+    /// channel whose current or pinned version changed last.
     pub async fn latest_policy(&self) -> Result<PolicyRow> {
-        let channel: Option<String> =
-            sqlx::query_scalar("SELECT channel FROM policies ORDER BY created_at DESC, rowid DESC LIMIT 1")
-                .fetch_optional(&self.reader)
-                .await?;
+        let channel: Option<String> = sqlx::query_scalar(
+            "SELECT channel FROM channels WHERE COALESCE(pinned_version, current_version) IS NOT NULL \
+             ORDER BY changed_seq DESC LIMIT 1",
+        )
+        .fetch_optional(&self.reader)
+        .await
+        .db("SELECT latest channel")?;
         match channel {
             Some(ch) => self.policy(Some(&ch), None, 0).await,
             None => Err(ServiceError::NotFound { what: "policy channel", id: "latest".into() }),
@@ -61,7 +86,7 @@ impl Store {
     /// A channel's newest published versions (the dashboard's history).
     pub async fn policy_versions(&self, channel: &str, limit: i64) -> Result<Vec<PolicyVersion>> {
         let rows = sqlx::query(
-            "SELECT version, experiment_id, run_index, sha256, created_at FROM policies \
+            "SELECT version, experiment_id, run_index, sha256, created_at, eval_mean_steps FROM policies \
              WHERE channel = ? ORDER BY version DESC LIMIT ?",
         )
         .bind(channel)
@@ -76,6 +101,7 @@ impl Store {
                     run_index: r.try_get(2)?,
                     sha256: r.try_get(3)?,
                     created_at: r.try_get(4)?,
+                    mean_steps: r.try_get(5)?,
                 })
             })
             .collect()

@@ -4,17 +4,28 @@
 use sqlx::Row;
 use sqlx::sqlite::SqliteConnection;
 
+use super::channels::promote_on_publish;
+use super::keys::sign_row;
 use super::queue::{fence, insert_checkpoint, insert_points};
-use super::{CheckpointInfo, Claim, Db, Store, internal, theta_bytes, theta_from};
+use super::{CheckpointInfo, Claim, Db, PolicyRow, Store, internal, theta_bytes, theta_from};
 use crate::engine::conj::CurvePoint;
 use crate::engine::experiment::{self, RunOutcome};
 use crate::service::clock::{now_ms, now_rfc3339};
 use crate::service::error::{Result, ServiceError};
 
+/// A version stored by a finished experiment, and whether its channel's
+/// rule made it current.
+#[derive(Clone, Debug)]
+pub struct Published {
+    pub channel: String,
+    pub version: i64,
+    pub promoted: bool,
+}
+
 impl Store {
     /// Stores a finished run; when it is the experiment's last, summarises
     /// the experiment and publishes its best policy in the same transaction.
-    /// Returns the published (channel, version) if any; `Ok(None)` also when
+    /// Returns the published version if any; `Ok(None)` also when
     /// the lease was lost. `optima` (single, two agents) are computed by the
     /// caller off the async runtime, not inside the write transaction.
     #[allow(clippy::too_many_arguments)]
@@ -27,7 +38,7 @@ impl Store {
         keep: i64,
         train_ms: i64,
         optima: experiment::Optima,
-    ) -> Result<Option<(String, i64)>> {
+    ) -> Result<Option<Published>> {
         self.write("finish run", async |c| {
         if !fence(c, claim, now_ms(), outcome.policy_updates, train_ms).await? {
             return Ok(None);
@@ -153,11 +164,7 @@ impl Store {
     }
 }
 
-async fn finish_experiment(
-    c: &mut SqliteConnection,
-    claim: &Claim,
-    optima: experiment::Optima,
-) -> Result<(String, i64)> {
+async fn finish_experiment(c: &mut SqliteConnection, claim: &Claim, optima: experiment::Optima) -> Result<Published> {
     let exp = &claim.experiment;
     let rows = sqlx::query("SELECT outcome_json, theta FROM runs WHERE experiment_id = ? ORDER BY run_index")
         .bind(&claim.experiment_id)
@@ -192,19 +199,40 @@ async fn finish_experiment(
         .bind(&channel)
         .fetch_one(&mut *c)
         .await?;
-    let theta = theta_bytes(&best.theta);
-    sqlx::query("INSERT INTO policies (channel, version, experiment_id, run_index, theta, sha256, spec_json, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
-        .bind(&channel)
-        .bind(version)
-        .bind(&claim.experiment_id)
-        .bind(best.index as i64)
-        .bind(&theta)
-        .bind(&best.parameters_sha256)
-        .bind(serde_json::to_string(exp).map_err(internal)?)
-        .bind(&now)
-        .execute(&mut *c)
-        .await
-        .db("INSERT INTO policies")?;
+    let spec_json = serde_json::to_string(exp).map_err(internal)?;
+    let row = PolicyRow {
+        channel: channel.clone(),
+        version,
+        experiment_id: claim.experiment_id.clone(),
+        run_index: best.index as i64,
+        theta: best.theta.clone(),
+        sha256: best.parameters_sha256.clone(),
+        experiment: exp.clone(),
+        spec_json,
+        created_at: now.clone(),
+        signature: None,
+        key_id: None,
+    };
+    let (signature, key_id) = sign_row(c, &row).await?;
+    sqlx::query(
+        "INSERT INTO policies (channel, version, experiment_id, run_index, theta, sha256, spec_json, created_at, \
+         signature, key_id, eval_mean_steps) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(&row.channel)
+    .bind(version)
+    .bind(&row.experiment_id)
+    .bind(row.run_index)
+    .bind(theta_bytes(&row.theta))
+    .bind(&row.sha256)
+    .bind(&row.spec_json)
+    .bind(&now)
+    .bind(signature)
+    .bind(key_id)
+    .bind(best.mean_steps)
+    .execute(&mut *c)
+    .await
+    .db("INSERT INTO policies")?;
+    let promoted = promote_on_publish(c, &channel, version, exp, best.mean_steps).await?;
     sqlx::query("UPDATE experiments SET state = 'succeeded', summary_json = ?, evaluation_json = ?, updated_at = ? WHERE id = ?")
         .bind(serde_json::to_string(&summary).map_err(internal)?)
         .bind(evaluation.to_string())
@@ -212,5 +240,5 @@ async fn finish_experiment(
         .bind(&claim.experiment_id)
         .execute(&mut *c)
         .await?;
-    Ok((channel, version))
+    Ok(Published { channel, version, promoted })
 }
