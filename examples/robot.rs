@@ -1,9 +1,15 @@
-//! A robot-side client: fetches the latest policy of a channel, runs it on
-//! board (the engine's own sensor and network, no server round trip per
-//! step), keeps acting when the link drops, and switches to a new version as
-//! soon as one is published (WatchPolicy).
+//! A robot-side client: fetches what a channel serves, refuses any version
+//! whose signature does not verify against the trusted key, runs it on board
+//! (the engine's own sensor and network, no server round trip per step),
+//! keeps acting when the link drops, and switches as soon as the channel
+//! serves another version (WatchPolicy: a promotion, a pin, an unpin).
 //!
-//! cargo run --release --example robot -- http://127.0.0.1:50051 CHANNEL
+//! cargo run --release --example robot -- http://127.0.0.1:50051 CHANNEL [PUBLIC_KEY_HEX]
+//!
+//! The trusted key (64 hex digits, `sweep key list`) may also come from
+//! SWEEP_TRUSTED_KEY (several separated by commas). Without one the robot
+//! trusts the keys the server lists when it starts, which guards only
+//! against changes after that moment.
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -11,6 +17,7 @@ use std::time::Duration;
 use sweep::engine::env::{ACTIONS, EnvState, World};
 use sweep::engine::policy::{self, OUTPUTS, Policy, Shape};
 use sweep::engine::rng::Rng;
+use sweep::engine::signing::{self, PolicyFields, VerifyingKey};
 use sweep::engine::spec::Experiment;
 use sweep::service::grpc::pb;
 use sweep::service::grpc::pb::policy_service_client::PolicyServiceClient;
@@ -22,7 +29,30 @@ struct OnBoard {
     net: Policy,
 }
 
-fn load(p: &pb::Policy) -> Result<OnBoard, String> {
+/// The signed fields of a policy as received.
+fn fields(p: &pb::Policy) -> PolicyFields {
+    PolicyFields {
+        channel: p.channel.clone(),
+        version: p.version,
+        experiment_id: p.experiment_id.clone(),
+        run: p.run,
+        inputs: p.inputs,
+        hidden: p.hidden,
+        agents: p.agents,
+        observe_others: p.observe_others.clone(),
+        sensor_layers: p.sensor_layers.clone(),
+        sensor_window: p.sensor_window,
+        observe_last_move: p.observe_last_move,
+        actions: p.actions.clone(),
+        weights: p.weights.clone(),
+        spec_json: p.spec_json.clone(),
+    }
+}
+
+/// Builds what the robot runs, or says why the version is refused. Only
+/// signed fields are used: the spec (for the sensor) is among them.
+fn load(p: &pb::Policy, trusted: &[VerifyingKey]) -> Result<OnBoard, String> {
+    signing::verify(&fields(p), &p.signature, &p.key_id, trusted).map_err(|e| e.to_string())?;
     let experiment = Experiment::from_json(&p.spec_json).map_err(|e| e.to_string())?;
     let shape = Shape { inputs: p.inputs as usize, hidden: p.hidden as usize };
     if p.weights.len() != shape.params() {
@@ -35,7 +65,7 @@ fn load(p: &pb::Policy) -> Result<OnBoard, String> {
 }
 
 /// Keeps `current` up to date from the server; reconnects with backoff.
-async fn follow(server: String, channel: String, current: Arc<Mutex<Option<OnBoard>>>) {
+async fn follow(server: String, channel: String, trusted: Vec<VerifyingKey>, current: Arc<Mutex<Option<OnBoard>>>) {
     let mut backoff = Duration::from_millis(200);
     loop {
         let stream = async {
@@ -43,14 +73,16 @@ async fn follow(server: String, channel: String, current: Arc<Mutex<Option<OnBoa
             let mut updates =
                 client.watch_policy(pb::WatchPolicyRequest { channel: channel.clone() }).await?.into_inner();
             while let Some(p) = updates.message().await? {
-                match load(&p) {
+                match load(&p, &trusted) {
                     Ok(board) => {
                         eprintln!("robot: now running {}@{} ({})", p.channel, p.version, &p.sha256[..12]);
                         if let Ok(mut slot) = current.lock() {
                             *slot = Some(board);
                         }
                     }
-                    Err(e) => eprintln!("robot: ignoring version {}: {e}", p.version),
+                    Err(e) => {
+                        eprintln!("robot: refusing {}@{}: {e}; keeping the version on board", p.channel, p.version)
+                    }
                 }
             }
             Ok::<(), Box<dyn std::error::Error + Send + Sync>>(())
@@ -64,13 +96,40 @@ async fn follow(server: String, channel: String, current: Arc<Mutex<Option<OnBoa
     }
 }
 
+/// The public keys the server lists (trust on first use).
+async fn server_keys(server: &str) -> Result<Vec<VerifyingKey>, Box<dyn std::error::Error>> {
+    let mut client = PolicyServiceClient::connect(server.to_string()).await?;
+    let keys = client.list_keys(pb::ListKeysRequest {}).await?.into_inner().keys;
+    Ok(keys.iter().map(|k| signing::parse_public_key(&k.public_key)).collect::<Result<_, _>>()?)
+}
+
 #[tokio::main(flavor = "current_thread")]
 async fn main() {
     let mut args = std::env::args().skip(1);
     let server = args.next().unwrap_or_else(|| "http://127.0.0.1:50051".into());
     let channel = args.next().unwrap_or_else(|| "latest".into());
+    let keys = args.next().or_else(|| std::env::var("SWEEP_TRUSTED_KEY").ok());
+    let trusted = match keys {
+        Some(text) => match text.split(',').map(signing::parse_public_key).collect::<Result<Vec<_>, _>>() {
+            Ok(keys) => keys,
+            Err(e) => {
+                eprintln!("robot: trusted key: {e}");
+                std::process::exit(2);
+            }
+        },
+        None => match server_keys(&server).await {
+            Ok(keys) => {
+                eprintln!("robot: no trusted key given; trusting the {} key(s) the server lists now", keys.len());
+                keys
+            }
+            Err(e) => {
+                eprintln!("robot: no trusted key given and the server's keys cannot be read ({e})");
+                std::process::exit(2);
+            }
+        },
+    };
     let current = Arc::new(Mutex::new(None));
-    tokio::spawn(follow(server, channel, current.clone()));
+    tokio::spawn(follow(server, channel, trusted, current.clone()));
     let mut rng = Rng::new(7, 0);
     for episode in 0.. {
         tokio::time::sleep(Duration::from_millis(500)).await;

@@ -11,7 +11,7 @@ use crate::service::grpc::pb;
 use pb::experiment_service_client::ExperimentServiceClient;
 use pb::policy_service_client::PolicyServiceClient;
 
-async fn connect(server: &str) -> Result<Channel> {
+pub(super) async fn connect(server: &str) -> Result<Channel> {
     Channel::from_shared(server.to_string())
         .with_context(|| format!("bad --server {server:?}"))?
         .connect()
@@ -19,7 +19,7 @@ async fn connect(server: &str) -> Result<Channel> {
         .with_context(|| format!("cannot reach the sweep server at {server} (is `sweep serve` running?)"))
 }
 
-fn status_error(e: tonic::Status) -> anyhow::Error {
+pub(super) fn status_error(e: tonic::Status) -> anyhow::Error {
     // FailedPrecondition -> failed_precondition, as in the REST error codes.
     let mut code = String::new();
     for (i, ch) in format!("{:?}", e.code()).chars().enumerate() {

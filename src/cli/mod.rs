@@ -3,6 +3,7 @@
 
 mod bench;
 mod client;
+mod keys;
 mod serve;
 mod table;
 
@@ -79,6 +80,43 @@ enum BenchCommand {
 }
 
 #[derive(Subcommand, Debug)]
+enum PolicyCommand {
+    /// Check a policy's signature against trusted public keys; fails (exit
+    /// status 1) unless it verifies.
+    Verify {
+        /// Policy JSON (from `sweep policy --out` or GET /v1/policies/{channel}); '-' for stdin.
+        file: Option<PathBuf>,
+        /// Fetch this channel's served policy from the server instead.
+        #[arg(long)]
+        channel: Option<String>,
+        /// Trusted Ed25519 public key, 64 hex digits (repeat, or separate by commas, for several).
+        #[arg(long = "key", env = "SWEEP_TRUSTED_KEY", value_delimiter = ',')]
+        keys: Vec<String>,
+        #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
+        server: String,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum KeyCommand {
+    /// Make a new signing key current; older public keys stay listed, so
+    /// their signatures still verify.
+    Rotate {
+        #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
+        db: String,
+        #[arg(long, env = "SWEEP_JSON")]
+        json: bool,
+    },
+    /// Every key's id and public key, the current one first.
+    List {
+        #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
+        db: String,
+        #[arg(long, env = "SWEEP_JSON")]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand, Debug)]
 enum Command {
     /// List the built-in maps.
     Maps {
@@ -140,14 +178,24 @@ enum Command {
         #[command(flatten)]
         remote: Remote,
     },
-    /// Fetch a published policy (channel, channel@VERSION, or latest).
+    /// Fetch a published policy (channel, channel@VERSION, or latest), or
+    /// verify one (`sweep policy verify`).
+    #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
     Policy {
-        channel: String,
+        #[command(subcommand)]
+        action: Option<PolicyCommand>,
+        #[arg(required = true)]
+        channel: Option<String>,
         /// Write it to a file instead of stdout.
         #[arg(long, env = "SWEEP_POLICY_OUT")]
         out: Option<PathBuf>,
         #[command(flatten)]
         remote: Remote,
+    },
+    /// The server's policy signing keys (on its database file).
+    Key {
+        #[command(subcommand)]
+        what: KeyCommand,
     },
     /// Load generators against a running server (prints one JSON document).
     Bench {
@@ -194,7 +242,14 @@ fn run(cli: Cli) -> Result<()> {
         Command::Status { id, state, remote } => client::status(&remote.server, id, state, remote.json),
         Command::Watch { id, remote } => client::watch(&remote.server, id, remote.json),
         Command::Cancel { id, remote } => client::cancel(&remote.server, id, remote.json),
-        Command::Policy { channel, out, remote } => client::policy(&remote.server, channel, out),
+        Command::Policy { action: Some(PolicyCommand::Verify { file, channel, keys, server }), .. } => {
+            keys::verify(file, channel, &keys, &server)
+        }
+        Command::Policy { action: None, channel, out, remote } => {
+            client::policy(&remote.server, channel.unwrap_or_default(), out)
+        }
+        Command::Key { what: KeyCommand::Rotate { db, json } } => keys::rotate(&db, json),
+        Command::Key { what: KeyCommand::List { db, json } } => keys::list(&db, json),
         Command::Maps { json } => maps(json),
         Command::Optimal { map, agents, beta, json } => optimal_cmd(&map, agents, beta, json),
         Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),

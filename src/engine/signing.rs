@@ -27,7 +27,8 @@
 //! The signature is pure Ed25519 (RFC 8032, no pre-hash) over those bytes.
 //! A key's id is the first 16 hex digits of sha256 of its 32-byte public key.
 
-use ed25519_dalek::{Signature, Signer, SigningKey, Verifier, VerifyingKey};
+pub use ed25519_dalek::VerifyingKey;
+use ed25519_dalek::{Signature, Signer, SigningKey, Verifier};
 use sha2::{Digest, Sha256};
 
 /// Domain separation: a signature over this byte string means nothing else.

@@ -10,12 +10,14 @@ use axum::body::{Body, to_bytes};
 use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, put};
 use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::app::{ActInput, App, MAX_BODY_BYTES};
 use super::error::{Result, ServiceError};
+
+mod admin;
 
 const OPENAPI: &str = include_str!("openapi.json");
 
@@ -34,6 +36,17 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/sweeps/{id}", get(super::dashboard::sweep))
         .route("/v1/policies/{channel}", get(policy))
         .route("/v1/policies/{channel}/act", post(act))
+        .route("/v1/policies/{channel}/rule", put(admin::set_rule))
+        .route("/v1/policies/{channel}/pin", post(admin::pin))
+        .route("/v1/policies/{channel}/unpin", post(admin::unpin))
+        .route("/v1/channels", get(admin::channels))
+        .route("/v1/channels/{channel}", get(admin::channel))
+        .route("/v1/keys", get(admin::keys))
+        .route("/v1/audit", get(admin::audit))
+        .route("/channels", get(super::dashboard::channels))
+        .route("/channels/{channel}/pin", post(super::dashboard::pin))
+        .route("/channels/{channel}/unpin", post(super::dashboard::unpin))
+        .route("/channels/{channel}/rule", post(super::dashboard::set_rule))
         .route("/", get(super::dashboard::list))
         .route("/experiments/{id}", get(super::dashboard::experiment))
         .route("/experiments/{id}/curve", get(super::dashboard::curve_fragment))

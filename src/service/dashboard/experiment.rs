@@ -100,14 +100,30 @@ async fn storage_tables(b: &mut String, app: &App, r: &ExperimentRow) -> Result<
         b.push_str("<p>(none yet: the best run is published when the experiment succeeds)</p>");
         return Ok(());
     }
-    b.push_str("<table id=versions><tr><th>version</th><th class=l>experiment</th><th>run</th><th class=l>sha256</th><th class=l>published</th></tr>");
+    let channel = app.store.channel(&r.policy_channel).await.ok();
+    let _ = write!(
+        b,
+        "<p id=channel-state>rule <code>{}</code> · serving version {} · pinned: {} · <a href=\"/channels\">pin or unpin</a></p>",
+        channel.as_ref().map_or("always", |c| c.rule.as_str()),
+        channel.as_ref().and_then(|c| c.serving_version).map_or("–".into(), |v| v.to_string()),
+        channel.as_ref().and_then(|c| c.pinned_version).map_or("no".into(), |v| v.to_string()),
+    );
+    b.push_str("<table id=versions><tr><th>version</th><th class=l>experiment</th><th>run</th><th>s(θ) of the run</th><th class=l>status</th><th class=l>sha256</th><th class=l>published</th></tr>");
     for v in &versions {
         let mark = if v.experiment_id == r.id { " (this experiment)" } else { "" };
+        let status = match &channel {
+            Some(c) if c.pinned_version == Some(v.version) => "pinned, serving",
+            Some(c) if c.current_version == Some(v.version) && c.pinned_version.is_some() => "current (pin overrides)",
+            Some(c) if c.current_version == Some(v.version) => "current, serving",
+            Some(c) if c.current_version.is_some_and(|cur| v.version > cur) => "held (not promoted)",
+            _ => "",
+        };
         let _ = write!(
             b,
-            "<tr><td>{}</td><td class=l><a href=\"/experiments/{id}\">{id}</a>{mark}</td><td>{}</td><td class=l><code>{}</code></td><td class=l>{}</td></tr>",
+            "<tr><td>{}</td><td class=l><a href=\"/experiments/{id}\">{id}</a>{mark}</td><td>{}</td><td>{}</td><td class=l>{status}</td><td class=l><code>{}</code></td><td class=l>{}</td></tr>",
             v.version,
             v.run_index,
+            v.mean_steps.map_or("–".into(), |s| format!("{s:.3}")),
             escape(v.sha256.get(..16).unwrap_or(&v.sha256)),
             escape(&v.created_at),
             id = escape(&v.experiment_id),

@@ -3,12 +3,14 @@
 //! runs) and update in place with it (SSE, fetch). Every user-supplied text
 //! is escaped. No asset or request leaves the sweep server.
 
+mod channels;
 mod compare;
 mod curve;
 mod experiment;
 mod replay;
 mod submit;
 
+pub use channels::{channels, pin, set_rule, unpin};
 pub use compare::{compare, sweep};
 pub use experiment::{cancel, curve_fragment, experiment};
 pub use replay::replay;
@@ -63,7 +65,7 @@ fn page(title: &str, live: Live, body: &str) -> Html<String> {
     };
     Html(format!(
         "<!doctype html><html lang=en><head><meta charset=\"utf-8\">{meta}<title>{} · sweep</title><style>{STYLE}</style></head>\
-         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/openapi.json\">API</a></nav>\
+         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/channels\">channels</a><a href=\"/openapi.json\">API</a></nav>\
          <main id=main>{body}</main></body></html>",
         escape(title)
     ))
