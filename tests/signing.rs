@@ -1,0 +1,205 @@
+//! Signed policies: every published version verifies with the server's key,
+//! with sweep's code and with an independent implementation (Python's
+//! `cryptography`, `scripts/verify-policy.py`); any changed field fails;
+//! `sweep policy verify` refuses a tampered policy; rotation keeps old
+//! signatures valid; versions stored unsigned are signed at start.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::{SMALL_SPEC, start, watch_to_end};
+use serde_json::{Value, json};
+use sweep::engine::signing::{SignedPolicy, VerifyError, VerifyingKey, parse_public_key};
+use sweep::service::grpc::pb;
+
+async fn get(url: &str) -> (u16, Value) {
+    let r = reqwest::get(url).await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+async fn publish(server: &common::TestServer, channel: &str) {
+    let mut spec: Value = serde_json::from_str(SMALL_SPEC).unwrap();
+    spec["policy_channel"] = json!(channel);
+    let r = reqwest::Client::new()
+        .post(format!("{}/v1/experiments", server.http))
+        .body(spec.to_string())
+        .send()
+        .await
+        .unwrap();
+    let created: Value = r.json().await.unwrap();
+    let id = created["id"].as_str().unwrap();
+    assert_eq!(watch_to_end(server, id).await.state_name, "succeeded");
+}
+
+fn trusted(keys: &Value) -> Vec<VerifyingKey> {
+    keys["keys"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| parse_public_key(k["public_key"].as_str().unwrap()).unwrap())
+        .collect()
+}
+
+fn verify(doc: &Value, keys: &[VerifyingKey]) -> Result<(), VerifyError> {
+    SignedPolicy::from_json(doc)?.verify(keys)
+}
+
+fn sweep_cli(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_sweep")).args(args).output().unwrap();
+    (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+}
+
+fn python_verify(policy: &Path, key_hex: &str) -> Option<(bool, String)> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/verify-policy.py");
+    let out = Command::new("python3").arg(script).arg(policy).arg(key_hex).output().ok()?;
+    Some((
+        out.status.success(),
+        format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)),
+    ))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn published_policies_verify_and_any_change_fails() {
+    let server = start("signed", 2).await;
+    publish(&server, "signed").await;
+    let (_, keys) = get(&format!("{}/v1/keys", server.http)).await;
+    let keys_list = keys["keys"].as_array().unwrap();
+    assert_eq!(keys_list.len(), 1, "{keys}");
+    assert_eq!((keys_list[0]["algorithm"].as_str(), keys_list[0]["current"].as_bool()), (Some("ed25519"), Some(true)));
+    let key_hex = keys_list[0]["public_key"].as_str().unwrap().to_string();
+    let trusted = trusted(&keys);
+    let (status, doc) = get(&format!("{}/v1/policies/signed", server.http)).await;
+    assert_eq!(status, 200);
+    assert_eq!(doc["key_id"], keys_list[0]["key_id"]);
+    assert_eq!(doc["signature"].as_str().unwrap().len(), 128);
+    verify(&doc, &trusted).unwrap();
+
+    // gRPC serves the same signature and keys; the JSON built from the
+    // gRPC message (what `sweep policy --out` writes) verifies too.
+    let mut grpc = server.policies().await;
+    let target = Some(pb::get_policy_request::Target::Channel("signed".into()));
+    let p = grpc.get_policy(pb::GetPolicyRequest { target, version: 0 }).await.unwrap().into_inner();
+    assert_eq!(
+        (p.signature.as_str(), p.key_id.as_str()),
+        (doc["signature"].as_str().unwrap(), doc["key_id"].as_str().unwrap())
+    );
+    verify(&sweep::service::grpc::policy_json(&p), &trusted).unwrap();
+    let listed = grpc.list_keys(pb::ListKeysRequest {}).await.unwrap().into_inner().keys;
+    assert_eq!(listed[0].public_key, key_hex);
+
+    // Every signed field matters.
+    let tampers: Vec<(&str, Box<dyn Fn(&mut Value)>)> = vec![
+        ("weight", Box::new(|d| d["weights"][3] = json!(d["weights"][3].as_f64().unwrap() + 1e-12))),
+        ("channel", Box::new(|d| d["channel"] = json!("other"))),
+        ("version", Box::new(|d| d["version"] = json!(2))),
+        ("experiment_id", Box::new(|d| d["experiment_id"] = json!("exp_0"))),
+        ("run", Box::new(|d| d["run"] = json!(d["run"].as_u64().unwrap() + 1))),
+        ("hidden", Box::new(|d| d["hidden"] = json!(d["hidden"].as_u64().unwrap() + 1))),
+        ("inputs", Box::new(|d| d["inputs"] = json!(d["inputs"].as_u64().unwrap() + 1))),
+        ("agents", Box::new(|d| d["agents"] = json!(2))),
+        ("observe_others", Box::new(|d| d["observe_others"] = json!("density"))),
+        ("sensor_layers", Box::new(|d| d["sensor_layers"][0] = json!(2))),
+        ("sensor_window", Box::new(|d| d["sensor_window"] = json!(1))),
+        ("observe_last_move", Box::new(|d| d["observe_last_move"] = json!(true))),
+        ("actions", Box::new(|d| d["actions"] = json!(["left", "up", "down", "right"]))),
+        ("spec_json", Box::new(|d| d["spec_json"] = json!(d["spec_json"].as_str().unwrap().replace("0.95", "0.9")))),
+    ];
+    for (what, tamper) in &tampers {
+        let mut bad = doc.clone();
+        tamper(&mut bad);
+        assert_ne!(bad, doc, "{what}");
+        assert_eq!(verify(&bad, &trusted), Err(VerifyError::BadSignature), "{what}");
+    }
+    let mut unsigned = doc.clone();
+    unsigned["signature"] = json!("");
+    assert_eq!(verify(&unsigned, &trusted), Err(VerifyError::Unsigned));
+    let stranger = parse_public_key(&"11".repeat(32)).unwrap_or(trusted[0]);
+    assert!(matches!(verify(&doc, &[stranger]), Err(VerifyError::UnknownKey(_)) | Err(VerifyError::Malformed { .. })));
+
+    // `sweep policy verify`: the file verifies; a tampered copy, another
+    // key and a malformed key are refused with a reason.
+    let dir = server.db.parent().unwrap().to_path_buf();
+    let good = dir.join("policy.json");
+    std::fs::write(&good, serde_json::to_string_pretty(&doc).unwrap()).unwrap();
+    let mut tampered = doc.clone();
+    tampered["weights"][0] = json!(tampered["weights"][0].as_f64().unwrap() * 1.5 + 0.01);
+    let bad = dir.join("tampered.json");
+    std::fs::write(&bad, tampered.to_string()).unwrap();
+    let (ok, out) = sweep_cli(&["policy", "verify", good.to_str().unwrap(), "--key", &key_hex]);
+    assert!(ok && out.contains("policy signed@1 verifies"), "{out}");
+    let (ok, out) = sweep_cli(&["policy", "verify", bad.to_str().unwrap(), "--key", &key_hex]);
+    assert!(!ok && out.contains("refused: the signature does not verify"), "{out}");
+    let other_key = sweep::engine::signing::hex(&sweep::engine::signing::public_key(&[9; 32]));
+    let (ok, out) = sweep_cli(&["policy", "verify", good.to_str().unwrap(), "--key", &other_key]);
+    assert!(!ok && out.contains("not a trusted key"), "{out}");
+    let (ok, out) = sweep_cli(&["policy", "verify", good.to_str().unwrap(), "--key", "abc"]);
+    assert!(!ok && out.contains("64 hex digits"), "{out}");
+    let (ok, out) =
+        sweep_cli(&["policy", "verify", "--channel", "signed", "--key", &key_hex, "--server", &server.grpc]);
+    assert!(ok && out.contains("verifies"), "{out}");
+
+    // An implementation that shares no code with sweep's.
+    match python_verify(&good, &key_hex) {
+        None => println!("skipped the Python check: python3 is not installed"),
+        Some((ok, out)) => {
+            assert!(
+                ok && out.contains("verifies"),
+                "Python refused a good policy (is `cryptography` installed? scripts/test installs it): {out}"
+            );
+            let (ok, out) = python_verify(&bad, &key_hex).unwrap();
+            assert!(!ok && out.contains("does not verify"), "{out}");
+        }
+    }
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rotation_keeps_old_signatures_and_unsigned_versions_are_signed_at_start() {
+    let server = start("rotate", 2).await;
+    publish(&server, "rot").await;
+    let (_, before) = get(&format!("{}/v1/policies/rot", server.http)).await;
+    let old_key = before["key_id"].as_str().unwrap().to_string();
+    // The CLI rotates on the database file while the server runs; the next
+    // publication is signed with the new key.
+    let (ok, out) = sweep_cli(&["key", "rotate", "--db", server.db.to_str().unwrap(), "--json"]);
+    assert!(ok, "{out}");
+    let rotated: Value = serde_json::from_str(&out[..out.rfind('}').unwrap() + 1]).unwrap();
+    let new_key = rotated["current"]["key_id"].as_str().unwrap().to_string();
+    assert_ne!(new_key, old_key);
+    publish(&server, "rot").await;
+    let (_, keys) = get(&format!("{}/v1/keys", server.http)).await;
+    assert_eq!(keys["keys"].as_array().unwrap().len(), 2);
+    assert_eq!(
+        (keys["keys"][0]["key_id"].as_str(), keys["keys"][0]["current"].as_bool()),
+        (Some(new_key.as_str()), Some(true))
+    );
+    assert_eq!(keys["keys"][1]["current"], false);
+    let (_, v1) = get(&format!("{}/v1/policies/rot@1", server.http)).await;
+    let (_, v2) = get(&format!("{}/v1/policies/rot@2", server.http)).await;
+    assert_eq!((v1["key_id"].as_str(), v2["key_id"].as_str()), (Some(old_key.as_str()), Some(new_key.as_str())));
+    let all = trusted(&keys);
+    verify(&v1, &all).unwrap();
+    verify(&v2, &all).unwrap();
+    // Trusting only the new key refuses the old signature, and vice versa.
+    assert!(matches!(verify(&v1, &all[..1]), Err(VerifyError::UnknownKey(_))));
+    assert!(matches!(verify(&v2, &all[1..]), Err(VerifyError::UnknownKey(_))));
+    let db = server.db.clone();
+    server.stop().await;
+
+    // A version stored without a signature (as before signing existed) is
+    // signed when the store next opens.
+    let url = format!("sqlite://{}", db.display());
+    let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
+    sqlx::query("UPDATE policies SET signature = NULL, key_id = NULL WHERE version = 1").execute(&pool).await.unwrap();
+    pool.close().await;
+    let store = sweep::service::store::Store::open(db.to_str().unwrap()).await.unwrap();
+    let row = store.policy(Some("rot"), None, 1).await.unwrap();
+    assert_eq!(row.key_id.as_deref(), Some(new_key.as_str()));
+    let fields = sweep::service::store::policy_fields(&row);
+    sweep::engine::signing::verify(&fields, row.signature.as_deref().unwrap(), &new_key, &all).unwrap();
+}
