@@ -49,6 +49,9 @@ fn verify(doc: &Value, keys: &[VerifyingKey]) -> Result<(), VerifyError> {
     SignedPolicy::from_json(doc)?.verify(keys)
 }
 
+/// A change to one field of a policy document.
+type Tamper = Box<dyn Fn(&mut Value)>;
+
 fn sweep_cli(args: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_sweep")).args(args).output().unwrap();
     (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
@@ -93,7 +96,7 @@ async fn published_policies_verify_and_any_change_fails() {
     assert_eq!(listed[0].public_key, key_hex);
 
     // Every signed field matters.
-    let tampers: Vec<(&str, Box<dyn Fn(&mut Value)>)> = vec![
+    let tampers: Vec<(&str, Tamper)> = vec![
         ("weight", Box::new(|d| d["weights"][3] = json!(d["weights"][3].as_f64().unwrap() + 1e-12))),
         ("channel", Box::new(|d| d["channel"] = json!("other"))),
         ("version", Box::new(|d| d["version"] = json!(2))),

@@ -100,6 +100,13 @@ pub(super) async fn sign_row(c: &mut SqliteConnection, row: &PolicyRow) -> Resul
 impl Store {
     /// Creates the first signing key if there is none.
     pub(super) async fn ensure_signing_key(&self) -> Result<()> {
+        // A read first: a server must still start (and report not ready) on a
+        // database that refuses writes, as long as it has its key.
+        let n: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM signing_keys").fetch_one(&self.writer).await.db("count keys")?;
+        if n > 0 {
+            return Ok(());
+        }
         self.write("create signing key", async |c| {
             let n: i64 =
                 sqlx::query_scalar("SELECT COUNT(*) FROM signing_keys").fetch_one(&mut *c).await.db("count keys")?;
@@ -141,6 +148,13 @@ impl Store {
     /// existed) with the current key; a version whose stored spec no longer
     /// parses stays unsigned, and robots refuse it. Returns how many were signed.
     pub(super) async fn sign_unsigned(&self) -> Result<usize> {
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM policies WHERE signature IS NULL")
+            .fetch_one(&self.writer)
+            .await
+            .db("count unsigned policies")?;
+        if n == 0 {
+            return Ok(0);
+        }
         self.write("sign unsigned policies", async |c| {
             let rows = sqlx::query(
                 "SELECT channel, version, experiment_id, run_index, theta, sha256, spec_json, created_at \

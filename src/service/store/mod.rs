@@ -352,9 +352,12 @@ impl Store {
         let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
         let store = Store { writer, reader, health: std::sync::Arc::new(health) };
         store.ensure_signing_key().await.context("creating the signing key")?;
-        let signed = store.sign_unsigned().await.context("signing stored policies")?;
-        if signed > 0 {
-            tracing::info!(signed, "signed policy versions stored without a signature");
+        // Unsigned versions stay unsigned (robots refuse them) rather than
+        // keep the server down; the next start tries again.
+        match store.sign_unsigned().await {
+            Ok(0) => {}
+            Ok(signed) => tracing::info!(signed, "signed policy versions stored without a signature"),
+            Err(e) => tracing::warn!(error = %e, "signing stored policy versions failed; they stay unsigned for now"),
         }
         Ok(store)
     }
