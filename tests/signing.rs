@@ -206,3 +206,69 @@ async fn rotation_keeps_old_signatures_and_unsigned_versions_are_signed_at_start
     let fields = sweep::service::store::policy_fields(&row);
     sweep::engine::signing::verify(&fields, row.signature.as_deref().unwrap(), &new_key, &all).unwrap();
 }
+
+/// A database written before signing and channels existed: after migrating,
+/// its versions are signed, each channel serves its newest version, and the
+/// if_better rule can compare with the stored evaluation.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_from_before_signing_migrates() {
+    let db = common::temp_db("premigration");
+    let old = db.parent().unwrap().join("old-migrations");
+    std::fs::create_dir_all(&old).unwrap();
+    for m in ["0001_init.sql", "0002_sweeps.sql", "0003_durability.sql"] {
+        std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations").join(m), old.join(m)).unwrap();
+    }
+    let options = sqlx::sqlite::SqliteConnectOptions::new().filename(&db).create_if_missing(true);
+    let pool = sqlx::SqlitePool::connect_with(options).await.unwrap();
+    sqlx::migrate::Migrator::new(old.as_path()).await.unwrap().run(&pool).await.unwrap();
+    let exp = sweep::engine::spec::Experiment::from_json(r#"{"map": "thesis-3x3", "runs": 1}"#).unwrap();
+    let spec_json = serde_json::to_string(&exp).unwrap();
+    let theta: Vec<u8> = (0..exp.shape().params()).flat_map(|i| (i as f64 * 0.01).to_le_bytes()).collect();
+    sqlx::query(
+        "INSERT INTO experiments (id, seq, spec_json, policy_channel, state, runs_total, updates_max, created_at, updated_at) \
+         VALUES ('exp_old', 1, ?, 'old', 'succeeded', 1, 10, '2026-01-01T00:00:00.000Z', '2026-01-01T00:00:00.000Z')",
+    )
+    .bind(&spec_json)
+    .execute(&pool)
+    .await
+    .unwrap();
+    sqlx::query("INSERT INTO runs (experiment_id, run_index, priority, seq, state, outcome_json) VALUES ('exp_old', 0, 0, 1, 'succeeded', '{\"mean_steps\": 4.5}')")
+        .execute(&pool)
+        .await
+        .unwrap();
+    for version in [1, 2] {
+        sqlx::query(
+            "INSERT INTO policies (channel, version, experiment_id, run_index, theta, sha256, spec_json, created_at) \
+             VALUES ('old', ?, 'exp_old', 0, ?, 'x', ?, '2026-01-01T00:00:00.000Z')",
+        )
+        .bind(version)
+        .bind(&theta)
+        .bind(&spec_json)
+        .execute(&pool)
+        .await
+        .unwrap();
+    }
+    pool.close().await;
+
+    let store = sweep::service::store::Store::open(db.to_str().unwrap()).await.unwrap();
+    let keys: Vec<VerifyingKey> =
+        store.keys().await.unwrap().iter().map(|k| parse_public_key(&k.public_key).unwrap()).collect();
+    let served = store.policy(Some("old"), None, 0).await.unwrap();
+    assert_eq!(served.version, 2, "the newest version is current after the migration");
+    for version in [1, 2] {
+        let row = store.policy(Some("old"), None, version).await.unwrap();
+        let fields = sweep::service::store::policy_fields(&row);
+        sweep::engine::signing::verify(
+            &fields,
+            row.signature.as_deref().unwrap(),
+            row.key_id.as_deref().unwrap(),
+            &keys,
+        )
+        .unwrap();
+    }
+    let versions = store.policy_versions("old", 10).await.unwrap();
+    assert_eq!(versions[0].mean_steps, Some(4.5), "the evaluation is carried over for if_better");
+    let channel = store.channel("old").await.unwrap();
+    assert_eq!((channel.rule.as_str(), channel.current_version, channel.pinned_version), ("always", Some(2), None));
+    assert_eq!(store.latest_policy().await.unwrap().channel, "old");
+}
