@@ -79,8 +79,9 @@ async fn render(app: &App, error: Option<&str>) -> Result<Html<String>> {
     for a in &audit {
         let _ = write!(
             b,
-            "<tr><td class=l>{}</td><td class=l>{}</td><td class=l>{}</td><td class=l>{}</td><td class=l><code>{}</code></td></tr>",
-            escape(&a.at),
+            "<tr><td class=l>{}</td><td class=l>{}</td><td class=l>{}</td><td class=l>{}</td>\
+             <td class=l style=\"max-width:50em;overflow-wrap:anywhere\"><code>{}</code></td></tr>",
+            escape(&a.at.get(..19).unwrap_or(&a.at).replace('T', " ")),
             escape(&a.actor),
             escape(&a.action),
             escape(a.channel.as_deref().unwrap_or("")),
