@@ -66,12 +66,12 @@ async fn experiments(target: &Target) -> Result<Experiments> {
     Ok(ExperimentServiceClient::with_interceptor(channel, bearer))
 }
 
-async fn policies(target: &Target) -> Result<Policies> {
+pub(super) async fn policies(target: &Target) -> Result<Policies> {
     let (channel, bearer) = connect(target).await?;
     Ok(PolicyServiceClient::with_interceptor(channel, bearer))
 }
 
-fn status_error(e: tonic::Status) -> anyhow::Error {
+pub(super) fn status_error(e: tonic::Status) -> anyhow::Error {
     // FailedPrecondition -> failed_precondition, as in the REST error codes.
     let mut code = String::new();
     for (i, ch) in format!("{:?}", e.code()).chars().enumerate() {

@@ -81,6 +81,11 @@ impl Identity {
         Identity { id: t.id.clone(), name: t.name.clone(), role: t.role, channels: t.channels.clone() }
     }
 
+    /// Who audit rows name: the token's name and id, or `anonymous`.
+    pub fn actor(&self) -> String {
+        if self.id == "open" { self.name.clone() } else { format!("{} ({})", self.name, self.id) }
+    }
+
     /// Refuses what this identity's role does not allow.
     pub fn require(&self, need: Need) -> Result<()> {
         let allowed = match need {

@@ -44,7 +44,8 @@ pub fn route_need(method: &Method, path: &str) -> Need {
             | "/v1/policies/{channel}/unpin"
             | "/v1/policies/{channel}/rule"
             | "/channels/{channel}/pin"
-            | "/channels/{channel}/unpin",
+            | "/channels/{channel}/unpin"
+            | "/channels/{channel}/rule",
         ) => Need::Operate,
         (true, "/v1/audit") => Need::Admin,
         (true, _) => Need::Read,
@@ -60,10 +61,10 @@ pub fn method_need(path: &str) -> Need {
     match path.rsplit('/').next().unwrap_or_default() {
         "GetPolicy" | "WatchPolicy" | "Act" | "ActBatch" | "ActStream" | "ListKeys" => Need::Robot,
         "CreateExperiment" | "CreateSweep" | "CancelExperiment" | "RetryExperiment" | "PinPolicy" | "UnpinPolicy"
-        | "SetChannelRule" => Need::Operate,
+        | "SetPublishRule" => Need::Operate,
         "ListAudit" => Need::Admin,
         "GetExperiment" | "ListExperiments" | "WatchExperiment" | "GetLearningCurve" | "GetEvaluation" | "GetSweep"
-        | "ListChannels" => Need::Read,
+        | "GetChannel" => Need::Read,
         _ => Need::Admin,
     }
 }
@@ -208,7 +209,7 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
     }
     // A form post is what a cross-site page can make a browser send with
     // the user's cookie: it must carry the token of a page of ours.
-    if method == Method::POST && (by_cookie || is_form(request.headers())) {
+    if method == Method::POST && (by_cookie || !path.starts_with("/v1/") || is_form(request.headers())) {
         let (parts, body) = request.into_parts();
         let bytes = to_bytes(body, MAX_BODY_BYTES)
             .await

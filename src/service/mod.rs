@@ -8,6 +8,7 @@ pub mod access;
 pub mod act;
 pub mod app;
 pub mod auth;
+pub mod channels;
 pub mod clock;
 pub mod codec;
 pub mod conn;

@@ -3,6 +3,7 @@
 //! runs) and update in place with it (SSE, fetch). Every user-supplied text
 //! is escaped. No asset or request leaves the sweep server.
 
+mod channels;
 mod compare;
 mod curve;
 mod experiment;
@@ -10,6 +11,7 @@ mod login;
 mod replay;
 mod submit;
 
+pub use channels::{channels, pin, set_rule, unpin};
 pub use compare::{compare, sweep};
 pub use experiment::{cancel, curve_fragment, experiment};
 pub use login::{login, login_page, logout};
@@ -71,7 +73,7 @@ fn page(title: &str, live: Live, body: &str) -> Html<String> {
     };
     Html(format!(
         "<!doctype html><html lang=en><head><meta charset=\"utf-8\">{meta}<title>{} · sweep</title><style>{STYLE}</style></head>\
-         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/openapi.json\">API</a><a href=\"/login\">sign in</a></nav>\
+         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/channels\">channels</a><a href=\"/openapi.json\">API</a><a href=\"/login\">sign in</a></nav>\
          <main id=main>{body}</main></body></html>",
         escape(title)
     ))

@@ -10,12 +10,20 @@
 //! a rows-affected check.
 //!
 //! By concern: `queue` (submissions, claims, leases, retries), `results`
-//! (finished runs, curves, evaluations), `policies` (published versions).
+//! (finished runs, curves, evaluations), `policies` (published versions),
+//! `keys` (signing keys and signatures), `channels` (publish rules, pins and
+//! the audit trail).
 
+mod channels;
+mod keys;
 mod policies;
 mod queue;
 mod results;
 mod tokens;
+
+pub use channels::{AuditEntry, ChannelRow, Rule};
+pub use keys::{KeyInfo, policy_fields};
+pub use results::Published;
 
 use std::str::FromStr;
 use std::sync::Mutex;
@@ -125,6 +133,8 @@ pub struct PolicyVersion {
     pub run_index: i64,
     pub sha256: String,
     pub created_at: String,
+    /// The published run's evaluated mean steps (what `if_better` compares).
+    pub mean_steps: Option<f64>,
 }
 
 /// A run claimed by a worker, with its lease.
@@ -149,7 +159,12 @@ pub struct PolicyRow {
     pub theta: Vec<f64>,
     pub sha256: String,
     pub experiment: Experiment,
+    /// The resolved spec exactly as stored (and signed).
+    pub spec_json: String,
     pub created_at: String,
+    /// Ed25519 signature over the canonical byte string, hex; None if unsigned.
+    pub signature: Option<String>,
+    pub key_id: Option<String>,
 }
 
 /// What a submission is (for idempotency: a retried request is the same
@@ -336,7 +351,16 @@ impl Store {
             .connect_with(options.read_only(true))
             .await?;
         let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
-        Ok(Store { writer, reader, health: std::sync::Arc::new(health) })
+        let store = Store { writer, reader, health: std::sync::Arc::new(health) };
+        store.ensure_signing_key().await.context("creating the signing key")?;
+        // Unsigned versions stay unsigned (robots refuse them) rather than
+        // keep the server down; the next start tries again.
+        match store.sign_unsigned().await {
+            Ok(0) => {}
+            Ok(signed) => tracing::info!(signed, "signed policy versions stored without a signature"),
+            Err(e) => tracing::warn!(error = %e, "signing stored policy versions failed; they stay unsigned for now"),
+        }
+        Ok(store)
     }
 
     /// Runs `body` in one write transaction and commits it. Any error, in
