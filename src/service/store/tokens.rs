@@ -40,7 +40,8 @@ impl Store {
             .bind(now_rfc3339())
             .execute(&mut *c)
             .await?;
-            Ok(())
+            let details = serde_json::json!({"id": id, "name": name, "role": role.as_str(), "channels": channels});
+            super::channels::audit(c, "cli", "token_create", None, &details).await
         })
         .await?;
         self.token_by_id(&id).await
@@ -106,7 +107,7 @@ impl Store {
                     None => ServiceError::NotFound { what: "token", id: id.to_string() },
                 });
             }
-            Ok(())
+            super::channels::audit(c, "cli", "token_revoke", None, &serde_json::json!({"id": id})).await
         })
         .await?;
         self.token_by_id(id).await

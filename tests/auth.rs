@@ -1,0 +1,318 @@
+//! Tokens and roles with `--auth required`, over REST and gRPC alike; the
+//! browser checks (Host, Origin, content type, CSRF); rate limits; and the
+//! refusal to run open on a network address.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::time::Duration;
+
+use common::{start_with_net, test_settings};
+use serde_json::Value;
+use sweep::service::NetSettings;
+use sweep::service::auth::{Role, new_secret};
+use sweep::service::grpc::pb;
+use tonic::Code;
+
+const SPEC: &str = r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {"max_updates": 20}}"#;
+
+fn required() -> NetSettings {
+    NetSettings { auth_required: true, ..Default::default() }
+}
+
+async fn token(server: &common::TestServer, role: Role, channels: &[&str]) -> (String, String) {
+    let secret = new_secret().unwrap();
+    let channels: Vec<String> = channels.iter().map(|c| c.to_string()).collect();
+    let row = server.app.store.create_token(&secret, &format!("{role}-test"), role, &channels).await.unwrap();
+    (secret, row.id)
+}
+
+async fn rest(method: &str, url: &str, token: Option<&str>, body: Option<&str>) -> (u16, Value) {
+    let client = reqwest::Client::new();
+    let mut req = match method {
+        "POST" => client.post(url).header("content-type", "application/json").body(body.unwrap_or("").to_string()),
+        _ => client.get(url),
+    };
+    if let Some(t) = token {
+        req = req.bearer_auth(t);
+    }
+    let r = req.send().await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+fn authed<T>(message: T, token: Option<&str>) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(message);
+    if let Some(t) = token {
+        r.metadata_mut().insert("authorization", format!("Bearer {t}").parse().unwrap());
+    }
+    r
+}
+
+fn create(spec: &str) -> pb::CreateExperimentRequest {
+    pb::CreateExperimentRequest { spec_json: spec.into(), request_id: String::new() }
+}
+
+fn get_policy(channel: &str) -> pb::GetPolicyRequest {
+    pb::GetPolicyRequest { target: Some(pb::get_policy_request::Target::Channel(channel.into())), version: 0 }
+}
+
+fn act(channel: &str) -> pb::ActRequest {
+    pb::ActRequest {
+        channel: channel.into(),
+        rows: vec!["#..".into(), "...".into(), "..#".into()],
+        positions: vec![pb::Position { x: 1, y: 1 }],
+        ..Default::default()
+    }
+}
+
+/// The final state of an experiment, read from the store.
+async fn finished(server: &common::TestServer, id: &str) -> String {
+    for _ in 0..600 {
+        let state = server.app.store.get_experiment(id).await.unwrap().state;
+        if state.is_final() {
+            return state.as_str().to_string();
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    panic!("{id} did not finish in time");
+}
+
+fn with_channel(channel: &str) -> String {
+    SPEC.replacen('{', &format!("{{\"policy_channel\": \"{channel}\", "), 1)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn roles_decide_what_each_token_may_do_over_both_transports() {
+    let server = start_with_net("auth-roles", test_settings(1), required()).await;
+    let (operator, _) = token(&server, Role::Operator, &[]).await;
+    let (robot, _) = token(&server, Role::Robot, &["field-a"]).await;
+    let (viewer, _) = token(&server, Role::Viewer, &[]).await;
+    let (admin, _) = token(&server, Role::Admin, &[]).await;
+    let url = format!("{}/v1/experiments", server.http);
+
+    // Health stays open; everything else needs a token.
+    assert_eq!(rest("GET", &format!("{}/readyz", server.http), None, None).await.0, 200);
+    let (status, body) = rest("POST", &url, None, Some(SPEC)).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (401, Some("unauthenticated")), "{body}");
+    assert_eq!(rest("GET", &url, None, None).await.0, 401);
+    assert_eq!(rest("POST", &url, Some("swp_not-a-token"), Some(SPEC)).await.0, 401);
+    let mut exp = server.experiments().await;
+    let status = exp.create_experiment(authed(create(SPEC), None)).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
+
+    // The operator submits (two channels); the robot may not.
+    let (status, a) = rest("POST", &url, Some(&operator), Some(&with_channel("field-a"))).await;
+    assert_eq!(status, 201, "{a}");
+    let b =
+        exp.create_experiment(authed(create(&with_channel("field-b")), Some(&operator))).await.unwrap().into_inner();
+    let (status, body) = rest("POST", &url, Some(&robot), Some(SPEC)).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (403, Some("permission_denied")), "{body}");
+    let status = exp.create_experiment(authed(create(SPEC), Some(&robot))).await.unwrap_err();
+    assert_eq!(status.code(), Code::PermissionDenied);
+    assert_eq!(finished(&server, a["id"].as_str().unwrap()).await, "succeeded");
+    assert_eq!(finished(&server, &b.id).await, "succeeded");
+
+    // The robot fetches and acts on its channel, nowhere else, reads nothing.
+    let policy_url = |ch: &str| format!("{}/v1/policies/{ch}", server.http);
+    assert_eq!(rest("GET", &policy_url("field-a"), Some(&robot), None).await.0, 200);
+    assert_eq!(rest("GET", &policy_url("field-b"), Some(&robot), None).await.0, 403);
+    assert_eq!(rest("GET", &policy_url("latest"), Some(&robot), None).await.0, 403);
+    let act_body = r##"{"rows": ["#..", "...", "..#"], "positions": [[1, 1]]}"##;
+    assert_eq!(rest("POST", &format!("{}/act", policy_url("field-a")), Some(&robot), Some(act_body)).await.0, 200);
+    assert_eq!(rest("POST", &format!("{}/act", policy_url("field-b")), Some(&robot), Some(act_body)).await.0, 403);
+    assert_eq!(rest("GET", &url, Some(&robot), None).await.0, 403);
+    let mut pol = server.policies().await;
+    pol.get_policy(authed(get_policy("field-a"), Some(&robot))).await.unwrap();
+    pol.act(authed(act("field-a"), Some(&robot))).await.unwrap();
+    let status = pol.get_policy(authed(get_policy("field-b"), Some(&robot))).await.unwrap_err();
+    assert_eq!(status.code(), Code::PermissionDenied, "{status:?}");
+    let status = pol.act(authed(act("field-b"), Some(&robot))).await.unwrap_err();
+    assert_eq!(status.code(), Code::PermissionDenied);
+    let watch = pb::WatchPolicyRequest { channel: "field-b".into() };
+    assert_eq!(pol.watch_policy(authed(watch, Some(&robot))).await.unwrap_err().code(), Code::PermissionDenied);
+    let status = exp.list_experiments(authed(pb::ListExperimentsRequest::default(), Some(&robot))).await.unwrap_err();
+    assert_eq!(status.code(), Code::PermissionDenied);
+    let pin = pb::PinPolicyRequest { channel: "field-a".into(), version: 1 };
+    assert_eq!(pol.pin_policy(authed(pin.clone(), Some(&robot))).await.unwrap_err().code(), Code::PermissionDenied);
+
+    // A viewer reads everything and changes nothing; the audit is the admin's.
+    assert_eq!(rest("GET", &url, Some(&viewer), None).await.0, 200);
+    assert_eq!(rest("GET", &policy_url("field-b"), Some(&viewer), None).await.0, 200);
+    assert_eq!(rest("GET", &format!("{}/metrics", server.http), Some(&viewer), None).await.0, 200);
+    assert_eq!(rest("POST", &url, Some(&viewer), Some(SPEC)).await.0, 403);
+    assert_eq!(pol.pin_policy(authed(pin.clone(), Some(&viewer))).await.unwrap_err().code(), Code::PermissionDenied);
+    assert_eq!(rest("GET", &format!("{}/v1/audit", server.http), Some(&operator), None).await.0, 403);
+    pol.pin_policy(authed(pin, Some(&operator))).await.unwrap();
+    let (status, audit) = rest("GET", &format!("{}/v1/audit", server.http), Some(&admin), None).await;
+    assert_eq!(status, 200, "{audit}");
+    let pins: Vec<&Value> = audit["entries"].as_array().unwrap().iter().filter(|e| e["action"] == "pin").collect();
+    assert!(pins[0]["actor"].as_str().unwrap().starts_with("operator-test (tok_"), "{audit}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_revoked_token_is_refused_within_a_second() {
+    let server = start_with_net("auth-revoke", test_settings(0), required()).await;
+    let (operator, id) = token(&server, Role::Operator, &[]).await;
+    let url = format!("{}/v1/experiments", server.http);
+    assert_eq!(rest("POST", &url, Some(&operator), Some(SPEC)).await.0, 201);
+    server.app.store.revoke_token(&id).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    assert_eq!(rest("POST", &url, Some(&operator), Some(SPEC)).await.0, 401);
+    let mut exp = server.experiments().await;
+    assert_eq!(
+        exp.create_experiment(authed(create(SPEC), Some(&operator))).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
+    let (status, audit) = {
+        let (admin, _) = token(&server, Role::Admin, &[]).await;
+        rest("GET", &format!("{}/v1/audit", server.http), Some(&admin), None).await
+    };
+    assert_eq!(status, 200);
+    let actions: Vec<&str> = audit["entries"].as_array().unwrap().iter().filter_map(|e| e["action"].as_str()).collect();
+    assert!(actions.contains(&"token_create") && actions.contains(&"token_revoke"), "{actions:?}");
+    server.stop().await;
+}
+
+/// The requests a hostile web page can make a browser send: another Host
+/// (DNS rebinding), another Origin, `text/plain` JSON, a form without its
+/// CSRF token. All refused; the dashboard's own form works.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cross_site_requests_are_refused() {
+    let net = NetSettings { allowed_hosts: Some(vec!["127.0.0.1".into(), "localhost".into()]), ..Default::default() };
+    let server = start_with_net("auth-browser", test_settings(0), net).await;
+    let client = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
+    let url = format!("{}/v1/experiments", server.http);
+    let r = client.get(format!("{}/", server.http)).header("host", "evil.example:8080").send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 403);
+    let r = client
+        .post(&url)
+        .header("origin", "http://evil.example")
+        .header("content-type", "application/json")
+        .body(SPEC)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 403);
+    let r = client.post(&url).header("content-type", "text/plain").body(SPEC).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 415);
+    assert!(r.text().await.unwrap().contains("application/json"));
+    let r = client.post(&url).body(SPEC).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 415, "no content type at all");
+    let form = [("spec", SPEC)];
+    assert_eq!(client.post(format!("{}/submit", server.http)).form(&form).send().await.unwrap().status().as_u16(), 403);
+    let r = client.post(&url).header("content-type", "application/json").body(SPEC).send().await.unwrap();
+    let id = r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+    let cancel = format!("{}/experiments/{id}/cancel", server.http);
+    assert_eq!(client.post(&cancel).send().await.unwrap().status().as_u16(), 403);
+    let r = client
+        .post(&cancel)
+        .header("content-type", "text/plain")
+        .header("origin", "http://evil.example")
+        .body("x")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 403);
+    assert_eq!(server.app.store.get_experiment(&id).await.unwrap().state.as_str(), "queued");
+    // The page's own form, with its token, from the page's origin.
+    let page = client.get(format!("{}/experiments/{id}", server.http)).send().await.unwrap().text().await.unwrap();
+    let csrf = page.split("name=csrf value=\"").nth(1).and_then(|v| v.split('"').next()).unwrap();
+    let r = client.post(&cancel).header("origin", server.http.clone()).form(&[("csrf", csrf)]).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 303);
+    assert_eq!(server.app.store.get_experiment(&id).await.unwrap().state.as_str(), "cancelled");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_signs_in_with_a_token_and_a_strict_cookie() {
+    let server = start_with_net("auth-login", test_settings(0), required()).await;
+    let (viewer, _) = token(&server, Role::Viewer, &[]).await;
+    let client = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
+    let r = client.get(format!("{}/experiments/x", server.http)).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 303);
+    assert_eq!(r.headers()["location"], "/login?next=/experiments/x");
+    let r =
+        client.post(format!("{}/login", server.http)).form(&[("token", "nope"), ("next", "/")]).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 401);
+    let r = client
+        .post(format!("{}/login", server.http))
+        .form(&[("token", viewer.as_str()), ("next", "//evil.example/")])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 303);
+    assert_eq!(r.headers()["location"], "/", "no redirect off the site");
+    let cookie = r.headers()["set-cookie"].to_str().unwrap().to_string();
+    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+    let session = cookie.split(';').next().unwrap().to_string();
+    let r = client.get(format!("{}/", server.http)).header("cookie", &session).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    // A viewer's session cannot submit, even with the form's token.
+    let r = client
+        .post(format!("{}/submit", server.http))
+        .header("cookie", &session)
+        .form(&[("spec", SPEC)])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 403);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submissions_beyond_the_rate_limit_are_told_when_to_retry() {
+    let rates = sweep::service::access::RateLimits { submit_per_second: 2.0, act_per_second: 1000.0 };
+    let server = start_with_net("auth-rate", test_settings(0), NetSettings { rates, ..Default::default() }).await;
+    let url = format!("{}/v1/experiments", server.http);
+    let mut statuses = Vec::new();
+    for _ in 0..5 {
+        statuses.push(rest("POST", &url, None, Some(SPEC)).await.0);
+    }
+    assert_eq!(statuses, [201, 201, 201, 201, 429], "a burst of two seconds' worth");
+    let r =
+        reqwest::Client::new().post(&url).header("content-type", "application/json").body(SPEC).send().await.unwrap();
+    assert!(r.headers().get("retry-after").is_some());
+    let mut exp = server.experiments().await;
+    let status = exp.create_experiment(authed(create(SPEC), None)).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    server.stop().await;
+}
+
+#[test]
+fn auth_off_on_a_network_address_refuses_to_start() {
+    let bin = env!("CARGO_BIN_EXE_sweep");
+    let dir = std::env::temp_dir().join(format!("sweep-auth-off-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let db = dir.join("sweep.db");
+    let out = std::process::Command::new(bin)
+        .args(["serve", "--db", db.to_str().unwrap(), "--http", "0.0.0.0:0", "--grpc", "127.0.0.1:0", "--auth", "off"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("--insecure"), "{stderr}");
+    // With --insecure it starts, and says so loudly.
+    let mut child = std::process::Command::new(bin)
+        .args(["serve", "--db", db.to_str().unwrap(), "--http", "0.0.0.0:0", "--grpc", "127.0.0.1:0", "--auth", "off"])
+        .args(["--insecure", "--workers", "1"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut seen = String::new();
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while std::time::Instant::now() < deadline && !seen.contains("sweep serving") {
+        let mut line = String::new();
+        if std::io::BufRead::read_line(&mut stderr, &mut line).unwrap_or(0) == 0 {
+            break;
+        }
+        seen.push_str(&line);
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(seen.contains("AUTHENTICATION IS OFF"), "{seen}");
+    assert!(seen.contains("sweep serving"), "{seen}");
+}
