@@ -7,7 +7,9 @@
 //! cargo run --release --example robot -- http://127.0.0.1:50051 CHANNEL [PUBLIC_KEY_HEX]
 //!
 //! The trusted key (64 hex digits, `sweep key list`) may also come from
-//! SWEEP_TRUSTED_KEY (several separated by commas). Without one the robot
+//! SWEEP_TRUSTED_KEY (several separated by commas). SWEEP_TOKEN is the
+//! robot's token (`sweep token create --role robot --channel CHANNEL`), sent
+//! on every call; SWEEP_CA a PEM CA certificate for an `https://` server. Without one the robot
 //! trusts the keys the server lists when it starts, which guards only
 //! against changes after that moment.
 
@@ -64,12 +66,42 @@ fn load(p: &pb::Policy, trusted: &[VerifyingKey]) -> Result<OnBoard, String> {
     Ok(OnBoard { version: p.version, experiment, net: Policy::new(shape, &p.weights) })
 }
 
+/// Adds the robot's token to every call.
+#[derive(Clone)]
+struct Token(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Token {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(t) = &self.0 {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        Ok(req)
+    }
+}
+
+type Client = PolicyServiceClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Token>>;
+
+/// A client for `server` with SWEEP_TOKEN and SWEEP_CA applied.
+async fn connect(server: &str) -> Result<Client, Box<dyn std::error::Error + Send + Sync>> {
+    let mut endpoint = tonic::transport::Endpoint::from_shared(server.to_string())?;
+    if let Ok(ca) = std::env::var("SWEEP_CA") {
+        let pem = std::fs::read(ca)?;
+        let tls = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(pem));
+        endpoint = endpoint.tls_config(tls)?;
+    }
+    let token = match std::env::var("SWEEP_TOKEN") {
+        Ok(t) => Some(format!("Bearer {t}").parse()?),
+        Err(_) => None,
+    };
+    Ok(PolicyServiceClient::with_interceptor(endpoint.connect().await?, Token(token)))
+}
+
 /// Keeps `current` up to date from the server; reconnects with backoff.
 async fn follow(server: String, channel: String, trusted: Vec<VerifyingKey>, current: Arc<Mutex<Option<OnBoard>>>) {
     let mut backoff = Duration::from_millis(200);
     loop {
         let stream = async {
-            let mut client = PolicyServiceClient::connect(server.clone()).await?;
+            let mut client = connect(&server).await?;
             let mut updates =
                 client.watch_policy(pb::WatchPolicyRequest { channel: channel.clone() }).await?.into_inner();
             while let Some(p) = updates.message().await? {
@@ -97,8 +129,8 @@ async fn follow(server: String, channel: String, trusted: Vec<VerifyingKey>, cur
 }
 
 /// The public keys the server lists (trust on first use).
-async fn server_keys(server: &str) -> Result<Vec<VerifyingKey>, Box<dyn std::error::Error>> {
-    let mut client = PolicyServiceClient::connect(server.to_string()).await?;
+async fn server_keys(server: &str) -> Result<Vec<VerifyingKey>, Box<dyn std::error::Error + Send + Sync>> {
+    let mut client = connect(server).await?;
     let keys = client.list_keys(pb::ListKeysRequest {}).await?.into_inner().keys;
     Ok(keys.iter().map(|k| signing::parse_public_key(&k.public_key)).collect::<Result<_, _>>()?)
 }

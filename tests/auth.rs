@@ -316,3 +316,133 @@ fn auth_off_on_a_network_address_refuses_to_start() {
     assert!(seen.contains("AUTHENTICATION IS OFF"), "{seen}");
     assert!(seen.contains("sweep serving"), "{seen}");
 }
+
+/// The robot example, given its token, runs what its channel serves when
+/// the signature verifies against the trusted key, and refuses it under any
+/// other key.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_robot_example_uses_its_token_and_refuses_an_untrusted_signature() {
+    let server = start_with_net("auth-robot", test_settings(1), required()).await;
+    let (operator, _) = token(&server, Role::Operator, &[]).await;
+    let (robot, _) = token(&server, Role::Robot, &["field-r"]).await;
+    let url = format!("{}/v1/experiments", server.http);
+    let (status, created) = rest("POST", &url, Some(&operator), Some(&with_channel("field-r"))).await;
+    assert_eq!(status, 201, "{created}");
+    assert_eq!(finished(&server, created["id"].as_str().unwrap()).await, "succeeded");
+    let (_, keys) = rest("GET", &format!("{}/v1/keys", server.http), Some(&robot), None).await;
+    let key = keys["keys"][0]["public_key"].as_str().expect("a public key").to_string();
+
+    let bin = robot_example();
+    let run = |trusted: String| {
+        let mut child = std::process::Command::new(&bin)
+            .args([server.grpc.as_str(), "field-r", trusted.as_str()])
+            .env("SWEEP_TOKEN", &robot)
+            .stderr(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let stderr = child.stderr.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufRead::lines(std::io::BufReader::new(stderr)).map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let mut seen = Vec::new();
+        let deadline = std::time::Instant::now() + Duration::from_secs(15);
+        while let Some(left) = deadline.checked_duration_since(std::time::Instant::now())
+            && let Ok(line) = rx.recv_timeout(left)
+        {
+            let decided = line.contains("now running") || line.contains("refusing");
+            seen.push(line);
+            if decided {
+                break;
+            }
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        seen.join("\n")
+    };
+    let trusted = run(key);
+    assert!(trusted.contains("now running field-r@1"), "{trusted}");
+    // The Ed25519 base point: a valid public key that signed nothing here.
+    let other = run("5866666666666666666666666666666666666666666666666666666666666666".into());
+    assert!(other.contains("refusing field-r@1") && !other.contains("now running"), "{other}");
+    server.stop().await;
+}
+
+/// `target/<profile>/examples/robot`, brought up to date first (a focused
+/// test run does not build examples; after a full build this is a no-op).
+fn robot_example() -> std::path::PathBuf {
+    let bin_dir = std::path::Path::new(env!("CARGO_BIN_EXE_sweep")).parent().unwrap().to_path_buf();
+    let status = std::process::Command::new(env!("CARGO"))
+        .args(["build", "--profile", "test", "--example", "robot", "--quiet"])
+        .status()
+        .unwrap();
+    assert!(status.success(), "building examples/robot.rs");
+    bin_dir.join("examples").join("robot")
+}
+
+/// An operator limited to a channel publishes there only: no submission
+/// without a channel or to another, no sweep, no cancel of another channel's
+/// experiment; it still reads everything.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_channel_limited_operator_cannot_publish_elsewhere() {
+    let server = start_with_net("auth-limited", test_settings(0), required()).await;
+    let (limited, _) = token(&server, Role::Operator, &["team-a"]).await;
+    let (other, _) = token(&server, Role::Operator, &[]).await;
+    let url = format!("{}/v1/experiments", server.http);
+    assert_eq!(rest("POST", &url, Some(&limited), Some(&with_channel("team-a"))).await.0, 201);
+    let (status, body) = rest("POST", &url, Some(&limited), Some(SPEC)).await;
+    assert_eq!(status, 403, "no channel would publish to a new one: {body}");
+    assert_eq!(rest("POST", &url, Some(&limited), Some(&with_channel("team-b"))).await.0, 403);
+    let sweep = r#"{"map": "thesis-3x3", "runs": 1, "sweep": {"grid": {"beta": [0.9, 0.95]}}}"#;
+    assert_eq!(rest("POST", &format!("{}/v1/sweeps", server.http), Some(&limited), Some(sweep)).await.0, 403);
+    let (_, theirs) = rest("POST", &url, Some(&other), Some(&with_channel("team-b"))).await;
+    let cancel = format!("{url}/{}/cancel", theirs["id"].as_str().unwrap());
+    assert_eq!(rest("POST", &cancel, Some(&limited), None).await.0, 403);
+    let mut exp = server.experiments().await;
+    let req = pb::CancelExperimentRequest { id: theirs["id"].as_str().unwrap().into() };
+    assert_eq!(
+        exp.cancel_experiment(authed(req.clone(), Some(&limited))).await.unwrap_err().code(),
+        Code::PermissionDenied
+    );
+    assert_eq!(rest("GET", &format!("{url}/{}", theirs["id"].as_str().unwrap()), Some(&limited), None).await.0, 200);
+    assert_eq!(rest("POST", &cancel, Some(&other), None).await.0, 200);
+    server.stop().await;
+}
+
+/// A WatchPolicy stream opened with a token ends when the token is revoked.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn revoking_a_token_ends_its_open_streams() {
+    let server = start_with_net("auth-stream", test_settings(1), required()).await;
+    let (operator, _) = token(&server, Role::Operator, &[]).await;
+    let (robot, robot_id) = token(&server, Role::Robot, &["field-s"]).await;
+    let url = format!("{}/v1/experiments", server.http);
+    let (_, created) = rest("POST", &url, Some(&operator), Some(&with_channel("field-s"))).await;
+    assert_eq!(finished(&server, created["id"].as_str().unwrap()).await, "succeeded");
+    let mut pol = server.policies().await;
+    let watch = pb::WatchPolicyRequest { channel: "field-s".into() };
+    let mut stream = pol.watch_policy(authed(watch, Some(&robot))).await.unwrap().into_inner();
+    assert_eq!(stream.message().await.unwrap().unwrap().version, 1);
+    server.app.store.revoke_token(&robot_id).await.unwrap();
+    let ended = tokio::time::timeout(Duration::from_secs(5), stream.message()).await.expect("the stream ended in time");
+    assert_eq!(ended.unwrap_err().code(), Code::Unauthenticated);
+    server.stop().await;
+}
+
+/// Another port of the same host is another origin.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_page_on_another_port_is_another_origin() {
+    let server = start_with_net("auth-port", test_settings(0), NetSettings::default()).await;
+    let url = format!("{}/v1/experiments", server.http);
+    let client = reqwest::Client::new();
+    let post = |origin: &str| {
+        client.post(&url).header("origin", origin).header("content-type", "application/json").body(SPEC).send()
+    };
+    assert_eq!(post("http://127.0.0.1:1").await.unwrap().status().as_u16(), 403);
+    assert_eq!(post(&server.http).await.unwrap().status().as_u16(), 201, "the server's own pages");
+    let empty = client.post(format!("{url}/x/cancel")).header("origin", "http://127.0.0.1:1").send().await.unwrap();
+    assert_eq!(empty.status().as_u16(), 403, "an empty cross-origin POST");
+    server.stop().await;
+}

@@ -86,7 +86,7 @@ async fn slow_headers_and_slow_bodies_are_cut_off() {
 
     let mut slow_body = TcpStream::connect(&http).await.unwrap();
     slow_body
-        .write_all(b"POST /v1/experiments HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 100\r\n\r\n{\"map\"")
+        .write_all(b"POST /v1/experiments HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{\"map\"")
         .await
         .unwrap();
     let started = Instant::now();

@@ -25,8 +25,8 @@ pub struct NetArgs {
     /// Time for a request body to arrive in full, in seconds (408 past it).
     #[arg(long, env = "SWEEP_BODY_TIMEOUT_SECONDS", default_value_t = 30.0)]
     pub body_timeout_seconds: f64,
-    /// A connection that moves no bytes for this long is closed, in seconds
-    /// (open gRPC streams stay alive by HTTP/2 pings, SSE by comments).
+    /// A connection with no open request for this long is closed, in seconds
+    /// (an open gRPC stream or SSE feed counts as a request).
     #[arg(long, env = "SWEEP_IDLE_TIMEOUT_SECONDS", default_value_t = 300.0)]
     pub idle_timeout_seconds: f64,
     /// PEM certificate chain: serve both ports over TLS (with --tls-key).

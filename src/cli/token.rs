@@ -60,8 +60,11 @@ pub fn run(command: TokenCommand) -> Result<()> {
                 if !channels.is_empty() && !matches!(role, Role::Robot | Role::Operator) {
                     bail!("--channel: only robot and operator tokens are limited to channels ({role} sees all)");
                 }
-                if let Some(bad) = channels.iter().find(|c| !valid_name(c)) {
-                    bail!("--channel {bad:?}: must be 1-100 printable characters");
+                if let Some(bad) = channels.iter().find(|c| !crate::service::app::valid_channel(c)) {
+                    bail!("--channel {bad:?}: must be 1-100 letters, digits, '-', '_' or '.', and not \"latest\"");
+                }
+                if role == Role::Robot && name.is_none() {
+                    bail!("--name: a robot token needs a name of its own (its TLS client certificate's common name under mutual TLS)");
                 }
                 let name = name.unwrap_or_else(|| role.as_str().to_string());
                 if !valid_name(&name) {

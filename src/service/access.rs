@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use sha2::{Digest, Sha256};
 
-use super::auth::{Identity, Need};
+use super::auth::Identity;
 use super::conn::Peer;
 use super::error::{Result, ServiceError};
 use super::store::{Store, sha256_hex};
@@ -49,6 +49,8 @@ pub struct Access {
     /// sha256(secret) -> (when looked up, the identity or None if unknown).
     cache: Mutex<HashMap<String, (Instant, Option<Identity>)>>,
     buckets: Mutex<HashMap<(String, Metered), Bucket>>,
+    /// token id -> (when checked, still live), for long-lived streams.
+    live: Mutex<HashMap<String, (Instant, bool)>>,
 }
 
 struct Bucket {
@@ -64,7 +66,42 @@ impl Access {
         if getrandom::fill(&mut csrf_key).is_err() {
             tracing::warn!("no randomness from the OS; CSRF tokens are predictable");
         }
-        Access { required, rates, csrf_key, cache: Mutex::new(HashMap::new()), buckets: Mutex::new(HashMap::new()) }
+        Access {
+            required,
+            rates,
+            csrf_key,
+            cache: Mutex::new(HashMap::new()),
+            buckets: Mutex::new(HashMap::new()),
+            live: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// Whether `identity`'s token is still live (checked at most once a
+    /// second per token): streams opened with a token end when it is revoked.
+    pub async fn still_valid(&self, store: &Store, identity: &Identity) -> bool {
+        if identity.id == "open" {
+            return true;
+        }
+        if let Ok(live) = self.live.lock()
+            && let Some((at, ok)) = live.get(&identity.id)
+            && at.elapsed() < CACHE_TTL
+        {
+            return *ok;
+        }
+        // A read that fails (the database busy) keeps the stream: revocation
+        // is checked again a second later.
+        let ok = match store.token_by_id(&identity.id).await {
+            Ok(token) => token.revoked_at.is_none(),
+            Err(ServiceError::NotFound { .. }) => false,
+            Err(_) => return true,
+        };
+        if let Ok(mut live) = self.live.lock() {
+            if live.len() >= MAX_CACHED {
+                live.clear();
+            }
+            live.insert(identity.id.clone(), (Instant::now(), ok));
+        }
+        ok
     }
 
     /// The caller of a request: a bearer token if one was sent (an unknown
@@ -72,6 +109,13 @@ impl Access {
     /// certificate's robot, else the open identity where auth is off.
     pub async fn authenticate(&self, store: &Store, secret: Option<&str>, peer: Option<&Peer>) -> Result<Identity> {
         if let Some(secret) = secret {
+            // Not the shape `sweep token create` makes: no database lookup.
+            let well_formed = secret
+                .strip_prefix("swp_")
+                .is_some_and(|hex| hex.len() == 64 && hex.bytes().all(|b| b.is_ascii_hexdigit()));
+            if !well_formed {
+                return Err(ServiceError::Unauthenticated("the token is unknown or revoked".into()));
+            }
             return match self.lookup(store, secret).await? {
                 Some(identity) => Ok(identity),
                 None => Err(ServiceError::Unauthenticated("the token is unknown or revoked".into())),
@@ -112,13 +156,6 @@ impl Access {
             cache.insert(key, (Instant::now(), identity.clone()));
         }
         Ok(identity)
-    }
-
-    /// Forgets cached lookups (after a revocation in this process).
-    pub fn forget_tokens(&self) {
-        if let Ok(mut cache) = self.cache.lock() {
-            cache.clear();
-        }
     }
 
     /// The CSRF token the dashboard's forms carry for `identity`: a keyed
@@ -187,15 +224,6 @@ fn rate_of(rates: &RateLimits, what: Metered) -> f64 {
 
 fn burst_of(rates: &RateLimits, what: Metered) -> f64 {
     (rate_of(rates, what) * 2.0).max(1.0)
-}
-
-/// The rate-limited class of a route, if any.
-pub fn metered(need: Need, is_act: bool, is_submit: bool) -> Option<Metered> {
-    match (need, is_act, is_submit) {
-        (_, true, _) => Some(Metered::Act),
-        (_, _, true) => Some(Metered::Submit),
-        _ => None,
-    }
 }
 
 #[cfg(test)]

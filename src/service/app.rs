@@ -249,8 +249,16 @@ impl App {
                 "sweep: a spec with a sweep becomes several experiments; submit it to POST /v1/sweeps (gRPC CreateSweep)",
             ));
         }
-        if let Some(channel) = &channel {
-            identity.require_channel(channel)?;
+        match &channel {
+            Some(channel) => identity.require_channel_change(channel)?,
+            None if identity.is_limited() => {
+                return Err(ServiceError::PermissionDenied(format!(
+                    "token {} may publish to channels {} only: give one as policy_channel",
+                    identity.id,
+                    identity.channels.join(", ")
+                )));
+            }
+            None => {}
         }
         let experiment = Experiment::from_json(&doc.to_string())?;
         self.admit_cost(&experiment)?;
@@ -269,7 +277,20 @@ impl App {
 
     /// Validates a sweep (every child) and commits it with all its children
     /// (idempotent like [`App::submit`]).
-    pub async fn submit_sweep(&self, body: &str, idempotency_key: Option<&str>) -> Result<(SweepRow, bool)> {
+    pub async fn submit_sweep(
+        &self,
+        identity: &Identity,
+        body: &str,
+        idempotency_key: Option<&str>,
+    ) -> Result<(SweepRow, bool)> {
+        // Every child publishes to a channel of its own.
+        if identity.is_limited() {
+            return Err(ServiceError::PermissionDenied(format!(
+                "token {} may publish to channels {} only; a sweep's experiments each publish to their own",
+                identity.id,
+                identity.channels.join(", ")
+            )));
+        }
         if self.shutting_down.load(Ordering::Relaxed) {
             return Err(ServiceError::Unavailable);
         }
@@ -346,7 +367,16 @@ impl App {
         Ok((rows, next))
     }
 
-    pub async fn cancel(&self, id: &str) -> Result<ExperimentRow> {
+    /// Refuses a limited token an experiment that publishes elsewhere.
+    async fn require_experiment_channel(&self, identity: &Identity, id: &str) -> Result<()> {
+        if identity.is_limited() {
+            identity.require_channel_change(&self.store.get_experiment(id).await?.policy_channel)?;
+        }
+        Ok(())
+    }
+
+    pub async fn cancel(&self, identity: &Identity, id: &str) -> Result<ExperimentRow> {
+        self.require_experiment_channel(identity, id).await?;
         let row = self.store.cancel(id).await?;
         if let Ok(running) = self.running.lock()
             && let Some(flags) = running.get(id)
@@ -359,10 +389,11 @@ impl App {
 
     /// Queues a failed or cancelled experiment again; its runs resume from
     /// their checkpoints.
-    pub async fn retry(&self, id: &str) -> Result<ExperimentRow> {
+    pub async fn retry(&self, identity: &Identity, id: &str) -> Result<ExperimentRow> {
         if self.shutting_down.load(Ordering::Relaxed) {
             return Err(ServiceError::Unavailable);
         }
+        self.require_experiment_channel(identity, id).await?;
         let row = self.store.retry(id).await?;
         self.work_available.notify_waiters();
         self.notify(id, None, None);

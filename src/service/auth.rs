@@ -116,28 +116,50 @@ impl Identity {
         )))
     }
 
-    /// Refuses a channel outside a limited robot's or operator's list.
-    /// `latest` resolves to whichever channel published last, so a limited
-    /// token must name its channel.
+    /// Refuses reading a channel outside a limited robot's list (other
+    /// roles read everything). `latest` resolves to whichever channel changed
+    /// last, so a limited robot must name its channel; `channel@N` is that
+    /// channel.
     pub fn require_channel(&self, channel: &str) -> Result<()> {
-        if self.channels.is_empty() || self.role == Role::Admin || self.role == Role::Viewer {
+        if self.role != Role::Robot {
             return Ok(());
         }
-        if self.channels.iter().any(|c| c == channel) {
+        self.within_channels(channel)
+    }
+
+    /// Refuses changing what a channel serves (publishing, pins, rules,
+    /// cancels and retries of its experiments) outside a limited operator's
+    /// list.
+    pub fn require_channel_change(&self, channel: &str) -> Result<()> {
+        if self.role == Role::Admin {
+            return Ok(());
+        }
+        self.within_channels(channel)
+    }
+
+    /// Whether this token is limited to some channels.
+    pub fn is_limited(&self) -> bool {
+        self.role != Role::Admin && !self.channels.is_empty()
+    }
+
+    fn within_channels(&self, channel: &str) -> Result<()> {
+        let base = channel.split_once('@').map_or(channel, |(c, _)| c);
+        if self.channels.is_empty() || (base != "latest" && self.channels.iter().any(|c| c == base)) {
             return Ok(());
         }
         Err(ServiceError::PermissionDenied(format!(
-            "token {} may use channels {} only (got {channel:?}{})",
+            "token {} may use channels {} only (got {:?}{})",
             self.id,
             self.channels.join(", "),
-            if channel == "latest" { "; name the channel instead of the alias" } else { "" }
+            super::error::short(channel),
+            if base == "latest" { "; name the channel instead of the alias" } else { "" }
         )))
     }
 
     /// A policy looked up by experiment id is on no named channel: only
     /// unlimited tokens may ask for it.
     pub fn require_any_channel(&self) -> Result<()> {
-        if self.channels.is_empty() || self.role == Role::Admin || self.role == Role::Viewer {
+        if self.role != Role::Robot || self.channels.is_empty() {
             return Ok(());
         }
         Err(ServiceError::PermissionDenied(format!(
@@ -215,8 +237,13 @@ mod tests {
         let e = robot.require_channel("latest").expect_err("alias");
         assert!(e.to_string().contains("name the channel"), "{e}");
         assert!(robot.require_any_channel().is_err());
+        assert!(robot.require_channel("field-a@3").is_ok(), "a version of its own channel");
+        assert!(robot.require_channel("latest@3").is_err());
         assert!(token(Role::Robot, &[]).require_channel("anything").is_ok());
-        assert!(token(Role::Viewer, &["x"]).require_channel("y").is_ok(), "viewers read everything");
+        let operator = token(Role::Operator, &["x"]);
+        assert!(operator.require_channel("y").is_ok(), "operators read everything");
+        assert!(operator.require_channel_change("y").is_err());
+        assert!(operator.require_channel_change("x").is_ok());
     }
 
     #[test]

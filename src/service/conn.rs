@@ -26,7 +26,7 @@ pub struct ConnLimits {
     pub max_connections: usize,
     /// Time for a TLS handshake, and for an HTTP/1 request's headers.
     pub header_timeout: Duration,
-    /// A connection with no bytes read or written for this long is closed.
+    /// A connection with no open request for this long is closed.
     pub idle_timeout: Duration,
     /// Time for a whole request body to arrive.
     pub body_timeout: Duration,
@@ -137,11 +137,21 @@ async fn serve_connection(
         },
     };
     let activity = Arc::new(Activity::new());
-    let io = TokioIo::new(Tracked { inner: stream, activity: activity.clone() });
+    let io = TokioIo::new(stream);
     let peer = Peer { addr, client_name };
+    let requests = activity.clone();
     let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
         req.extensions_mut().insert(peer.clone());
-        router.clone().oneshot(req)
+        // The connection is busy from a request's start until its response
+        // body has been sent or dropped (streams included).
+        let busy = Busy::new(requests.clone());
+        let response = router.clone().oneshot(req);
+        async move {
+            let response = response.await?;
+            Ok::<_, std::convert::Infallible>(
+                response.map(|body| axum::body::Body::new(BusyBody { inner: body, _busy: busy })),
+            )
+        }
     });
     let mut builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new());
     if protocol == Protocol::Grpc {
@@ -184,24 +194,31 @@ async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
-/// When bytes last moved on a connection.
+/// A connection's open requests, and when the last one started or ended.
+/// Bytes alone do not count: HTTP/2 pings would keep a connection that
+/// asks nothing alive for ever.
 struct Activity {
     epoch: Instant,
     last_millis: AtomicU64,
+    in_flight: AtomicU64,
 }
 
 impl Activity {
     fn new() -> Activity {
-        Activity { epoch: Instant::now(), last_millis: AtomicU64::new(0) }
+        Activity { epoch: Instant::now(), last_millis: AtomicU64::new(0), in_flight: AtomicU64::new(0) }
     }
 
     fn touch(&self) {
         self.last_millis.store(self.epoch.elapsed().as_millis() as u64, Ordering::Relaxed);
     }
 
-    /// Resolves once nothing has moved for `limit`.
+    /// Resolves once no request has been open for `limit`.
     async fn idle_for(&self, limit: Duration) {
         loop {
+            if self.in_flight.load(Ordering::Relaxed) > 0 {
+                tokio::time::sleep(limit).await;
+                continue;
+            }
             let last = self.epoch + Duration::from_millis(self.last_millis.load(Ordering::Relaxed));
             let deadline = last + limit;
             if Instant::now() >= deadline {
@@ -217,49 +234,76 @@ enum Stream {
     Tls(Box<tokio_rustls::server::TlsStream<TcpStream>>),
 }
 
-/// A stream that records when it last read or wrote a byte.
-struct Tracked {
-    inner: Stream,
-    activity: Arc<Activity>,
-}
+/// One open request of a connection.
+struct Busy(Arc<Activity>);
 
-impl AsyncRead for Tracked {
-    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
-        let before = buf.filled().len();
-        let this = &mut *self;
-        let result = match &mut this.inner {
-            Stream::Plain(s) => Pin::new(s).poll_read(cx, buf),
-            Stream::Tls(s) => Pin::new(s.as_mut()).poll_read(cx, buf),
-        };
-        if buf.filled().len() > before {
-            this.activity.touch();
-        }
-        result
+impl Busy {
+    fn new(activity: Arc<Activity>) -> Busy {
+        activity.in_flight.fetch_add(1, Ordering::Relaxed);
+        activity.touch();
+        Busy(activity)
     }
 }
 
-impl AsyncWrite for Tracked {
+impl Drop for Busy {
+    fn drop(&mut self) {
+        self.0.touch();
+        self.0.in_flight.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// A response body that keeps its request counted until it is done.
+struct BusyBody {
+    inner: axum::body::Body,
+    _busy: Busy,
+}
+
+impl http_body::Body for BusyBody {
+    type Data = axum::body::Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        Pin::new(&mut self.inner).poll_frame(cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+impl AsyncRead for Stream {
+    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
+        match &mut *self {
+            Stream::Plain(s) => Pin::new(s).poll_read(cx, buf),
+            Stream::Tls(s) => Pin::new(s.as_mut()).poll_read(cx, buf),
+        }
+    }
+}
+
+impl AsyncWrite for Stream {
     fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, data: &[u8]) -> Poll<io::Result<usize>> {
-        let this = &mut *self;
-        let result = match &mut this.inner {
+        match &mut *self {
             Stream::Plain(s) => Pin::new(s).poll_write(cx, data),
             Stream::Tls(s) => Pin::new(s.as_mut()).poll_write(cx, data),
-        };
-        if matches!(result, Poll::Ready(Ok(n)) if n > 0) {
-            this.activity.touch();
         }
-        result
     }
 
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        match &mut self.inner {
+        match &mut *self {
             Stream::Plain(s) => Pin::new(s).poll_flush(cx),
             Stream::Tls(s) => Pin::new(s.as_mut()).poll_flush(cx),
         }
     }
 
     fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        match &mut self.inner {
+        match &mut *self {
             Stream::Plain(s) => Pin::new(s).poll_shutdown(cx),
             Stream::Tls(s) => Pin::new(s.as_mut()).poll_shutdown(cx),
         }
@@ -270,19 +314,14 @@ impl AsyncWrite for Tracked {
         cx: &mut Context<'_>,
         bufs: &[io::IoSlice<'_>],
     ) -> Poll<io::Result<usize>> {
-        let this = &mut *self;
-        let result = match &mut this.inner {
+        match &mut *self {
             Stream::Plain(s) => Pin::new(s).poll_write_vectored(cx, bufs),
             Stream::Tls(s) => Pin::new(s.as_mut()).poll_write_vectored(cx, bufs),
-        };
-        if matches!(result, Poll::Ready(Ok(n)) if n > 0) {
-            this.activity.touch();
         }
-        result
     }
 
     fn is_write_vectored(&self) -> bool {
-        match &self.inner {
+        match self {
             Stream::Plain(s) => s.is_write_vectored(),
             Stream::Tls(s) => s.is_write_vectored(),
         }
@@ -290,7 +329,8 @@ impl AsyncWrite for Tracked {
 }
 
 /// The subject's common name (OID 2.5.4.3) of a DER certificate that TLS
-/// has already verified; `None` if it has none or is not a UTF-8 string.
+/// has already verified; `None` unless there is exactly one, a printable
+/// ASCII string.
 pub fn common_name(der: &[u8]) -> Option<String> {
     let (_, cert, _) = tlv(der)?;
     let (_, mut tbs, _) = tlv(cert)?;
@@ -303,6 +343,7 @@ pub fn common_name(der: &[u8]) -> Option<String> {
     }
     let (_, mut subject, _) = tlv(tbs)?;
     const CN: &[u8] = &[0x55, 0x04, 0x03];
+    let mut found = None;
     while !subject.is_empty() {
         let (_, mut rdn, rest) = tlv(subject)?;
         subject = rest;
@@ -311,12 +352,22 @@ pub fn common_name(der: &[u8]) -> Option<String> {
             rdn = rest;
             let (tag, oid, value) = tlv(attribute)?;
             if tag == 0x06 && oid == CN {
-                let (_, text, _) = tlv(value)?;
-                return String::from_utf8(text.to_vec()).ok();
+                // UTF8String, PrintableString or IA5String only, printable
+                // ASCII only; a second common name makes the subject
+                // ambiguous, so none is taken.
+                let (kind, text, _) = tlv(value)?;
+                if found.is_some() || !matches!(kind, 0x0C | 0x13 | 0x16) {
+                    return None;
+                }
+                let text = String::from_utf8(text.to_vec()).ok()?;
+                if text.is_empty() || !text.chars().all(|c| c.is_ascii_graphic()) {
+                    return None;
+                }
+                found = Some(text);
             }
         }
     }
-    None
+    found
 }
 
 /// One DER element: (tag, contents, what follows). Single-byte tags only,

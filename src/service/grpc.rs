@@ -166,8 +166,9 @@ impl ExperimentService for Api {
     }
 
     async fn create_sweep(&self, req: Request<pb::CreateSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+        let identity = identity(&req)?;
         let r = req.into_inner();
-        Ok(Response::new(sweep_pb(&self.app.submit_sweep(&r.spec_json, Some(&r.request_id)).await?.0)))
+        Ok(Response::new(sweep_pb(&self.app.submit_sweep(&identity, &r.spec_json, Some(&r.request_id)).await?.0)))
     }
 
     async fn get_sweep(&self, req: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
@@ -194,14 +195,16 @@ impl ExperimentService for Api {
         &self,
         req: Request<pb::CancelExperimentRequest>,
     ) -> Result<Response<pb::Experiment>, Status> {
-        Ok(Response::new(experiment_pb(&self.app.cancel(&req.into_inner().id).await?)))
+        let identity = identity(&req)?;
+        Ok(Response::new(experiment_pb(&self.app.cancel(&identity, &req.into_inner().id).await?)))
     }
 
     async fn retry_experiment(
         &self,
         req: Request<pb::RetryExperimentRequest>,
     ) -> Result<Response<pb::Experiment>, Status> {
-        Ok(Response::new(experiment_pb(&self.app.retry(&req.into_inner().id).await?)))
+        let identity = identity(&req)?;
+        Ok(Response::new(experiment_pb(&self.app.retry(&identity, &req.into_inner().id).await?)))
     }
 
     type WatchExperimentStream = EventStream;
@@ -315,8 +318,19 @@ impl PolicyService for Api {
             if tx.send(Ok(policy_pb(&current))).await.is_err() {
                 return;
             }
+            let mut check = tokio::time::interval(std::time::Duration::from_secs(1));
             loop {
-                match published.recv().await {
+                let event = tokio::select! {
+                    event = published.recv() => event,
+                    _ = check.tick() => {
+                        if !app.access.still_valid(&app.store, &identity).await {
+                            let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
+                            break;
+                        }
+                        continue;
+                    }
+                };
+                match event {
                     Ok((ch, _)) if channel != "latest" && ch != channel => continue,
                     Ok(_) | Err(RecvError::Lagged(_)) => {}
                     Err(RecvError::Closed) => break,
@@ -347,8 +361,21 @@ impl PolicyService for Api {
 
     async fn act_batch(&self, req: Request<pb::ActBatchRequest>) -> Result<Response<pb::ActBatchResponse>, Status> {
         let identity = identity(&req)?;
+        let peer = req.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip());
+        let requests = req.into_inner().requests;
+        if requests.len() > MAX_BATCH {
+            return Err(ServiceError::invalid(
+                "requests",
+                format!("requests: at most {MAX_BATCH} per batch (got {})", requests.len()),
+            )
+            .into());
+        }
+        // The call was counted once by the guard; each further request counts too.
+        if requests.len() > 1 {
+            self.app.access.meter(&identity, peer, super::access::Metered::Act, (requests.len() - 1) as f64)?;
+        }
         let mut responses = Vec::new();
-        for r in req.into_inner().requests {
+        for r in requests {
             identity.require_channel(&r.channel)?;
             responses.push(act_pb(self.app.act(&act_input(&r)).await?));
         }
@@ -359,11 +386,23 @@ impl PolicyService for Api {
 
     async fn act_stream(&self, req: Request<tonic::Streaming<pb::ActRequest>>) -> Result<Response<ActStream>, Status> {
         let identity = identity(&req)?;
+        let peer = req.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip());
         let mut incoming = req.into_inner();
         let app = self.app.clone();
         let stream = async_stream(move |tx| async move {
+            let mut first = true;
             while let Ok(Some(r)) = incoming.message().await {
-                let out = match identity.require_channel(&r.channel) {
+                if !app.access.still_valid(&app.store, &identity).await {
+                    let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
+                    break;
+                }
+                // The stream was counted once by the guard; later messages count too.
+                let metered = if std::mem::take(&mut first) {
+                    Ok(())
+                } else {
+                    app.access.meter(&identity, peer, super::access::Metered::Act, 1.0)
+                };
+                let out = match metered.and_then(|()| identity.require_channel(&r.channel)) {
                     Ok(()) => app.act(&act_input(&r)).await.map(act_pb).map_err(Status::from),
                     Err(e) => Err(Status::from(e)),
                 };
@@ -386,14 +425,14 @@ impl PolicyService for Api {
     async fn set_publish_rule(&self, req: Request<pb::SetPublishRuleRequest>) -> Result<Response<pb::Channel>, Status> {
         let identity = identity(&req)?;
         let r = req.into_inner();
-        identity.require_channel(&r.channel)?;
+        identity.require_channel_change(&r.channel)?;
         Ok(Response::new(admin::channel_pb(&self.app.set_rule(&identity.actor(), &r.channel, &r.rule).await?)))
     }
 
     async fn pin_policy(&self, req: Request<pb::PinPolicyRequest>) -> Result<Response<pb::Channel>, Status> {
         let identity = identity(&req)?;
         let r = req.into_inner();
-        identity.require_channel(&r.channel)?;
+        identity.require_channel_change(&r.channel)?;
         let version = i64::try_from(r.version).unwrap_or(i64::MAX);
         Ok(Response::new(admin::channel_pb(&self.app.pin(&identity.actor(), &r.channel, version).await?)))
     }
@@ -401,7 +440,7 @@ impl PolicyService for Api {
     async fn unpin_policy(&self, req: Request<pb::UnpinPolicyRequest>) -> Result<Response<pb::Channel>, Status> {
         let identity = identity(&req)?;
         let channel = req.into_inner().channel;
-        identity.require_channel(&channel)?;
+        identity.require_channel_change(&channel)?;
         Ok(Response::new(admin::channel_pb(&self.app.unpin(&identity.actor(), &channel).await?)))
     }
 
@@ -414,6 +453,9 @@ impl PolicyService for Api {
         }))
     }
 }
+
+/// Most Act requests in one ActBatch.
+const MAX_BATCH: usize = 1024;
 
 /// The caller `guard::grpc_guard` authenticated; every method it lets
 /// through has one.

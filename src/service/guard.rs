@@ -108,12 +108,19 @@ pub async fn browser_guard(State(app): State<Arc<App>>, request: Request, next: 
         ))
         .into_response();
     }
-    if let Some(origin) = request.headers().get(header::ORIGIN).and_then(|v| v.to_str().ok()) {
-        let origin_host = origin.split_once("://").map(|(_, rest)| host_of(rest.trim_end_matches('/')));
-        if !origin_host.is_some_and(|h| allowed(&app, h)) {
+    // A browser names the page's origin; it must be this very server (same
+    // host and port as the request went to), not merely an allowed host.
+    if let Some(origin) = request.headers().get(header::ORIGIN) {
+        let origin_authority =
+            origin.to_str().ok().and_then(|o| o.split_once("://")).map(|(_, rest)| rest.trim_end_matches('/'));
+        let same = match (origin_authority, host) {
+            (Some(o), Some(h)) => o.eq_ignore_ascii_case(h.trim()) && allowed(&app, host_of(o)),
+            _ => false,
+        };
+        if !same {
             return ServiceError::PermissionDenied(format!(
-                "requests from origin {:?} are refused (--allowed-hosts)",
-                super::error::short(origin)
+                "requests from origin {:?} are refused: only pages of this server may call it",
+                super::error::short(origin.to_str().unwrap_or("(not text)"))
             ))
             .into_response();
         }
@@ -202,18 +209,27 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
         Err(e) => return Err(e.into()),
     };
     identity.require(need)?;
-    if let Ok(params) = request.extract_parts::<RawPathParams>().await
-        && let Some((_, channel)) = params.iter().find(|(k, _)| *k == "channel")
-    {
-        identity.require_channel(channel)?;
+    let params = request
+        .extract_parts::<RawPathParams>()
+        .await
+        .map_err(|_| ServiceError::invalid("", "the path must be UTF-8"))?;
+    if let Some((_, channel)) = params.iter().find(|(k, _)| *k == "channel") {
+        if method == Method::GET {
+            identity.require_channel(channel)?;
+        } else {
+            identity.require_channel_change(channel)?;
+        }
     }
     // A form post is what a cross-site page can make a browser send with
     // the user's cookie: it must carry the token of a page of ours.
     if method == Method::POST && (by_cookie || !path.starts_with("/v1/") || is_form(request.headers())) {
         let (parts, body) = request.into_parts();
-        let bytes = to_bytes(body, MAX_BODY_BYTES)
-            .await
-            .map_err(|_| ServiceError::PayloadTooLarge { limit: MAX_BODY_BYTES })?;
+        let limit = app.net.limits.body_timeout;
+        let bytes = match tokio::time::timeout(limit, to_bytes(body, MAX_BODY_BYTES)).await {
+            Err(_) => return Err(ServiceError::RequestTimeout { seconds: limit.as_secs().max(1) }.into()),
+            Ok(Err(_)) => return Err(ServiceError::PayloadTooLarge { limit: MAX_BODY_BYTES }.into()),
+            Ok(Ok(bytes)) => bytes,
+        };
         let sent = parts.headers.get("x-csrf-token").and_then(|v| v.to_str().ok()).map(str::to_string).or_else(|| {
             std::str::from_utf8(&bytes)
                 .ok()
@@ -230,7 +246,9 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
     }
     let metered = match (method == Method::POST, path.as_str()) {
         (true, "/v1/policies/{channel}/act") => Some(super::access::Metered::Act),
-        (true, "/v1/experiments" | "/v1/sweeps" | "/submit") => Some(super::access::Metered::Submit),
+        (true, "/v1/experiments" | "/v1/sweeps" | "/submit" | "/v1/experiments/{id}/retry") => {
+            Some(super::access::Metered::Submit)
+        }
         _ => None,
     };
     if let Some(what) = metered {
@@ -263,12 +281,19 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
     }
     let peer = request.extensions().get::<Peer>().cloned();
     let secret = bearer_header(request.headers()).map(str::to_string);
+    // gRPC clients send neither an Origin nor another content type; a
+    // browser's cross-site request would.
+    let content_type = request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+    if request.headers().contains_key(header::ORIGIN) || !content_type.starts_with("application/grpc") {
+        let e = ServiceError::PermissionDenied("gRPC calls from browsers are refused".into());
+        return tonic::Status::from(e).into_http::<Body>().into_response();
+    }
     let result = async {
         let identity = app.access.authenticate(&app.store, secret.as_deref(), peer.as_ref()).await?;
         identity.require(need)?;
         let metered = match path.rsplit('/').next().unwrap_or_default() {
             "Act" | "ActBatch" | "ActStream" => Some(super::access::Metered::Act),
-            "CreateExperiment" | "CreateSweep" => Some(super::access::Metered::Submit),
+            "CreateExperiment" | "CreateSweep" | "RetryExperiment" => Some(super::access::Metered::Submit),
             _ => None,
         };
         if let Some(what) = metered {

@@ -60,6 +60,9 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }))
         .route("/login", get(super::dashboard::login_page).post(super::dashboard::login))
         .route("/logout", post(super::dashboard::logout))
+        // Bodies are read only once the caller is known (the later layer
+        // runs first): an anonymous client cannot make the server buffer.
+        .route_layer(axum::middleware::from_fn_with_state(app.net.limits, read_body_in_time))
         .route_layer(axum::middleware::from_fn_with_state(app.clone(), super::guard::auth_guard))
         .fallback(|| async { ServiceError::NotFound { what: "route", id: String::new() } })
         .with_state(app)
@@ -121,10 +124,14 @@ async fn create(
     Ok((created(is_new), Json(row)).into_response())
 }
 
-async fn create_sweep(State(app): State<Arc<App>>, req: Request) -> Result<Response> {
+async fn create_sweep(
+    State(app): State<Arc<App>>,
+    Extension(identity): Extension<Identity>,
+    req: Request,
+) -> Result<Response> {
     let key = idempotency_key(req.headers())?;
     let text = body_text(req.into_body()).await?;
-    let (row, is_new) = app.submit_sweep(&text, key.as_deref()).await?;
+    let (row, is_new) = app.submit_sweep(&identity, &text, key.as_deref()).await?;
     Ok((created(is_new), Json(row)).into_response())
 }
 
@@ -154,12 +161,20 @@ async fn get_one(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<
     Ok(Json(serde_json::to_value(app.store.get_experiment(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
 }
 
-async fn cancel(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
-    Ok(Json(serde_json::to_value(app.cancel(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+async fn cancel(
+    State(app): State<Arc<App>>,
+    Extension(identity): Extension<Identity>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>> {
+    Ok(Json(serde_json::to_value(app.cancel(&identity, &id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
 }
 
-async fn retry(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
-    Ok(Json(serde_json::to_value(app.retry(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+async fn retry(
+    State(app): State<Arc<App>>,
+    Extension(identity): Extension<Identity>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>> {
+    Ok(Json(serde_json::to_value(app.retry(&identity, &id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
 }
 
 async fn curve(

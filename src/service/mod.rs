@@ -89,7 +89,6 @@ pub async fn serve(
     };
     let http_router = http::router(app.clone())
         .layer(axum::middleware::from_fn_with_state(app.clone(), guard::browser_guard))
-        .layer(axum::middleware::from_fn_with_state(net.limits, http::read_body_in_time))
         .layer(tower_http::trace::TraceLayer::new_for_http());
     let grpc_router = tonic::service::Routes::new(health_service)
         .add_service(reflection)

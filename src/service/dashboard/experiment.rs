@@ -191,8 +191,12 @@ pub async fn experiment(
 }
 
 /// The cancel button (a form, so it works without JavaScript).
-pub async fn cancel(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> Response {
-    match app.cancel(&id).await {
+pub async fn cancel(
+    AxState(app): AxState<Arc<App>>,
+    axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,
+    Path(id): Path<String>,
+) -> Response {
+    match app.cancel(&identity, &id).await {
         Ok(_) | Err(ServiceError::FailedPrecondition(_)) => {
             Redirect::to(&format!("/experiments/{}", escape(&id))).into_response()
         }

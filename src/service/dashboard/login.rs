@@ -16,7 +16,13 @@ use crate::service::guard::SESSION_COOKIE;
 /// Only paths of this server: `next` must not send the browser elsewhere.
 fn safe_next(next: Option<&String>) -> String {
     match next {
-        Some(n) if n.starts_with('/') && !n.starts_with("//") && !n.contains('\\') => n.clone(),
+        Some(n)
+            if n.starts_with('/')
+                && !n.starts_with("//")
+                && n.chars().all(|c| c.is_ascii_alphanumeric() || "/-._~?=&%+".contains(c)) =>
+        {
+            n.clone()
+        }
         _ => "/".into(),
     }
 }

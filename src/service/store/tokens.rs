@@ -29,6 +29,21 @@ impl Store {
         let id = format!("tok_{}", &sha256_hex(format!("id:{secret}").as_bytes())[..16]);
         let channels_json = serde_json::to_string(channels).map_err(internal)?;
         self.write("create token", async |c| {
+            if role == Role::Robot {
+                // A client certificate's common name picks the robot: two
+                // live robots of one name would make that ambiguous.
+                let taken: Option<i64> = sqlx::query_scalar(
+                    "SELECT 1 FROM tokens WHERE name = ? AND role = 'robot' AND revoked_at IS NULL",
+                )
+                .bind(name)
+                .fetch_optional(&mut *c)
+                .await?;
+                if taken.is_some() {
+                    return Err(ServiceError::FailedPrecondition(format!(
+                        "a live robot token is already named {name:?}; revoke it first or choose another name"
+                    )));
+                }
+            }
             sqlx::query(
                 "INSERT INTO tokens (id, name, role, channels_json, secret_sha256, created_at) VALUES (?, ?, ?, ?, ?, ?)",
             )
@@ -66,7 +81,7 @@ impl Store {
     }
 
     /// The live robot token named `name` (a client certificate's common
-    /// name stands for it); the newest if several share the name.
+    /// name stands for it; creation keeps live robot names unique).
     pub async fn robot_token_by_name(&self, name: &str) -> Result<Option<TokenRow>> {
         let row = sqlx::query(&format!(
             "SELECT {COLUMNS} FROM tokens WHERE name = ? AND role = 'robot' AND revoked_at IS NULL ORDER BY created_at DESC LIMIT 1"
