@@ -132,7 +132,7 @@ pub async fn browser_guard(State(app): State<Arc<App>>, request: Request, next: 
             request.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).is_none_or(|n| n.trim() != "0");
         if !is_json && (has_body || !content_type.is_empty()) {
             return ServiceError::UnsupportedMediaType(format!(
-                "this endpoint takes Content-Type: application/json (got {:?})",
+                "this endpoint takes Content-Type: application/json (got {:?}; with curl use --json)",
                 super::error::short(content_type)
             ))
             .into_response();
