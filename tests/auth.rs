@@ -428,6 +428,27 @@ async fn revoking_a_token_ends_its_open_streams() {
     server.app.store.revoke_token(&robot_id).await.unwrap();
     let ended = tokio::time::timeout(Duration::from_secs(5), stream.message()).await.expect("the stream ended in time");
     assert_eq!(ended.unwrap_err().code(), Code::Unauthenticated);
+
+    // WatchExperiment too, on a run that keeps sending progress.
+    let long = r#"{"map": "thesis-8x8", "runs": 1, "optimizer": {"max_updates": 100000, "gradient_tolerance": 0}}"#;
+    let (_, running) = rest("POST", &url, Some(&operator), Some(long)).await;
+    let (viewer, viewer_id) = token(&server, Role::Viewer, &[]).await;
+    let mut exp = server.experiments().await;
+    let watch = pb::WatchExperimentRequest { id: running["id"].as_str().unwrap().into() };
+    let mut events = exp.watch_experiment(authed(watch, Some(&viewer))).await.unwrap().into_inner();
+    assert!(events.message().await.unwrap().is_some());
+    server.app.store.revoke_token(&viewer_id).await.unwrap();
+    let end = tokio::time::timeout(Duration::from_secs(8), async {
+        loop {
+            match events.message().await {
+                Ok(Some(_)) => continue,
+                other => return other,
+            }
+        }
+    })
+    .await
+    .expect("the watch ended in time");
+    assert_eq!(end.unwrap_err().code(), Code::Unauthenticated);
     server.stop().await;
 }
 

@@ -213,6 +213,7 @@ impl ExperimentService for Api {
         &self,
         req: Request<pb::WatchExperimentRequest>,
     ) -> Result<Response<EventStream>, Status> {
+        let identity = identity(&req)?;
         let id = req.into_inner().id;
         // Subscribe before reading, so no change between the two is missed.
         let mut events = self.app.events.subscribe();
@@ -238,6 +239,10 @@ impl ExperimentService for Api {
                     }
                     Ok(Err(_)) => break,
                 };
+                if !app.access.still_valid(&app.store, &identity).await {
+                    let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
+                    break;
+                }
                 let row = match app.store.get_experiment(&id).await {
                     Ok(r) => r,
                     Err(e) => {

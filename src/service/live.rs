@@ -31,6 +31,7 @@ fn event(row: &ExperimentRow) -> Result<Event> {
 
 pub async fn experiment_events(
     State(app): State<Arc<App>>,
+    axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,
     Path(id): Path<String>,
 ) -> Result<impl axum::response::IntoResponse> {
     // Subscribe before the first read, so no change between the two is lost.
@@ -55,7 +56,8 @@ pub async fn experiment_events(
             tokio::time::sleep(COALESCE).await;
             while !matches!(changes.try_recv(), Err(TryRecvError::Empty | TryRecvError::Closed)) {}
             // A shutting-down server must not be held open by its watchers.
-            if app.shutting_down.load(Ordering::Relaxed) {
+            // Nor a revoked token's.
+            if app.shutting_down.load(Ordering::Relaxed) || !app.access.still_valid(&app.store, &identity).await {
                 return;
             }
             let Ok(row) = app.store.get_experiment(&id).await else { return };
