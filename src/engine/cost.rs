@@ -30,7 +30,30 @@ pub struct Cost {
     pub stored_bytes: u64,
 }
 
+/// Bytes of one gradient estimate's record: per agent-step the inputs, the
+/// hidden activations and their scores, and a few scalars, as f64 (the
+/// spec's hard limit and the server's flag use this one formula).
+pub fn record_bytes(steps: usize, team: usize, inputs: usize, hidden: usize, rollouts: usize) -> usize {
+    steps.saturating_mul(team).saturating_mul(inputs + 2 * hidden + 10).saturating_mul(8).saturating_mul(rollouts)
+}
+
 impl Experiment {
+    /// Inputs of the network (the observation's length).
+    fn inputs(&self) -> usize {
+        observation_len(
+            self.sensor_layers.len(),
+            self.observe_others,
+            self.agents,
+            self.sensor_window,
+            self.observe_last_move,
+        )
+    }
+
+    /// The largest team any rollout simulates.
+    fn largest_team(&self) -> usize {
+        self.train_agents.iter().copied().max().unwrap_or(self.agents).max(self.agents)
+    }
+
     /// Gradient estimates one policy update may take at most.
     pub fn estimates_per_update(&self) -> u64 {
         match self.optimizer.method {
@@ -42,20 +65,13 @@ impl Experiment {
 
     /// The network's parameter count.
     pub fn parameter_count(&self) -> usize {
-        let inputs = observation_len(
-            self.sensor_layers.len(),
-            self.observe_others,
-            self.agents,
-            self.sensor_window,
-            self.observe_last_move,
-        );
-        Shape { inputs, hidden: self.hidden }.params()
+        Shape { inputs: self.inputs(), hidden: self.hidden }.params()
     }
 
     /// Upper bounds of this experiment's cost, for `checkpoints_kept`
     /// checkpoints per run.
     pub fn cost(&self, checkpoints_kept: u64) -> Cost {
-        let team = self.train_agents.iter().copied().max().unwrap_or(self.agents).max(self.agents) as u64;
+        let team = self.largest_team() as u64;
         let rollouts = self.optimizer.rollouts as u64;
         let steps = self.steps_per_estimate as u64;
         let training = self
@@ -68,20 +84,13 @@ impl Experiment {
         let evaluation = (self.evaluation_episodes as u64)
             .saturating_mul(self.max_episode_steps as u64)
             .saturating_mul(self.agents as u64);
-        let inputs = observation_len(
-            self.sensor_layers.len(),
-            self.observe_others,
-            self.agents,
-            self.sensor_window,
-            self.observe_last_move,
+        let record_bytes = record_bytes(
+            self.steps_per_estimate,
+            self.largest_team(),
+            self.inputs(),
+            self.hidden,
+            self.optimizer.rollouts,
         ) as u64;
-        // The same shape as the spec's own check: inputs, hidden activations
-        // and their scores, and a few scalars per agent-step, as f64.
-        let record_bytes = steps
-            .saturating_mul(team)
-            .saturating_mul(inputs + 2 * self.hidden as u64 + 10)
-            .saturating_mul(8)
-            .saturating_mul(rollouts);
         let params = self.parameter_count() as u64;
         // theta, g, h and Adam's two moments, as f64, plus the small fields
         // and the convergence history (two windows of f64).

@@ -472,15 +472,13 @@ impl ExperimentSpec {
             check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * map.cells()), 1, 1_000_000)?;
         // Every rollout may hold the largest team trained on.
         let largest_team = train_agents.iter().copied().max().unwrap_or(agents).max(agents);
-        let record_bytes = steps_per_estimate
-            .saturating_mul(largest_team)
-            .saturating_mul(
-                observation_len(sensor_layers.len(), observe_others, agents, sensor_window, observe_last_move)
-                    + 2 * hidden
-                    + 10,
-            )
-            .saturating_mul(8)
-            .saturating_mul(rollouts);
+        let record_bytes = super::cost::record_bytes(
+            steps_per_estimate,
+            largest_team,
+            observation_len(sensor_layers.len(), observe_others, agents, sensor_window, observe_last_move),
+            hidden,
+            rollouts,
+        );
         if record_bytes > MAX_RECORD_BYTES {
             return Err(err(
                 "steps_per_estimate",

@@ -170,15 +170,12 @@ impl Access {
 
     /// Takes `cost` from the caller's bucket, or says how long to wait.
     pub fn meter(&self, identity: &Identity, peer: Option<IpAddr>, what: Metered, cost: f64) -> Result<()> {
-        let rate = match what {
-            Metered::Submit => self.rates.submit_per_second,
-            Metered::Act => self.rates.act_per_second,
-        };
+        let rate = rate_of(&self.rates, what);
         let who = match (identity.id.as_str(), peer) {
             ("open", Some(ip)) => format!("ip:{ip}"),
             (id, _) => id.to_string(),
         };
-        let burst = (rate * 2.0).max(1.0);
+        let burst = burst_of(&self.rates, what);
         let Ok(mut buckets) = self.buckets.lock() else { return Ok(()) };
         if buckets.len() >= MAX_BUCKETS {
             // Full buckets are the same as absent ones.

@@ -345,25 +345,9 @@ impl App {
                 )
             })?),
         };
-        let limit = match page_size {
-            0 => 50,
-            n => n.min(500),
-        } as i64;
-        let before = match page_token {
-            "" => None,
-            t => Some(t.parse::<i64>().map_err(|_| {
-                ServiceError::invalid(
-                    "page_token",
-                    format!("page_token: not a token this server issued (got {:?})", short(t)),
-                )
-            })?),
-        };
+        let (limit, before) = page(page_size, 50, 500, page_token)?;
         let rows = self.store.list_experiments(state, limit, before).await?;
-        let next = if rows.len() as i64 == limit {
-            rows.last().map(|r| r.seq.to_string()).unwrap_or_default()
-        } else {
-            String::new()
-        };
+        let next = next_page_token(rows.len(), limit, rows.last().map(|r| r.seq));
         Ok((rows, next))
     }
 
@@ -502,5 +486,32 @@ fn checked_idempotency_key(key: Option<&str>) -> Result<Option<&str>> {
             "Idempotency-Key",
             format!("Idempotency-Key: must be 1-200 printable ASCII characters (got {:?})", short(k)),
         )),
+    }
+}
+
+/// A page request: (rows, before key) from `page_size` (0 = `default`,
+/// capped at `max`) and a token this server issued.
+pub(crate) fn page(page_size: u32, default: u32, max: u32, page_token: &str) -> Result<(i64, Option<i64>)> {
+    let limit = match page_size {
+        0 => default,
+        n => n.min(max),
+    } as i64;
+    let before = match page_token {
+        "" => None,
+        t => Some(t.parse::<i64>().map_err(|_| {
+            ServiceError::invalid(
+                "page_token",
+                format!("page_token: not a token this server issued (got {:?})", short(t)),
+            )
+        })?),
+    };
+    Ok((limit, before))
+}
+
+/// The token of the next page: the last row's key when the page is full.
+pub(crate) fn next_page_token(rows: usize, limit: i64, last_key: Option<i64>) -> String {
+    match last_key {
+        Some(key) if rows as i64 == limit => key.to_string(),
+        _ => String::new(),
     }
 }

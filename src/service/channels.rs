@@ -68,25 +68,9 @@ impl App {
             "" => None,
             c => Some(checked_channel(c)?),
         };
-        let limit = match page_size {
-            0 => 100,
-            n => n.min(1000),
-        } as i64;
-        let before = match page_token {
-            "" => None,
-            t => Some(t.parse::<i64>().map_err(|_| {
-                ServiceError::invalid(
-                    "page_token",
-                    format!("page_token: not a token this server issued (got {:?})", short(t)),
-                )
-            })?),
-        };
+        let (limit, before) = super::app::page(page_size, 100, 1000, page_token)?;
         let rows = self.store.audit_entries(channel, limit, before).await?;
-        let next = if rows.len() as i64 == limit {
-            rows.last().map(|r| r.id.to_string()).unwrap_or_default()
-        } else {
-            String::new()
-        };
+        let next = super::app::next_page_token(rows.len(), limit, rows.last().map(|r| r.id));
         Ok((rows, next))
     }
 
