@@ -10,7 +10,8 @@
 use serde::Serialize;
 use serde_json::{Value, json};
 use sqlx::Row;
-use sqlx::sqlite::{SqliteConnection, SqliteRow};
+use sqlx::AnyConnection;
+use sqlx::any::AnyRow;
 
 use super::{Db, Store, parse_experiment};
 use crate::engine::spec::Experiment;
@@ -68,13 +69,13 @@ pub struct AuditEntry {
 
 /// Appends an audit row inside the caller's transaction.
 pub(super) async fn audit(
-    c: &mut SqliteConnection,
+    c: &mut AnyConnection,
     actor: &str,
     action: &str,
     channel: Option<&str>,
     details: &Value,
 ) -> Result<()> {
-    sqlx::query("INSERT INTO audit (at, actor, action, channel, details_json) VALUES (?, ?, ?, ?, ?)")
+    sqlx::query("INSERT INTO audit (at, actor, action, channel, details_json) VALUES ($1, $2, $3, $4, $5)")
         .bind(now_rfc3339())
         .bind(actor)
         .bind(action)
@@ -89,7 +90,7 @@ pub(super) async fn audit(
 const CHANNEL_COLS: &str = "c.channel, c.rule, c.current_version, c.pinned_version, \
     (SELECT MAX(version) FROM policies p WHERE p.channel = c.channel), c.updated_at";
 
-fn channel_row(r: &SqliteRow) -> Result<ChannelRow> {
+fn channel_row(r: &AnyRow) -> Result<ChannelRow> {
     let rule: String = r.try_get(1)?;
     let (current, pinned): (Option<i64>, Option<i64>) = (r.try_get(2)?, r.try_get(3)?);
     Ok(ChannelRow {
@@ -103,8 +104,8 @@ fn channel_row(r: &SqliteRow) -> Result<ChannelRow> {
     })
 }
 
-async fn channel_in(c: &mut SqliteConnection, name: &str) -> Result<Option<ChannelRow>> {
-    let row = sqlx::query(&format!("SELECT {CHANNEL_COLS} FROM channels c WHERE c.channel = ?"))
+async fn channel_in(c: &mut AnyConnection, name: &str) -> Result<Option<ChannelRow>> {
+    let row = sqlx::query(&format!("SELECT {CHANNEL_COLS} FROM channels c WHERE c.channel = $1"))
         .bind(name)
         .fetch_optional(&mut *c)
         .await
@@ -113,8 +114,8 @@ async fn channel_in(c: &mut SqliteConnection, name: &str) -> Result<Option<Chann
 }
 
 /// Creates the channel's row (rule `always`) if it has none.
-async fn ensure_channel(c: &mut SqliteConnection, name: &str) -> Result<()> {
-    sqlx::query("INSERT OR IGNORE INTO channels (channel, updated_at) VALUES (?, ?)")
+async fn ensure_channel(c: &mut AnyConnection, name: &str) -> Result<()> {
+    sqlx::query("INSERT INTO channels (channel, updated_at) VALUES ($1, $2) ON CONFLICT (channel) DO NOTHING")
         .bind(name)
         .bind(now_rfc3339())
         .execute(&mut *c)
@@ -124,10 +125,10 @@ async fn ensure_channel(c: &mut SqliteConnection, name: &str) -> Result<()> {
 }
 
 /// Records a change of the current or pinned version (the `latest` order).
-async fn set_versions(c: &mut SqliteConnection, name: &str, current: Option<i64>, pinned: Option<i64>) -> Result<()> {
+async fn set_versions(c: &mut AnyConnection, name: &str, current: Option<i64>, pinned: Option<i64>) -> Result<()> {
     sqlx::query(
-        "UPDATE channels SET current_version = ?, pinned_version = ?, updated_at = ?, \
-         changed_seq = (SELECT COALESCE(MAX(changed_seq), 0) + 1 FROM channels) WHERE channel = ?",
+        "UPDATE channels SET current_version = $1, pinned_version = $2, updated_at = $3, \
+         changed_seq = (SELECT COALESCE(MAX(changed_seq), 0) + 1 FROM channels) WHERE channel = $4",
     )
     .bind(current)
     .bind(pinned)
@@ -143,7 +144,7 @@ async fn set_versions(c: &mut SqliteConnection, name: &str, current: Option<i64>
 /// writes the promotion or the hold to the audit trail. Inside the publishing
 /// transaction.
 pub(super) async fn promote_on_publish(
-    c: &mut SqliteConnection,
+    c: &mut AnyConnection,
     name: &str,
     version: i64,
     exp: &Experiment,
@@ -155,7 +156,7 @@ pub(super) async fn promote_on_publish(
         (Rule::Always, _) => (true, "rule always".to_string(), None),
         (Rule::IfBetter, None) => (true, "first version of the channel".to_string(), None),
         (Rule::IfBetter, Some(cur)) => {
-            let row = sqlx::query("SELECT spec_json, eval_mean_steps FROM policies WHERE channel = ? AND version = ?")
+            let row = sqlx::query("SELECT spec_json, eval_mean_steps FROM policies WHERE channel = $1 AND version = $2")
                 .bind(name)
                 .bind(cur)
                 .fetch_one(&mut *c)
@@ -190,7 +191,7 @@ pub(super) async fn promote_on_publish(
 
 impl Store {
     pub async fn channel(&self, name: &str) -> Result<ChannelRow> {
-        let row = sqlx::query(&format!("SELECT {CHANNEL_COLS} FROM channels c WHERE c.channel = ?"))
+        let row = sqlx::query(&format!("SELECT {CHANNEL_COLS} FROM channels c WHERE c.channel = $1"))
             .bind(name)
             .fetch_optional(&self.reader)
             .await
@@ -212,7 +213,7 @@ impl Store {
         self.write("set publish rule", async |c| {
             ensure_channel(c, name).await?;
             let before = channel_in(c, name).await?.map(|ch| ch.rule);
-            sqlx::query("UPDATE channels SET rule = ?, updated_at = ? WHERE channel = ?")
+            sqlx::query("UPDATE channels SET rule = $1, updated_at = $2 WHERE channel = $3")
                 .bind(rule.as_str())
                 .bind(now_rfc3339())
                 .bind(name)
@@ -233,7 +234,7 @@ impl Store {
                 .await?
                 .ok_or_else(|| ServiceError::NotFound { what: "policy channel", id: name.to_string() })?;
             let exists: Option<i64> =
-                sqlx::query_scalar("SELECT version FROM policies WHERE channel = ? AND version = ?")
+                sqlx::query_scalar("SELECT version FROM policies WHERE channel = $1 AND version = $2")
                     .bind(name)
                     .bind(version)
                     .fetch_optional(&mut *c)
@@ -280,7 +281,7 @@ impl Store {
     ) -> Result<Vec<AuditEntry>> {
         let rows = sqlx::query(
             "SELECT id, at, actor, action, channel, details_json FROM audit \
-             WHERE (?1 IS NULL OR channel = ?1) AND (?2 IS NULL OR id < ?2) ORDER BY id DESC LIMIT ?3",
+             WHERE ($1 IS NULL OR channel = $1) AND ($2 IS NULL OR id < $2) ORDER BY id DESC LIMIT $3",
         )
         .bind(channel)
         .bind(before_id)

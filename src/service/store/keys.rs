@@ -4,7 +4,7 @@
 
 use serde::Serialize;
 use sqlx::Row;
-use sqlx::sqlite::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::{Db, PolicyRow, Store, internal, parse_experiment, theta_from};
 use crate::engine::env::ACTIONS;
@@ -57,14 +57,14 @@ fn new_secret() -> Result<[u8; 32]> {
     Ok(secret)
 }
 
-async fn insert_key(c: &mut SqliteConnection, actor: &str, action: &str) -> Result<KeyInfo> {
+async fn insert_key(c: &mut AnyConnection, actor: &str, action: &str) -> Result<KeyInfo> {
     let secret = new_secret()?;
     let public = signing::public_key(&secret);
     let id = signing::key_id(&public);
     let now = now_rfc3339();
     sqlx::query(
         "INSERT INTO signing_keys (key_id, seq, public_key, secret_key, created_at) \
-         VALUES (?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM signing_keys), ?, ?, ?)",
+         VALUES ($1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM signing_keys), $2, $3, $4)",
     )
     .bind(&id)
     .bind(public.as_slice())
@@ -79,7 +79,7 @@ async fn insert_key(c: &mut SqliteConnection, actor: &str, action: &str) -> Resu
 }
 
 /// The current (newest) key: (key id, secret), inside a transaction.
-pub(super) async fn current_secret(c: &mut SqliteConnection) -> Result<(String, [u8; 32])> {
+pub(super) async fn current_secret(c: &mut AnyConnection) -> Result<(String, [u8; 32])> {
     let row = sqlx::query("SELECT key_id, secret_key FROM signing_keys ORDER BY seq DESC LIMIT 1")
         .fetch_optional(&mut *c)
         .await
@@ -92,7 +92,7 @@ pub(super) async fn current_secret(c: &mut SqliteConnection) -> Result<(String, 
 }
 
 /// Signs a policy row with the current key: (signature, key id).
-pub(super) async fn sign_row(c: &mut SqliteConnection, row: &PolicyRow) -> Result<(Vec<u8>, String)> {
+pub(super) async fn sign_row(c: &mut AnyConnection, row: &PolicyRow) -> Result<(Vec<u8>, String)> {
     let (key_id, secret) = current_secret(c).await?;
     Ok((signing::sign(&secret, &policy_fields(row)).to_vec(), key_id))
 }
@@ -187,7 +187,7 @@ impl Store {
                     key_id: None,
                 };
                 let (signature, key_id) = sign_row(c, &row).await?;
-                sqlx::query("UPDATE policies SET signature = ?, key_id = ? WHERE channel = ? AND version = ?")
+                sqlx::query("UPDATE policies SET signature = $1, key_id = $2 WHERE channel = $3 AND version = $4")
                     .bind(signature)
                     .bind(key_id)
                     .bind(&row.channel)

@@ -25,7 +25,6 @@ pub use channels::{AuditEntry, ChannelRow, Rule};
 pub use keys::{KeyInfo, policy_fields};
 pub use results::Published;
 
-use std::str::FromStr;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -33,12 +32,10 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
+use sqlx::AnyConnection;
+use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::pool::PoolConnection;
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
-    SqliteSynchronous,
-};
-use sqlx::{Row, Sqlite};
+use sqlx::{Any, AnyPool, Executor, Row};
 
 use super::clock::now_ms;
 use super::error::{Result, ServiceError};
@@ -190,10 +187,38 @@ impl Default for Admission {
 
 #[derive(Clone)]
 pub struct Store {
-    writer: SqlitePool,
-    reader: SqlitePool,
+    writer: AnyPool,
+    reader: AnyPool,
+    backend: Backend,
     health: std::sync::Arc<WriteHealth>,
 }
+
+/// Which database holds the store. The SQL is shared; the few places the
+/// dialects differ ask this.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// One file, one writer process (the embedded default).
+    Sqlite,
+    /// A server shared by any number of API and worker nodes.
+    Postgres,
+}
+
+/// How a write transaction is isolated from the other writers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Isolation {
+    /// Behind every other serialised write: what SQLite's single writer
+    /// gives, and what the read-then-write statements (next sequence
+    /// number, last run of an experiment, unique robot names) rely on. On
+    /// PostgreSQL, a transaction-scoped advisory lock.
+    Serial,
+    /// Row locks only (PostgreSQL): the hot path of many workers, whose
+    /// writes touch only the run they hold (fenced by `lock_by`) or claim
+    /// one with `FOR UPDATE SKIP LOCKED`.
+    Rows,
+}
+
+/// The advisory lock key of serialised writes ("sweep" in ASCII).
+const SERIAL_LOCK: i64 = 0x0073_7765_6570;
 
 /// Whether the database took the last write, and how often it refused.
 #[derive(Default)]
@@ -213,7 +238,7 @@ const PROBE_EVERY: Duration = Duration::from_secs(1);
 /// rather than returned to the pool: SQLite rolls back, and the next write
 /// starts on a fresh connection with no transaction behind it.
 struct OpenTx {
-    conn: PoolConnection<Sqlite>,
+    conn: PoolConnection<Any>,
     open: bool,
 }
 
@@ -225,14 +250,24 @@ impl Drop for OpenTx {
     }
 }
 
-/// SQLite result codes that mean "the database cannot take writes now"
-/// rather than a bug: busy, locked, out of memory, read-only, I/O error,
-/// corrupt, full, cannot open, protocol (primary codes, see sqlite3.h).
+/// Errors that mean "the database cannot take writes now" rather than a
+/// bug. SQLite primary result codes (sqlite3.h): busy, locked, out of
+/// memory, read-only, I/O error, corrupt, full, cannot open, protocol.
+/// PostgreSQL SQLSTATE classes: 08 connection, 53 insufficient resources
+/// (disk full, out of memory, too many connections), 57 operator
+/// intervention (shutdown), 58 system error; 40001/40P01 (serialisation
+/// failure, deadlock) and 25006 (read-only transaction, a standby).
 fn is_storage_fault(e: &sqlx::Error) -> bool {
     match e {
         sqlx::Error::Database(db) => {
-            let code = db.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0) & 0xff;
-            matches!(code, 5 | 6 | 7 | 8 | 10 | 11 | 13 | 14 | 15)
+            let code = db.code().map(|c| c.to_string()).unwrap_or_default();
+            if let Ok(n) = code.parse::<i32>()
+                && code.len() < 5
+            {
+                return matches!(n & 0xff, 5 | 6 | 7 | 8 | 10 | 11 | 13 | 14 | 15);
+            }
+            ["08", "53", "57", "58"].iter().any(|class| code.starts_with(class))
+                || matches!(code.as_str(), "40001" | "40P01" | "25006")
         }
         sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::WorkerCrashed => true,
         _ => false,
@@ -249,7 +284,7 @@ pub(crate) fn db_error(what: &'static str, e: sqlx::Error) -> ServiceError {
     };
     let fault = is_storage_fault(&e);
     let cause = anyhow::Error::new(e).context(match code {
-        Some(code) => format!("{what} (SQLite code {code})"),
+        Some(code) => format!("{what} (database code {code})"),
         None => what.to_string(),
     });
     if fault { ServiceError::StorageUnavailable(cause) } else { ServiceError::Internal(cause) }
@@ -289,10 +324,10 @@ fn parse_experiment(spec_json: &str) -> Result<Experiment> {
 const EXPERIMENT_COLUMNS: &str = "e.id, e.seq, e.name, e.state, e.policy_channel, e.priority, e.runs_total, e.updates_max, \
     e.error, e.created_at, e.updated_at, e.spec_json, e.summary_json, e.sweep_id, \
     (SELECT COUNT(*) FROM runs r WHERE r.experiment_id = e.id AND r.state = 'succeeded') AS runs_done, \
-    (SELECT COALESCE(SUM(r.updates_done), 0) FROM runs r WHERE r.experiment_id = e.id) AS updates_done, \
+    (SELECT CAST(COALESCE(SUM(r.updates_done), 0) AS BIGINT) FROM runs r WHERE r.experiment_id = e.id) AS updates_done, \
     (SELECT COUNT(*) FROM checkpoints c WHERE c.experiment_id = e.id) AS checkpoints";
 
-fn experiment_row(row: &SqliteRow) -> Result<ExperimentRow> {
+fn experiment_row(row: &AnyRow) -> Result<ExperimentRow> {
     let state: String = row.try_get("state")?;
     let spec_json: String = row.try_get("spec_json")?;
     let summary_json: Option<String> = row.try_get("summary_json")?;
@@ -327,31 +362,16 @@ fn experiment_row(row: &SqliteRow) -> Result<ExperimentRow> {
 }
 
 impl Store {
-    /// Opens (creating if needed) and migrates the database at `path`.
-    pub async fn open(path: &str) -> anyhow::Result<Store> {
-        let options = SqliteConnectOptions::from_str(&format!("sqlite://{path}"))
-            .with_context(|| format!("database path {path}"))?
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            // FULL: an acknowledged submission survives a power cut, not just a crash.
-            .synchronous(SqliteSynchronous::Full)
-            .foreign_keys(true)
-            // A write waits this long for the lock before it is a 503 (only
-            // another process, e.g. `sqlite3` or a backup, can hold it).
-            .busy_timeout(Duration::from_secs(5));
-        let writer = SqlitePoolOptions::new()
-            .max_connections(1)
-            .acquire_timeout(Duration::from_secs(10))
-            .connect_with(options.clone())
-            .await?;
-        sqlx::migrate!("./migrations").run(&writer).await.context("migrating the database")?;
-        let reader = SqlitePoolOptions::new()
-            .max_connections(4)
-            .acquire_timeout(Duration::from_secs(10))
-            .connect_with(options.read_only(true))
-            .await?;
-        let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
-        let store = Store { writer, reader, health: std::sync::Arc::new(health) };
+    /// Opens and migrates the store `location` names: a PostgreSQL URL
+    /// (`postgres://` or `postgresql://`), else a SQLite file path, created
+    /// if missing (`sqlite://` in front is allowed).
+    pub async fn open(location: &str) -> anyhow::Result<Store> {
+        sqlx::any::install_drivers(&[sqlx::sqlite::any::DRIVER, sqlx::postgres::any::DRIVER])
+            .or_else(|_| Ok::<(), anyhow::Error>(()))?;
+        let store = match backend_of(location) {
+            Backend::Postgres => Store::open_postgres(location).await?,
+            Backend::Sqlite => Store::open_sqlite(location.strip_prefix("sqlite://").unwrap_or(location)).await?,
+        };
         store.ensure_signing_key().await.context("creating the signing key")?;
         // Unsigned versions stay unsigned (robots refuse them) rather than
         // keep the server down; the next start tries again.
@@ -363,17 +383,93 @@ impl Store {
         Ok(store)
     }
 
-    /// Runs `body` in one write transaction and commits it. Any error, in
-    /// `body` or in COMMIT, leaves nothing behind: business errors roll back,
-    /// storage faults close the connection (see [`OpenTx`]).
-    async fn write<T>(
+    async fn open_sqlite(path: &str) -> anyhow::Result<Store> {
+        if path.is_empty() || path.contains('?') {
+            anyhow::bail!("database path {path:?}: give a file path (no '?' options)");
+        }
+        // The pragmas are set per connection: the Any driver takes a URL,
+        // which cannot carry them.
+        let url = |mode: &str| format!("sqlite://{path}?mode={mode}");
+        let writer = AnyPoolOptions::new()
+            .max_connections(1)
+            .acquire_timeout(Duration::from_secs(10))
+            .after_connect(|c, _| Box::pin(async move { sqlite_pragmas(c, false).await }))
+            .connect(&url("rwc"))
+            .await
+            .with_context(|| format!("opening the database {path}"))?;
+        sqlx::migrate!("./migrations/sqlite").run(&writer).await.context("migrating the database")?;
+        let reader = AnyPoolOptions::new()
+            .max_connections(4)
+            .acquire_timeout(Duration::from_secs(10))
+            .after_connect(|c, _| Box::pin(async move { sqlite_pragmas(c, true).await }))
+            .connect(&url("ro"))
+            .await
+            .with_context(|| format!("opening the database {path} to read"))?;
+        Ok(Store::with_pools(writer, reader, Backend::Sqlite))
+    }
+
+    async fn open_postgres(url: &str) -> anyhow::Result<Store> {
+        let shown = redact_url(url);
+        let pool = AnyPoolOptions::new()
+            .max_connections(POSTGRES_CONNECTIONS)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect(url)
+            .await
+            .with_context(|| format!("connecting to {shown}"))?;
+        // Several nodes may start at once: sqlx's migrator takes an
+        // advisory lock on PostgreSQL, so only one of them migrates.
+        sqlx::migrate!("./migrations/postgres").run(&pool).await.context("migrating the database")?;
+        Ok(Store::with_pools(pool.clone(), pool, Backend::Postgres))
+    }
+
+    fn with_pools(writer: AnyPool, reader: AnyPool, backend: Backend) -> Store {
+        let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
+        Store { writer, reader, backend, health: std::sync::Arc::new(health) }
+    }
+
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// Claims skip runs another worker is claiming this instant (PostgreSQL;
+    /// SQLite has one writer, so there is nothing to skip).
+    fn skip_locked(&self) -> &'static str {
+        match self.backend {
+            Backend::Sqlite => "",
+            Backend::Postgres => "FOR UPDATE SKIP LOCKED",
+        }
+    }
+
+    /// Runs `body` in one serialised write transaction and commits it. Any
+    /// error, in `body` or in COMMIT, leaves nothing behind: business
+    /// errors roll back, storage faults close the connection (see [`OpenTx`]).
+    async fn write<T>(&self, op: &'static str, body: impl AsyncFnOnce(&mut AnyConnection) -> Result<T>) -> Result<T> {
+        self.write_isolated(op, Isolation::Serial, body).await
+    }
+
+    async fn write_isolated<T>(
         &self,
         op: &'static str,
-        body: impl AsyncFnOnce(&mut SqliteConnection) -> Result<T>,
+        isolation: Isolation,
+        body: impl AsyncFnOnce(&mut AnyConnection) -> Result<T>,
     ) -> Result<T> {
         let result = async {
             let mut tx = OpenTx { conn: self.writer.acquire().await.db(op)?, open: true };
-            sqlx::query("BEGIN IMMEDIATE").execute(&mut *tx.conn).await.db(op)?;
+            match self.backend {
+                Backend::Sqlite => {
+                    sqlx::query("BEGIN IMMEDIATE").execute(&mut *tx.conn).await.db(op)?;
+                }
+                Backend::Postgres => {
+                    sqlx::query("BEGIN").execute(&mut *tx.conn).await.db(op)?;
+                    if isolation == Isolation::Serial {
+                        sqlx::query("SELECT pg_advisory_xact_lock($1)")
+                            .bind(SERIAL_LOCK)
+                            .execute(&mut *tx.conn)
+                            .await
+                            .db(op)?;
+                    }
+                }
+            }
             match body(&mut tx.conn).await {
                 Ok(value) => {
                     sqlx::query("COMMIT").execute(&mut *tx.conn).await.db(op)?;
@@ -445,7 +541,7 @@ impl Store {
         if due {
             let _ = self
                 .write("write probe", async |c| {
-                    sqlx::query("UPDATE store_probe SET at_ms = ? WHERE id = 1")
+                    sqlx::query("UPDATE store_probe SET at_ms = $1 WHERE id = 1")
                         .bind(now_ms())
                         .execute(&mut *c)
                         .await
@@ -463,7 +559,7 @@ impl Store {
     }
 
     pub async fn get_experiment(&self, id: &str) -> Result<ExperimentRow> {
-        let row = sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.id = ?"))
+        let row = sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.id = $1"))
             .bind(id)
             .fetch_optional(&self.reader)
             .await
@@ -473,7 +569,7 @@ impl Store {
     }
 
     pub async fn get_sweep(&self, id: &str) -> Result<SweepRow> {
-        let row = sqlx::query("SELECT id, name, spec_json, created_at FROM sweeps WHERE id = ?")
+        let row = sqlx::query("SELECT id, name, spec_json, created_at FROM sweeps WHERE id = $1")
             .bind(id)
             .fetch_optional(&self.reader)
             .await
@@ -481,7 +577,7 @@ impl Store {
             .ok_or_else(|| ServiceError::NotFound { what: "sweep", id: id.to_string() })?;
         let spec_json: String = row.try_get(2).db("sweep row")?;
         let children =
-            sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.sweep_id = ? ORDER BY e.seq"))
+            sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.sweep_id = $1 ORDER BY e.seq"))
                 .bind(id)
                 .fetch_all(&self.reader)
                 .await
@@ -503,8 +599,8 @@ impl Store {
         before_seq: Option<i64>,
     ) -> Result<Vec<ExperimentRow>> {
         let rows = sqlx::query(&format!(
-            "SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE (?1 IS NULL OR e.state = ?1) AND (?2 IS NULL OR e.seq < ?2) \
-             ORDER BY e.seq DESC LIMIT ?3"
+            "SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE ($1 IS NULL OR e.state = $1) AND ($2 IS NULL OR e.seq < $2) \
+             ORDER BY e.seq DESC LIMIT $3"
         ))
         .bind(state.map(State::as_str))
         .bind(before_seq)
@@ -561,6 +657,41 @@ pub fn downsample(points: &[CurvePoint], max_points: usize) -> Vec<CurvePoint> {
             }
         })
         .collect()
+}
+
+/// Connections each node keeps to PostgreSQL (writes and reads share them).
+const POSTGRES_CONNECTIONS: u32 = 8;
+
+pub fn backend_of(location: &str) -> Backend {
+    if location.starts_with("postgres://") || location.starts_with("postgresql://") {
+        Backend::Postgres
+    } else {
+        Backend::Sqlite
+    }
+}
+
+/// A database URL with its password replaced, for logs and errors.
+pub fn redact_url(location: &str) -> String {
+    let Some((scheme, rest)) = location.split_once("://") else { return location.to_string() };
+    let Some((user_info, host)) = rest.rsplit_once('@') else { return location.to_string() };
+    match user_info.split_once(':') {
+        Some((user, _password)) => format!("{scheme}://{user}:***@{host}"),
+        None => location.to_string(),
+    }
+}
+
+/// WAL and FULL synchronous: an acknowledged write survives a power cut,
+/// not just a crash. A write waits 5 s for the lock before it is a 503
+/// (only another process, e.g. `sqlite3` or a backup, can hold it).
+async fn sqlite_pragmas(c: &mut AnyConnection, read_only: bool) -> std::result::Result<(), sqlx::Error> {
+    let mut pragmas = String::from("PRAGMA busy_timeout = 5000; PRAGMA foreign_keys = ON; ");
+    if read_only {
+        pragmas.push_str("PRAGMA query_only = ON;");
+    } else {
+        pragmas.push_str("PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;");
+    }
+    c.execute(sqlx::raw_sql(&pragmas)).await?;
+    Ok(())
 }
 
 /// Id bits: the submission number mixed with the clock, so ids are unique

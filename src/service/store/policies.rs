@@ -3,7 +3,7 @@
 //! version, else its current one), never simply to its newest version.
 
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 
 use super::{Db, PolicyRow, PolicyVersion, Store, parse_experiment, theta_from};
 use crate::engine::signing;
@@ -12,7 +12,7 @@ use crate::service::error::{Result, ServiceError};
 const COLS: &str = "p.channel, p.version, p.experiment_id, p.run_index, p.theta, p.sha256, p.spec_json, p.created_at, \
                     p.signature, p.key_id";
 
-fn policy_row(row: &SqliteRow) -> Result<PolicyRow> {
+fn policy_row(row: &AnyRow) -> Result<PolicyRow> {
     let spec_json: String = row.try_get(6)?;
     Ok(PolicyRow {
         channel: row.try_get(0)?,
@@ -35,7 +35,7 @@ impl Store {
     pub async fn policy(&self, channel: Option<&str>, experiment_id: Option<&str>, version: i64) -> Result<PolicyRow> {
         let row = match (channel, experiment_id) {
             (Some(ch), _) if version != 0 => {
-                sqlx::query(&format!("SELECT {COLS} FROM policies p WHERE p.channel = ? AND p.version = ?"))
+                sqlx::query(&format!("SELECT {COLS} FROM policies p WHERE p.channel = $1 AND p.version = $2"))
                     .bind(ch)
                     .bind(version)
                     .fetch_optional(&self.reader)
@@ -44,14 +44,14 @@ impl Store {
             }
             (Some(ch), _) => sqlx::query(&format!(
                 "SELECT {COLS} FROM policies p JOIN channels c ON c.channel = p.channel \
-                 WHERE p.channel = ? AND p.version = COALESCE(c.pinned_version, c.current_version)"
+                 WHERE p.channel = $1 AND p.version = COALESCE(c.pinned_version, c.current_version)"
             ))
             .bind(ch)
             .fetch_optional(&self.reader)
             .await
             .db("SELECT served policy")?,
             (None, Some(id)) => sqlx::query(&format!(
-                "SELECT {COLS} FROM policies p WHERE p.experiment_id = ? ORDER BY p.version DESC LIMIT 1"
+                "SELECT {COLS} FROM policies p WHERE p.experiment_id = $1 ORDER BY p.version DESC LIMIT 1"
             ))
             .bind(id)
             .fetch_optional(&self.reader)
@@ -87,7 +87,7 @@ impl Store {
     pub async fn policy_versions(&self, channel: &str, limit: i64) -> Result<Vec<PolicyVersion>> {
         let rows = sqlx::query(
             "SELECT version, experiment_id, run_index, sha256, created_at, eval_mean_steps FROM policies \
-             WHERE channel = ? ORDER BY version DESC LIMIT ?",
+             WHERE channel = $1 ORDER BY version DESC LIMIT $2",
         )
         .bind(channel)
         .bind(limit)

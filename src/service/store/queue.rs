@@ -4,10 +4,10 @@
 use std::time::Duration;
 
 use sqlx::Row;
-use sqlx::sqlite::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::{
-    Admission, Claim, Db, ExperimentRow, Idempotency, Store, SweepRow, new_id_bits, parse_experiment, sha256_hex,
+    Admission, Claim, Db, ExperimentRow, Idempotency, Isolation, Store, SweepRow, new_id_bits, parse_experiment, sha256_hex,
 };
 use crate::engine::conj::CurvePoint;
 use crate::engine::spec::Experiment;
@@ -64,7 +64,7 @@ impl Store {
                 let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM sweeps").fetch_one(&mut *c).await?;
                 let id = format!("swp_{:016x}", new_id_bits(n + 1));
                 sqlx::query(
-                    "INSERT INTO sweeps (id, name, spec_json, created_at, idempotency_key, request_sha256) VALUES (?, ?, ?, ?, ?, ?)",
+                    "INSERT INTO sweeps (id, name, spec_json, created_at, idempotency_key, request_sha256) VALUES ($1, $2, $3, $4, $5, $6)",
                 )
                 .bind(&id)
                 .bind(name)
@@ -92,12 +92,12 @@ impl Store {
                     "experiment {id} has already {state}; only queued or running experiments can be cancelled"
                 )));
             }
-            sqlx::query("UPDATE experiments SET state = 'cancelled', updated_at = ? WHERE id = ?")
+            sqlx::query("UPDATE experiments SET state = 'cancelled', updated_at = $1 WHERE id = $2")
                 .bind(now_rfc3339())
                 .bind(id)
                 .execute(&mut *c)
                 .await?;
-            sqlx::query("UPDATE runs SET state = 'cancelled', lock_by = NULL WHERE experiment_id = ? AND state IN ('queued', 'running')")
+            sqlx::query("UPDATE runs SET state = 'cancelled', lock_by = NULL WHERE experiment_id = $1 AND state IN ('queued', 'running')")
                 .bind(id)
                 .execute(&mut *c)
                 .await?;
@@ -120,12 +120,12 @@ impl Store {
             }
             sqlx::query(
                 "UPDATE runs SET state = 'queued', lock_by = NULL, lock_until = NULL, failures = 0, train_ms = 0, error = NULL \
-                 WHERE experiment_id = ? AND state IN ('failed', 'cancelled', 'running')",
+                 WHERE experiment_id = $1 AND state IN ('failed', 'cancelled', 'running')",
             )
             .bind(id)
             .execute(&mut *c)
             .await?;
-            sqlx::query("UPDATE experiments SET state = 'queued', error = NULL, updated_at = ? WHERE id = ?")
+            sqlx::query("UPDATE experiments SET state = 'queued', error = NULL, updated_at = $1 WHERE id = $2")
                 .bind(now_rfc3339())
                 .bind(id)
                 .execute(&mut *c)
@@ -144,15 +144,17 @@ impl Store {
         loop {
             let now = now_ms();
             let claimed = self
-                .write("claim", async |c| {
-                    let row = sqlx::query(
-                        "UPDATE runs SET state = 'running', lock_by = ?1, lock_until = ?2, attempts = attempts + 1, \
-                         failures = failures + (state = 'running' AND updates_done <= claimed_updates), \
+                .write_isolated("claim", Isolation::Rows, async |c| {
+                    let row = sqlx::query(&format!(
+                        "UPDATE runs SET state = 'running', lock_by = $1, lock_until = $2, attempts = attempts + 1, \
+                         failures = failures + CASE WHEN state = 'running' AND updates_done <= claimed_updates THEN 1 ELSE 0 END, \
                          claimed_updates = updates_done \
-                         WHERE rowid = (SELECT rowid FROM runs WHERE state = 'queued' OR (state = 'running' AND lock_until < ?3) \
-                                        ORDER BY priority DESC, seq, run_index LIMIT 1) \
+                         WHERE (experiment_id, run_index) = (SELECT experiment_id, run_index FROM runs \
+                                        WHERE state = 'queued' OR (state = 'running' AND lock_until < $3) \
+                                        ORDER BY priority DESC, seq, run_index LIMIT 1 {SKIP_LOCKED}) \
                          RETURNING experiment_id, run_index, attempts, failures, train_ms",
-                    )
+                        SKIP_LOCKED = self.skip_locked()
+                    ))
                     .bind(owner)
                     .bind(now + lease.as_millis() as i64)
                     .bind(now)
@@ -162,12 +164,12 @@ impl Store {
                     let Some(row) = row else { return Ok(None) };
                     let (experiment_id, run_index, attempts, failures, train_ms): (String, i64, i64, i64, i64) =
                         (row.try_get(0)?, row.try_get(1)?, row.try_get(2)?, row.try_get(3)?, row.try_get(4)?);
-                    let spec_json: String = sqlx::query_scalar("SELECT spec_json FROM experiments WHERE id = ?")
+                    let spec_json: String = sqlx::query_scalar("SELECT spec_json FROM experiments WHERE id = $1")
                         .bind(&experiment_id)
                         .fetch_one(&mut *c)
                         .await?;
                     sqlx::query(
-                        "UPDATE experiments SET state = 'running', updated_at = ? WHERE id = ? AND state = 'queued'",
+                        "UPDATE experiments SET state = 'running', updated_at = $1 WHERE id = $2 AND state = 'queued'",
                     )
                     .bind(now_rfc3339())
                     .bind(&experiment_id)
@@ -213,7 +215,7 @@ impl Store {
         checkpoint: Option<&[u8]>,
         keep: i64,
     ) -> Result<bool> {
-        self.write("save progress", async |c| {
+        self.write_isolated("save progress", Isolation::Rows, async |c| {
             if !fence(c, claim, now_ms() + lease.as_millis() as i64, updates, train_ms).await? {
                 return Ok(false);
             }
@@ -228,10 +230,10 @@ impl Store {
 
     /// Gives the run back to the queue (graceful shutdown after a checkpoint).
     pub async fn release(&self, claim: &Claim) -> Result<()> {
-        self.write("release", async |c| {
+        self.write_isolated("release", Isolation::Rows, async |c| {
             sqlx::query(
-                "UPDATE runs SET state = 'queued', lock_by = NULL, lock_until = NULL, attempts = MAX(attempts - 1, 0) \
-                 WHERE experiment_id = ? AND run_index = ? AND lock_by = ? AND state = 'running'",
+                "UPDATE runs SET state = 'queued', lock_by = NULL, lock_until = NULL, attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END \
+                 WHERE experiment_id = $1 AND run_index = $2 AND lock_by = $3 AND state = 'running'",
             )
             .bind(&claim.experiment_id)
             .bind(claim.run_index as i64)
@@ -246,7 +248,7 @@ impl Store {
     /// The newest checkpoint of a run whose checksum verifies.
     pub async fn latest_checkpoint(&self, experiment_id: &str, run_index: usize) -> Result<Option<(u64, Vec<u8>)>> {
         let rows = sqlx::query(
-            "SELECT updates, state, sha256 FROM checkpoints WHERE experiment_id = ? AND run_index = ? ORDER BY updates DESC",
+            "SELECT updates, state, sha256 FROM checkpoints WHERE experiment_id = $1 AND run_index = $2 ORDER BY updates DESC",
         )
         .bind(experiment_id)
         .bind(run_index as i64)
@@ -268,8 +270,8 @@ impl Store {
     pub async fn fail_run(&self, experiment_id: &str, run_index: usize, owner: &str, why: &str) -> Result<bool> {
         self.write("fail run", async |c| {
             let done = sqlx::query(
-                "UPDATE runs SET state = 'failed', error = ?, lock_by = NULL \
-                 WHERE experiment_id = ? AND run_index = ? AND lock_by = ? AND state = 'running'",
+                "UPDATE runs SET state = 'failed', error = $1, lock_by = NULL \
+                 WHERE experiment_id = $2 AND run_index = $3 AND lock_by = $4 AND state = 'running'",
             )
             .bind(why)
             .bind(experiment_id)
@@ -280,11 +282,11 @@ impl Store {
             if done.rows_affected() != 1 {
                 return Ok(false);
             }
-            sqlx::query("UPDATE runs SET state = 'cancelled', lock_by = NULL WHERE experiment_id = ? AND state IN ('queued', 'running')")
+            sqlx::query("UPDATE runs SET state = 'cancelled', lock_by = NULL WHERE experiment_id = $1 AND state IN ('queued', 'running')")
                 .bind(experiment_id)
                 .execute(&mut *c)
                 .await?;
-            sqlx::query("UPDATE experiments SET state = 'failed', error = ?, updated_at = ? WHERE id = ? AND state IN ('queued', 'running')")
+            sqlx::query("UPDATE experiments SET state = 'failed', error = $1, updated_at = $2 WHERE id = $3 AND state IN ('queued', 'running')")
                 .bind(why)
                 .bind(now_rfc3339())
                 .bind(experiment_id)
@@ -296,8 +298,8 @@ impl Store {
     }
 }
 
-async fn experiment_state(c: &mut SqliteConnection, id: &str) -> Result<String> {
-    sqlx::query_scalar("SELECT state FROM experiments WHERE id = ?")
+async fn experiment_state(c: &mut AnyConnection, id: &str) -> Result<String> {
+    sqlx::query_scalar("SELECT state FROM experiments WHERE id = $1")
         .bind(id)
         .fetch_optional(&mut *c)
         .await?
@@ -307,14 +309,14 @@ async fn experiment_state(c: &mut SqliteConnection, id: &str) -> Result<String> 
 /// The id an idempotency key was first used for; refuses a key reused for
 /// a different request.
 async fn earlier_submission(
-    c: &mut SqliteConnection,
+    c: &mut AnyConnection,
     table: &'static str,
     key: Idempotency<'_>,
 ) -> Result<Option<String>> {
     let sql = if table == "sweeps" {
-        "SELECT id, request_sha256 FROM sweeps WHERE idempotency_key = ?"
+        "SELECT id, request_sha256 FROM sweeps WHERE idempotency_key = $1"
     } else {
-        "SELECT id, request_sha256 FROM experiments WHERE idempotency_key = ?"
+        "SELECT id, request_sha256 FROM experiments WHERE idempotency_key = $1"
     };
     let row = sqlx::query(sql).bind(key.key).fetch_optional(&mut *c).await.db("SELECT idempotency key")?;
     let Some(row) = row else { return Ok(None) };
@@ -329,7 +331,7 @@ async fn earlier_submission(
 }
 
 /// Refuses a submission that would take the queue past its cap.
-async fn admit(c: &mut SqliteConnection, runs: i64, admission: Admission) -> Result<()> {
+async fn admit(c: &mut AnyConnection, runs: i64, admission: Admission) -> Result<()> {
     if admission.max_queued_runs == i64::MAX {
         return Ok(());
     }
@@ -350,7 +352,7 @@ async fn admit(c: &mut SqliteConnection, runs: i64, admission: Admission) -> Res
 }
 
 async fn insert_experiment(
-    c: &mut SqliteConnection,
+    c: &mut AnyConnection,
     exp: &Experiment,
     channel: Option<&str>,
     priority: i64,
@@ -366,7 +368,7 @@ async fn insert_experiment(
     sqlx::query(
         "INSERT INTO experiments (id, seq, name, spec_json, policy_channel, priority, state, runs_total, updates_max, \
          created_at, updated_at, sweep_id, idempotency_key, request_sha256) \
-         VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, 'queued', $7, $8, $9, $10, $11, $12, $13)",
     )
     .bind(&id)
     .bind(seq)
@@ -385,7 +387,7 @@ async fn insert_experiment(
     .await
     .db("INSERT INTO experiments")?;
     for run in 0..exp.runs {
-        sqlx::query("INSERT INTO runs (experiment_id, run_index, priority, seq, state) VALUES (?, ?, ?, ?, 'queued')")
+        sqlx::query("INSERT INTO runs (experiment_id, run_index, priority, seq, state) VALUES ($1, $2, $3, $4, 'queued')")
             .bind(&id)
             .bind(run as i64)
             .bind(priority)
@@ -399,15 +401,16 @@ async fn insert_experiment(
 
 /// Extends the lease and books progress if `claim` still holds the run.
 pub(super) async fn fence(
-    c: &mut SqliteConnection,
+    c: &mut AnyConnection,
     claim: &Claim,
     lease_until: i64,
     updates: u64,
     train_ms: i64,
 ) -> Result<bool> {
     let done = sqlx::query(
-        "UPDATE runs SET lock_until = ?, updates_done = MAX(updates_done, ?), train_ms = MAX(train_ms, ?) \
-         WHERE experiment_id = ? AND run_index = ? AND lock_by = ? AND state = 'running'",
+        "UPDATE runs SET lock_until = $1, updates_done = CASE WHEN updates_done > $2 THEN updates_done ELSE $2 END, \
+         train_ms = CASE WHEN train_ms > $3 THEN train_ms ELSE $3 END \
+         WHERE experiment_id = $4 AND run_index = $5 AND lock_by = $6 AND state = 'running'",
     )
     .bind(lease_until)
     .bind(updates as i64)
@@ -422,13 +425,16 @@ pub(super) async fn fence(
 }
 
 /// Stores curve points; a non-finite value is stored as NULL (absent).
-pub(super) async fn insert_points(c: &mut SqliteConnection, claim: &Claim, points: &[CurvePoint]) -> Result<()> {
+pub(super) async fn insert_points(c: &mut AnyConnection, claim: &Claim, points: &[CurvePoint]) -> Result<()> {
     let finite = |x: f64| x.is_finite().then_some(x);
     for p in points {
         // Replayed after a resume: the same deterministic values again.
         sqlx::query(
-            "INSERT OR REPLACE INTO curve_points (experiment_id, run_index, update_index, mean_steps, mean_reward, \
-             gradient_norm_sq, steps_during_learning, step_size) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO curve_points (experiment_id, run_index, update_index, mean_steps, mean_reward, \
+             gradient_norm_sq, steps_during_learning, step_size) VALUES ($1, $2, $3, $4, $5, $6, $7, $8) \
+             ON CONFLICT (experiment_id, run_index, update_index) DO UPDATE SET mean_steps = excluded.mean_steps, \
+             mean_reward = excluded.mean_reward, gradient_norm_sq = excluded.gradient_norm_sq, \
+             steps_during_learning = excluded.steps_during_learning, step_size = excluded.step_size",
         )
         .bind(&claim.experiment_id)
         .bind(claim.run_index as i64)
@@ -446,7 +452,7 @@ pub(super) async fn insert_points(c: &mut SqliteConnection, claim: &Claim, point
 }
 
 pub(super) async fn insert_checkpoint(
-    c: &mut SqliteConnection,
+    c: &mut AnyConnection,
     claim: &Claim,
     updates: u64,
     state: &[u8],
@@ -454,23 +460,24 @@ pub(super) async fn insert_checkpoint(
     keep: i64,
 ) -> Result<()> {
     sqlx::query(
-        "INSERT OR REPLACE INTO checkpoints (experiment_id, run_index, updates, state, sha256, is_final, created_at) \
-         VALUES (?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO checkpoints (experiment_id, run_index, updates, state, sha256, is_final, created_at) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (experiment_id, run_index, updates) DO UPDATE SET \
+         state = excluded.state, sha256 = excluded.sha256, is_final = excluded.is_final, created_at = excluded.created_at",
     )
     .bind(&claim.experiment_id)
     .bind(claim.run_index as i64)
     .bind(updates as i64)
     .bind(state)
     .bind(sha256_hex(state))
-    .bind(is_final)
+    .bind(i64::from(is_final))
     .bind(now_rfc3339())
     .execute(&mut *c)
     .await
     .db("INSERT INTO checkpoints")?;
     // Retention: the newest `keep` plus the final one.
     sqlx::query(
-        "DELETE FROM checkpoints WHERE experiment_id = ?1 AND run_index = ?2 AND is_final = 0 AND updates NOT IN \
-         (SELECT updates FROM checkpoints WHERE experiment_id = ?1 AND run_index = ?2 AND is_final = 0 ORDER BY updates DESC LIMIT ?3)",
+        "DELETE FROM checkpoints WHERE experiment_id = $1 AND run_index = $2 AND is_final = 0 AND updates NOT IN \
+         (SELECT updates FROM checkpoints WHERE experiment_id = $1 AND run_index = $2 AND is_final = 0 ORDER BY updates DESC LIMIT $3)",
     )
     .bind(&claim.experiment_id)
     .bind(claim.run_index as i64)

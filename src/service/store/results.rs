@@ -2,7 +2,7 @@
 //! evaluations and checkpoints: the results half of the store.
 
 use sqlx::Row;
-use sqlx::sqlite::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::channels::promote_on_publish;
 use super::keys::sign_row;
@@ -45,7 +45,7 @@ impl Store {
         }
         insert_points(c, claim, points).await?;
         insert_checkpoint(c, claim, outcome.policy_updates, final_state, true, keep).await?;
-        sqlx::query("UPDATE runs SET state = 'succeeded', outcome_json = ?, theta = ?, lock_by = NULL WHERE experiment_id = ? AND run_index = ?")
+        sqlx::query("UPDATE runs SET state = 'succeeded', outcome_json = $1, theta = $2, lock_by = NULL WHERE experiment_id = $3 AND run_index = $4")
             .bind(serde_json::to_string(outcome).map_err(internal)?)
             .bind(theta_bytes(&outcome.theta))
             .bind(&claim.experiment_id)
@@ -54,7 +54,7 @@ impl Store {
             .await
             .db("UPDATE runs (succeeded)")?;
         let open: i64 =
-            sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE experiment_id = ? AND state != 'succeeded'")
+            sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE experiment_id = $1 AND state != 'succeeded'")
                 .bind(&claim.experiment_id)
                 .fetch_one(&mut *c)
                 .await?;
@@ -73,7 +73,7 @@ impl Store {
         let mut out = Vec::new();
         for run in 0..exp.runs_total {
             let (first, last): (Option<i64>, Option<i64>) = sqlx::query_as(
-                "SELECT MIN(update_index), MAX(update_index) FROM curve_points WHERE experiment_id = ? AND run_index = ?",
+                "SELECT MIN(update_index), MAX(update_index) FROM curve_points WHERE experiment_id = $1 AND run_index = $2",
             )
             .bind(id)
             .bind(run)
@@ -89,8 +89,8 @@ impl Store {
             let rows = sqlx::query(
                 "SELECT MAX(update_index), AVG(mean_steps), AVG(mean_reward), AVG(gradient_norm_sq), \
                         MAX(steps_during_learning), AVG(step_size) \
-                 FROM curve_points WHERE experiment_id = ? AND run_index = ? \
-                 GROUP BY (update_index - ?) / ? ORDER BY 1",
+                 FROM curve_points WHERE experiment_id = $1 AND run_index = $2 \
+                 GROUP BY (update_index - $3) / $4 ORDER BY 1",
             )
             .bind(id)
             .bind(run)
@@ -100,7 +100,7 @@ impl Store {
             .await
             .db("SELECT curve points")?;
             // NULL: a value that was not finite, served as JSON null.
-            let value = |r: &sqlx::sqlite::SqliteRow, i: usize| -> Result<f64> {
+            let value = |r: &sqlx::any::AnyRow, i: usize| -> Result<f64> {
                 Ok(r.try_get::<Option<f64>, _>(i)?.unwrap_or(f64::NAN))
             };
             let mut points = Vec::with_capacity(rows.len());
@@ -121,7 +121,7 @@ impl Store {
 
     pub async fn evaluation(&self, id: &str) -> Result<serde_json::Value> {
         let exp = self.get_experiment(id).await?;
-        let json: Option<String> = sqlx::query_scalar("SELECT evaluation_json FROM experiments WHERE id = ?")
+        let json: Option<String> = sqlx::query_scalar("SELECT evaluation_json FROM experiments WHERE id = $1")
             .bind(id)
             .fetch_one(&self.reader)
             .await?;
@@ -138,7 +138,7 @@ impl Store {
     pub async fn checkpoints(&self, id: &str) -> Result<Vec<CheckpointInfo>> {
         let rows = sqlx::query(
             "SELECT run_index, updates, sha256, is_final, created_at FROM checkpoints \
-             WHERE experiment_id = ? ORDER BY run_index, updates DESC",
+             WHERE experiment_id = $1 ORDER BY run_index, updates DESC",
         )
         .bind(id)
         .fetch_all(&self.reader)
@@ -157,16 +157,16 @@ impl Store {
     }
 
     pub async fn checkpoint_count(&self, id: &str) -> Result<i64> {
-        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM checkpoints WHERE experiment_id = ?")
+        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM checkpoints WHERE experiment_id = $1")
             .bind(id)
             .fetch_one(&self.reader)
             .await?)
     }
 }
 
-async fn finish_experiment(c: &mut SqliteConnection, claim: &Claim, optima: experiment::Optima) -> Result<Published> {
+async fn finish_experiment(c: &mut AnyConnection, claim: &Claim, optima: experiment::Optima) -> Result<Published> {
     let exp = &claim.experiment;
-    let rows = sqlx::query("SELECT outcome_json, theta FROM runs WHERE experiment_id = ? ORDER BY run_index")
+    let rows = sqlx::query("SELECT outcome_json, theta FROM runs WHERE experiment_id = $1 ORDER BY run_index")
         .bind(&claim.experiment_id)
         .fetch_all(&mut *c)
         .await?;
@@ -191,11 +191,11 @@ async fn finish_experiment(c: &mut SqliteConnection, claim: &Claim, optima: expe
         "best_run": best.index,
     });
     let now = now_rfc3339();
-    let channel: String = sqlx::query_scalar("SELECT policy_channel FROM experiments WHERE id = ?")
+    let channel: String = sqlx::query_scalar("SELECT policy_channel FROM experiments WHERE id = $1")
         .bind(&claim.experiment_id)
         .fetch_one(&mut *c)
         .await?;
-    let version: i64 = sqlx::query_scalar("SELECT COALESCE(MAX(version), 0) + 1 FROM policies WHERE channel = ?")
+    let version: i64 = sqlx::query_scalar("SELECT COALESCE(MAX(version), 0) + 1 FROM policies WHERE channel = $1")
         .bind(&channel)
         .fetch_one(&mut *c)
         .await?;
@@ -216,7 +216,7 @@ async fn finish_experiment(c: &mut SqliteConnection, claim: &Claim, optima: expe
     let (signature, key_id) = sign_row(c, &row).await?;
     sqlx::query(
         "INSERT INTO policies (channel, version, experiment_id, run_index, theta, sha256, spec_json, created_at, \
-         signature, key_id, eval_mean_steps) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         signature, key_id, eval_mean_steps) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)",
     )
     .bind(&row.channel)
     .bind(version)
@@ -233,7 +233,7 @@ async fn finish_experiment(c: &mut SqliteConnection, claim: &Claim, optima: expe
     .await
     .db("INSERT INTO policies")?;
     let promoted = promote_on_publish(c, &channel, version, exp, best.mean_steps).await?;
-    sqlx::query("UPDATE experiments SET state = 'succeeded', summary_json = ?, evaluation_json = ?, updated_at = ? WHERE id = ?")
+    sqlx::query("UPDATE experiments SET state = 'succeeded', summary_json = $1, evaluation_json = $2, updated_at = $3 WHERE id = $4")
         .bind(serde_json::to_string(&summary).map_err(internal)?)
         .bind(evaluation.to_string())
         .bind(&now)

@@ -10,7 +10,7 @@ use crate::service::error::{Result, ServiceError};
 
 const COLUMNS: &str = "id, name, role, channels_json, created_at, revoked_at";
 
-fn token_row(row: &sqlx::sqlite::SqliteRow) -> Result<TokenRow> {
+fn token_row(row: &sqlx::any::AnyRow) -> Result<TokenRow> {
     let role: String = row.try_get("role")?;
     let channels: String = row.try_get("channels_json")?;
     Ok(TokenRow {
@@ -33,7 +33,7 @@ impl Store {
                 // A client certificate's common name picks the robot: two
                 // live robots of one name would make that ambiguous.
                 let taken: Option<i64> = sqlx::query_scalar(
-                    "SELECT 1 FROM tokens WHERE name = ? AND role = 'robot' AND revoked_at IS NULL",
+                    "SELECT 1 FROM tokens WHERE name = $1 AND role = 'robot' AND revoked_at IS NULL",
                 )
                 .bind(name)
                 .fetch_optional(&mut *c)
@@ -45,7 +45,7 @@ impl Store {
                 }
             }
             sqlx::query(
-                "INSERT INTO tokens (id, name, role, channels_json, secret_sha256, created_at) VALUES (?, ?, ?, ?, ?, ?)",
+                "INSERT INTO tokens (id, name, role, channels_json, secret_sha256, created_at) VALUES ($1, $2, $3, $4, $5, $6)",
             )
             .bind(&id)
             .bind(name)
@@ -63,7 +63,7 @@ impl Store {
     }
 
     pub async fn token_by_id(&self, id: &str) -> Result<TokenRow> {
-        let row = sqlx::query(&format!("SELECT {COLUMNS} FROM tokens WHERE id = ?"))
+        let row = sqlx::query(&format!("SELECT {COLUMNS} FROM tokens WHERE id = $1"))
             .bind(id)
             .fetch_optional(&self.reader)
             .await?
@@ -73,7 +73,7 @@ impl Store {
 
     /// The live (not revoked) token whose secret is `secret`, if any.
     pub async fn token_by_secret(&self, secret: &str) -> Result<Option<TokenRow>> {
-        let row = sqlx::query(&format!("SELECT {COLUMNS} FROM tokens WHERE secret_sha256 = ? AND revoked_at IS NULL"))
+        let row = sqlx::query(&format!("SELECT {COLUMNS} FROM tokens WHERE secret_sha256 = $1 AND revoked_at IS NULL"))
             .bind(sha256_hex(secret.as_bytes()))
             .fetch_optional(&self.reader)
             .await?;
@@ -84,7 +84,7 @@ impl Store {
     /// name stands for it; creation keeps live robot names unique).
     pub async fn robot_token_by_name(&self, name: &str) -> Result<Option<TokenRow>> {
         let row = sqlx::query(&format!(
-            "SELECT {COLUMNS} FROM tokens WHERE name = ? AND role = 'robot' AND revoked_at IS NULL ORDER BY created_at DESC LIMIT 1"
+            "SELECT {COLUMNS} FROM tokens WHERE name = $1 AND role = 'robot' AND revoked_at IS NULL ORDER BY created_at DESC LIMIT 1"
         ))
         .bind(name)
         .fetch_optional(&self.reader)
@@ -109,14 +109,14 @@ impl Store {
 
     pub async fn revoke_token(&self, id: &str) -> Result<TokenRow> {
         self.write("revoke token", async |c| {
-            let done = sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
+            let done = sqlx::query("UPDATE tokens SET revoked_at = $1 WHERE id = $2 AND revoked_at IS NULL")
                 .bind(now_rfc3339())
                 .bind(id)
                 .execute(&mut *c)
                 .await?;
             if done.rows_affected() == 0 {
                 let exists: Option<i64> =
-                    sqlx::query_scalar("SELECT 1 FROM tokens WHERE id = ?").bind(id).fetch_optional(&mut *c).await?;
+                    sqlx::query_scalar("SELECT 1 FROM tokens WHERE id = $1").bind(id).fetch_optional(&mut *c).await?;
                 return Err(match exists {
                     Some(_) => ServiceError::FailedPrecondition(format!("token {id} is already revoked")),
                     None => ServiceError::NotFound { what: "token", id: id.to_string() },

@@ -1,0 +1,143 @@
+-- sweep's durable state on PostgreSQL: the same tables and columns as the
+-- SQLite migrations in ../sqlite/ arrive at, in one step. Never edit this
+-- file once released; add a new one (and its SQLite twin).
+--
+-- Types: BIGINT for every integer (the store reads them as i64), DOUBLE
+-- PRECISION for reals, BYTEA for bytes, TEXT for JSON and timestamps
+-- (RFC 3339, written by the server). Flags are 0/1 BIGINTs, as on SQLite.
+
+CREATE TABLE sweeps (
+    id               TEXT PRIMARY KEY,
+    name             TEXT,
+    spec_json        TEXT NOT NULL,
+    created_at       TEXT NOT NULL,
+    idempotency_key  TEXT,
+    request_sha256   TEXT
+);
+CREATE UNIQUE INDEX sweeps_by_idempotency_key ON sweeps (idempotency_key) WHERE idempotency_key IS NOT NULL;
+
+CREATE TABLE experiments (
+    id               TEXT PRIMARY KEY,
+    seq              BIGINT NOT NULL UNIQUE,
+    name             TEXT,
+    spec_json        TEXT NOT NULL,
+    policy_channel   TEXT NOT NULL,
+    priority         BIGINT NOT NULL DEFAULT 0,
+    state            TEXT NOT NULL CHECK (state IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
+    runs_total       BIGINT NOT NULL,
+    updates_max      BIGINT NOT NULL,
+    error            TEXT,
+    summary_json     TEXT,
+    evaluation_json  TEXT,
+    created_at       TEXT NOT NULL,
+    updated_at       TEXT NOT NULL,
+    sweep_id         TEXT REFERENCES sweeps (id),
+    idempotency_key  TEXT,
+    request_sha256   TEXT
+);
+CREATE INDEX experiments_by_state ON experiments (state, seq);
+CREATE INDEX experiments_by_sweep ON experiments (sweep_id, seq);
+CREATE UNIQUE INDEX experiments_by_idempotency_key ON experiments (idempotency_key) WHERE idempotency_key IS NOT NULL;
+
+CREATE TABLE runs (
+    experiment_id    TEXT NOT NULL REFERENCES experiments (id),
+    run_index        BIGINT NOT NULL,
+    priority         BIGINT NOT NULL,
+    seq              BIGINT NOT NULL,
+    state            TEXT NOT NULL CHECK (state IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
+    lock_by          TEXT,
+    lock_until       BIGINT,
+    attempts         BIGINT NOT NULL DEFAULT 0,
+    updates_done     BIGINT NOT NULL DEFAULT 0,
+    outcome_json     TEXT,
+    theta            BYTEA,
+    error            TEXT,
+    failures         BIGINT NOT NULL DEFAULT 0,
+    claimed_updates  BIGINT NOT NULL DEFAULT 0,
+    train_ms         BIGINT NOT NULL DEFAULT 0,
+    PRIMARY KEY (experiment_id, run_index)
+);
+CREATE INDEX runs_claim_order ON runs (state, priority DESC, seq, run_index);
+
+CREATE TABLE checkpoints (
+    experiment_id  TEXT NOT NULL,
+    run_index      BIGINT NOT NULL,
+    updates        BIGINT NOT NULL,
+    state          BYTEA NOT NULL,
+    sha256         TEXT NOT NULL,
+    is_final       BIGINT NOT NULL DEFAULT 0,
+    created_at     TEXT NOT NULL,
+    PRIMARY KEY (experiment_id, run_index, updates)
+);
+
+CREATE TABLE curve_points (
+    experiment_id          TEXT NOT NULL,
+    run_index              BIGINT NOT NULL,
+    update_index           BIGINT NOT NULL,
+    mean_steps             DOUBLE PRECISION,
+    mean_reward            DOUBLE PRECISION,
+    gradient_norm_sq       DOUBLE PRECISION,
+    steps_during_learning  BIGINT NOT NULL,
+    step_size              DOUBLE PRECISION,
+    PRIMARY KEY (experiment_id, run_index, update_index)
+);
+
+CREATE TABLE policies (
+    channel          TEXT NOT NULL,
+    version          BIGINT NOT NULL,
+    experiment_id    TEXT NOT NULL,
+    run_index        BIGINT NOT NULL,
+    theta            BYTEA NOT NULL,
+    sha256           TEXT NOT NULL,
+    spec_json        TEXT NOT NULL,
+    created_at       TEXT NOT NULL,
+    signature        BYTEA,
+    key_id           TEXT,
+    eval_mean_steps  DOUBLE PRECISION,
+    PRIMARY KEY (channel, version)
+);
+CREATE INDEX policies_by_experiment ON policies (experiment_id);
+
+CREATE TABLE store_probe (
+    id     BIGINT PRIMARY KEY CHECK (id = 1),
+    at_ms  BIGINT NOT NULL
+);
+INSERT INTO store_probe (id, at_ms) VALUES (1, 0);
+
+CREATE TABLE tokens (
+    id             TEXT PRIMARY KEY,
+    name           TEXT NOT NULL,
+    role           TEXT NOT NULL CHECK (role IN ('admin', 'operator', 'viewer', 'robot')),
+    channels_json  TEXT NOT NULL DEFAULT '[]',
+    secret_sha256  TEXT NOT NULL UNIQUE,
+    created_at     TEXT NOT NULL,
+    revoked_at     TEXT
+);
+CREATE INDEX tokens_by_name ON tokens (name) WHERE revoked_at IS NULL;
+
+CREATE TABLE signing_keys (
+    key_id      TEXT PRIMARY KEY,
+    seq         BIGINT NOT NULL UNIQUE,
+    public_key  BYTEA NOT NULL,
+    secret_key  BYTEA NOT NULL,
+    created_at  TEXT NOT NULL
+);
+
+CREATE TABLE channels (
+    channel          TEXT PRIMARY KEY,
+    rule             TEXT NOT NULL DEFAULT 'always' CHECK (rule IN ('always', 'if_better')),
+    current_version  BIGINT,
+    pinned_version   BIGINT,
+    changed_seq      BIGINT NOT NULL DEFAULT 0,
+    updated_at       TEXT NOT NULL
+);
+
+CREATE TABLE audit (
+    id            BIGINT GENERATED BY DEFAULT AS IDENTITY PRIMARY KEY,
+    at            TEXT NOT NULL,
+    actor         TEXT NOT NULL,
+    action        TEXT NOT NULL,
+    channel       TEXT,
+    details_json  TEXT NOT NULL
+);
+CREATE INDEX audit_by_channel ON audit (channel, id);
