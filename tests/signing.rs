@@ -217,7 +217,8 @@ async fn a_database_from_before_signing_migrates() {
     let old = db.parent().unwrap().join("old-migrations");
     std::fs::create_dir_all(&old).unwrap();
     for m in ["0001_init.sql", "0002_sweeps.sql", "0003_durability.sql"] {
-        std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations").join(m), old.join(m)).unwrap();
+        std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations").join("sqlite").join(m), old.join(m))
+            .unwrap();
     }
     let options = sqlx::sqlite::SqliteConnectOptions::new().filename(&db).create_if_missing(true);
     let pool = sqlx::SqlitePool::connect_with(options).await.unwrap();

@@ -2,6 +2,7 @@
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
 pub mod child;
+pub mod postgres;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -54,7 +55,29 @@ pub async fn start_with(tag: &str, settings: JobSettings) -> TestServer {
 
 pub async fn start_with_net(tag: &str, settings: JobSettings, net: sweep::service::NetSettings) -> TestServer {
     let db = temp_db(tag);
-    let store = Store::open(db.to_str().unwrap()).await.unwrap();
+    start_on(db.to_str().unwrap(), settings, net).await
+}
+
+/// Which store a test runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// A fresh, empty store location on `backend`: a new SQLite file, or a new
+/// database on the test PostgreSQL.
+pub async fn fresh_store(backend: Backend, tag: &str) -> String {
+    match backend {
+        Backend::Sqlite => temp_db(tag).to_str().unwrap().to_string(),
+        Backend::Postgres => postgres::fresh_database(tag).await,
+    }
+}
+
+/// The server on an existing store location (a SQLite path or a PostgreSQL URL).
+pub async fn start_on(location: &str, settings: JobSettings, net: sweep::service::NetSettings) -> TestServer {
+    let db = PathBuf::from(location);
+    let store = Store::open(location).await.unwrap();
     let app = App::with_net(store, settings, net);
     let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();

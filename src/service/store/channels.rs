@@ -9,8 +9,8 @@
 
 use serde::Serialize;
 use serde_json::{Value, json};
-use sqlx::Row;
 use sqlx::AnyConnection;
+use sqlx::Row;
 use sqlx::any::AnyRow;
 
 use super::{Db, Store, parse_experiment};
@@ -156,12 +156,13 @@ pub(super) async fn promote_on_publish(
         (Rule::Always, _) => (true, "rule always".to_string(), None),
         (Rule::IfBetter, None) => (true, "first version of the channel".to_string(), None),
         (Rule::IfBetter, Some(cur)) => {
-            let row = sqlx::query("SELECT spec_json, eval_mean_steps FROM policies WHERE channel = $1 AND version = $2")
-                .bind(name)
-                .bind(cur)
-                .fetch_one(&mut *c)
-                .await
-                .db("SELECT current policy")?;
+            let row =
+                sqlx::query("SELECT spec_json, eval_mean_steps FROM policies WHERE channel = $1 AND version = $2")
+                    .bind(name)
+                    .bind(cur)
+                    .fetch_one(&mut *c)
+                    .await
+                    .db("SELECT current policy")?;
             let (spec, steps): (String, Option<f64>) = (row.try_get(0)?, row.try_get(1)?);
             let other = parse_experiment(&spec)?;
             if other.agents != exp.agents || other.map().rows() != exp.map().rows() {

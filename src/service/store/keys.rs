@@ -3,8 +3,8 @@
 //! listed, so signatures made with an older key still verify.
 
 use serde::Serialize;
-use sqlx::Row;
 use sqlx::AnyConnection;
+use sqlx::Row;
 
 use super::{Db, PolicyRow, Store, internal, parse_experiment, theta_from};
 use crate::engine::env::ACTIONS;

@@ -576,12 +576,13 @@ impl Store {
             .db("SELECT sweep")?
             .ok_or_else(|| ServiceError::NotFound { what: "sweep", id: id.to_string() })?;
         let spec_json: String = row.try_get(2).db("sweep row")?;
-        let children =
-            sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.sweep_id = $1 ORDER BY e.seq"))
-                .bind(id)
-                .fetch_all(&self.reader)
-                .await
-                .db("SELECT sweep children")?;
+        let children = sqlx::query(&format!(
+            "SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.sweep_id = $1 ORDER BY e.seq"
+        ))
+        .bind(id)
+        .fetch_all(&self.reader)
+        .await
+        .db("SELECT sweep children")?;
         Ok(SweepRow {
             id: row.try_get(0).db("sweep row")?,
             name: row.try_get(1).db("sweep row")?,

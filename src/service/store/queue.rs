@@ -3,11 +3,12 @@
 
 use std::time::Duration;
 
-use sqlx::Row;
 use sqlx::AnyConnection;
+use sqlx::Row;
 
 use super::{
-    Admission, Claim, Db, ExperimentRow, Idempotency, Isolation, Store, SweepRow, new_id_bits, parse_experiment, sha256_hex,
+    Admission, Claim, Db, ExperimentRow, Idempotency, Isolation, Store, SweepRow, new_id_bits, parse_experiment,
+    sha256_hex,
 };
 use crate::engine::conj::CurvePoint;
 use crate::engine::spec::Experiment;
@@ -387,14 +388,16 @@ async fn insert_experiment(
     .await
     .db("INSERT INTO experiments")?;
     for run in 0..exp.runs {
-        sqlx::query("INSERT INTO runs (experiment_id, run_index, priority, seq, state) VALUES ($1, $2, $3, $4, 'queued')")
-            .bind(&id)
-            .bind(run as i64)
-            .bind(priority)
-            .bind(seq)
-            .execute(&mut *c)
-            .await
-            .db("INSERT INTO runs")?;
+        sqlx::query(
+            "INSERT INTO runs (experiment_id, run_index, priority, seq, state) VALUES ($1, $2, $3, $4, 'queued')",
+        )
+        .bind(&id)
+        .bind(run as i64)
+        .bind(priority)
+        .bind(seq)
+        .execute(&mut *c)
+        .await
+        .db("INSERT INTO runs")?;
     }
     Ok(id)
 }

@@ -1,8 +1,8 @@
 //! Finished runs, experiment summaries and publication, learning curves,
 //! evaluations and checkpoints: the results half of the store.
 
-use sqlx::Row;
 use sqlx::AnyConnection;
+use sqlx::Row;
 
 use super::channels::promote_on_publish;
 use super::keys::sign_row;
