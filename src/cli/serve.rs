@@ -9,7 +9,8 @@ use clap::{Args, ValueEnum};
 
 use crate::engine::cost::CostLimits;
 use crate::service::store::Store;
-use crate::service::{App, JobSettings, serve};
+use crate::service::store::{Backend, backend_of, redact_url};
+use crate::service::{App, JobSettings, NodeRole, serve};
 
 #[derive(Clone, Copy, Debug, ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -23,6 +24,12 @@ pub struct ServeArgs {
     /// SQLite database file (created and migrated at start).
     #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
     pub db: String,
+    /// What this node does: `all` (API, dashboard and training), `api` (REST,
+    /// gRPC and the dashboard; trains nothing) or `worker` (trains; serves
+    /// only /healthz, /readyz, /metrics and gRPC health). `api` and
+    /// `worker` need a PostgreSQL --db shared by every node.
+    #[arg(long, env = "SWEEP_ROLE", value_enum, default_value = "all")]
+    pub role: NodeRole,
     /// REST address (the dashboard and curl).
     #[arg(long, env = "SWEEP_HTTP", default_value = "127.0.0.1:8080")]
     pub http: SocketAddr,
@@ -88,6 +95,12 @@ pub struct ServeArgs {
 impl ServeArgs {
     fn settings(&self) -> Result<JobSettings> {
         let workers = self.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        if self.role != NodeRole::All && backend_of(&self.db) == Backend::Sqlite {
+            bail!(
+                "--role {}: needs a PostgreSQL --db (postgres://USER@HOST:PORT/DB) that every node shares; a SQLite file is served by one `--role all` process",
+                self.role.as_str()
+            );
+        }
         if workers == 0 || workers > 256 {
             bail!("--workers {workers}: must be between 1 and 256");
         }
@@ -128,6 +141,7 @@ impl ServeArgs {
             bail!("--max-stored-mib {}: must be between 1 and 2^30", self.max_stored_mib);
         }
         Ok(JobSettings {
+            role: self.role,
             workers,
             lease: Duration::from_secs_f64(self.lease_seconds),
             checkpoint_every: self.checkpoint_every,
@@ -183,18 +197,20 @@ pub fn run(args: ServeArgs) -> Result<()> {
     if args.print_config {
         let mut doc = serde_json::to_value(&args)?;
         doc["workers"] = settings.workers.into();
+        doc["db"] = redact_url(&args.db).into();
         println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
     }
     init_logging(args.log_format);
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let grace = Duration::from_secs_f64(args.grace_seconds);
+    let shown_db = redact_url(&args.db);
     let result = runtime.block_on(async {
         let store = Store::open(&args.db).await?;
         if net.auth_required && !store.has_admin_token().await.unwrap_or(true) {
             tracing::warn!(
                 "tokens are required and none is an admin's: create one with `sweep token create --db {} --role admin` (it prints the secret once)",
-                args.db
+                shown_db
             );
         }
         if !net.auth_required && [args.http, args.grpc].iter().any(|a| !a.ip().is_loopback()) {
@@ -205,7 +221,8 @@ pub fn run(args: ServeArgs) -> Result<()> {
         let app = App::with_net(store, settings, net);
         let http = tokio::net::TcpListener::bind(args.http).await.with_context(|| format!("binding REST to {}", args.http))?;
         let grpc = tokio::net::TcpListener::bind(args.grpc).await.with_context(|| format!("binding gRPC to {}", args.grpc))?;
-        tracing::info!(http = %http.local_addr()?, grpc = %grpc.local_addr()?, db = %args.db, workers = app.settings.workers, "sweep serving");
+        let workers = if app.settings.role.trains() { app.settings.workers } else { 0 };
+        tracing::info!(http = %http.local_addr()?, grpc = %grpc.local_addr()?, db = %shown_db, role = app.settings.role.as_str(), workers, "sweep serving");
         serve(app, http, grpc, signals(), grace).await
     });
     // Dropping a runtime waits for blocking tasks forever; a training thread

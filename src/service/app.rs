@@ -16,6 +16,7 @@ use super::auth::Identity;
 use super::conn::{ConnCounters, ConnLimits};
 use super::error::{Result, ServiceError, short};
 use super::metrics::Metrics;
+use super::fanout::Announcement;
 use super::store::{Admission, ExperimentRow, Idempotency, State, Store, SweepRow, sha256_hex};
 use super::tls::TlsFiles;
 use crate::engine::conj::CurvePoint;
@@ -26,6 +27,8 @@ use crate::engine::spec::Experiment;
 /// Settings of the job machinery (validated at start-up by the config).
 #[derive(Clone, Debug)]
 pub struct JobSettings {
+    /// What this node does (all, API only, or training only).
+    pub role: NodeRole,
     pub workers: usize,
     pub lease: Duration,
     pub checkpoint_every: u64,
@@ -49,6 +52,7 @@ pub struct JobSettings {
 impl Default for JobSettings {
     fn default() -> Self {
         JobSettings {
+            role: NodeRole::All,
             workers: 1,
             lease: Duration::from_secs(30),
             checkpoint_every: 100,
@@ -59,6 +63,38 @@ impl Default for JobSettings {
             act_max_side: 32,
             sensor_cache_bytes: 64 << 20,
             cost_limits: CostLimits::default(),
+        }
+    }
+}
+
+/// What one node of a deployment does. Several nodes share one PostgreSQL;
+/// a SQLite file has one `All` node.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum NodeRole {
+    /// The API, the dashboard and training in one process.
+    #[default]
+    All,
+    /// REST, gRPC and the dashboard; trains nothing.
+    Api,
+    /// Trains; serves only health, readiness and metrics.
+    Worker,
+}
+
+impl NodeRole {
+    pub fn trains(self) -> bool {
+        self != NodeRole::Api
+    }
+
+    pub fn serves_api(self) -> bool {
+        self != NodeRole::Worker
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            NodeRole::All => "all",
+            NodeRole::Api => "api",
+            NodeRole::Worker => "worker",
         }
     }
 }
@@ -100,6 +136,10 @@ pub struct App {
     pub published: broadcast::Sender<(String, i64)>,
     /// Wakes idle workers when work arrives.
     pub work_available: Notify,
+    /// This node among the others sharing the database (logs, fan-out).
+    pub node_id: String,
+    /// Announcements to the other nodes (PostgreSQL only; see `fanout`).
+    pub fanout: std::sync::OnceLock<tokio::sync::mpsc::Sender<super::fanout::Announcement>>,
     /// Set on SIGTERM: workers stop claiming and checkpoint what runs.
     pub shutting_down: AtomicBool,
     /// Stop flags of the runs training in this process, by experiment.
@@ -129,6 +169,13 @@ const MAX_LOADED: usize = 64;
 
 pub const MAX_BODY_BYTES: usize = 1 << 20;
 
+/// Unique among the nodes (and among the servers one test process starts).
+fn new_node_id() -> String {
+    static STARTED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into());
+    format!("{host}-{}-{}", std::process::id(), STARTED.fetch_add(1, Ordering::Relaxed))
+}
+
 pub(crate) fn valid_channel(name: &str) -> bool {
     !name.is_empty()
         && name.len() <= 100
@@ -153,6 +200,8 @@ impl App {
             events: broadcast::channel(1024).0,
             published: broadcast::channel(64).0,
             work_available: Notify::new(),
+            node_id: new_node_id(),
+            fanout: std::sync::OnceLock::new(),
             shutting_down: AtomicBool::new(false),
             running: Mutex::new(HashMap::new()),
             policies: Mutex::new(HashMap::new()),
@@ -185,6 +234,39 @@ impl App {
 
     pub fn notify(&self, experiment_id: &str, run: Option<usize>, point: Option<CurvePoint>) {
         let _ = self.events.send(Event { experiment_id: experiment_id.to_string(), run, point });
+        self.announce(Announcement::Progress { experiment: experiment_id.to_string(), run });
+    }
+
+    /// Runs were queued: wake the idle workers here and on other nodes.
+    pub fn work_queued(&self) {
+        self.work_available.notify_waiters();
+        self.announce(Announcement::Work);
+    }
+
+    /// Tells the other nodes (a no-op on SQLite). Never waits: when the
+    /// queue is full the hint is dropped, and the others notice by polling.
+    fn announce(&self, what: Announcement) {
+        if let Some(tx) = self.fanout.get() {
+            let _ = tx.try_send(what);
+        }
+    }
+
+    /// Another node announced a change: act as if it had happened here.
+    pub fn on_remote(&self, what: Announcement) {
+        match what {
+            Announcement::Progress { experiment, run } => {
+                let _ = self.events.send(Event { experiment_id: experiment, run, point: None });
+            }
+            Announcement::Published { channel, version } => self.forget_resolutions(channel, version),
+            Announcement::Work => self.work_available.notify_waiters(),
+            Announcement::Cancelled { experiment } => {
+                if let Ok(running) = self.running.lock()
+                    && let Some(flags) = running.get(&experiment)
+                {
+                    flags.iter().for_each(|f| f.store(true, Ordering::Relaxed));
+                }
+            }
+        }
     }
 
     /// Refuses an experiment whose worst case exceeds the server's limits.
@@ -269,7 +351,7 @@ impl App {
             .await?;
         if created {
             self.metrics.submissions.fetch_add(1, Ordering::Relaxed);
-            self.work_available.notify_waiters();
+            self.work_queued();
             self.notify(&row.id, None, None);
         }
         Ok((row, created))
@@ -327,7 +409,7 @@ impl App {
             self.store.create_sweep(name, &doc.to_string(), &experiments, idempotency, self.admission()).await?;
         if created {
             self.metrics.submissions.fetch_add(row.experiments.len() as u64, Ordering::Relaxed);
-            self.work_available.notify_waiters();
+            self.work_queued();
             for e in &row.experiments {
                 self.notify(&e.id, None, None);
             }
@@ -367,6 +449,7 @@ impl App {
         {
             flags.iter().for_each(|f| f.store(true, Ordering::Relaxed));
         }
+        self.announce(Announcement::Cancelled { experiment: id.to_string() });
         self.notify(id, None, None);
         Ok(row)
     }
@@ -379,7 +462,7 @@ impl App {
         }
         self.require_experiment_channel(identity, id).await?;
         let row = self.store.retry(id).await?;
-        self.work_available.notify_waiters();
+        self.work_queued();
         self.notify(id, None, None);
         Ok(row)
     }
@@ -413,6 +496,11 @@ impl App {
     /// What a channel serves changed here (a new version, a pin, an unpin):
     /// forget every resolution and tell the watchers.
     pub fn on_published(&self, channel: String, version: i64) {
+        self.announce(Announcement::Published { channel: channel.clone(), version });
+        self.forget_resolutions(channel, version);
+    }
+
+    fn forget_resolutions(&self, channel: String, version: i64) {
         if let Ok(mut m) = self.resolved.lock() {
             m.clear();
         }

@@ -324,6 +324,7 @@ impl PolicyService for Api {
                 return;
             }
             let mut check = tokio::time::interval(std::time::Duration::from_secs(1));
+            let mut ticks = 0u32;
             loop {
                 let event = tokio::select! {
                     event = published.recv() => event,
@@ -332,11 +333,18 @@ impl PolicyService for Api {
                             let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
                             break;
                         }
-                        continue;
+                        // Look again now and then even unannounced: another
+                        // node's announcement may have been lost.
+                        ticks += 1;
+                        if ticks % 10 != 0 {
+                            continue;
+                        }
+                        Ok(("*".to_string(), 0))
                     }
                 };
                 match event {
-                    Ok((ch, _)) if channel != "latest" && ch != channel => continue,
+                    // "*": anything may have changed (see `fanout`).
+                    Ok((ch, _)) if channel != "latest" && ch != channel && ch != "*" => continue,
                     Ok(_) | Err(RecvError::Lagged(_)) => {}
                     Err(RecvError::Closed) => break,
                 }

@@ -68,6 +68,19 @@ pub fn router(app: Arc<App>) -> Router {
         .with_state(app)
 }
 
+/// A worker node's HTTP port: liveness, readiness and metrics only.
+pub fn probe_router(app: Arc<App>) -> Router {
+    Router::new()
+        .route("/healthz", get(|| async { "ok" }))
+        .route("/readyz", get(ready))
+        .route("/metrics", get(metrics))
+        .route_layer(axum::middleware::from_fn_with_state(app.clone(), super::guard::auth_guard))
+        .fallback(|| async {
+            ServiceError::NotFound { what: "route (a worker node serves /healthz, /readyz and /metrics)", id: String::new() }
+        })
+        .with_state(app)
+}
+
 /// Reads every request body in full before its handler runs, within the
 /// port's body timeout (408) and the size limit (413): a client that sends
 /// slowly cannot hold a handler, and handlers see a complete body.

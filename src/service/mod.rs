@@ -14,6 +14,7 @@ pub mod codec;
 pub mod conn;
 pub mod dashboard;
 pub mod error;
+pub mod fanout;
 pub mod grpc;
 pub mod guard;
 pub mod http;
@@ -33,7 +34,7 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tracing::info;
 
-pub use app::{App, JobSettings, NetSettings};
+pub use app::{App, JobSettings, NetSettings, NodeRole};
 use grpc::pb::experiment_service_server::ExperimentServiceServer;
 use grpc::pb::policy_service_server::PolicyServiceServer;
 
@@ -47,8 +48,10 @@ pub async fn serve(
     grace: Duration,
 ) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
+    let fanout = fanout::start(&app);
     let mut workers = Vec::new();
-    for i in 0..app.settings.workers {
+    let training_threads = if app.settings.role.trains() { app.settings.workers } else { 0 };
+    for i in 0..training_threads {
         let worker_id = format!("{}-{}-w{i}", hostname(), std::process::id());
         workers.push(tokio::spawn(worker::worker_loop(app.clone(), worker_id, stop_rx.clone())));
     }
@@ -87,18 +90,24 @@ pub async fn serve(
         }
         None => (None, None),
     };
-    let http_router = http::router(app.clone())
+    let serves_api = app.settings.role.serves_api();
+    let http_router = if serves_api { http::router(app.clone()) } else { http::probe_router(app.clone()) }
         .layer(axum::middleware::from_fn_with_state(app.clone(), guard::browser_guard))
         .layer(tower_http::trace::TraceLayer::new_for_http());
-    let grpc_router = tonic::service::Routes::new(health_service)
-        .add_service(reflection)
-        // Message caps equal REST's body limit.
-        .add_service(
-            ExperimentServiceServer::new(grpc::Api { app: app.clone() }).max_decoding_message_size(app::MAX_BODY_BYTES),
-        )
-        .add_service(
-            PolicyServiceServer::new(grpc::Api { app: app.clone() }).max_decoding_message_size(app::MAX_BODY_BYTES),
-        )
+    let mut grpc_routes = tonic::service::Routes::new(health_service);
+    if serves_api {
+        grpc_routes = grpc_routes
+            .add_service(reflection)
+            // Message caps equal REST's body limit.
+            .add_service(
+                ExperimentServiceServer::new(grpc::Api { app: app.clone() })
+                    .max_decoding_message_size(app::MAX_BODY_BYTES),
+            )
+            .add_service(
+                PolicyServiceServer::new(grpc::Api { app: app.clone() }).max_decoding_message_size(app::MAX_BODY_BYTES),
+            );
+    }
+    let grpc_router = grpc_routes
         .prepare()
         .into_axum_router()
         .layer(axum::middleware::from_fn_with_state(app.clone(), guard::grpc_guard))
@@ -140,7 +149,9 @@ pub async fn serve(
         let _ = http_task.await;
         let _ = grpc_task.await;
     };
-    if tokio::time::timeout(grace, drain).await.is_err() {
+    let drained = tokio::time::timeout(grace, drain).await;
+    fanout.iter().for_each(|task| task.abort());
+    if drained.is_err() {
         tracing::warn!(
             ?grace,
             "grace period over; exiting with work still open (leases will expire and runs resume elsewhere)"

@@ -190,6 +190,8 @@ pub struct Store {
     writer: AnyPool,
     reader: AnyPool,
     backend: Backend,
+    /// The URL, for connections of their own (LISTEN); None on SQLite.
+    postgres_url: Option<std::sync::Arc<str>>,
     health: std::sync::Arc<WriteHealth>,
 }
 
@@ -419,16 +421,29 @@ impl Store {
         // Several nodes may start at once: sqlx's migrator takes an
         // advisory lock on PostgreSQL, so only one of them migrates.
         sqlx::migrate!("./migrations/postgres").run(&pool).await.context("migrating the database")?;
-        Ok(Store::with_pools(pool.clone(), pool, Backend::Postgres))
+        let mut store = Store::with_pools(pool.clone(), pool, Backend::Postgres);
+        store.postgres_url = Some(url.into());
+        Ok(store)
     }
 
     fn with_pools(writer: AnyPool, reader: AnyPool, backend: Backend) -> Store {
         let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
-        Store { writer, reader, backend, health: std::sync::Arc::new(health) }
+        Store { writer, reader, backend, postgres_url: None, health: std::sync::Arc::new(health) }
     }
 
     pub fn backend(&self) -> Backend {
         self.backend
+    }
+
+    pub fn postgres_url(&self) -> Option<String> {
+        self.postgres_url.as_deref().map(str::to_string)
+    }
+
+    /// Sends a notification to every node listening on `channel`
+    /// (PostgreSQL's NOTIFY, outside any transaction).
+    pub async fn notify_nodes(&self, channel: &str, payload: &str) -> Result<()> {
+        sqlx::query("SELECT pg_notify($1, $2)").bind(channel).bind(payload).execute(&self.writer).await.db("NOTIFY")?;
+        Ok(())
     }
 
     /// Claims skip runs another worker is claiming this instant (PostgreSQL;
