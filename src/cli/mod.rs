@@ -3,6 +3,7 @@
 
 mod bench;
 mod client;
+mod db;
 mod keys;
 mod net;
 mod serve;
@@ -174,6 +175,11 @@ enum Command {
         #[command(subcommand)]
         what: token::TokenCommand,
     },
+    /// Move a database to another backend (e.g. SQLite to PostgreSQL).
+    Db {
+        #[command(subcommand)]
+        what: db::DbCommand,
+    },
     /// Run the service: REST + gRPC, durable queue, worker pool.
     Serve(Box<serve::ServeArgs>),
     /// Submit a spec to a running server.
@@ -276,6 +282,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Key { what: KeyCommand::Rotate { db, json } } => keys::rotate(&db, json),
         Command::Key { what: KeyCommand::List { db, json } } => keys::list(&db, json),
         Command::Token { what } => token::run(what),
+        Command::Db { what } => db::run(what),
         Command::Maps { json } => maps(json),
         Command::Optimal { map, agents, beta, json } => optimal_cmd(&map, agents, beta, json),
         Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),

@@ -15,6 +15,7 @@
 //! the audit trail).
 
 mod channels;
+mod copy;
 mod keys;
 mod policies;
 mod queue;
@@ -22,6 +23,7 @@ mod results;
 mod tokens;
 
 pub use channels::{AuditEntry, ChannelRow, Rule};
+pub use copy::TableReport;
 pub use keys::{KeyInfo, policy_fields};
 pub use results::Published;
 
@@ -368,12 +370,7 @@ impl Store {
     /// (`postgres://` or `postgresql://`), else a SQLite file path, created
     /// if missing (`sqlite://` in front is allowed).
     pub async fn open(location: &str) -> anyhow::Result<Store> {
-        sqlx::any::install_drivers(&[sqlx::sqlite::any::DRIVER, sqlx::postgres::any::DRIVER])
-            .or_else(|_| Ok::<(), anyhow::Error>(()))?;
-        let store = match backend_of(location) {
-            Backend::Postgres => Store::open_postgres(location).await?,
-            Backend::Sqlite => Store::open_sqlite(location.strip_prefix("sqlite://").unwrap_or(location)).await?,
-        };
+        let store = Store::open_bare(location).await?;
         store.ensure_signing_key().await.context("creating the signing key")?;
         // Unsigned versions stay unsigned (robots refuse them) rather than
         // keep the server down; the next start tries again.
@@ -383,6 +380,18 @@ impl Store {
             Err(e) => tracing::warn!(error = %e, "signing stored policy versions failed; they stay unsigned for now"),
         }
         Ok(store)
+    }
+
+    /// Opens and migrates, and nothing else: no signing key is created and
+    /// nothing is signed (`sweep db copy` needs an empty destination and an
+    /// untouched source).
+    pub async fn open_bare(location: &str) -> anyhow::Result<Store> {
+        // Installing twice is refused; the first installation is the same.
+        let _ = sqlx::any::install_drivers(&[sqlx::sqlite::any::DRIVER, sqlx::postgres::any::DRIVER]);
+        match backend_of(location) {
+            Backend::Postgres => Store::open_postgres(location).await,
+            Backend::Sqlite => Store::open_sqlite(location.strip_prefix("sqlite://").unwrap_or(location)).await,
+        }
     }
 
     async fn open_sqlite(path: &str) -> anyhow::Result<Store> {
