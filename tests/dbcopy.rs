@@ -97,8 +97,9 @@ async fn a_hundred_experiments_move_to_postgres_and_read_the_same() {
     .await;
     let sweep_id = sweep["id"].as_str().unwrap().to_string();
     for i in 0..94 {
-        let e = post(&server.http, "/v1/experiments", &format!(r#"{{"map": "thesis-3x3", "runs": 1, "name": "e{i}"}}"#))
-            .await;
+        let e =
+            post(&server.http, "/v1/experiments", &format!(r#"{{"map": "thesis-3x3", "runs": 1, "name": "e{i}"}}"#))
+                .await;
         if i % 5 == 0 {
             post(&server.http, &format!("/v1/experiments/{}/cancel", e["id"].as_str().unwrap()), "").await;
         }

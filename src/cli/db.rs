@@ -33,7 +33,12 @@ pub fn run(what: DbCommand) -> Result<()> {
         source.copy_into(&dest).await.map_err(anyhow::Error::from)
     })?;
     if json {
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "from": redact_url(&from), "to": redact_url(&to), "tables": report }))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "from": redact_url(&from), "to": redact_url(&to), "tables": report })
+            )?
+        );
     } else {
         println!("copied {} -> {} (counts and checksums verified)", redact_url(&from), redact_url(&to));
         for t in &report {

@@ -287,6 +287,27 @@ impl ExperimentService for Api {
     }
 }
 
+/// The versions `channel` promoted after audit row `cursor` and above
+/// version `above`, oldest first (none while it is pinned: a pin decides
+/// what it serves); moves the cursor on.
+async fn promoted_since(
+    app: &App,
+    channel: &str,
+    cursor: &mut i64,
+    above: i64,
+) -> crate::service::error::Result<Vec<Arc<LoadedPolicy>>> {
+    let (promotions, newest) = app.store.promotions_since(channel, *cursor).await?;
+    *cursor = newest;
+    if promotions.is_empty() || app.store.channel(channel).await?.pinned_version.is_some() {
+        return Ok(Vec::new());
+    }
+    let mut out = Vec::new();
+    for (_, version) in promotions.into_iter().filter(|(_, v)| *v > above) {
+        out.push(app.policy_uncached(&format!("{channel}@{version}"), "", 0).await?);
+    }
+    Ok(out)
+}
+
 #[tonic::async_trait]
 impl PolicyService for Api {
     async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
@@ -313,6 +334,10 @@ impl PolicyService for Api {
         let channel = req.into_inner().channel;
         identity.require_channel(&channel)?;
         let mut published = self.app.published.subscribe();
+        // A plain channel name streams every version it promotes, in order,
+        // even two promoted moments apart: the audit trail is the record.
+        let plain = super::app::valid_channel(&channel);
+        let mut cursor = if plain { self.app.store.last_audit_id(&channel).await? } else { 0 };
         // NOT_FOUND for a channel with nothing published (a typo must not
         // look like a quiet channel); subscribed first, so nothing is missed.
         let current = self.app.policy_uncached(&channel, "", 0).await?;
@@ -347,6 +372,19 @@ impl PolicyService for Api {
                     Ok((ch, _)) if channel != "latest" && ch != channel && ch != "*" => continue,
                     Ok(_) | Err(RecvError::Lagged(_)) => {}
                     Err(RecvError::Closed) => break,
+                }
+                if plain {
+                    match promoted_since(&app, &channel, &mut cursor, last.1).await {
+                        Ok(versions) => {
+                            for p in versions {
+                                last = (p.row.channel.clone(), p.row.version);
+                                if tx.send(Ok(policy_pb(&p))).await.is_err() {
+                                    return;
+                                }
+                            }
+                        }
+                        Err(e) => tracing::warn!(error = %e, "reading the channel's promotions failed"),
+                    }
                 }
                 // What the channel serves now: a promotion, a pin or an
                 // unpin (which may go back to an older version).

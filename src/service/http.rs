@@ -76,7 +76,10 @@ pub fn probe_router(app: Arc<App>) -> Router {
         .route("/metrics", get(metrics))
         .route_layer(axum::middleware::from_fn_with_state(app.clone(), super::guard::auth_guard))
         .fallback(|| async {
-            ServiceError::NotFound { what: "route (a worker node serves /healthz, /readyz and /metrics)", id: String::new() }
+            ServiceError::NotFound {
+                what: "route (a worker node serves /healthz, /readyz and /metrics)",
+                id: String::new(),
+            }
         })
         .with_state(app)
 }

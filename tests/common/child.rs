@@ -11,6 +11,7 @@ use serde_json::Value;
 pub struct Server {
     pub child: Child,
     pub http: String,
+    pub grpc: String,
     pub log: mpsc::Receiver<String>,
 }
 
@@ -40,7 +41,8 @@ pub fn start(db: &str, extra: &[&str]) -> Server {
         let Ok(v) = serde_json::from_str::<Value>(&line) else { continue };
         if v["fields"]["message"] == "sweep serving" {
             let http = v["fields"]["http"].as_str().unwrap().to_string();
-            return Server { child, http: format!("http://{http}"), log: rx };
+            let grpc = v["fields"]["grpc"].as_str().unwrap().to_string();
+            return Server { child, http: format!("http://{http}"), grpc: format!("http://{grpc}"), log: rx };
         }
     }
     panic!("server did not start");

@@ -273,6 +273,41 @@ impl Store {
         .await
     }
 
+    /// Versions promoted on `channel` after audit row `after_id`, oldest
+    /// first, with their audit ids; and the newest audit id of the channel.
+    pub async fn promotions_since(&self, channel: &str, after_id: i64) -> Result<(Vec<(i64, i64)>, i64)> {
+        let rows = sqlx::query(
+            "SELECT id, action, details_json FROM audit WHERE channel = $1 AND id > $2 ORDER BY id LIMIT 1000",
+        )
+        .bind(channel)
+        .bind(after_id)
+        .fetch_all(&self.reader)
+        .await
+        .db("SELECT audit (promotions)")?;
+        let mut out = Vec::new();
+        let mut newest = after_id;
+        for r in rows {
+            let (id, action, details): (i64, String, String) = (r.try_get(0)?, r.try_get(1)?, r.try_get(2)?);
+            newest = newest.max(id);
+            if action == "promote" {
+                let details: Value = serde_json::from_str(&details).map_err(super::internal)?;
+                if let Some(version) = details["version"].as_i64() {
+                    out.push((id, version));
+                }
+            }
+        }
+        Ok((out, newest))
+    }
+
+    /// The newest audit id of `channel` (0 if none).
+    pub async fn last_audit_id(&self, channel: &str) -> Result<i64> {
+        sqlx::query_scalar("SELECT COALESCE(MAX(id), 0) FROM audit WHERE channel = $1")
+            .bind(channel)
+            .fetch_one(&self.reader)
+            .await
+            .db("SELECT audit (newest)")
+    }
+
     /// Audit rows, newest first; `channel` filters, `before_id` pages.
     pub async fn audit_entries(
         &self,
