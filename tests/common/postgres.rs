@@ -90,12 +90,13 @@ fn start_own_server() -> String {
     let out = initdb.output().expect("run initdb (install Debian's postgresql, or run ./scripts/test)");
     assert!(out.status.success(), "initdb failed: {}", String::from_utf8_lossy(&out.stderr));
     let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port();
-    // The shell stays beside the server and stops it once this test
-    // process is gone, so no server outlives the tests.
+    // The shell stays beside the server and stops it (and removes its
+    // folder) once this test process is gone, so nothing outlives the tests.
     let script = format!(
         "{postgres} -D {data} -p {port} -k {dir} -c listen_addresses=127.0.0.1 -c max_connections=200 \
          -c fsync=off -c synchronous_commit=off >{dir}/log 2>&1 & pg=$!; \
-         while [ -d /proc/{parent} ] && kill -0 $pg 2>/dev/null; do sleep 1; done; kill -INT $pg 2>/dev/null",
+         while [ -d /proc/{parent} ] && kill -0 $pg 2>/dev/null; do sleep 1; done; kill -INT $pg 2>/dev/null; \
+         wait $pg; rm -rf {dir}",
         postgres = pg_bin("postgres").display(),
         data = data.display(),
         dir = dir.display(),
