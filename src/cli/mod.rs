@@ -2,6 +2,7 @@
 //! stdout; progress and logs go to stderr.
 
 mod bench;
+mod bench_queue;
 mod client;
 mod db;
 mod keys;
@@ -88,6 +89,26 @@ enum BenchCommand {
         flood_side: usize,
         #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
         server: String,
+    },
+    /// The queue on a scratch database (SQLite path or postgres:// URL):
+    /// claims/s with N claimers, end-to-end runs/s with N worker processes
+    /// (one-update runs), and submissions/s from concurrent clients.
+    Queue {
+        #[arg(long, env = "SWEEP_BENCH_DB")]
+        db: String,
+        /// Claimers and worker processes to measure with.
+        #[arg(long, env = "SWEEP_BENCH_PROCESSES", value_delimiter = ',', default_value = "1,2,4")]
+        processes: Vec<usize>,
+        /// Runs claimed per measurement.
+        #[arg(long, env = "SWEEP_BENCH_CLAIMS", default_value_t = 2000)]
+        claims: usize,
+        /// One-update experiments trained per end-to-end measurement.
+        #[arg(long, env = "SWEEP_BENCH_RUNS", default_value_t = 300)]
+        runs: usize,
+        #[arg(long, env = "SWEEP_BENCH_CLIENTS", default_value_t = 8)]
+        clients: usize,
+        #[arg(long, env = "SWEEP_BENCH_COUNT", default_value_t = 2000)]
+        submissions: usize,
     },
     /// Submission throughput: N clients submitting COUNT tiny specs.
     Submit {
@@ -267,6 +288,16 @@ fn run(cli: Cli) -> Result<()> {
                 bench::act(&server, &channel, clients.max(1), seconds, flood, flood_side)?
             }
             BenchCommand::Submit { clients, count, server } => bench::submit(&server, clients.max(1), count)?,
+            BenchCommand::Queue { db, processes, claims, runs, clients, submissions } => {
+                bench_queue::queue(&bench_queue::QueueBench {
+                    db,
+                    processes: processes.into_iter().map(|n| n.clamp(1, 64)).collect(),
+                    claims: claims.max(1),
+                    runs: runs.max(1),
+                    clients: clients.clamp(1, 256),
+                    submissions: submissions.max(1),
+                })?
+            }
         }),
         Command::Serve(args) => serve::run(*args),
         Command::Submit { spec, remote } => client::submit(&remote.target(), &spec, remote.json),
