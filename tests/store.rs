@@ -242,3 +242,43 @@ async fn sweeps_commit_all_children_or_none(backend: Backend) {
     assert_eq!(server.app.store.queued_runs().await.unwrap(), 3);
     server.stop().await;
 }
+
+/// Two nodes in one process on one PostgreSQL: an API node and a worker
+/// node. The worker's progress reaches WatchExperiment on the API node as
+/// it happens (not only at the 2 s poll), and both nodes key the
+/// dashboard's CSRF tokens alike.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn progress_crosses_nodes_as_it_happens() {
+    use sweep::service::NodeRole;
+    use sweep::service::grpc::pb;
+    let location = fresh_store(Backend::Postgres, "fanout").await;
+    let api =
+        start_on(&location, JobSettings { role: NodeRole::Api, ..test_settings(1) }, NetSettings::default()).await;
+    let worker =
+        start_on(&location, JobSettings { role: NodeRole::Worker, ..test_settings(1) }, NetSettings::default()).await;
+    let anyone = sweep::service::auth::Identity::open();
+    assert_eq!(api.app.access.csrf_token(&anyone), worker.app.access.csrf_token(&anyone));
+
+    let spec = r#"{"map": "thesis-3x3", "runs": 1, "steps_per_estimate": 10000, "evaluation_episodes": 20,
+                   "optimizer": {"max_updates": 100, "gradient_tolerance": 0}}"#;
+    let (status, created) = post(&format!("{}/v1/experiments", api.http), spec, None).await;
+    assert_eq!(status, 201, "{created}");
+    let id = created["id"].as_str().unwrap().to_string();
+    let mut client = api.experiments().await;
+    let mut stream = client.watch_experiment(pb::WatchExperimentRequest { id: id.clone() }).await.unwrap().into_inner();
+    let started = std::time::Instant::now();
+    let mut events = 0;
+    let mut last = None;
+    while let Some(event) = tokio::time::timeout(Duration::from_secs(60), stream.message()).await.unwrap().unwrap() {
+        events += 1;
+        last = event.experiment;
+    }
+    let elapsed = started.elapsed();
+    assert_eq!(last.unwrap().state_name, "succeeded");
+    // A 2 s poll alone would give about one event per 2 s.
+    let polled = (elapsed.as_secs_f64() / 2.0).ceil() as usize + 2;
+    assert!(events > polled + 3, "{events} events in {elapsed:?}: progress did not cross nodes");
+    assert!(worker.app.store.get_experiment(&id).await.unwrap().state == State::Succeeded);
+    api.stop().await;
+    worker.stop().await;
+}

@@ -42,7 +42,9 @@ pub fn queue(b: &QueueBench) -> Result<serde_json::Value> {
             if store.backend() == Backend::Sqlite && n > 1 {
                 continue; // one SQLite file has one node
             }
-            runs.push(json!({ "worker_processes": n, "runs_per_second": runs_per_second(&store, &b.db, n, b.runs).await? }));
+            runs.push(
+                json!({ "worker_processes": n, "runs_per_second": runs_per_second(&store, &b.db, n, b.runs).await? }),
+            );
         }
         let submissions = submissions_per_second(&store, b.clients, b.submissions).await?;
         Ok(json!({
@@ -114,7 +116,19 @@ fn start_workers(db: &str, n: usize) -> Result<Vec<Child>> {
     let mut children = Vec::new();
     for _ in 0..n {
         let mut child = Command::new(&exe)
-            .args(["serve", "--db", db, "--role", role, "--workers", "1", "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0"])
+            .args([
+                "serve",
+                "--db",
+                db,
+                "--role",
+                role,
+                "--workers",
+                "1",
+                "--http",
+                "127.0.0.1:0",
+                "--grpc",
+                "127.0.0.1:0",
+            ])
             .args(["--log-format", "json", "--auth", "off"])
             .env("SWEEP_LOG", "warn,sweep=info")
             .stdout(Stdio::null())

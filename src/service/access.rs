@@ -59,13 +59,10 @@ struct Bucket {
 }
 
 impl Access {
-    pub fn new(required: bool, rates: RateLimits) -> Access {
-        let mut csrf_key = [0u8; 32];
-        // Without OS randomness the key stays zero: forms still need a token,
-        // it is merely guessable; the Origin check still applies.
-        if getrandom::fill(&mut csrf_key).is_err() {
-            tracing::warn!("no randomness from the OS; CSRF tokens are predictable");
-        }
+    /// `csrf_key` is shared by every node of a deployment (derived from
+    /// the database's first signing key), so a form one API node served
+    /// posts to any other.
+    pub fn new(required: bool, rates: RateLimits, csrf_key: [u8; 32]) -> Access {
         Access {
             required,
             rates,
@@ -229,7 +226,7 @@ mod tests {
 
     #[test]
     fn buckets_refill_at_their_rate() {
-        let access = Access::new(false, RateLimits { submit_per_second: 2.0, act_per_second: 1000.0 });
+        let access = Access::new(false, RateLimits { submit_per_second: 2.0, act_per_second: 1000.0 }, [7; 32]);
         let me = Identity::open();
         let ip = Some(IpAddr::from([10, 0, 0, 1]));
         for _ in 0..4 {

@@ -189,9 +189,10 @@ impl App {
     }
 
     pub fn with_net(store: Store, settings: JobSettings, net: NetSettings) -> Arc<App> {
+        let csrf_key = store.csrf_key();
         Arc::new(App {
             store,
-            access: Access::new(net.auth_required, net.rates),
+            access: Access::new(net.auth_required, net.rates, csrf_key),
             net,
             connections: Default::default(),
             sensors: SensorCache::new(settings.sensor_cache_bytes),

@@ -206,6 +206,9 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
                     cause.get_or_insert(StopCause::LeaseLost);
                     stop.store(true, Ordering::Relaxed);
                 }
+                // A save postpones the next flush: watchers hear of it here,
+                // or frequent checkpoints would keep them waiting for the poll.
+                app.notify(&claim.experiment_id, Some(claim.run_index), None);
             }
             Report::Stopped(updates, state) => {
                 saver.updates = saver.updates.max(updates);

@@ -120,6 +120,25 @@ impl Store {
     }
 
     /// Makes a new key current; older keys stay listed.
+    /// A key for `purpose`, derived from the first signing key (rotation
+    /// keeps it): every node of a deployment derives the same one.
+    pub(super) async fn derived_key(&self, purpose: &[u8]) -> Result<[u8; 32]> {
+        let secret: Vec<u8> = sqlx::query_scalar("SELECT secret_key FROM signing_keys ORDER BY seq LIMIT 1")
+            .fetch_one(&self.reader)
+            .await
+            .db("SELECT first signing key")?;
+        let mut h = <sha2::Sha256 as sha2::Digest>::new();
+        sha2::Digest::update(&mut h, purpose);
+        sha2::Digest::update(&mut h, [0u8]);
+        sha2::Digest::update(&mut h, &secret);
+        Ok(sha2::Digest::finalize(h).into())
+    }
+
+    /// The dashboard's CSRF key (see [`Store::derived_key`]).
+    pub fn csrf_key(&self) -> [u8; 32] {
+        self.csrf_key
+    }
+
     pub async fn rotate_key(&self, actor: &str) -> Result<KeyInfo> {
         self.write("rotate signing key", async |c| insert_key(c, actor, "key_rotate").await).await
     }

@@ -194,6 +194,8 @@ pub struct Store {
     backend: Backend,
     /// The URL, for connections of their own (LISTEN); None on SQLite.
     postgres_url: Option<std::sync::Arc<str>>,
+    /// Keys the dashboard's CSRF tokens, the same on every node.
+    csrf_key: [u8; 32],
     health: std::sync::Arc<WriteHealth>,
 }
 
@@ -370,8 +372,9 @@ impl Store {
     /// (`postgres://` or `postgresql://`), else a SQLite file path, created
     /// if missing (`sqlite://` in front is allowed).
     pub async fn open(location: &str) -> anyhow::Result<Store> {
-        let store = Store::open_bare(location).await?;
+        let mut store = Store::open_bare(location).await?;
         store.ensure_signing_key().await.context("creating the signing key")?;
+        store.csrf_key = store.derived_key(b"sweep csrf v1").await.context("deriving the CSRF key")?;
         // Unsigned versions stay unsigned (robots refuse them) rather than
         // keep the server down; the next start tries again.
         match store.sign_unsigned().await {
@@ -437,7 +440,7 @@ impl Store {
 
     fn with_pools(writer: AnyPool, reader: AnyPool, backend: Backend) -> Store {
         let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
-        Store { writer, reader, backend, postgres_url: None, health: std::sync::Arc::new(health) }
+        Store { writer, reader, backend, postgres_url: None, csrf_key: [0; 32], health: std::sync::Arc::new(health) }
     }
 
     pub fn backend(&self) -> Backend {
