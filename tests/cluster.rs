@@ -95,8 +95,13 @@ fn pid_of(server: &Server) -> u32 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn api_and_two_workers_survive_a_sigkill_and_match_one_sqlite_node() {
     let url = fresh_store(Backend::Postgres, "cluster").await;
-    let api = child::start(&url, &["--role", "api"]);
-    let workers = [child::start(&url, &["--role", "worker"]), child::start(&url, &["--role", "worker"])];
+    // All three at once on the new database: one migrates, the others wait.
+    let (api, workers) = std::thread::scope(|s| {
+        let api = s.spawn(|| child::start(&url, &["--role", "api"]));
+        let w0 = s.spawn(|| child::start(&url, &["--role", "worker"]));
+        let w1 = s.spawn(|| child::start(&url, &["--role", "worker"]));
+        (api.join().unwrap(), [w0.join().unwrap(), w1.join().unwrap()])
+    });
     // A worker serves probes only.
     let status = reqwest::get(format!("{}/v1/experiments", workers[0].http)).await.unwrap().status();
     assert_eq!(status, 404);

@@ -105,7 +105,8 @@ fn start_own_server() -> String {
     let mut server = Command::new("sh");
     server.args(["-c", &script]).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
     as_server_user(&mut server);
-    server.spawn().expect("start postgres");
+    let mut child = server.spawn().expect("start postgres");
+    std::thread::spawn(move || child.wait());
     let url = format!("postgres://sweep@127.0.0.1:{port}");
     let deadline = Instant::now() + Duration::from_secs(30);
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
