@@ -189,3 +189,40 @@ fn a_key_that_does_not_match_the_certificate_fails_at_start() {
     let err = sweep::service::tls::acceptor(&files, sweep::service::conn::Protocol::Http).err().expect("refused");
     assert!(format!("{err:#}").contains("do not make a certificate and its key"), "{err:#}");
 }
+
+/// The nodes' connection to PostgreSQL over TLS: with the server's CA and
+/// `sslmode=verify-full` the store opens and works; with another CA, or
+/// without TLS against a server that takes only TLS, it does not.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_store_reaches_postgres_over_verified_tls_only() {
+    let pki = Pki::new("pg", &[]);
+    let other = Pki::new("pg-other", &[]);
+    let read = |p: &Pki, f: &str| std::fs::read_to_string(p.path(f)).unwrap();
+    let server = common::postgres::start_tls_only_server(&read(&pki, "server.pem"), &read(&pki, "server.key"));
+    let port = server.rsplit(':').next().unwrap().to_string();
+    let ca = pki.path("ca.pem");
+    let url = |db: &str, query: &str| format!("postgres://sweep@localhost:{port}/{db}?{query}");
+    // The server may still be starting.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let verified = format!("sslmode=verify-full&sslrootcert={}", ca.display());
+    let store = loop {
+        match sweep::service::store::Store::open(&url("postgres", &verified)).await {
+            Ok(s) => break s,
+            Err(e) if std::time::Instant::now() < deadline && format!("{e:#}").contains("starting up") => {
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await
+            }
+            Err(e) => panic!("verified TLS to PostgreSQL failed: {e:#}"),
+        }
+    };
+    let exp = sweep::engine::spec::Experiment::from_json(r#"{"map": "thesis-3x3", "runs": 1}"#).unwrap();
+    let (row, _) =
+        store.create_experiment(&exp, None, 0, None, sweep::service::store::Admission::default()).await.unwrap();
+    assert_eq!(store.get_experiment(&row.id).await.unwrap().id, row.id);
+
+    let wrong_ca = format!("sslmode=verify-full&sslrootcert={}", other.path("ca.pem").display());
+    let refused = sweep::service::store::Store::open(&url("postgres", &wrong_ca)).await;
+    assert!(refused.is_err(), "a server certificate from another CA was accepted");
+    let plain = sweep::service::store::Store::open(&url("postgres", "sslmode=disable")).await;
+    let why = format!("{:#}", plain.err().expect("a plain connection to a TLS-only server was accepted"));
+    assert!(why.contains("no encryption") || why.contains("pg_hba"), "{why}");
+}

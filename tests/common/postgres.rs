@@ -75,6 +75,29 @@ fn as_server_user(cmd: &mut Command) -> Option<(u32, u32)> {
 }
 
 fn start_own_server() -> String {
+    start_server(|_| Vec::new(), "")
+}
+
+/// A server of its own that takes only TLS connections, with `cert` and
+/// `key` (PEM) as its certificate; returns its URL (no database, no TLS
+/// options: the caller adds them).
+pub fn start_tls_only_server(cert: &str, key: &str) -> String {
+    let (cert, key) = (cert.to_string(), key.to_string());
+    start_server(
+        move |data| {
+            std::fs::write(data.join("server.crt"), &cert).expect("write server.crt");
+            std::fs::write(data.join("server.key"), &key).expect("write server.key");
+            std::fs::write(data.join("pg_hba.conf"), "local all all trust\nhostssl all all 127.0.0.1/32 trust\n")
+                .expect("write pg_hba.conf");
+            vec![data.join("server.crt"), data.join("server.key"), data.join("pg_hba.conf")]
+        },
+        "-c ssl=on",
+    )
+}
+
+/// initdb, then `configure(data folder)` (returning files it wrote, which
+/// are handed to the server's user), then the server on a free port.
+fn start_server(configure: impl FnOnce(&Path) -> Vec<PathBuf>, options: &str) -> String {
     let dir =
         std::env::temp_dir().join(format!("sweep-test-pg-{}-{}", std::process::id(), sweep::service::clock::now_ms()));
     std::fs::create_dir_all(&dir).expect("create the PostgreSQL folder");
@@ -89,11 +112,23 @@ fn start_own_server() -> String {
     as_server_user(&mut initdb);
     let out = initdb.output().expect("run initdb (install Debian's postgresql, or run ./scripts/test)");
     assert!(out.status.success(), "initdb failed: {}", String::from_utf8_lossy(&out.stderr));
+    let written = configure(&data);
+    let mut probe = Command::new("true");
+    if let Some((uid, gid)) = as_server_user(&mut probe) {
+        for file in &written {
+            let status = Command::new("chown").arg(format!("{uid}:{gid}")).arg(file).status().expect("chown");
+            assert!(status.success());
+        }
+    }
+    for file in &written {
+        // The server refuses a key others can read.
+        let _ = Command::new("chmod").arg("600").arg(file).status();
+    }
     let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port();
     // The shell stays beside the server and stops it (and removes its
     // folder) once this test process is gone, so nothing outlives the tests.
     let script = format!(
-        "{postgres} -D {data} -p {port} -k {dir} -c listen_addresses=127.0.0.1 -c max_connections=200 \
+        "{postgres} -D {data} -p {port} -k {dir} -c listen_addresses=127.0.0.1 -c max_connections=200 {options} \
          -c fsync=off -c synchronous_commit=off >{dir}/log 2>&1 & pg=$!; \
          while [ -d /proc/{parent} ] && kill -0 $pg 2>/dev/null; do sleep 1; done; kill -INT $pg 2>/dev/null; \
          wait $pg; rm -rf {dir}",
