@@ -467,3 +467,32 @@ async fn a_page_on_another_port_is_another_origin() {
     assert_eq!(empty.status().as_u16(), 403, "an empty cross-origin POST");
     server.stop().await;
 }
+
+/// A worker node, tokens required: its probes and metrics answer without a
+/// token (Prometheus and the kubelet scrape them), and it serves nothing
+/// else; an API node's metrics still want a viewer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_node_serves_open_probes_and_nothing_else() {
+    use sweep::service::{JobSettings, NodeRole};
+    let location = common::fresh_store(common::Backend::Postgres, "worker-probes").await;
+    let worker =
+        common::start_on(&location, JobSettings { role: NodeRole::Worker, ..test_settings(1) }, required()).await;
+    let api = common::start_on(&location, JobSettings { role: NodeRole::Api, ..test_settings(0) }, required()).await;
+    for path in ["/healthz", "/readyz", "/metrics"] {
+        let status = reqwest::get(format!("{}{path}", worker.http)).await.unwrap().status();
+        assert_eq!(status, 200, "{path}");
+    }
+    for path in ["/v1/experiments", "/", "/openapi.json"] {
+        let status = reqwest::get(format!("{}{path}", worker.http)).await.unwrap().status();
+        assert_eq!(status, 404, "{path}");
+    }
+    assert_eq!(reqwest::get(format!("{}/metrics", api.http)).await.unwrap().status(), 401);
+    // gRPC: the caller is checked first, then there is nothing to call.
+    let (admin, _) = token(&worker, Role::Admin, &[]).await;
+    let mut grpc = worker.experiments().await;
+    let get = || pb::GetExperimentRequest { id: "x".into() };
+    assert_eq!(grpc.get_experiment(authed(get(), None)).await.unwrap_err().code(), Code::Unauthenticated);
+    assert_eq!(grpc.get_experiment(authed(get(), Some(&admin))).await.unwrap_err().code(), Code::Unimplemented);
+    worker.stop().await;
+    api.stop().await;
+}

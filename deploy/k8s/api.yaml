@@ -144,9 +144,10 @@ spec:
             sizeLimit: 256Mi
 ---
 # REST (and the dashboard) on https, gRPC on grpc, both TLS. Expose it with a
-# LoadBalancer or a TLS-passthrough ingress in an overlay. ClientIP affinity:
-# a dashboard form's CSRF token is keyed per process, so a browser should keep
-# talking to the pod that rendered the form.
+# LoadBalancer or a TLS-passthrough ingress in an overlay. Any API pod may
+# answer any request: the dashboard's CSRF key is derived from the database,
+# the same in every pod. (ClientIP affinity only keeps a browser's SSE feed
+# on one pod.)
 apiVersion: v1
 kind: Service
 metadata:

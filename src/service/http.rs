@@ -68,13 +68,15 @@ pub fn router(app: Arc<App>) -> Router {
         .with_state(app)
 }
 
-/// A worker node's HTTP port: liveness, readiness and metrics only.
+/// A worker node's HTTP port: liveness, readiness and metrics only, all
+/// open. Unlike an API node's `/metrics` (viewer tokens), a worker's is
+/// scraped without a token: it serves nothing else, writes nothing, and so
+/// no credential has to cross a port the kubelet's plaintext probes reach.
 pub fn probe_router(app: Arc<App>) -> Router {
     Router::new()
         .route("/healthz", get(|| async { "ok" }))
         .route("/readyz", get(ready))
         .route("/metrics", get(metrics))
-        .route_layer(axum::middleware::from_fn_with_state(app.clone(), super::guard::auth_guard))
         .fallback(|| async {
             ServiceError::NotFound {
                 what: "route (a worker node serves /healthz, /readyz and /metrics)",
