@@ -360,3 +360,56 @@ async fn sweeps_create_their_children_over_both_transports() {
     assert_eq!(status, 404);
     server.stop().await;
 }
+
+/// Python's grpcio with grpcio-reflection, which speaks reflection v1alpha
+/// and knows nothing of sweep's .proto: it finds the services (health
+/// among them), checks health and calls Act with messages built from the
+/// reflected descriptors, getting what the Rust client gets.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_grpc_discovers_everything_by_reflection_and_acts() {
+    let ready = std::process::Command::new("python3")
+        .args(["-c", "import grpc, grpc_reflection"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ready {
+        eprintln!("SKIPPED: python3 with grpcio and grpcio-reflection is missing (./scripts/test installs them)");
+        return;
+    }
+    let server = start("reflect", 1).await;
+    let (_, created) = post(&format!("{}/v1/experiments", server.http), SMALL_SPEC).await;
+    let id = created["id"].as_str().unwrap().to_string();
+    assert_eq!(watch_to_end(&server, &id).await.state_name, "succeeded");
+    let mut policies = server.policies().await;
+    let expected = policies
+        .act(pb::ActRequest {
+            channel: id.clone(),
+            rows: vec!["###".into(), "#.#".into(), "###".into()],
+            positions: vec![pb::Position { x: 1, y: 0 }],
+            greedy: true,
+            seed: 7,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/reflect_and_act.py");
+    let address = server.grpc.trim_start_matches("http://").to_string();
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new("python3").args([script, &address, &id]).output()
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let seen: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let services: Vec<&str> = seen["services"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    for service in ["grpc.health.v1.Health", "sweep.v1.ExperimentService", "sweep.v1.PolicyService"] {
+        assert!(services.contains(&service), "{services:?}");
+    }
+    assert_eq!(seen["health"], "SERVING");
+    assert_eq!(seen["action"], expected.action);
+    let probabilities: Vec<f64> =
+        seen["probabilities"].as_array().unwrap().iter().map(|p| p.as_f64().unwrap()).collect();
+    assert_eq!(probabilities, expected.probabilities);
+    server.stop().await;
+}

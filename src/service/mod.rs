@@ -78,10 +78,15 @@ pub async fn serve(
             }
         })
     };
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(grpc::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .context("building gRPC reflection")?;
+    // Reflection in both versions (grpcurl and Postman speak v1; Python's
+    // grpcio-reflection, Evans and older tools v1alpha), health included.
+    let described = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(grpc::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = described().build_v1().context("building gRPC reflection")?;
+    let reflection_v1alpha = described().build_v1alpha().context("building gRPC reflection (v1alpha)")?;
 
     let net = app.net.clone();
     let (http_tls, grpc_tls) = match &net.tls {
@@ -98,6 +103,7 @@ pub async fn serve(
     if serves_api {
         grpc_routes = grpc_routes
             .add_service(reflection)
+            .add_service(reflection_v1alpha)
             // Message caps equal REST's body limit.
             .add_service(
                 ExperimentServiceServer::new(grpc::Api { app: app.clone() })
