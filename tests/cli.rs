@@ -164,3 +164,131 @@ fn train_runs_sweeps_and_bounds_generated_maps() {
     assert!(doc["summary"]["percent_above_lower_bound"].is_number(), "{}", doc["summary"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+fn status(args: &[&str], envs: &[(&str, &str)]) -> (Option<i32>, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_sweep"))
+        .args(args)
+        .envs(envs.iter().copied())
+        .env("SWEEP_THREADS", "2")
+        .output()
+        .expect("run sweep");
+    (out.status.code(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+/// Scripts tell failures apart by exit status (the table in the README).
+#[test]
+fn exit_statuses_separate_usage_invalid_missing_and_unavailable() {
+    assert_eq!(status(&["--help"], &[]).0, Some(0));
+    assert_eq!(status(&["maps", "--no-such-flag"], &[]).0, Some(2));
+    assert_eq!(status(&["optimal"], &[]).0, Some(2), "a missing required flag is usage");
+    let dir = std::env::temp_dir().join(format!("sweep-cli-exit-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    let spec = dir.join("bad.json");
+    std::fs::write(&spec, r#"{"map": "thesis-3x3", "beta": 2}"#).expect("write");
+    let (code, _, stderr) = status(&["train", spec.to_str().unwrap_or_default()], &[]);
+    assert_eq!(code, Some(3), "{stderr}");
+    let missing = dir.join("missing.json");
+    let (code, _, stderr) = status(&["train", missing.to_str().unwrap_or_default()], &[]);
+    assert_eq!(code, Some(4), "{stderr}");
+    // Nothing listens on a port just freed.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port();
+    let server = format!("http://127.0.0.1:{port}");
+    let (code, _, stderr) = status(&["status", "--server", &server], &[]);
+    assert_eq!(code, Some(5), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Boolean environment values read as people write them.
+#[test]
+fn boolean_env_values_accept_the_usual_spellings() {
+    for yes in ["1", "true", "yes", "on"] {
+        let (code, stdout, stderr) = status(&["maps"], &[("SWEEP_JSON", yes)]);
+        assert_eq!(code, Some(0), "SWEEP_JSON={yes}: {stderr}");
+        assert!(serde_json::from_str::<serde_json::Value>(&stdout).is_ok(), "SWEEP_JSON={yes}: {stdout}");
+    }
+    for no in ["0", "false", "no", "off"] {
+        let (code, stdout, stderr) = status(&["maps"], &[("SWEEP_JSON", no)]);
+        assert_eq!(code, Some(0), "SWEEP_JSON={no}: {stderr}");
+        assert!(serde_json::from_str::<serde_json::Value>(&stdout).is_err(), "SWEEP_JSON={no} printed JSON");
+    }
+}
+
+/// `sweep maps | head -1`: a reader that has gone ends the command as
+/// SIGPIPE ends any Unix tool, never with a panic.
+#[test]
+fn a_closed_pipe_is_not_a_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_sweep"))
+        .args(["maps"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("run sweep");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.signal(), Some(13), "{:?}: {stderr}", out.status);
+}
+
+/// Every flag and argument of every command says what it is for.
+#[test]
+fn every_flag_and_argument_has_help() {
+    fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+        for arg in cmd.get_arguments() {
+            let builtin = matches!(arg.get_id().as_str(), "help" | "version");
+            if !builtin && arg.get_help().is_none() && arg.get_long_help().is_none() {
+                missing.push(format!("{path} {}", arg.get_id()));
+            }
+        }
+        for sub in cmd.get_subcommands() {
+            if sub.get_about().is_none() && sub.get_name() != "help" {
+                missing.push(format!("{path} {} (command)", sub.get_name()));
+            }
+            walk(sub, &format!("{path} {}", sub.get_name()), missing);
+        }
+    }
+    let mut missing = Vec::new();
+    walk(&sweep::cli::command(), "sweep", &mut missing);
+    assert!(missing.is_empty(), "no help text: {missing:#?}");
+}
+
+/// Completions and man pages come from the same definition as the parser.
+#[test]
+fn completions_and_man_pages_are_generated() {
+    let (code, stdout, stderr) = status(&["completions", "bash"], &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("complete") && stdout.contains("reproduce") && stdout.contains("--role"), "{stdout}");
+    let (code, stdout, _) = status(&["man"], &[]);
+    assert_eq!(code, Some(0));
+    assert!(stdout.starts_with(".ie") || stdout.contains(".TH sweep 1"), "{}", &stdout[..stdout.len().min(200)]);
+    assert!(stdout.contains("serve"), "the page lists the commands");
+    let dir = std::env::temp_dir().join(format!("sweep-man-{}", std::process::id()));
+    let (code, _, stderr) = status(&["man", "--dir", dir.to_str().unwrap_or_default()], &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    let serve = std::fs::read_to_string(dir.join("sweep-serve.1")).expect("sweep-serve.1 written");
+    assert!(serve.contains("SWEEP_ROLE"), "flags' environment variables are on the page");
+    assert_eq!(status(&["completions", "tcsh"], &[]).0, Some(2), "an unknown shell is usage");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Without a terminal, a long command still says how far it is and when it
+/// should end.
+#[test]
+fn progress_lines_with_an_eta_when_stderr_is_not_a_terminal() {
+    let dir = std::env::temp_dir().join(format!("sweep-cli-progress-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    let spec = dir.join("spec.json");
+    std::fs::write(
+        &spec,
+        r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 20, "optimizer": {"max_updates": 200}}"#,
+    )
+    .expect("write");
+    let (code, _, stderr) =
+        status(&["train", spec.to_str().unwrap_or_default(), "--json"], &[("SWEEP_PROGRESS_SECONDS", "0")]);
+    assert_eq!(code, Some(0), "{stderr}");
+    let line = stderr.lines().find(|l| l.contains("updates (max)")).unwrap_or_else(|| panic!("no progress: {stderr}"));
+    assert!(line.contains("% (64/400 updates (max)), ") && line.contains(" elapsed, eta "), "{line}");
+    assert!(!stderr.contains('\u{1b}'), "no escape codes off a terminal: {stderr:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -25,7 +25,7 @@ const EXPERIMENTS: usize = 30;
 /// Experiment `i`: about a second of training per run, every third one
 /// with two runs (so one experiment's runs spread over the workers).
 fn spec(i: usize) -> String {
-    let runs = if i % 3 == 0 { 2 } else { 1 };
+    let runs = if i.is_multiple_of(3) { 2 } else { 1 };
     format!(
         r#"{{"name": "c{i}", "map": "thesis-6x6", "runs": {runs}, "seed": {seed}, "steps_per_estimate": 1500,
             "evaluation_episodes": 20, "optimizer": {{"max_updates": 100, "gradient_tolerance": 0}}, "policy_channel": "fleet"}}"#,

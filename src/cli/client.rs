@@ -1,10 +1,8 @@
 //! Client commands talking gRPC to a running `sweep serve`.
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
@@ -80,21 +78,27 @@ pub(super) fn status_error(e: tonic::Status) -> anyhow::Error {
         }
         code.push(ch.to_ascii_lowercase());
     }
-    anyhow::anyhow!("{code}: {}", e.message())
+    // The status stays in the chain: it decides the exit status.
+    let message = format!("{code}: {}", e.message());
+    anyhow::Error::new(e).context(message)
+}
+
+fn experiment_json(e: &pb::Experiment) -> Result<serde_json::Value> {
+    let mut doc = serde_json::json!({
+        "id": e.id, "state": e.state_name, "name": e.name, "policy_channel": e.policy_channel,
+        "priority": e.priority, "runs_total": e.runs_total, "runs_done": e.runs_done,
+        "updates_done": e.updates_done, "updates_max": e.updates_max, "progress": e.progress,
+        "error": e.error, "created_at": e.created_at, "updated_at": e.updated_at,
+    });
+    if !e.summary_json.is_empty() {
+        doc["summary"] = serde_json::from_str(&e.summary_json)?;
+    }
+    Ok(doc)
 }
 
 fn print_experiment(e: &pb::Experiment, json: bool) -> Result<()> {
     if json {
-        let mut doc = serde_json::json!({
-            "id": e.id, "state": e.state_name, "name": e.name, "policy_channel": e.policy_channel,
-            "priority": e.priority, "runs_total": e.runs_total, "runs_done": e.runs_done,
-            "updates_done": e.updates_done, "updates_max": e.updates_max, "progress": e.progress,
-            "error": e.error, "created_at": e.created_at, "updated_at": e.updated_at,
-        });
-        if !e.summary_json.is_empty() {
-            doc["summary"] = serde_json::from_str(&e.summary_json)?;
-        }
-        println!("{}", serde_json::to_string_pretty(&doc)?);
+        println!("{}", serde_json::to_string_pretty(&experiment_json(e)?)?);
     } else {
         println!(
             "{}  {:<9}  {:>5.1}%  runs {}/{}  {}{}",
@@ -135,11 +139,16 @@ pub fn submit(target: &Target, spec: &PathBuf, json: bool) -> Result<()> {
             .await
             .map_err(status_error)?
             .into_inner();
-            if !json {
-                println!("sweep {} ({} experiments)", s.id, s.experiments.len());
+            if json {
+                // One document: the sweep and its children.
+                let children = s.experiments.iter().map(experiment_json).collect::<Result<Vec<_>>>()?;
+                let doc = serde_json::json!({ "id": s.id, "name": s.name, "experiments": children });
+                println!("{}", serde_json::to_string_pretty(&doc)?);
+                return Ok(());
             }
+            println!("sweep {} ({} experiments)", s.id, s.experiments.len());
             for e in &s.experiments {
-                print_experiment(e, json)?;
+                print_experiment(e, false)?;
             }
             return Ok(());
         }
@@ -206,14 +215,7 @@ pub fn watch(target: &Target, id: String, json: bool) -> Result<()> {
         let mut c = experiments(target).await?;
         let mut stream =
             c.watch_experiment(pb::WatchExperimentRequest { id }).await.map_err(status_error)?.into_inner();
-        let bar = ProgressBar::with_draw_target(Some(1000), ProgressDrawTarget::stderr());
-        if !std::io::stderr().is_terminal() {
-            bar.set_draw_target(ProgressDrawTarget::hidden());
-        }
-        bar.set_style(
-            ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
+        let bar = super::progress::Meter::new(1000, "", "watch");
         let mut last = None;
         while let Some(event) = stream.message().await.map_err(status_error)? {
             if let Some(e) = event.experiment {
@@ -223,7 +225,7 @@ pub fn watch(target: &Target, id: String, json: bool) -> Result<()> {
                 last = Some(e);
             }
         }
-        bar.finish_and_clear();
+        bar.finish();
         match last {
             Some(e) => print_experiment(&e, json),
             None => bail!("the server closed the watch without an event"),
@@ -239,7 +241,9 @@ pub fn cancel(target: &Target, id: String, json: bool) -> Result<()> {
     })
 }
 
-pub fn policy(target: &Target, channel: String, out: Option<PathBuf>) -> Result<()> {
+/// Prints the policy as JSON, or writes it to `out` and says so (on stdout
+/// as one JSON document with `json`, else a line on stderr).
+pub fn policy(target: &Target, channel: String, out: Option<PathBuf>, json: bool) -> Result<()> {
     runtime()?.block_on(async {
         let mut c = policies(target).await?;
         let target = Some(pb::get_policy_request::Target::Channel(channel));
@@ -249,6 +253,14 @@ pub fn policy(target: &Target, channel: String, out: Option<PathBuf>) -> Result<
         match out {
             Some(path) => {
                 std::fs::write(&path, text + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+                if json {
+                    let doc = serde_json::json!({
+                        "channel": p.channel, "version": p.version, "sha256": p.sha256,
+                        "weights": p.weights.len(), "written_to": path.display().to_string(),
+                    });
+                    println!("{}", serde_json::to_string_pretty(&doc)?);
+                    return Ok(());
+                }
                 eprintln!(
                     "policy {}@{} ({} weights, sha256 {}) written to {}",
                     p.channel,

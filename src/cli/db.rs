@@ -19,7 +19,8 @@ pub enum DbCommand {
         /// The database to fill (created and migrated; must be empty).
         #[arg(long, env = "SWEEP_COPY_TO")]
         to: String,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
 }

@@ -3,8 +3,9 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 
+use super::exit::{Exit, fail};
 use crate::engine::signing::{self, SignedPolicy};
 use crate::service::grpc::pb;
 use crate::service::store::{KeyInfo, Store};
@@ -64,11 +65,14 @@ pub fn verify(
     target: &super::client::Target,
 ) -> Result<()> {
     if keys.is_empty() {
-        bail!("--key: give the trusted public key (64 hex digits, as `sweep key list` or GET /v1/keys shows it)");
+        return Err(fail(
+            Exit::Usage,
+            "--key: give the trusted public key (64 hex digits, as `sweep key list` or GET /v1/keys shows it)",
+        ));
     }
     let trusted = keys
         .iter()
-        .map(|k| signing::parse_public_key(k).map_err(|e| anyhow::anyhow!("--key {k:?}: {e}")))
+        .map(|k| signing::parse_public_key(k).map_err(|e| fail(Exit::Usage, format!("--key {k:?}: {e}"))))
         .collect::<Result<Vec<_>>>()?;
     let doc: serde_json::Value = match (file, channel) {
         (Some(path), None) => {
@@ -89,15 +93,21 @@ pub fn verify(
                 .into_inner();
             Ok::<_, anyhow::Error>(crate::service::grpc::policy_json(&p))
         })?,
-        _ => bail!("give either a policy file (from `sweep policy --out`, '-' for stdin) or --channel, not both"),
+        _ => {
+            return Err(fail(
+                Exit::Usage,
+                "give either a policy file (from `sweep policy --out`, '-' for stdin) or --channel, not both",
+            ));
+        }
     };
-    let policy = SignedPolicy::from_json(&doc).map_err(|e| anyhow::anyhow!("not a policy document: {e}"))?;
+    let policy =
+        SignedPolicy::from_json(&doc).map_err(|e| fail(Exit::Invalid, format!("not a policy document: {e}")))?;
     let name = format!("{}@{}", policy.fields.channel, policy.fields.version);
     match policy.verify(&trusted) {
         Ok(()) => {
             println!("policy {name} verifies: signed by key {}", policy.key_id);
             Ok(())
         }
-        Err(e) => bail!("policy {name} refused: {e}"),
+        Err(e) => Err(fail(Exit::Invalid, format!("policy {name} refused: {e}"))),
     }
 }

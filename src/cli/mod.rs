@@ -5,20 +5,21 @@ mod bench;
 mod bench_queue;
 mod client;
 mod db;
+mod exit;
 mod keys;
 mod net;
+mod progress;
 mod serve;
 mod table;
 mod token;
 
-use std::io::{IsTerminal, Write};
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Mutex;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
 
 use crate::engine::conj::CurvePoint;
@@ -60,7 +61,8 @@ struct Remote {
     /// PEM CA certificate that signed the server's TLS certificate.
     #[arg(long, env = "SWEEP_CA")]
     ca: Option<PathBuf>,
-    #[arg(long, env = "SWEEP_JSON")]
+    /// Print exactly one JSON document on stdout instead of text.
+    #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
     json: bool,
 }
 
@@ -77,8 +79,10 @@ enum BenchCommand {
         /// Policy channel to act with.
         #[arg(long, env = "SWEEP_BENCH_CHANNEL", default_value = "latest")]
         channel: String,
+        /// Concurrent gRPC clients, each on its own connection.
         #[arg(long, env = "SWEEP_BENCH_CLIENTS", default_value_t = 8)]
         clients: usize,
+        /// How long to measure.
         #[arg(long, env = "SWEEP_BENCH_SECONDS", default_value_t = 10.0)]
         seconds: f64,
         /// Extra clients asking with a new grid size every time (not measured).
@@ -87,6 +91,7 @@ enum BenchCommand {
         /// Largest grid side the flood asks for.
         #[arg(long, env = "SWEEP_BENCH_FLOOD_SIDE", default_value_t = 32)]
         flood_side: usize,
+        /// gRPC address of the sweep server.
         #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
         server: String,
     },
@@ -94,6 +99,7 @@ enum BenchCommand {
     /// claims/s with N claimers, end-to-end runs/s with N worker processes
     /// (one-update runs), and submissions/s from concurrent clients.
     Queue {
+        /// Scratch database to fill (SQLite path or postgres:// URL); must be empty.
         #[arg(long, env = "SWEEP_BENCH_DB")]
         db: String,
         /// Claimers and worker processes to measure with.
@@ -105,17 +111,22 @@ enum BenchCommand {
         /// One-update experiments trained per end-to-end measurement.
         #[arg(long, env = "SWEEP_BENCH_RUNS", default_value_t = 300)]
         runs: usize,
+        /// Concurrent submitting clients.
         #[arg(long, env = "SWEEP_BENCH_CLIENTS", default_value_t = 8)]
         clients: usize,
+        /// Submissions in the submission measurement.
         #[arg(long, env = "SWEEP_BENCH_COUNT", default_value_t = 2000)]
         submissions: usize,
     },
     /// Submission throughput: N clients submitting COUNT tiny specs.
     Submit {
+        /// Concurrent gRPC clients, each on its own connection.
         #[arg(long, env = "SWEEP_BENCH_CLIENTS", default_value_t = 8)]
         clients: usize,
+        /// Specs to submit in all.
         #[arg(long, env = "SWEEP_BENCH_COUNT", default_value_t = 500)]
         count: usize,
+        /// gRPC address of the sweep server.
         #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
         server: String,
     },
@@ -124,7 +135,7 @@ enum BenchCommand {
 #[derive(Subcommand, Debug)]
 enum PolicyCommand {
     /// Check a policy's signature against trusted public keys; fails (exit
-    /// status 1) unless it verifies.
+    /// status 3) unless it verifies.
     Verify {
         /// Policy JSON (from `sweep policy --out` or GET /v1/policies/{channel}); '-' for stdin.
         file: Option<PathBuf>,
@@ -144,16 +155,20 @@ enum KeyCommand {
     /// Make a new signing key current; older public keys stay listed, so
     /// their signatures still verify.
     Rotate {
+        /// The database: a SQLite file path or a postgres:// URL.
         #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
         db: String,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
     /// Every key's id and public key, the current one first.
     List {
+        /// The database: a SQLite file path or a postgres:// URL.
         #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
         db: String,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
 }
@@ -162,7 +177,8 @@ enum KeyCommand {
 enum Command {
     /// List the built-in maps.
     Maps {
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
     /// Exact optimal average steps of a map (one or two agents).
@@ -170,23 +186,26 @@ enum Command {
         /// Preset name or path to a map file ('#' target, '.' clear).
         #[arg(long, env = "SWEEP_MAP")]
         map: String,
+        /// Number of agents (the exact solver handles 1 or 2).
         #[arg(long, default_value_t = 1, env = "SWEEP_AGENTS")]
         agents: usize,
         /// Also solve the discounted objective (one agent, default rewards)
         /// and report the steps of the policy that maximises it.
         #[arg(long, env = "SWEEP_BETA")]
         beta: Option<f64>,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
     /// Train an experiment locally and print the thesis-style row.
     Train {
         /// Path to the spec JSON ('-' for stdin).
         spec: PathBuf,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
         /// Include every run's learning curve in the JSON.
-        #[arg(long, env = "SWEEP_CURVES")]
+        #[arg(long, env = "SWEEP_CURVES", value_parser = clap::builder::BoolishValueParser::new())]
         curves: bool,
         #[command(flatten)]
         compute: Compute,
@@ -205,12 +224,14 @@ enum Command {
     Serve(Box<serve::ServeArgs>),
     /// Submit a spec to a running server.
     Submit {
+        /// Path to the spec JSON ('-' for stdin); a spec with `sweep` submits every child.
         spec: PathBuf,
         #[command(flatten)]
         remote: Remote,
     },
     /// One experiment, or the list (newest first).
     Status {
+        /// Experiment id; without it, the list.
         id: Option<String>,
         /// Only experiments in this state (queued, running, succeeded, failed, cancelled).
         #[arg(long, env = "SWEEP_STATE")]
@@ -218,14 +239,16 @@ enum Command {
         #[command(flatten)]
         remote: Remote,
     },
-    /// Follow an experiment to its end with a progress bar.
+    /// Follow an experiment to its end (a bar on a terminal, progress lines elsewhere).
     Watch {
+        /// Experiment id.
         id: String,
         #[command(flatten)]
         remote: Remote,
     },
     /// Cancel a queued or running experiment.
     Cancel {
+        /// Experiment id.
         id: String,
         #[command(flatten)]
         remote: Remote,
@@ -236,6 +259,7 @@ enum Command {
     Policy {
         #[command(subcommand)]
         action: Option<PolicyCommand>,
+        /// Channel name, `channel@VERSION` for one version, or `latest`.
         #[arg(required = true)]
         channel: Option<String>,
         /// Write it to a file instead of stdout.
@@ -254,30 +278,58 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// Print a shell completion script (e.g. `sweep completions bash > /etc/bash_completion.d/sweep`).
+    Completions {
+        /// The shell to complete for.
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
+    /// Print the man page (roff), or write one page per command into a folder.
+    Man {
+        /// Write sweep.1, sweep-serve.1, ... into this folder instead of printing sweep.1.
+        #[arg(long, env = "SWEEP_MAN_DIR")]
+        dir: Option<PathBuf>,
+    },
     /// Run the thesis's experiments (Tables 5.1 and 5.2) beside its numbers.
     Reproduce {
         /// Fewer runs and updates (all 27 rows still present), about a minute.
-        #[arg(long, env = "SWEEP_QUICK")]
+        #[arg(long, env = "SWEEP_QUICK", value_parser = clap::builder::BoolishValueParser::new())]
         quick: bool,
         /// sweep's recommended settings beside the thesis's best row per map
         /// and team size, and the two-robot policy with 1, 2, 4, 8 robots.
-        #[arg(long, env = "SWEEP_BEYOND")]
+        #[arg(long, env = "SWEEP_BEYOND", value_parser = clap::builder::BoolishValueParser::new())]
         beyond: bool,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
         #[command(flatten)]
         compute: Compute,
     },
 }
 
+/// The command-line definition, for generated completions and man pages.
+pub fn command() -> clap::Command {
+    <Cli as clap::CommandFactory>::command()
+}
+
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            // Help and --version are successes; everything else is usage (2).
+            let _ = e.print();
+            return if e.use_stderr() { exit::Exit::Usage.into() } else { ExitCode::SUCCESS };
+        }
+    };
+    // A closed pipe (`sweep maps | head -1`) ends a command quietly, as it
+    // does for every Unix tool; the server keeps the runtime's default
+    // (EPIPE as an error), so a client closing its socket cannot stop it.
+    if !matches!(cli.command, Command::Serve(_)) {
+        sigpipe::reset();
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
+        Err(e) => exit::report(&e),
     }
 }
 
@@ -308,13 +360,23 @@ fn run(cli: Cli) -> Result<()> {
             keys::verify(file, channel, &keys, &remote.target())
         }
         Command::Policy { action: None, channel, out, remote } => {
-            client::policy(&remote.target(), channel.unwrap_or_default(), out)
+            client::policy(&remote.target(), channel.unwrap_or_default(), out, remote.json)
         }
         Command::Key { what: KeyCommand::Rotate { db, json } } => keys::rotate(&db, json),
         Command::Key { what: KeyCommand::List { db, json } } => keys::list(&db, json),
         Command::Token { what } => token::run(what),
         Command::Db { what } => db::run(what),
         Command::Maps { json } => maps(json),
+        Command::Completions { shell } => {
+            clap_complete::generate(shell, &mut command(), "sweep", &mut std::io::stdout());
+            Ok(())
+        }
+        Command::Man { dir: None } => Ok(clap_mangen::Man::new(command()).render(&mut std::io::stdout())?),
+        Command::Man { dir: Some(dir) } => {
+            std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            clap_mangen::generate_to(command(), &dir)
+                .with_context(|| format!("cannot write man pages into {}", dir.display()))
+        }
         Command::Optimal { map, agents, beta, json } => optimal_cmd(&map, agents, beta, json),
         Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),
         Command::Reproduce { quick, json, beyond: true, compute } => beyond_cmd(quick, json, compute.threads()),
@@ -427,24 +489,15 @@ fn optimal_cmd(map_arg: &str, agents: usize, beta: Option<f64>, json: bool) -> R
     Ok(())
 }
 
-/// Progress bar fed by policy updates of all runs.
+/// Progress fed by policy updates of all runs.
 struct Progress {
-    bar: ProgressBar,
+    meter: progress::Meter,
     seen: Mutex<u64>,
 }
 
 impl Progress {
     fn new(total_updates: u64, label: &str) -> Progress {
-        let bar = ProgressBar::with_draw_target(Some(total_updates), ProgressDrawTarget::stderr());
-        if !std::io::stderr().is_terminal() {
-            bar.set_draw_target(ProgressDrawTarget::hidden());
-        }
-        bar.set_style(
-            ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} updates (max) {elapsed}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.set_message(label.to_string());
-        Progress { bar, seen: Mutex::new(0) }
+        Progress { meter: progress::Meter::new(total_updates, "updates (max)", label), seen: Mutex::new(0) }
     }
 }
 
@@ -453,7 +506,7 @@ impl RunHooks for Progress {
         if let Ok(mut seen) = self.seen.lock() {
             *seen += 1;
             if *seen % 64 == 0 {
-                self.bar.set_position(*seen);
+                self.meter.set_position(*seen);
             }
         }
     }
@@ -479,7 +532,7 @@ fn train_sweep(
         let e = &child.experiment;
         let progress = Progress::new(e.runs as u64 * e.optimizer.max_updates, &child.label);
         reports.push(run_experiment(e, threads, &progress));
-        progress.bar.finish_and_clear();
+        progress.meter.finish();
     }
     if json {
         let docs: Vec<_> =
@@ -499,11 +552,11 @@ fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()>
             return train_sweep(path, children, json, threads);
         }
     }
-    let experiment =
-        Experiment::from_json(&text).map_err(|e| anyhow::anyhow!("invalid spec {}: {e}", path.display()))?;
+    let experiment = Experiment::from_json(&text)
+        .map_err(|e| exit::fail(exit::Exit::Invalid, format!("invalid spec {}: {e}", path.display())))?;
     let progress = Progress::new(experiment.runs as u64 * experiment.optimizer.max_updates, &experiment.label());
     let report = run_experiment(&experiment, threads, &progress);
-    progress.bar.finish_and_clear();
+    progress.meter.finish();
     if json {
         let mut doc = serde_json::to_value(&report)?;
         if curves {
@@ -520,7 +573,7 @@ fn beyond_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
     let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
     let progress = Progress::new(total, "beyond");
     let report = crate::beyond::run(&plan, threads, &progress);
-    progress.bar.finish_and_clear();
+    progress.meter.finish();
     if json {
         return print_json(&serde_json::to_value(&report)?);
     }
@@ -533,7 +586,7 @@ fn reproduce_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
     let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
     let progress = Progress::new(total, "reproduce");
     let rows = reproduce::run(&plan, threads, &progress);
-    progress.bar.finish_and_clear();
+    progress.meter.finish();
     if json {
         return print_json(&json!({ "quick": quick, "threads": threads, "rows": rows }));
     }

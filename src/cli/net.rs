@@ -46,7 +46,7 @@ pub struct NetArgs {
     pub auth: AuthMode,
     /// Allow `--auth off` on a non-loopback bind (anyone on the network may
     /// then submit, cancel and publish policies).
-    #[arg(long, env = "SWEEP_INSECURE")]
+    #[arg(long, env = "SWEEP_INSECURE", value_parser = clap::builder::BoolishValueParser::new())]
     pub insecure: bool,
     /// Host names the REST port answers for (Host and Origin headers),
     /// comma-separated; `*` = any. Default: localhost, 127.0.0.1, ::1, this

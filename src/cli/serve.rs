@@ -21,7 +21,8 @@ pub enum LogFormat {
 
 #[derive(Args, Debug, serde::Serialize)]
 pub struct ServeArgs {
-    /// SQLite database file (created and migrated at start).
+    /// The database: a SQLite file (created and migrated at start) or a
+    /// postgres:// URL shared by every node of a cluster.
     #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
     pub db: String,
     /// What this node does: `all` (API, dashboard and training), `api` (REST,
@@ -82,13 +83,14 @@ pub struct ServeArgs {
     /// Time allowed for checkpointing and draining on SIGTERM.
     #[arg(long, env = "SWEEP_GRACE_SECONDS", default_value_t = 20.0)]
     pub grace_seconds: f64,
+    /// Log lines as text (coloured only on a terminal) or as JSON objects.
     #[arg(long, env = "SWEEP_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
     #[command(flatten)]
     #[serde(flatten)]
     pub net: super::net::NetArgs,
     /// Print the effective configuration as JSON and exit.
-    #[arg(long, env = "SWEEP_PRINT_CONFIG")]
+    #[arg(long, env = "SWEEP_PRINT_CONFIG", value_parser = clap::builder::BoolishValueParser::new())]
     pub print_config: bool,
 }
 
@@ -163,7 +165,9 @@ impl ServeArgs {
 fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("SWEEP_LOG")
         .unwrap_or_else(|_| "info,sqlx=warn,tower_http=info".into());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Colour only for a person at a terminal, never into a file or journal.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),

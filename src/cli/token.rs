@@ -26,22 +26,28 @@ pub enum TokenCommand {
         /// certificate under mutual TLS.
         #[arg(long, env = "SWEEP_TOKEN_NAME")]
         name: Option<String>,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
     /// List tokens (never their secrets).
     List {
+        /// The database: a SQLite file path or a postgres:// URL.
         #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
         db: String,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
     /// Revoke a token by id; servers refuse it within about a second.
     Revoke {
+        /// The token's id (from `sweep token list`), not the secret.
         id: String,
+        /// The database: a SQLite file path or a postgres:// URL.
         #[arg(long, env = "SWEEP_DB", default_value = "sweep.db")]
         db: String,
-        #[arg(long, env = "SWEEP_JSON")]
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
     },
 }

@@ -141,7 +141,7 @@ impl<'p> Evaluator<'p> {
             if self.env.steps >= p.max_episode_steps {
                 return Ok((self.env.steps, ret, true));
             }
-            if self.env.steps % EVAL_STOP_CHECK_STEPS == 0 {
+            if self.env.steps.is_multiple_of(EVAL_STOP_CHECK_STEPS) {
                 check_stop(stop)?;
             }
             if track {

@@ -361,7 +361,7 @@ impl PolicyService for Api {
                         // Look again now and then even unannounced: another
                         // node's announcement may have been lost.
                         ticks += 1;
-                        if ticks % 10 != 0 {
+                        if !ticks.is_multiple_of(10) {
                             continue;
                         }
                         Ok(("*".to_string(), 0))
