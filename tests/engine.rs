@@ -611,3 +611,24 @@ fn evaluation_stops_on_the_flag() {
     let with_flag = finish_run(&problem, &small, 0, t, curve, Some(&lowered)).expect("not raised");
     assert_eq!(with_flag, train_run(&problem, &small, 0, &Quiet));
 }
+
+/// A small trained result pinned bit for bit: an accidental change to the
+/// numerics (sensor, network, GPOMDP, line search, RNG draws) fails here.
+/// A deliberate change re-pins these values and says so in the README.
+#[test]
+fn a_small_training_result_is_pinned() {
+    let exp = experiment(
+        r#"{"name": "golden", "map": "thesis-3x3", "runs": 2, "evaluation_episodes": 200, "optimizer": {"max_updates": 300}}"#,
+    );
+    let report = run_experiment(&exp, 2, &Quiet);
+    let pinned = [
+        (1, "383b63b77559762ead347f9fadbfce0bf03aa1ea5179c29348c463b0da116c2b", 4.775),
+        (2, "6919468c968e3922a3ce317b643d756467d8ed3de26f802f2b90a469ad9f4802", 3.615),
+    ];
+    for (run, (seed, sha, steps)) in report.runs.iter().zip(pinned) {
+        assert_eq!(run.seed, seed);
+        assert_eq!(run.parameters_sha256, sha, "run with seed {seed}: the trained parameters changed");
+        assert_eq!(run.mean_steps, steps, "run with seed {seed}: its evaluation changed");
+        assert_eq!(run.policy_updates, 300);
+    }
+}

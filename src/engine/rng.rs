@@ -75,6 +75,47 @@ impl Rng {
 mod tests {
     use super::*;
 
+    /// The published xoshiro256++ test vector: state (1, 2, 3, 4).
+    #[test]
+    fn xoshiro256plusplus_matches_the_reference_outputs() {
+        let mut rng = Rng { s: [1, 2, 3, 4] };
+        let got: Vec<u64> = (0..10).map(|_| rng.next_u64()).collect();
+        let want = [
+            41_943_041,
+            58_720_359,
+            3_588_806_011_781_223,
+            3_591_011_842_654_386,
+            9_228_616_714_210_784_205,
+            9_973_669_472_204_895_162,
+            14_011_001_112_246_962_877,
+            12_406_186_145_184_390_807,
+            15_849_039_046_786_891_736,
+            10_450_023_813_501_588_000,
+        ];
+        assert_eq!(got, want);
+    }
+
+    /// Seeding (SplitMix64 over seed and stream) and `uniform`, pinned to
+    /// values computed by an independent Python transcription of the
+    /// reference C: a change here changes every result sweep has stored.
+    #[test]
+    fn seeding_and_uniform_are_pinned() {
+        let mut rng = Rng::new(42, 7);
+        let got: Vec<u64> = (0..4).map(|_| rng.next_u64()).collect();
+        assert_eq!(
+            got,
+            [
+                7_024_748_085_346_472_085,
+                4_950_122_265_533_570_263,
+                11_211_323_173_667_512_938,
+                5_488_812_289_596_774_806
+            ]
+        );
+        let mut rng = Rng::new(42, 7);
+        assert_eq!(rng.uniform(), f64::from_bits(0x3FD8_5F3A_CA8D_EBA4));
+        assert_eq!(rng.uniform(), f64::from_bits(0x3FD1_2C97_7E4F_F856));
+    }
+
     #[test]
     fn below_stays_in_range_and_covers_it() {
         let mut rng = Rng::new(7, 0);
