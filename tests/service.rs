@@ -413,3 +413,43 @@ async fn python_grpc_discovers_everything_by_reflection_and_acts() {
     assert_eq!(probabilities, expected.probabilities);
     server.stop().await;
 }
+
+/// Training threads run at the configured nice value and serving threads
+/// at the default, so Act answers first when training fills the cores.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn training_threads_run_at_low_priority() {
+    // (thread name, nice) of every thread of this process.
+    fn threads() -> Vec<(String, i64)> {
+        let mut out = Vec::new();
+        for task in std::fs::read_dir("/proc/self/task").into_iter().flatten().flatten() {
+            let Ok(stat) = std::fs::read_to_string(task.path().join("stat")) else { continue };
+            // Fields after the parenthesised name; nice is field 19 of stat(5).
+            let Some((head, rest)) = stat.rsplit_once(") ") else { continue };
+            let name = head.split_once(" (").map(|(_, n)| n.to_string()).unwrap_or_default();
+            if let Some(nice) = rest.split(' ').nth(16).and_then(|f| f.parse().ok()) {
+                out.push((name, nice));
+            }
+        }
+        out
+    }
+    let server = start("nice", 1).await;
+    let spec = r#"{"map": "thesis-6x6", "runs": 1, "optimizer": {"max_updates": 100000}}"#;
+    let (status, created) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    assert_eq!(status, 201, "{created}");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let training = loop {
+        let found: Vec<i64> = threads().into_iter().filter(|(n, _)| n == "sweep-train").map(|(_, nice)| nice).collect();
+        if !found.is_empty() {
+            break found;
+        }
+        assert!(std::time::Instant::now() < deadline, "no training thread started: {:?}", threads());
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    };
+    assert_eq!(training, [19], "training threads at nice 19");
+    let runtime: Vec<i64> =
+        threads().into_iter().filter(|(n, _)| n.starts_with("tokio")).map(|(_, nice)| nice).collect();
+    assert!(!runtime.is_empty() && runtime.iter().all(|&n| n == 0), "serving threads at nice 0: {runtime:?}");
+    let id = created["id"].as_str().unwrap_or_default();
+    let _ = post(&format!("{}/v1/experiments/{id}/cancel", server.http), "{}").await;
+    server.stop().await;
+}

@@ -43,6 +43,10 @@ pub struct ServeArgs {
     /// Checkpoint each run's full training state every N policy updates.
     #[arg(long, env = "SWEEP_CHECKPOINT_EVERY", default_value_t = 100)]
     pub checkpoint_every: u64,
+    /// Nice value (0 to 19) of training threads. Serving keeps 0, so Act and
+    /// the API answer first when training uses every core; 0 shares the CPU equally.
+    #[arg(long, env = "SWEEP_TRAINING_NICE", default_value_t = 19)]
+    pub training_nice: i32,
     /// Checkpoints kept per run besides the final one.
     #[arg(long, env = "SWEEP_CHECKPOINTS_KEPT", default_value_t = 3)]
     pub checkpoints_kept: i64,
@@ -109,6 +113,9 @@ impl ServeArgs {
         if self.checkpoint_every == 0 {
             bail!("--checkpoint-every 0: must be at least 1");
         }
+        if !(0..=19).contains(&self.training_nice) {
+            bail!("--training-nice {}: must be between 0 and 19", self.training_nice);
+        }
         if self.checkpoints_kept < 1 {
             bail!("--checkpoints-kept {}: must be at least 1", self.checkpoints_kept);
         }
@@ -148,6 +155,7 @@ impl ServeArgs {
             lease: Duration::from_secs_f64(self.lease_seconds),
             checkpoint_every: self.checkpoint_every,
             checkpoints_kept: self.checkpoints_kept,
+            training_nice: self.training_nice,
             max_attempts: self.max_attempts,
             run_wall_budget: Duration::from_secs_f64(self.run_wall_seconds),
             max_queued_runs: self.max_queued_runs,

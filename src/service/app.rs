@@ -33,6 +33,9 @@ pub struct JobSettings {
     pub lease: Duration,
     pub checkpoint_every: u64,
     pub checkpoints_kept: i64,
+    /// Nice value of training threads (0 to 19): serving threads keep the
+    /// default 0, so Act answers first when training saturates the cores.
+    pub training_nice: i32,
     /// Attempts without progress before a run fails (crashes that made
     /// progress do not count).
     pub max_attempts: i64,
@@ -57,6 +60,7 @@ impl Default for JobSettings {
             lease: Duration::from_secs(30),
             checkpoint_every: 100,
             checkpoints_kept: 3,
+            training_nice: 19,
             max_attempts: 3,
             run_wall_budget: Duration::from_secs(24 * 3600),
             max_queued_runs: 10_000,

@@ -66,6 +66,17 @@ pub async fn worker_loop(app: Arc<App>, worker: String, mut shutdown: watch::Rec
     }
 }
 
+/// Gives the calling thread nice value `nice` (Linux: nice is per thread).
+/// Best effort: a sandbox that forbids it leaves training at normal priority.
+fn lower_priority(nice: i32) {
+    if nice == 0 {
+        return;
+    }
+    if let Err(e) = rustix::process::setpriority_process(Some(rustix::thread::gettid()), nice) {
+        warn!(error = %e, nice, "cannot lower the training thread's priority");
+    }
+}
+
 fn train_blocking(
     claim: Claim,
     checkpoint: Option<Vec<u8>>,
@@ -155,9 +166,24 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
     }
     let (tx, mut rx) = mpsc::channel(1024);
     let thread = {
-        let (claim, stop) = (claim.clone(), stop.clone());
+        let (run_claim, stop) = (claim.clone(), stop.clone());
+        let (nice, every) = (settings.training_nice, settings.checkpoint_every);
         let checkpoint = checkpoint.map(|(_, b)| b);
-        tokio::task::spawn_blocking(move || train_blocking(claim, checkpoint, stop, settings.checkpoint_every, tx))
+        let (done, finished) = tokio::sync::oneshot::channel::<()>();
+        // Its own thread, not the blocking pool: its lowered priority must
+        // not outlive the run and slow later blocking work (Act's tables).
+        let spawned = std::thread::Builder::new().name("sweep-train".into()).spawn(move || {
+            lower_priority(nice);
+            train_blocking(run_claim, checkpoint, stop, every, tx);
+            let _ = done.send(());
+        });
+        if let Err(e) = spawned {
+            warn!(error = %e, "cannot start a training thread; releasing the run");
+            let _ = app.store.release(&claim).await;
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            return;
+        }
+        finished
     };
     let agents = claim.experiment.agents as u64;
     let mut saver = Saver::new(&claim);
