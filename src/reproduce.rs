@@ -2,7 +2,7 @@
 //! (Table 5.1's five single-agent variants, Table 5.2's four two-agent
 //! experiments, on the three maps), beside the thesis's own numbers.
 //!
-//! The maps are reconstructions (../shared/maps/README.md): the optimal step
+//! The maps are reconstructions (maps/README.md): the optimal step
 //! counts match the thesis exactly, the shapes are the best-fitting guess.
 
 use std::time::Instant;

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 /// sensor tables small.
 pub const MAX_SIDE: usize = 64;
 
-/// The presets, copied from `../shared/maps/` (thesis figure 5.1, rebuilt).
+/// The presets: the thesis maps of figure 5.1, rebuilt (maps/README.md).
 pub const PRESETS: &[(&str, &str)] = &[
     ("thesis-3x3", include_str!("../../maps/thesis-3x3.txt")),
     ("thesis-6x6", include_str!("../../maps/thesis-6x6.txt")),

@@ -333,7 +333,7 @@ mod tests {
             .iter()
             .map(|n| two_agent_average(&preset(n)).map(|a| (a.total_steps, a.starts)).expect("solvable"))
             .collect();
-        // ../shared/maps/README.md: 154/81, 9809/1296, 41589/4096.
+        // maps/README.md: 154/81, 9809/1296, 41589/4096.
         assert_eq!(got, vec![(154, 81), (9809, 1296), (41589, 4096)]);
     }
 
