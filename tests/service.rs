@@ -453,3 +453,45 @@ async fn training_threads_run_at_low_priority() {
     let _ = post(&format!("{}/v1/experiments/{id}/cancel", server.http), "{}").await;
     server.stop().await;
 }
+
+/// The Python client (clients/python) runs a fetched policy on board and
+/// answers exactly as the server's Act: one agent, teams with relative and
+/// density observations, last-move input, custom sensor layers, and inputs
+/// both must refuse.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_client_runs_policies_on_board_like_act() {
+    let ready = std::process::Command::new("python3").args(["-c", "import numpy"]).status().is_ok_and(|s| s.success());
+    if !ready {
+        eprintln!("SKIPPED: python3 with numpy is missing (./scripts/test installs it)");
+        return;
+    }
+    let server = start("python-client", 2).await;
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python");
+    let http = server.http.clone();
+    fn run(args: Vec<String>) -> String {
+        let out = std::process::Command::new("python3").args(&args).output().expect("run python3");
+        assert!(
+            out.status.success(),
+            "python3 {args:?}:\n{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).to_string()
+    }
+    let trained = {
+        let http = http.clone();
+        tokio::task::spawn_blocking(move || run(vec![format!("{dir}/train_tiny_policies.py"), http])).await.unwrap()
+    };
+    for channel in ["py-a", "py-b", "py-c", "py-d", "py-e"] {
+        assert!(trained.contains(&format!("{channel} ")) && !trained.contains("failed"), "{trained}");
+        let http = http.clone();
+        let args =
+            vec![format!("{dir}/onboard_matches_act.py"), http, channel.to_string(), "--cases".into(), "150".into()];
+        let summary = tokio::task::spawn_blocking(move || run(args)).await.unwrap();
+        let doc: Value = serde_json::from_str(summary.trim().lines().last().unwrap_or_default())
+            .unwrap_or_else(|e| panic!("{channel}: not one JSON line ({e}): {summary}"));
+        assert!(doc["cases"].as_u64().unwrap_or(0) >= 150, "{channel}: {doc}");
+        assert!(doc["max_abs_diff"].as_f64().is_some_and(|d| d <= 1e-12), "{channel}: {doc}");
+    }
+    server.stop().await;
+}
