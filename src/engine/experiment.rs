@@ -4,7 +4,8 @@
 //! Runs are independent and each is sequential, so results are bit-identical
 //! whatever the thread count.
 
-use std::sync::Mutex;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
@@ -13,6 +14,7 @@ use sha2::{Digest, Sha256};
 
 use super::conj::{CurvePoint, StopReason, Trainer};
 use super::eval::{ActionChoice, EvalStats, Evaluator};
+use super::map::Map;
 use super::problem::Problem;
 use super::rng::Rng;
 use super::spec::Experiment;
@@ -233,15 +235,41 @@ pub struct Optima {
     pub single_lower_bound: Option<f64>,
 }
 
+/// Maps whose optima one process keeps; past it the cache starts afresh,
+/// so generated maps submitted one after another cannot grow it.
+pub const OPTIMA_CACHE_MAPS: usize = 256;
+
+/// Each map's optima (and whether the two-agent one was asked for), filled once.
+type OptimaSlot = Arc<OnceLock<Optima>>;
+static OPTIMA: OnceLock<Mutex<HashMap<(Map, bool), OptimaSlot>>> = OnceLock::new();
+
 /// The optima an experiment is compared with (exact where the solvers can).
+///
+/// They depend on the map alone, and the two-agent solver takes seconds and
+/// hundreds of MB on 8x8: each map's are computed once per process, and a
+/// caller asking while another computes them waits for that result.
 pub fn optima(experiment: &Experiment) -> Optima {
-    let map = experiment.map();
-    let single = optimal::single_agent_average(&map).ok().map(|a| a.value());
-    let two = if experiment.agents == 2 { optimal::two_agent_average(&map).ok().map(|a| a.value()) } else { None };
+    let key = (experiment.map(), experiment.agents == 2);
+    let slot = {
+        let mut cache = match OPTIMA.get_or_init(Default::default).lock() {
+            Ok(cache) => cache,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        if cache.len() >= OPTIMA_CACHE_MAPS && !cache.contains_key(&key) {
+            cache.clear();
+        }
+        cache.entry(key.clone()).or_default().clone()
+    };
+    *slot.get_or_init(|| compute_optima(&key.0, key.1))
+}
+
+fn compute_optima(map: &Map, two_agents: bool) -> Optima {
+    let single = optimal::single_agent_average(map).ok().map(|a| a.value());
+    let two = if two_agents { optimal::two_agent_average(map).ok().map(|a| a.value()) } else { None };
     // Prim's O(targets^2) per start cell: skipped beyond a budget of about a second.
     let targets = map.target_count() as u64 + 1;
     let affordable = (map.cells() as u64).saturating_mul(targets * targets) <= generate::LOWER_BOUND_BUDGET;
-    let single_lower_bound = (single.is_none() && affordable).then(|| generate::single_agent_lower_bound_average(&map));
+    let single_lower_bound = (single.is_none() && affordable).then(|| generate::single_agent_lower_bound_average(map));
     Optima { single, two, single_lower_bound }
 }
 
@@ -317,4 +345,44 @@ pub fn parallel_map<T: Send, R: Send>(items: Vec<T>, threads: usize, f: impl Fn(
         .into_iter()
         .map(|m| m.into_inner().ok().flatten().unwrap_or_else(|| unreachable!("every item was processed")))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(json: &str) -> Experiment {
+        Experiment::from_json(json).unwrap_or_else(|e| panic!("{json}: {e}"))
+    }
+
+    /// The cache answers what the solvers answer, per map and team size.
+    #[test]
+    fn cached_optima_equal_the_solvers() {
+        for json in [
+            r#"{"map": "thesis-6x6", "agents": 2}"#,
+            r#"{"map": "thesis-6x6"}"#,
+            r#"{"map": "thesis-3x3", "agents": 2}"#,
+            r#"{"map": {"rows": ["#..", ".#."]}, "agents": 2}"#,
+        ] {
+            let e = spec(json);
+            let direct = compute_optima(&e.map(), e.agents == 2);
+            assert_eq!(optima(&e), direct, "{json}");
+            assert_eq!(optima(&e), direct, "{json}, asked again");
+        }
+        assert_eq!(optima(&spec(r#"{"map": "thesis-6x6", "agents": 2}"#)).two, Some(9809.0 / 1296.0));
+        assert_eq!(optima(&spec(r#"{"map": "thesis-6x6"}"#)).two, None);
+    }
+
+    /// More maps than the bound: every answer still right.
+    #[test]
+    fn the_optima_cache_is_bounded() {
+        for seed in 0..(OPTIMA_CACHE_MAPS as u64 + 20) {
+            let e = spec(&format!(
+                r#"{{"map": {{"generate": {{"width": 4, "height": 3, "blobs": 2, "seed": {seed}}}}}, "agents": 2}}"#
+            ));
+            assert_eq!(optima(&e), compute_optima(&e.map(), true));
+            let held = OPTIMA.get().map_or(0, |c| c.lock().map_or(usize::MAX, |c| c.len()));
+            assert!(held <= OPTIMA_CACHE_MAPS, "{held} maps held");
+        }
+    }
 }

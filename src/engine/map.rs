@@ -19,7 +19,7 @@ pub const PRESETS: &[(&str, &str)] = &[
 ];
 
 /// A rectangular grid of target and clear cells.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Map {
     width: usize,
     height: usize,
