@@ -43,10 +43,11 @@ pub struct ServeArgs {
     /// Checkpoint each run's full training state every N policy updates.
     #[arg(long, env = "SWEEP_CHECKPOINT_EVERY", default_value_t = 100)]
     pub checkpoint_every: u64,
-    /// Nice value (0 to 19) of training threads. Serving keeps 0, so Act and
-    /// the API answer first when training uses every core; 0 shares the CPU equally.
-    #[arg(long, env = "SWEEP_TRAINING_NICE", default_value_t = 19)]
-    pub training_nice: i32,
+    /// Nice value (0 to 19) of training threads; serving keeps 0. Default: 19
+    /// on an `all` node, so Act and the API answer first when training uses
+    /// every core; 0 on a `worker` node, which serves nothing.
+    #[arg(long, env = "SWEEP_TRAINING_NICE")]
+    pub training_nice: Option<i32>,
     /// Checkpoints kept per run besides the final one.
     #[arg(long, env = "SWEEP_CHECKPOINTS_KEPT", default_value_t = 3)]
     pub checkpoints_kept: i64,
@@ -113,8 +114,9 @@ impl ServeArgs {
         if self.checkpoint_every == 0 {
             bail!("--checkpoint-every 0: must be at least 1");
         }
-        if !(0..=19).contains(&self.training_nice) {
-            bail!("--training-nice {}: must be between 0 and 19", self.training_nice);
+        let training_nice = self.training_nice.unwrap_or(if self.role == NodeRole::Worker { 0 } else { 19 });
+        if !(0..=19).contains(&training_nice) {
+            bail!("--training-nice {training_nice}: must be between 0 and 19");
         }
         if self.checkpoints_kept < 1 {
             bail!("--checkpoints-kept {}: must be at least 1", self.checkpoints_kept);
@@ -155,7 +157,7 @@ impl ServeArgs {
             lease: Duration::from_secs_f64(self.lease_seconds),
             checkpoint_every: self.checkpoint_every,
             checkpoints_kept: self.checkpoints_kept,
-            training_nice: self.training_nice,
+            training_nice,
             max_attempts: self.max_attempts,
             run_wall_budget: Duration::from_secs_f64(self.run_wall_seconds),
             max_queued_runs: self.max_queued_runs,

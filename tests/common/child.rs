@@ -24,6 +24,9 @@ pub fn start(db: &str, extra: &[&str]) -> Server {
         .args(["--checkpoint-every", "20", "--lease-seconds", "1", "--log-format", "json"])
         .args(extra)
         .env("SWEEP_LOG", "info")
+        // Tests share the cores with each other and with builds: training at
+        // nice 19 would crawl behind them (the default is tested on its own).
+        .env("SWEEP_TRAINING_NICE", "0")
         .stderr(Stdio::piped())
         .stdout(Stdio::null())
         .spawn()

@@ -41,6 +41,8 @@ pub fn test_settings(workers: usize) -> JobSettings {
         checkpoint_every: 10,
         checkpoints_kept: 3,
         max_attempts: 3,
+        // Parallel tests and builds share the cores: nice 19 would starve it.
+        training_nice: 0,
         ..JobSettings::default()
     }
 }
