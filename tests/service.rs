@@ -433,7 +433,10 @@ async fn training_threads_run_at_low_priority() {
         out
     }
     // The default of an `all` node (the tests' own settings train at 0).
-    let settings = sweep::service::JobSettings { training_nice: sweep::service::JobSettings::default().training_nice, ..common::test_settings(1) };
+    let settings = sweep::service::JobSettings {
+        training_nice: sweep::service::JobSettings::default().training_nice,
+        ..common::test_settings(1)
+    };
     let server = common::start_with("nice", settings).await;
     let spec = r#"{"map": "thesis-6x6", "runs": 1, "optimizer": {"max_updates": 100000}}"#;
     let (status, created) = post(&format!("{}/v1/experiments", server.http), spec).await;

@@ -5,8 +5,8 @@
 //! whatever the thread count.
 
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -362,7 +362,7 @@ mod tests {
             r#"{"map": "thesis-6x6", "agents": 2}"#,
             r#"{"map": "thesis-6x6"}"#,
             r#"{"map": "thesis-3x3", "agents": 2}"#,
-            r#"{"map": {"rows": ["#..", ".#."]}, "agents": 2}"#,
+            r##"{"map": {"rows": ["#..", ".#."]}, "agents": 2}"##,
         ] {
             let e = spec(json);
             let direct = compute_optima(&e.map(), e.agents == 2);
