@@ -9,6 +9,8 @@
 
 mod common;
 
+use common::post_ok as post;
+
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -31,18 +33,6 @@ fn spec(i: usize) -> String {
             "evaluation_episodes": 20, "optimizer": {{"max_updates": 100, "gradient_tolerance": 0}}, "policy_channel": "fleet"}}"#,
         seed = 100 + i
     )
-}
-
-async fn post(base: &str, path: &str, body: &str) -> Value {
-    let r = reqwest::Client::new()
-        .post(format!("{base}{path}"))
-        .header("content-type", "application/json")
-        .body(body.to_string())
-        .send()
-        .await
-        .unwrap();
-    assert!(r.status().is_success(), "{path}: {}", r.status());
-    r.json().await.unwrap()
 }
 
 async fn get(base: &str, path: &str) -> Value {

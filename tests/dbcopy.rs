@@ -6,6 +6,8 @@
 
 mod common;
 
+use common::post_ok as post;
+
 use std::process::Command;
 
 use common::{Backend, fresh_store, start_on, test_settings, watch_to_end};
@@ -15,18 +17,6 @@ use sweep::service::auth::Role;
 
 async fn get(base: &str, path: &str) -> Value {
     let r = reqwest::get(format!("{base}{path}")).await.unwrap();
-    assert!(r.status().is_success(), "{path}: {}", r.status());
-    r.json().await.unwrap()
-}
-
-async fn post(base: &str, path: &str, body: &str) -> Value {
-    let r = reqwest::Client::new()
-        .post(format!("{base}{path}"))
-        .header("content-type", "application/json")
-        .body(body.to_string())
-        .send()
-        .await
-        .unwrap();
     assert!(r.status().is_success(), "{path}: {}", r.status());
     r.json().await.unwrap()
 }

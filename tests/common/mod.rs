@@ -137,3 +137,16 @@ pub async fn watch_to_end(server: &TestServer, id: &str) -> pb::Experiment {
 
 pub const SMALL_SPEC: &str =
     r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 100, "optimizer": {"max_updates": 60}}"#;
+
+/// POSTs JSON to `base` + `path`, asserts a 2xx answer, returns its body.
+pub async fn post_ok(base: &str, path: &str, body: &str) -> serde_json::Value {
+    let r = reqwest::Client::new()
+        .post(format!("{base}{path}"))
+        .header("content-type", "application/json")
+        .body(body.to_string())
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success(), "{path}: {}", r.status());
+    r.json().await.unwrap()
+}
