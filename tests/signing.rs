@@ -92,7 +92,7 @@ async fn published_policies_verify_and_any_change_fails() {
         (p.signature.as_str(), p.key_id.as_str()),
         (doc["signature"].as_str().unwrap(), doc["key_id"].as_str().unwrap())
     );
-    verify(&sweep::service::grpc::policy_json(&p), &trusted).unwrap();
+    verify(&serde_json::to_value(sweep::service::resources::PolicyDocument::from(&p)).unwrap(), &trusted).unwrap();
     let listed = grpc.list_keys(pb::ListKeysRequest {}).await.unwrap().into_inner().keys;
     assert_eq!(listed[0].public_key, key_hex);
 

@@ -201,7 +201,9 @@ fn sorted_keys(v: &serde_json::Value) -> Vec<String> {
     keys
 }
 
-/// The JSON Schema in schema/ lists exactly the spec's fields.
+/// The JSON Schema in schema/ (generated from `ExperimentSpec`) lists every
+/// field a resolved experiment has, so that a resolved spec can be submitted
+/// again as it is.
 #[test]
 fn json_schema_matches_the_spec() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/experiment-spec.schema.json");
@@ -211,11 +213,12 @@ fn json_schema_matches_the_spec() {
         r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "optimizer": {"entropy": {"coefficient": 1}}}"#,
     )
     .unwrap();
-    assert_eq!(sorted_keys(&schema["properties"]), sorted_keys(&serde_json::to_value(&exp).unwrap()));
-    assert_eq!(
-        sorted_keys(&schema["properties"]["optimizer"]["properties"]),
-        sorted_keys(&serde_json::to_value(exp.optimizer).unwrap())
-    );
+    let spec_fields = sorted_keys(&schema["$defs"]["Submission"]["properties"]);
+    for field in sorted_keys(&serde_json::to_value(&exp).unwrap()) {
+        assert!(spec_fields.contains(&field), "{field} is not in the schema");
+    }
+    let optimizer_fields = sorted_keys(&schema["$defs"]["OptimizerSpec"]["properties"]);
+    assert_eq!(optimizer_fields, sorted_keys(&serde_json::to_value(exp.optimizer).unwrap()));
 }
 
 /// Generated maps and windows resolve, round-trip, and regenerate the same map.

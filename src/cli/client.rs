@@ -248,7 +248,7 @@ pub fn policy(target: &Target, channel: String, out: Option<PathBuf>, json: bool
         let mut c = policies(target).await?;
         let target = Some(pb::get_policy_request::Target::Channel(channel));
         let p = c.get_policy(pb::GetPolicyRequest { target, version: 0 }).await.map_err(status_error)?.into_inner();
-        let doc = crate::service::grpc::policy_json(&p);
+        let doc = crate::service::resources::PolicyDocument::from(&p);
         let text = serde_json::to_string_pretty(&doc)?;
         match out {
             Some(path) => {

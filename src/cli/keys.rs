@@ -91,7 +91,7 @@ pub fn verify(
                 .await
                 .map_err(super::client::status_error)?
                 .into_inner();
-            Ok::<_, anyhow::Error>(crate::service::grpc::policy_json(&p))
+            Ok::<_, anyhow::Error>(serde_json::to_value(crate::service::resources::PolicyDocument::from(&p))?)
         })?,
         _ => {
             return Err(fail(

@@ -290,6 +290,10 @@ enum Command {
         #[arg(long, env = "SWEEP_MAN_DIR")]
         dir: Option<PathBuf>,
     },
+    /// Print the REST API's OpenAPI 3.1 document (what `GET /openapi.json` serves).
+    Openapi,
+    /// Print the JSON Schema of an experiment submission (schema/experiment-spec.schema.json).
+    Schema,
     /// Run the thesis's experiments (Tables 5.1 and 5.2) beside its numbers.
     Reproduce {
         /// Fewer runs and updates (all 27 rows still present), about a minute.
@@ -376,6 +380,15 @@ fn run(cli: Cli) -> Result<()> {
             std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
             clap_mangen::generate_to(command(), &dir)
                 .with_context(|| format!("cannot write man pages into {}", dir.display()))
+        }
+        Command::Openapi => {
+            println!("{}", serde_json::to_string_pretty(&crate::service::http::openapi())?);
+            Ok(())
+        }
+        Command::Schema => {
+            let schema = crate::service::openapi::spec_json_schema(&crate::service::http::openapi());
+            println!("{}", serde_json::to_string_pretty(&schema)?);
+            Ok(())
         }
         Command::Optimal { map, agents, beta, json } => optimal_cmd(&map, agents, beta, json),
         Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),

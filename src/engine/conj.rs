@@ -27,7 +27,7 @@ use super::rng::Rng;
 use super::{EngineError, Interrupted, check_stop};
 
 /// How a run turns gradient estimates into policy updates.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// The thesis's: conjugate directions with a GSEARCH line search.
@@ -50,7 +50,7 @@ fn default_learning_rate() -> f64 {
 }
 
 /// Settings of the search (spec field `optimizer`).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct OptimizerSettings {
     #[serde(default)]
     pub method: Method,
@@ -80,7 +80,7 @@ pub struct OptimizerSettings {
 /// added to each estimate, c_t = coefficient * (1 - t / anneal_updates)
 /// falling to 0 (constant when `anneal_updates` is absent), so that the
 /// policy explores early and still ends near-deterministic.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EntropyBonus {
     pub coefficient: f64,
@@ -117,7 +117,7 @@ impl EntropyBonus {
 /// Thesis 5.2.1's third criterion, made precise: with m1 the mean of the
 /// per-update average reward over the previous `window` updates and m2 over
 /// the last `window`, stop once m2 - m1 < tolerance * |m1|.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RewardConvergence {
     pub window: usize,
@@ -125,7 +125,7 @@ pub struct RewardConvergence {
 }
 
 /// Why a run stopped.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum StopReason {
     GradientTolerance,
@@ -137,7 +137,7 @@ pub enum StopReason {
 }
 
 /// One point of a learning curve: what one policy update measured.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct CurvePoint {
     /// 1-based index of the policy update.
     pub update: u64,

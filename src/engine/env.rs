@@ -14,7 +14,7 @@ use super::sensor::{CLEAR_VALUE, TARGET_VALUE};
 pub const ACTIONS: [&str; 4] = ["up", "left", "down", "right"];
 
 /// Which rewards each agent learns from (thesis 4.5.2, 5.2).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum RewardScheme {
     /// Own rewards; the terminal reward goes to whoever searched last.
@@ -33,7 +33,7 @@ pub enum RewardScheme {
 }
 
 /// The four reward values (all spec fields).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct Rewards {
     /// Every move (replaced by `off_map` for a move off the grid).

@@ -15,15 +15,19 @@ pub const LOWER_BOUND_BUDGET: u64 = 1 << 30;
 pub const MAX_GENERATED_SIDE: usize = 32;
 
 /// Spec field `map: {"generate": {...}}`; every field but the size optional.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Bombarded {
     pub width: usize,
     pub height: usize,
     /// Blobs of targets; default one per 100 cells (at least 1).
+    #[schema(required = false)]
     pub blobs: usize,
     /// Largest blob radius in cells; default max(1, min(W, H) / 8).
+    #[schema(required = false)]
     pub blob_radius: usize,
+    /// Default 1.
+    #[schema(required = false)]
     pub seed: u64,
 }
 

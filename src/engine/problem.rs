@@ -8,7 +8,7 @@ use super::policy::Shape;
 use super::sensor::Sensor;
 
 /// How GPOMDP spends its T steps (thesis 5.1.1 and 5.1.2).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodeMode {
     /// Restart episodes until T steps are spent; z is reset at each episode end.
@@ -26,7 +26,7 @@ pub enum EpisodeMode {
 /// it is subtracted once per step: Delta = 1/T sum_t score_t (J(t+1) - b).
 /// A constant b leaves the estimate unbiased (E[score] = 0) and removes the
 /// large common offset that J carries, which is what lowers the variance.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Baseline {
     None,

@@ -16,7 +16,7 @@ pub const TARGET_VALUE: f64 = 1.0;
 pub const CLEAR_VALUE: f64 = 0.2;
 
 /// How an agent perceives the other agents (thesis 4.5.3).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ObserveOthers {
     /// Not at all (the thesis's "independent" agents).

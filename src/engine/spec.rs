@@ -45,11 +45,12 @@ fn err(field: &str, value: impl fmt::Display, rule: impl Into<String>) -> SpecEr
 }
 
 /// What a user writes. Every field but `map` is optional.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentSpec {
     pub name: Option<String>,
     /// A preset name (`"thesis-6x6"`) or `{"rows": ["#..", ...]}`.
+    #[schema(value_type = Option<MapSource>)]
     pub map: Option<Value>,
     pub agents: Option<usize>,
     pub reward: Option<RewardScheme>,
@@ -79,7 +80,7 @@ pub struct ExperimentSpec {
     pub max_wall_seconds: Option<f64>,
 }
 
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OptimizerSpec {
     /// `conjpomdp` (default, the thesis's), `adam` or `olpomdp`.
@@ -94,6 +95,7 @@ pub struct OptimizerSpec {
     pub line_search_tries: Option<u32>,
     /// `null` disables the test; absent takes the default (on for 2+ agents).
     #[serde(default, deserialize_with = "present")]
+    #[schema(value_type = Option<RewardConvergence>)]
     pub reward_convergence: Option<Option<RewardConvergence>>,
     /// Entropy bonus `{"coefficient": c, "anneal_updates": n}` (default none).
     pub entropy: Option<EntropyBonus>,
@@ -105,7 +107,7 @@ fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<Rewar
 }
 
 /// The map as stored in a resolved experiment.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(untagged)]
 pub enum MapSource {
     Preset(String),
@@ -120,7 +122,7 @@ pub enum MapSource {
 
 /// A validated experiment: every field concrete. Serialises to a spec that
 /// validates back to itself.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Experiment {
     pub name: Option<String>,

@@ -37,7 +37,7 @@ pub struct ActInput {
     pub last_move: Option<u32>,
 }
 
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, utoipa::ToSchema)]
 pub struct ActOutput {
     pub action: usize,
     pub action_name: &'static str,

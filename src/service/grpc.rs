@@ -111,21 +111,6 @@ pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
     }
 }
 
-/// The policy as JSON (REST `GET /v1/policies/{channel}`, `sweep policy`):
-/// every signed field, `spec_json` as the exact signed text, `spec` parsed.
-pub fn policy_json(p: &pb::Policy) -> serde_json::Value {
-    serde_json::json!({
-        "channel": p.channel, "version": p.version, "experiment_id": p.experiment_id, "run": p.run,
-        "sha256": p.sha256, "inputs": p.inputs, "hidden": p.hidden, "weights": p.weights,
-        "sensor_layers": p.sensor_layers, "sensor_window": p.sensor_window, "observe_last_move": p.observe_last_move, "observe_others": p.observe_others, "agents": p.agents,
-        "max_width": p.max_width, "max_height": p.max_height, "actions": p.actions,
-        "spec": serde_json::from_str::<serde_json::Value>(&p.spec_json).unwrap_or(serde_json::Value::Null),
-        "spec_json": p.spec_json,
-        "created_at": p.created_at,
-        "signature": p.signature, "key_id": p.key_id,
-    })
-}
-
 fn act_input(r: &pb::ActRequest) -> ActInput {
     ActInput {
         channel: r.channel.clone(),

@@ -1,71 +1,104 @@
 //! REST adapter under /v1 (mirrors the gRPC API), plus health, metrics and
 //! the OpenAPI document.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use axum::Router;
 use axum::body::{Body, to_bytes};
-use axum::extract::{Path, Query, Request, State};
+use axum::extract::{FromRequestParts, Path, Request, State};
+use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post, put};
+use axum::routing::get;
 use axum::{Extension, Json};
 use serde::Deserialize;
-use serde_json::{Value, json};
+use serde::de::DeserializeOwned;
+use serde_json::Value;
+use utoipa::IntoParams;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
+use super::act::ActOutput;
 use super::app::{ActInput, App, MAX_BODY_BYTES};
 use super::auth::Identity;
 use super::error::{Result, ServiceError};
+use super::resources::{
+    ActBody, Curves, ErrorBody, ExperimentPage, PolicyDocument, RunCurve, Submission, SweepSubmission,
+};
+use super::store::{ExperimentRow, State as State_, SweepRow};
 
 mod admin;
 
-const OPENAPI: &str = include_str!("openapi.json");
-
-pub fn router(app: Arc<App>) -> Router {
-    Router::new()
-        .route("/v1/experiments", post(create).get(list))
-        .route("/v1/experiments/{id}", get(get_one))
-        .route("/v1/experiments/{id}/cancel", post(cancel))
-        .route("/v1/experiments/{id}/retry", post(retry))
-        .route("/v1/experiments/{id}/curve", get(curve))
-        .route("/v1/experiments/{id}/evaluation", get(evaluation))
-        .route("/v1/experiments/{id}/replay", get(super::dashboard::replay))
-        .route("/v1/experiments/{id}/events", get(super::live::experiment_events))
-        .route("/v1/sweeps", post(create_sweep))
-        .route("/v1/sweeps/{id}", get(get_sweep))
-        .route("/sweeps/{id}", get(super::dashboard::sweep))
-        .route("/v1/policies/{channel}", get(policy))
-        .route("/v1/policies/{channel}/act", post(act))
-        .route("/v1/policies/{channel}/rule", put(admin::set_rule))
-        .route("/v1/policies/{channel}/pin", post(admin::pin))
-        .route("/v1/policies/{channel}/unpin", post(admin::unpin))
-        .route("/v1/channels", get(admin::channels))
-        .route("/v1/channels/{channel}", get(admin::channel))
-        .route("/v1/keys", get(admin::keys))
-        .route("/v1/audit", get(admin::audit))
-        .route("/channels", get(super::dashboard::channels))
-        .route("/channels/{channel}/pin", post(super::dashboard::pin))
-        .route("/channels/{channel}/unpin", post(super::dashboard::unpin))
-        .route("/channels/{channel}/rule", post(super::dashboard::set_rule))
-        .route("/", get(super::dashboard::list))
-        .route("/experiments/{id}", get(super::dashboard::experiment))
-        .route("/experiments/{id}/curve", get(super::dashboard::curve_fragment))
-        .route("/experiments/{id}/cancel", post(super::dashboard::cancel))
-        .route("/submit", get(super::dashboard::submit_form).post(super::dashboard::submit))
-        .route("/compare", get(super::dashboard::compare))
-        .route("/healthz", get(|| async { "ok" }))
-        .route("/readyz", get(ready))
-        .route("/metrics", get(metrics))
-        .route("/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }))
-        .route("/login", get(super::dashboard::login_page).post(super::dashboard::login))
-        .route("/logout", post(super::dashboard::logout))
+/// The API node's router and the OpenAPI document of what it serves. Every
+/// route is registered through `routes!`, i.e. with its handler's
+/// `#[utoipa::path]`: a route cannot be served undocumented.
+pub fn router_and_doc(app: Arc<App>) -> (Router, serde_json::Value) {
+    let (routes, doc) = api_routes().split_for_parts();
+    let doc = super::openapi::to_json(&super::openapi::finish(doc));
+    let text: Arc<str> = serde_json::to_string_pretty(&doc).unwrap_or_default().into();
+    let router = routes
+        .layer(Extension(OpenApiText(text)))
         // Bodies are read only once the caller is known (the later layer
         // runs first): an anonymous client cannot make the server buffer.
         .route_layer(axum::middleware::from_fn_with_state(app.net.limits, read_body_in_time))
         .route_layer(axum::middleware::from_fn_with_state(app.clone(), super::guard::auth_guard))
         .fallback(|| async { ServiceError::NotFound { what: "route", id: String::new() } })
-        .with_state(app)
+        .with_state(app);
+    (router, doc)
+}
+
+/// The OpenAPI document of an API node, without starting one.
+pub fn openapi() -> serde_json::Value {
+    super::openapi::to_json(&super::openapi::finish(api_routes().split_for_parts().1))
+}
+
+fn api_routes() -> OpenApiRouter<Arc<App>> {
+    use super::dashboard as d;
+    OpenApiRouter::<Arc<App>>::with_openapi(super::openapi::base())
+        .routes(routes!(create, list))
+        .routes(routes!(get_one))
+        .routes(routes!(cancel))
+        .routes(routes!(retry))
+        .routes(routes!(curve))
+        .routes(routes!(evaluation))
+        .routes(routes!(super::live::experiment_events))
+        .routes(routes!(create_sweep))
+        .routes(routes!(get_sweep))
+        .routes(routes!(policy))
+        .routes(routes!(act))
+        .routes(routes!(admin::set_rule))
+        .routes(routes!(admin::pin))
+        .routes(routes!(admin::unpin))
+        .routes(routes!(admin::channels))
+        .routes(routes!(admin::channel))
+        .routes(routes!(admin::keys))
+        .routes(routes!(admin::audit))
+        .routes(routes!(healthz))
+        .routes(routes!(ready))
+        .routes(routes!(metrics))
+        .routes(routes!(openapi_json))
+        .merge(d::routes())
+}
+
+pub fn router(app: Arc<App>) -> Router {
+    router_and_doc(app).0
+}
+
+#[derive(Clone)]
+struct OpenApiText(Arc<str>);
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "operations",
+    responses((status = 200, description = "The OpenAPI 3.1 document of this server", content_type = "application/json")))]
+async fn openapi_json(Extension(OpenApiText(text)): Extension<OpenApiText>) -> Response {
+    ([(header::CONTENT_TYPE, "application/json")], text.to_string()).into_response()
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", tag = "operations",
+    responses((status = 200, description = "`ok`", body = String, content_type = "text/plain")))]
+async fn healthz() -> &'static str {
+    "ok"
 }
 
 /// A worker node's HTTP port: liveness, readiness and metrics only, all
@@ -74,7 +107,7 @@ pub fn router(app: Arc<App>) -> Router {
 /// no credential has to cross a port the kubelet's plaintext probes reach.
 pub fn probe_router(app: Arc<App>) -> Router {
     Router::new()
-        .route("/healthz", get(|| async { "ok" }))
+        .route("/healthz", get(healthz))
         .route("/readyz", get(ready))
         .route("/metrics", get(metrics))
         .fallback(|| async {
@@ -115,6 +148,34 @@ async fn body_text(body: Body) -> Result<String> {
     String::from_utf8(bytes.to_vec()).map_err(|_| ServiceError::invalid("", "the body must be UTF-8 JSON"))
 }
 
+/// A serde error as bad input naming the field's path (`positions[0]`).
+fn field_error<E: std::fmt::Display>(e: serde_path_to_error::Error<E>) -> ServiceError {
+    let field = e.path().to_string();
+    let field = if field == "." { String::new() } else { field };
+    let message = if field.is_empty() { e.inner().to_string() } else { format!("{field}: {}", e.inner()) };
+    ServiceError::invalid(field, message)
+}
+
+/// The body as `T`, every error naming its field.
+async fn typed_body<T: DeserializeOwned>(req: Request) -> Result<T> {
+    let text = body_text(req.into_body()).await?;
+    serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(&text)).map_err(field_error)
+}
+
+/// Query parameters as `T`: like axum's `Query`, but a bad value is a 400
+/// in the JSON error form naming the parameter.
+pub struct Params<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for Params<T> {
+    type Rejection = ServiceError;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self> {
+        let query = parts.uri.query().unwrap_or("");
+        let de = serde_urlencoded::Deserializer::new(form_urlencoded::parse(query.as_bytes()));
+        serde_path_to_error::deserialize(de).map(Params).map_err(field_error)
+    }
+}
+
 /// The `Idempotency-Key` header, if any.
 fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>> {
     match headers.get("idempotency-key") {
@@ -131,6 +192,14 @@ fn created(is_new: bool) -> StatusCode {
     if is_new { StatusCode::CREATED } else { StatusCode::OK }
 }
 
+/// Submits an experiment: validated, committed, then answered.
+#[utoipa::path(post, path = "/v1/experiments", tag = "experiments", operation_id = "create_experiment",
+    request_body(content = Submission, description = "The experiment spec (docs/api.md), plus `policy_channel` and `priority`"),
+    params(("Idempotency-Key" = Option<String>, Header, description = "A retry with the same key and body returns the first answer")),
+    responses(
+        (status = 201, body = ExperimentRow, description = "Queued"),
+        (status = 200, body = ExperimentRow, description = "A retry: the first submission with this key"),
+        (status = 409, body = ErrorBody, description = "The key was used with another body")))]
 async fn create(
     State(app): State<Arc<App>>,
     Extension(identity): Extension<Identity>,
@@ -142,6 +211,14 @@ async fn create(
     Ok((created(is_new), Json(row)).into_response())
 }
 
+/// Submits a sweep: every child validated, all queued in one transaction.
+#[utoipa::path(post, path = "/v1/sweeps", tag = "experiments", operation_id = "create_sweep",
+    request_body(content = SweepSubmission, description = "A spec with a `sweep` field"),
+    params(("Idempotency-Key" = Option<String>, Header, description = "A retry with the same key and body returns the first answer")),
+    responses(
+        (status = 201, body = SweepRow, description = "Queued"),
+        (status = 200, body = SweepRow, description = "A retry: the first submission with this key"),
+        (status = 409, body = ErrorBody, description = "The key was used with another body")))]
 async fn create_sweep(
     State(app): State<Arc<App>>,
     Extension(identity): Extension<Identity>,
@@ -153,66 +230,98 @@ async fn create_sweep(
     Ok((created(is_new), Json(row)).into_response())
 }
 
-async fn get_sweep(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
-    Ok(Json(serde_json::to_value(app.store.get_sweep(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+/// A sweep and its experiments.
+#[utoipa::path(get, path = "/v1/sweeps/{id}", tag = "experiments", operation_id = "get_sweep",
+    params(("id" = String, Path)), responses((status = 200, body = SweepRow)))]
+async fn get_sweep(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<SweepRow>> {
+    Ok(Json(app.store.get_sweep(&id).await?))
 }
 
-fn param<'a>(q: &'a HashMap<String, String>, name: &str) -> &'a str {
-    q.get(name).map_or("", String::as_str)
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+struct ListQuery {
+    /// Only experiments in this state.
+    state: Option<State_>,
+    /// Rows per page: 0 or absent = 50; above 500 counts as 500.
+    page_size: Option<u32>,
+    /// `next_page_token` of the previous page.
+    page_token: Option<String>,
 }
 
-fn number(q: &HashMap<String, String>, name: &str) -> Result<u32> {
-    match param(q, name) {
-        "" => Ok(0),
-        v => v
-            .parse()
-            .map_err(|_| ServiceError::invalid(name, format!("{name}: must be a non-negative integer (got {v:?})"))),
-    }
+/// Experiments, newest first, paged.
+#[utoipa::path(get, path = "/v1/experiments", tag = "experiments", operation_id = "list_experiments",
+    params(ListQuery), responses((status = 200, body = ExperimentPage)))]
+async fn list(State(app): State<Arc<App>>, Params(q): Params<ListQuery>) -> Result<Json<ExperimentPage>> {
+    let state = q.state.map_or("", State_::as_str);
+    let (experiments, next_page_token) =
+        app.list(state, q.page_size.unwrap_or(0), q.page_token.as_deref().unwrap_or("")).await?;
+    Ok(Json(ExperimentPage { experiments, next_page_token }))
 }
 
-async fn list(State(app): State<Arc<App>>, Query(q): Query<HashMap<String, String>>) -> Result<Json<Value>> {
-    let (rows, next) = app.list(param(&q, "state"), number(&q, "page_size")?, param(&q, "page_token")).await?;
-    Ok(Json(json!({ "experiments": rows, "next_page_token": next })))
+/// One experiment.
+#[utoipa::path(get, path = "/v1/experiments/{id}", tag = "experiments", operation_id = "get_experiment",
+    params(("id" = String, Path)), responses((status = 200, body = ExperimentRow)))]
+async fn get_one(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<ExperimentRow>> {
+    Ok(Json(app.store.get_experiment(&id).await?))
 }
 
-async fn get_one(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
-    Ok(Json(serde_json::to_value(app.store.get_experiment(&id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
-}
-
+/// Cancels a queued or running experiment (its runs stop at their next check).
+#[utoipa::path(post, path = "/v1/experiments/{id}/cancel", tag = "experiments", operation_id = "cancel_experiment",
+    params(("id" = String, Path)),
+    responses((status = 200, body = ExperimentRow), (status = 409, body = ErrorBody, description = "Already finished")))]
 async fn cancel(
     State(app): State<Arc<App>>,
     Extension(identity): Extension<Identity>,
     Path(id): Path<String>,
-) -> Result<Json<Value>> {
-    Ok(Json(serde_json::to_value(app.cancel(&identity, &id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+) -> Result<Json<ExperimentRow>> {
+    Ok(Json(app.cancel(&identity, &id).await?))
 }
 
+/// Queues a failed or cancelled experiment's unfinished runs again.
+#[utoipa::path(post, path = "/v1/experiments/{id}/retry", tag = "experiments", operation_id = "retry_experiment",
+    params(("id" = String, Path)),
+    responses((status = 200, body = ExperimentRow), (status = 409, body = ErrorBody, description = "Not failed or cancelled")))]
 async fn retry(
     State(app): State<Arc<App>>,
     Extension(identity): Extension<Identity>,
     Path(id): Path<String>,
-) -> Result<Json<Value>> {
-    Ok(Json(serde_json::to_value(app.retry(&identity, &id).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+) -> Result<Json<ExperimentRow>> {
+    Ok(Json(app.retry(&identity, &id).await?))
 }
 
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+struct CurveQuery {
+    /// Points per run at most (buckets averaged); 0 = every point; default 1000.
+    max_points: Option<u32>,
+}
+
+/// The learning curve of every run.
+#[utoipa::path(get, path = "/v1/experiments/{id}/curve", tag = "experiments", operation_id = "get_learning_curve",
+    params(("id" = String, Path), CurveQuery), responses((status = 200, body = Curves)))]
 async fn curve(
     State(app): State<Arc<App>>,
     Path(id): Path<String>,
-    Query(q): Query<HashMap<String, String>>,
-) -> Result<Json<Value>> {
-    let max = match number(&q, "max_points")? {
-        0 => 1000,
-        n => n as usize,
-    };
+    Params(q): Params<CurveQuery>,
+) -> Result<Json<Curves>> {
+    let max = q.max_points.map_or(1000, |n| n as usize);
     let runs = app.store.curve(&id, max).await?;
-    let runs: Vec<Value> = runs.into_iter().map(|(run, points)| json!({ "run": run, "points": points })).collect();
-    Ok(Json(json!({ "id": id, "runs": runs })))
+    let runs = runs.into_iter().map(|(run, points)| RunCurve { run, points }).collect();
+    Ok(Json(Curves { id, runs }))
 }
 
+/// Evaluation statistics of the finished runs, with the exact optima.
+#[utoipa::path(get, path = "/v1/experiments/{id}/evaluation", tag = "experiments", operation_id = "get_evaluation",
+    params(("id" = String, Path)), responses((status = 200, body = Object)))]
 async fn evaluation(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
     Ok(Json(app.store.evaluation(&id).await?))
 }
 
+/// The policy a channel serves, with everything needed to run it on board.
+#[utoipa::path(get, path = "/v1/policies/{channel}", tag = "policies", operation_id = "get_policy",
+    params(("channel" = String, Path), ("If-None-Match" = Option<String>, Header, description = "An earlier `ETag`")),
+    responses((status = 200, body = PolicyDocument, headers(("ETag" = String))),
+        (status = 304, description = "Unchanged since the `ETag` given")))]
 async fn policy(State(app): State<Arc<App>>, Path(channel): Path<String>, headers: HeaderMap) -> Result<Response> {
     let p = app.policy(&channel, "", 0).await?;
     let etag = format!("\"{}-{}\"", p.row.version, &p.row.sha256[..16.min(p.row.sha256.len())]);
@@ -224,36 +333,15 @@ async fn policy(State(app): State<Arc<App>>, Path(channel): Path<String>, header
     if matches {
         return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response());
     }
-    let body = super::grpc::policy_json(&super::grpc::policy_pb(&p));
+    let body = PolicyDocument::from(&super::grpc::policy_pb(&p));
     Ok(([(header::ETAG, etag_value)], Json(body)).into_response())
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ActBody {
-    rows: Vec<String>,
-    /// Each agent's [x, y] (column, row).
-    positions: Vec<[usize; 2]>,
-    #[serde(default)]
-    agent: usize,
-    #[serde(default)]
-    greedy: bool,
-    #[serde(default)]
-    seed: u64,
-    #[serde(default)]
-    version: i64,
-    /// Previous move (0 up .. 3 right); absent or null at an episode's start.
-    #[serde(default)]
-    last_move: Option<u32>,
-}
-
-async fn act(State(app): State<Arc<App>>, Path(channel): Path<String>, req: Request) -> Result<Json<Value>> {
-    let text = body_text(req.into_body()).await?;
-    let de = &mut serde_json::Deserializer::from_str(&text);
-    let body: ActBody = serde_path_to_error::deserialize(de).map_err(|e| {
-        let field = e.path().to_string();
-        ServiceError::invalid(if field == "." { String::new() } else { field }, e.inner().to_string())
-    })?;
+/// One action of the channel's policy for one agent in one situation.
+#[utoipa::path(post, path = "/v1/policies/{channel}/act", tag = "policies", operation_id = "act",
+    params(("channel" = String, Path)), request_body = ActBody, responses((status = 200, body = ActOutput)))]
+async fn act(State(app): State<Arc<App>>, Path(channel): Path<String>, req: Request) -> Result<Json<ActOutput>> {
+    let body: ActBody = typed_body(req).await?;
     let input = ActInput {
         channel,
         version: body.version,
@@ -264,11 +352,13 @@ async fn act(State(app): State<Arc<App>>, Path(channel): Path<String>, req: Requ
         seed: body.seed,
         last_move: body.last_move,
     };
-    Ok(Json(serde_json::to_value(app.act(&input).await?).map_err(|e| ServiceError::Internal(e.into()))?))
+    Ok(Json(app.act(&input).await?))
 }
 
 /// Ready when not shutting down and the database takes a real write (a
 /// probe, at most once a second).
+#[utoipa::path(get, path = "/readyz", tag = "operations",
+    responses((status = 200, description = "`ready`", body = String, content_type = "text/plain")))]
 async fn ready(State(app): State<Arc<App>>) -> Result<&'static str> {
     if app.shutting_down.load(std::sync::atomic::Ordering::Relaxed) {
         return Err(ServiceError::Unavailable);
@@ -279,6 +369,9 @@ async fn ready(State(app): State<Arc<App>>) -> Result<&'static str> {
     Ok("ready")
 }
 
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", tag = "operations",
+    responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain")))]
 async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
     let states = app.store.counts_by_state().await?;
     let states: Vec<(&str, i64)> = states.iter().map(|(s, n)| (s.as_str(), *n)).collect();

@@ -29,6 +29,11 @@ fn event(row: &ExperimentRow) -> Result<Event> {
     Ok(Event::default().event("experiment").data(data))
 }
 
+/// Server-sent events: the experiment now and after every change, until it ends.
+#[utoipa::path(get, path = "/v1/experiments/{id}/events", tag = "experiments", operation_id = "watch_experiment",
+    params(("id" = String, Path)),
+    responses((status = 200, description = "`event: experiment` with the experiment as `data`, at each change",
+        content_type = "text/event-stream", body = crate::service::resources::ExperimentEvent)))]
 pub async fn experiment_events(
     State(app): State<Arc<App>>,
     axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,

@@ -20,6 +20,8 @@ pub mod guard;
 pub mod http;
 pub mod live;
 pub mod metrics;
+pub mod openapi;
+pub mod resources;
 pub mod store;
 pub mod tls;
 pub mod worker;

@@ -95,6 +95,7 @@ async fn render(app: &App, identity: &Identity, error: Option<&str>) -> Result<H
 }
 
 /// `GET /channels`.
+#[utoipa::path(get, path = "/channels", tag = "dashboard", operation_id = "page_channels", responses((status = 200, description = "An HTML page", content_type = "text/html", body = String)))]
 pub async fn channels(
     AxState(app): AxState<Arc<App>>,
     Extension(identity): Extension<Identity>,
@@ -117,6 +118,7 @@ async fn after(app: &App, identity: &Identity, result: Result<()>) -> Response {
 }
 
 /// `POST /channels/{channel}/pin` (form field `version`).
+#[utoipa::path(post, path = "/channels/{channel}/pin", tag = "dashboard", operation_id = "form_pin", params(("channel" = String, Path)), request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "Back to the page, with the outcome")))]
 pub async fn pin(
     AxState(app): AxState<Arc<App>>,
     Extension(identity): Extension<Identity>,
@@ -135,6 +137,7 @@ pub async fn pin(
 }
 
 /// `POST /channels/{channel}/unpin`.
+#[utoipa::path(post, path = "/channels/{channel}/unpin", tag = "dashboard", operation_id = "form_unpin", params(("channel" = String, Path)), request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "Back to the page, with the outcome")))]
 pub async fn unpin(
     AxState(app): AxState<Arc<App>>,
     Extension(identity): Extension<Identity>,
@@ -145,6 +148,7 @@ pub async fn unpin(
 }
 
 /// `POST /channels/{channel}/rule` (form field `rule`).
+#[utoipa::path(post, path = "/channels/{channel}/rule", tag = "dashboard", operation_id = "form_set_rule", params(("channel" = String, Path)), request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "Back to the page, with the outcome")))]
 pub async fn set_rule(
     AxState(app): AxState<Arc<App>>,
     Extension(identity): Extension<Identity>,

@@ -16,6 +16,7 @@ use crate::service::error::{Result, ServiceError};
 const MAX_CURVES: usize = 12;
 
 /// `/compare?ids=a,b,...`: a Table 5.2-like comparison and overlaid curves.
+#[utoipa::path(get, path = "/compare", tag = "dashboard", operation_id = "page_compare", params(("ids" = Option<String>, Query, description = "Comma-separated experiment ids (or repeated `id`)")), responses((status = 200, description = "An HTML page", content_type = "text/html", body = String)))]
 pub async fn compare(
     AxState(app): AxState<Arc<App>>,
     axum::extract::RawQuery(raw): axum::extract::RawQuery,
@@ -39,6 +40,7 @@ pub async fn compare(
 }
 
 /// `/sweeps/{id}`: a sweep's children side by side.
+#[utoipa::path(get, path = "/sweeps/{id}", tag = "dashboard", operation_id = "page_sweep", params(("id" = String, Path)), responses((status = 200, description = "An HTML page", content_type = "text/html", body = String)))]
 pub async fn sweep(
     AxState(app): AxState<Arc<App>>,
     axum::extract::Path(id): axum::extract::Path<String>,

@@ -26,6 +26,7 @@ async fn curve_html(app: &App, r: &ExperimentRow, exp: &Experiment) -> Result<St
 }
 
 /// `GET /experiments/{id}/curve`: the curve alone, for the live page.
+#[utoipa::path(get, path = "/experiments/{id}/curve", tag = "dashboard", operation_id = "fragment_curve", params(("id" = String, Path)), responses((status = 200, description = "An HTML fragment: the curve", content_type = "text/html", body = String)))]
 pub async fn curve_fragment(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> Result<Html<String>> {
     let r = app.store.get_experiment(&id).await?;
     let exp = parse_spec(&r)?;
@@ -134,6 +135,7 @@ async fn storage_tables(b: &mut String, app: &App, r: &ExperimentRow) -> Result<
 }
 
 /// `/experiments/{id}`.
+#[utoipa::path(get, path = "/experiments/{id}", tag = "dashboard", operation_id = "page_experiment", params(("id" = String, Path)), responses((status = 200, description = "An HTML page", content_type = "text/html", body = String)))]
 pub async fn experiment(
     AxState(app): AxState<Arc<App>>,
     axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,
@@ -191,6 +193,7 @@ pub async fn experiment(
 }
 
 /// The cancel button (a form, so it works without JavaScript).
+#[utoipa::path(post, path = "/experiments/{id}/cancel", tag = "dashboard", operation_id = "form_cancel", params(("id" = String, Path)), request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "Back to the page, with the outcome")))]
 pub async fn cancel(
     AxState(app): AxState<Arc<App>>,
     axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,

@@ -43,11 +43,13 @@ fn login_html(next: &str, error: Option<&str>) -> Html<String> {
 }
 
 /// `GET /login`.
+#[utoipa::path(get, path = "/login", tag = "dashboard", operation_id = "page_login", params(("next" = Option<String>, Query, description = "Where to go once signed in (a path of this server)")), responses((status = 200, description = "An HTML page", content_type = "text/html", body = String)))]
 pub async fn login_page(Query(q): Query<HashMap<String, String>>) -> Html<String> {
     login_html(&safe_next(q.get("next")), None)
 }
 
 /// `POST /login`: checks the token, sets the session cookie, goes on.
+#[utoipa::path(post, path = "/login", tag = "dashboard", operation_id = "form_login", request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "Signed in: a session cookie, on to `next`"), (status = 401, description = "The form again", content_type = "text/html", body = String)))]
 pub async fn login(AxState(app): AxState<Arc<App>>, axum::Form(form): axum::Form<HashMap<String, String>>) -> Response {
     let next = safe_next(form.get("next"));
     let token = form.get("token").map(|t| t.trim()).unwrap_or_default();
@@ -69,6 +71,7 @@ pub async fn login(AxState(app): AxState<Arc<App>>, axum::Form(form): axum::Form
 }
 
 /// `POST /logout`: forgets the session cookie.
+#[utoipa::path(post, path = "/logout", tag = "dashboard", operation_id = "form_logout", responses((status = 303, description = "Signed out, to the login page")))]
 pub async fn logout() -> Response {
     let mut response = Redirect::to("/login").into_response();
     let cookie = format!("{SESSION_COOKIE}=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0");

@@ -29,6 +29,27 @@ use super::app::App;
 use super::error::Result;
 use super::store::State;
 
+/// The dashboard's routes (and the replay's JSON, which its page plays),
+/// each with its handler's documentation.
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<Arc<App>> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(list))
+        .routes(routes!(experiment::experiment))
+        .routes(routes!(experiment::curve_fragment))
+        .routes(routes!(experiment::cancel))
+        .routes(routes!(compare::compare))
+        .routes(routes!(compare::sweep))
+        .routes(routes!(channels::channels))
+        .routes(routes!(channels::pin))
+        .routes(routes!(channels::unpin))
+        .routes(routes!(channels::set_rule))
+        .routes(routes!(submit::submit_form, submit::submit))
+        .routes(routes!(login::login_page, login::login))
+        .routes(routes!(login::logout))
+        .routes(routes!(replay::replay))
+}
+
 /// The hidden field every form that changes something carries: the
 /// caller's CSRF token (`guard::auth_guard` checks it).
 pub fn csrf_field(app: &App, identity: &crate::service::auth::Identity) -> String {
@@ -105,6 +126,7 @@ fn age(created: &str) -> String {
 
 /// `/`: every experiment, newest first, filtered by state, paged by key
 /// (the `experiments_by_state` index), 50 to a page.
+#[utoipa::path(get, path = "/", tag = "dashboard", operation_id = "page_experiments", params(("state" = Option<String>, Query), ("page_token" = Option<String>, Query)), responses((status = 200, description = "An HTML page", content_type = "text/html", body = String)))]
 pub async fn list(
     AxState(app): AxState<Arc<App>>,
     Query(q): Query<std::collections::HashMap<String, String>>,

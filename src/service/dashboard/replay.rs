@@ -3,32 +3,41 @@
 
 use std::sync::Arc;
 
-use axum::extract::{Path, Query, State as AxState};
-use serde_json::Value;
+use axum::extract::{Path, State as AxState};
 
 use crate::service::app::App;
 use crate::service::error::{Result, ServiceError};
+use crate::service::http::Params;
+use crate::service::resources::Replay;
 
 /// `GET /v1/experiments/{id}/replay?starts=x,y;x,y&greedy=true&seed=N`: one
 /// episode of the experiment's published policy, for the replay player.
 /// Without `starts`, start cells are drawn from `seed`.
+#[derive(serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ReplayQuery {
+    /// Start cells `x,y;x,y`, one per agent; default drawn from `seed`.
+    starts: Option<String>,
+    /// The most probable actions instead of samples (default false).
+    greedy: Option<bool>,
+    /// Seed of the start cells and the samples (default 0).
+    seed: Option<u64>,
+}
+
+#[utoipa::path(get, path = "/v1/experiments/{id}/replay", tag = "experiments", operation_id = "get_replay",
+    params(("id" = String, Path), ReplayQuery), responses((status = 200, body = Replay)))]
 pub async fn replay(
     AxState(app): AxState<Arc<App>>,
     Path(id): Path<String>,
-    Query(q): Query<std::collections::HashMap<String, String>>,
-) -> Result<axum::Json<Value>> {
+    Params(q): Params<ReplayQuery>,
+) -> Result<axum::Json<Replay>> {
     let policy = app.policy("", &id, 0).await?;
     let exp = policy.row.experiment.clone();
     let map = exp.map();
-    let seed: u64 = match q.get("seed").map(String::as_str) {
-        None | Some("") => 0,
-        Some(s) => s
-            .parse()
-            .map_err(|_| ServiceError::invalid("seed", format!("seed: must be a non-negative integer (got {s:?})")))?,
-    };
-    let greedy = q.get("greedy").is_some_and(|g| g == "true" || g == "1");
+    let seed = q.seed.unwrap_or(0);
+    let greedy = q.greedy.unwrap_or(false);
     let mut rng = crate::engine::rng::Rng::new(seed, 4);
-    let starts: Vec<usize> = match q.get("starts").map(String::as_str) {
+    let starts: Vec<usize> = match q.starts.as_deref() {
         None | Some("") => (0..exp.agents).map(|_| rng.below(map.cells() as u32) as usize).collect(),
         Some(text) => {
             let mut cells = Vec::new();
@@ -68,10 +77,14 @@ pub async fn replay(
     .map_err(|e| ServiceError::Internal(e.into()))?;
     let w = map.width();
     let path: Vec<Vec<[usize; 2]>> = steps.iter().map(|step| step.iter().map(|&c| [c % w, c / w]).collect()).collect();
-    Ok(axum::Json(serde_json::json!({
-        "rows": map.rows(), "width": w, "height": map.height(), "greedy": greedy,
-        "version": policy.row.version, "steps": path,
-    })))
+    Ok(axum::Json(Replay {
+        rows: map.rows(),
+        width: w,
+        height: map.height(),
+        greedy,
+        version: policy.row.version,
+        steps: path,
+    }))
 }
 
 /// The replay player: plain JavaScript in the page, no external files;

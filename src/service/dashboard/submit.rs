@@ -150,6 +150,7 @@ fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>, csr
 }
 
 /// `GET /submit`.
+#[utoipa::path(get, path = "/submit", tag = "dashboard", operation_id = "page_submit", responses((status = 200, description = "An HTML page", content_type = "text/html", body = String)))]
 pub async fn submit_form(
     AxState(app): AxState<Arc<App>>,
     axum::Extension(identity): axum::Extension<Identity>,
@@ -159,6 +160,7 @@ pub async fn submit_form(
 
 /// `POST /submit`: a `spec` (JSON) or the fields. On success to the new
 /// experiment's page; on a bad spec the form again with the error (400).
+#[utoipa::path(post, path = "/submit", tag = "dashboard", operation_id = "form_submit", request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "To the new experiment"), (status = 200, description = "The form again, with the error", content_type = "text/html", body = String)))]
 pub async fn submit(
     AxState(app): AxState<Arc<App>>,
     axum::Extension(identity): axum::Extension<Identity>,

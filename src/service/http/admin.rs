@@ -1,108 +1,95 @@
 //! REST routes of channel administration (rules, pins, the audit trail) and
 //! the signing keys.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
+use axum::extract::{Path, Request, State};
 use axum::{Extension, Json};
+use serde::Deserialize;
+use utoipa::IntoParams;
 
-use crate::service::auth::Identity;
-use axum::extract::{Path, Query, Request, State};
-use serde_json::{Map, Value, json};
-
-use super::{body_text, number, param};
+use super::{Params, typed_body};
 use crate::service::app::App;
-use crate::service::error::{Result, ServiceError};
+use crate::service::auth::Identity;
+use crate::service::error::Result;
+use crate::service::resources::{AuditPage, ChannelList, KeyList, PinBody, RuleBody};
+use crate::service::store::ChannelRow;
 
-fn to_json(v: impl serde::Serialize) -> Result<Json<Value>> {
-    Ok(Json(serde_json::to_value(v).map_err(|e| ServiceError::Internal(e.into()))?))
+/// The signing keys' public halves (to verify a policy's signature).
+#[utoipa::path(get, path = "/v1/keys", tag = "policies", operation_id = "list_keys",
+    responses((status = 200, body = KeyList)))]
+pub async fn keys(State(app): State<Arc<App>>) -> Result<Json<KeyList>> {
+    Ok(Json(KeyList { keys: app.keys().await? }))
 }
 
-/// The body as a JSON object with exactly the fields `allowed`.
-async fn object(req: Request, allowed: &[&str], example: &str) -> Result<Map<String, Value>> {
-    let text = body_text(req.into_body()).await?;
-    let doc: Value = serde_json::from_str(&text)
-        .map_err(|e| ServiceError::invalid("", format!("the body is not valid JSON: {e} (expected {example})")))?;
-    let Value::Object(obj) = doc else {
-        return Err(ServiceError::invalid("", format!("the body must be a JSON object such as {example}")));
-    };
-    if let Some(unknown) = obj.keys().find(|k| !allowed.contains(&k.as_str())) {
-        return Err(ServiceError::invalid(
-            unknown.clone(),
-            format!("{unknown}: unknown field, expected {}", allowed.join(", ")),
-        ));
-    }
-    Ok(obj)
+/// Every policy channel.
+#[utoipa::path(get, path = "/v1/channels", tag = "policies", operation_id = "list_channels",
+    responses((status = 200, body = ChannelList)))]
+pub async fn channels(State(app): State<Arc<App>>) -> Result<Json<ChannelList>> {
+    Ok(Json(ChannelList { channels: app.store.channels().await? }))
 }
 
-/// `GET /v1/keys`.
-pub async fn keys(State(app): State<Arc<App>>) -> Result<Json<Value>> {
-    Ok(Json(json!({ "keys": app.keys().await? })))
+/// One channel: its rule, pin and the version it serves.
+#[utoipa::path(get, path = "/v1/channels/{channel}", tag = "policies", operation_id = "get_channel",
+    params(("channel" = String, Path)), responses((status = 200, body = ChannelRow)))]
+pub async fn channel(State(app): State<Arc<App>>, Path(channel): Path<String>) -> Result<Json<ChannelRow>> {
+    Ok(Json(app.channel_info(&channel).await?))
 }
 
-/// `GET /v1/channels`.
-pub async fn channels(State(app): State<Arc<App>>) -> Result<Json<Value>> {
-    Ok(Json(json!({ "channels": app.store.channels().await? })))
-}
-
-/// `GET /v1/channels/{channel}`.
-pub async fn channel(State(app): State<Arc<App>>, Path(channel): Path<String>) -> Result<Json<Value>> {
-    to_json(app.channel_info(&channel).await?)
-}
-
-/// `PUT /v1/policies/{channel}/rule` with `{"rule": "always" | "if_better"}`.
+/// Sets how the channel takes new versions.
+#[utoipa::path(put, path = "/v1/policies/{channel}/rule", tag = "policies", operation_id = "set_publish_rule",
+    params(("channel" = String, Path)), request_body = RuleBody, responses((status = 200, body = ChannelRow)))]
 pub async fn set_rule(
     State(app): State<Arc<App>>,
     Extension(identity): Extension<Identity>,
     Path(channel): Path<String>,
     req: Request,
-) -> Result<Json<Value>> {
-    let body = object(req, &["rule"], r#"{"rule": "if_better"}"#).await?;
-    let rule = match body.get("rule") {
-        Some(Value::String(s)) => s.clone(),
-        Some(other) => {
-            return Err(ServiceError::invalid(
-                "rule",
-                format!("rule: must be \"always\" or \"if_better\" (got {other})"),
-            ));
-        }
-        None => return Err(ServiceError::invalid("rule", "rule: is required: \"always\" or \"if_better\"")),
-    };
-    to_json(app.set_rule(&identity.actor(), &channel, &rule).await?)
+) -> Result<Json<ChannelRow>> {
+    let body: RuleBody = typed_body(req).await?;
+    Ok(Json(app.set_rule(&identity.actor(), &channel, body.rule.as_str()).await?))
 }
 
-/// `POST /v1/policies/{channel}/pin` with `{"version": N}`.
+/// Pins the channel to one of its versions (robots get it until unpinned).
+#[utoipa::path(post, path = "/v1/policies/{channel}/pin", tag = "policies", operation_id = "pin_policy",
+    params(("channel" = String, Path)), request_body = PinBody, responses((status = 200, body = ChannelRow)))]
 pub async fn pin(
     State(app): State<Arc<App>>,
     Extension(identity): Extension<Identity>,
     Path(channel): Path<String>,
     req: Request,
-) -> Result<Json<Value>> {
-    let body = object(req, &["version"], r#"{"version": 3}"#).await?;
-    let version = match body.get("version") {
-        Some(Value::Number(n)) if n.as_i64().is_some() => n.as_i64().unwrap_or(0),
-        Some(other) => {
-            return Err(ServiceError::invalid(
-                "version",
-                format!("version: must be a published version number, 1 or more (got {other})"),
-            ));
-        }
-        None => return Err(ServiceError::invalid("version", "version: is required, e.g. {\"version\": 3}")),
-    };
-    to_json(app.pin(&identity.actor(), &channel, version).await?)
+) -> Result<Json<ChannelRow>> {
+    let body: PinBody = typed_body(req).await?;
+    Ok(Json(app.pin(&identity.actor(), &channel, body.version).await?))
 }
 
-/// `POST /v1/policies/{channel}/unpin`.
+/// Removes the pin: the channel serves its current version again.
+#[utoipa::path(post, path = "/v1/policies/{channel}/unpin", tag = "policies", operation_id = "unpin_policy",
+    params(("channel" = String, Path)), responses((status = 200, body = ChannelRow)))]
 pub async fn unpin(
     State(app): State<Arc<App>>,
     Extension(identity): Extension<Identity>,
     Path(channel): Path<String>,
-) -> Result<Json<Value>> {
-    to_json(app.unpin(&identity.actor(), &channel).await?)
+) -> Result<Json<ChannelRow>> {
+    Ok(Json(app.unpin(&identity.actor(), &channel).await?))
 }
 
-/// `GET /v1/audit?channel=&page_size=&page_token=`.
-pub async fn audit(State(app): State<Arc<App>>, Query(q): Query<HashMap<String, String>>) -> Result<Json<Value>> {
-    let (rows, next) = app.audit(param(&q, "channel"), number(&q, "page_size")?, param(&q, "page_token")).await?;
-    Ok(Json(json!({ "entries": rows, "next_page_token": next })))
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct AuditQuery {
+    /// Only this channel's entries.
+    channel: Option<String>,
+    /// Rows per page: 0 or absent = 100; above 1000 counts as 1000.
+    page_size: Option<u32>,
+    /// `next_page_token` of the previous page.
+    page_token: Option<String>,
+}
+
+/// Who changed what, newest first.
+#[utoipa::path(get, path = "/v1/audit", tag = "policies", operation_id = "list_audit",
+    params(AuditQuery), responses((status = 200, body = AuditPage)))]
+pub async fn audit(State(app): State<Arc<App>>, Params(q): Params<AuditQuery>) -> Result<Json<AuditPage>> {
+    let (entries, next_page_token) = app
+        .audit(q.channel.as_deref().unwrap_or(""), q.page_size.unwrap_or(0), q.page_token.as_deref().unwrap_or(""))
+        .await?;
+    Ok(Json(AuditPage { entries, next_page_token }))
 }

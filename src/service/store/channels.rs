@@ -19,7 +19,7 @@ use crate::service::clock::now_rfc3339;
 use crate::service::error::{Result, ServiceError};
 
 /// How a channel takes new versions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Rule {
     /// Every new version becomes current.
@@ -42,7 +42,7 @@ impl Rule {
 }
 
 /// A channel and what it serves.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct ChannelRow {
     pub channel: String,
     pub rule: Rule,
@@ -57,13 +57,14 @@ pub struct ChannelRow {
 }
 
 /// One audit row.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct AuditEntry {
     pub id: i64,
     pub at: String,
     pub actor: String,
     pub action: String,
     pub channel: Option<String>,
+    #[schema(value_type = Object)]
     pub details: Value,
 }
 

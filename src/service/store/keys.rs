@@ -13,7 +13,7 @@ use crate::service::clock::now_rfc3339;
 use crate::service::error::Result;
 
 /// A signing key's public half, as served by `GET /v1/keys` and `ListKeys`.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct KeyInfo {
     pub key_id: String,
     /// The 32-byte Ed25519 public key, 64 hex digits.

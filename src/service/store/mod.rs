@@ -45,7 +45,7 @@ use crate::engine::conj::CurvePoint;
 use crate::engine::spec::Experiment;
 
 /// Lifecycle of experiments and of runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum State {
     Queued,
@@ -78,7 +78,7 @@ impl State {
 }
 
 /// An experiment as stored.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct ExperimentRow {
     pub id: String,
     #[serde(skip)]
@@ -97,7 +97,10 @@ pub struct ExperimentRow {
     pub error: Option<String>,
     pub created_at: String,
     pub updated_at: String,
+    #[schema(value_type = crate::engine::spec::Experiment)]
     pub spec: serde_json::Value,
+    /// Evaluation statistics and optima once runs have finished.
+    #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
     /// The sweep this experiment is a child of.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -105,17 +108,19 @@ pub struct ExperimentRow {
 }
 
 /// A sweep and its children.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct SweepRow {
     pub id: String,
     pub name: Option<String>,
+    /// The sweep document as submitted.
+    #[schema(value_type = Object)]
     pub spec: serde_json::Value,
     pub created_at: String,
     pub experiments: Vec<ExperimentRow>,
 }
 
 /// One stored checkpoint (without its bytes).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct CheckpointInfo {
     pub run_index: i64,
     pub updates: i64,
@@ -125,7 +130,7 @@ pub struct CheckpointInfo {
 }
 
 /// One published version of a policy channel (without its parameters).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct PolicyVersion {
     pub version: i64,
     pub experiment_id: String,
