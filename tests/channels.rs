@@ -233,12 +233,19 @@ async fn bad_channel_requests_name_the_field() {
     use reqwest::Method;
     for (method, path, body, code, field, needle) in [
         (Method::PUT, "/v1/policies/ok/rule", r#"{"rule": "sometimes"}"#, 400, "rule", "\"always\" or \"if_better\""),
-        (Method::PUT, "/v1/policies/ok/rule", r#"{"rule": 1}"#, 400, "rule", "got 1"),
+        (Method::PUT, "/v1/policies/ok/rule", r#"{"rule": 1}"#, 400, "rule", "must be a string (got integer 1)"),
         (Method::PUT, "/v1/policies/ok/rule", r#"{}"#, 400, "rule", "required"),
         (Method::PUT, "/v1/policies/ok/rule", r#"{"rule": "always", "x": 1}"#, 400, "x", "unknown field"),
         (Method::PUT, "/v1/policies/ok/rule", r#"{"rule""#, 400, "", "not valid JSON"),
         (Method::PUT, "/v1/policies/latest/rule", r#"{"rule": "always"}"#, 400, "channel", "not \"latest\""),
-        (Method::POST, "/v1/policies/ok/pin", r#"{"version": "one"}"#, 400, "version", "version number"),
+        (
+            Method::POST,
+            "/v1/policies/ok/pin",
+            r#"{"version": "one"}"#,
+            400,
+            "version",
+            "version: must be i64 (got string \"one\")",
+        ),
         (Method::POST, "/v1/policies/ok/pin", r#"{"version": 0}"#, 400, "version", "1 or more"),
         (Method::POST, "/v1/policies/ok/pin", r#"{"version": 9}"#, 400, "version", "has no version 9"),
         (Method::POST, "/v1/policies/nobody/pin", r#"{"version": 1}"#, 404, "", "not found"),

@@ -148,18 +148,40 @@ async fn body_text(body: Body) -> Result<String> {
     String::from_utf8(bytes.to_vec()).map_err(|_| ServiceError::invalid("", "the body must be UTF-8 JSON"))
 }
 
-/// A serde error as bad input naming the field's path (`positions[0]`).
+/// A serde error as bad input naming the field's path (`positions[0]`),
+/// in the form of the spec's errors: `field: must be X (got Y)`.
 fn field_error<E: std::fmt::Display>(e: serde_path_to_error::Error<E>) -> ServiceError {
-    let field = e.path().to_string();
-    let field = if field == "." { String::new() } else { field };
-    let message = if field.is_empty() { e.inner().to_string() } else { format!("{field}: {}", e.inner()) };
+    let path = e.path().to_string();
+    let mut field = if path == "." { String::new() } else { path };
+    let mut text = e.inner().to_string();
+    if let Some(at) = text.rfind(" at line ") {
+        text.truncate(at);
+    }
+    let quoted = |t: &str| t.replace('`', "\"");
+    let rule = if let Some(name) = text.strip_prefix("missing field `").and_then(|t| t.strip_suffix('`')) {
+        field = if field.is_empty() { name.to_string() } else { format!("{field}.{name}") };
+        "is required".to_string()
+    } else if let Some((got, want)) = text.strip_prefix("invalid type: ").and_then(|t| t.split_once(", expected ")) {
+        format!("must be {} (got {})", quoted(want), got.replace('`', ""))
+    } else if let Some((got, want)) = text.strip_prefix("unknown variant ").and_then(|t| t.split_once(", expected ")) {
+        format!("must be {} (got {})", quoted(want), quoted(got))
+    } else {
+        quoted(&text)
+    };
+    let message = if field.is_empty() { rule } else { format!("{field}: {rule}") };
     ServiceError::invalid(field, message)
 }
 
 /// The body as `T`, every error naming its field.
 async fn typed_body<T: DeserializeOwned>(req: Request) -> Result<T> {
     let text = body_text(req.into_body()).await?;
-    serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(&text)).map_err(field_error)
+    serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(&text)).map_err(|e| {
+        if e.inner().is_syntax() || e.inner().is_eof() {
+            ServiceError::invalid("", format!("the body is not valid JSON: {}", e.inner()))
+        } else {
+            field_error(e)
+        }
+    })
 }
 
 /// Query parameters as `T`: like axum's `Query`, but a bad value is a 400

@@ -182,7 +182,9 @@ pub struct AuditPage {
 #[derive(Clone, Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RuleBody {
-    pub rule: super::store::Rule,
+    /// Checked by the handler, so that a bad value gets the rule's own message.
+    #[schema(value_type = super::store::Rule)]
+    pub rule: String,
 }
 
 /// The body of `POST /v1/policies/{channel}/pin`.

@@ -46,7 +46,7 @@ pub async fn set_rule(
     req: Request,
 ) -> Result<Json<ChannelRow>> {
     let body: RuleBody = typed_body(req).await?;
-    Ok(Json(app.set_rule(&identity.actor(), &channel, body.rule.as_str()).await?))
+    Ok(Json(app.set_rule(&identity.actor(), &channel, &body.rule).await?))
 }
 
 /// Pins the channel to one of its versions (robots get it until unpinned).
