@@ -376,12 +376,15 @@ async fn the_robot_example_uses_its_token_and_refuses_an_untrusted_signature() {
 fn robot_example() -> std::path::PathBuf {
     let bin_dir = std::path::Path::new(env!("CARGO_BIN_EXE_sweep")).parent().unwrap().to_path_buf();
     // Without the variables cargo sets for a test process: build scripts
-    // that watch them (ring's watches CARGO_MANIFEST_DIR) would otherwise
-    // see a change and rebuild half the dependency tree, twice per run.
+    // that watch them (ring's watches CARGO_MANIFEST_DIR, CARGO_PKG_* and
+    // OUT_DIR) would otherwise see a change and rebuild half the dependency
+    // tree, twice per run.
     let mut build = std::process::Command::new(env!("CARGO"));
     for (name, _) in std::env::vars_os() {
         let name = name.to_string_lossy().into_owned();
-        if name.starts_with("CARGO_") && !matches!(name.as_str(), "CARGO_HOME" | "CARGO_TARGET_DIR") {
+        if (name.starts_with("CARGO_") && !matches!(name.as_str(), "CARGO_HOME" | "CARGO_TARGET_DIR"))
+            || name == "OUT_DIR"
+        {
             build.env_remove(name);
         }
     }
