@@ -10,11 +10,11 @@
 
 use std::time::{Duration, Instant};
 
-use sweep::engine::conj::Trainer;
 use sweep::engine::eval::{ActionChoice, Evaluator};
 use sweep::engine::optimal;
 use sweep::engine::rng::Rng;
 use sweep::engine::spec::Experiment;
+use sweep::engine::train::Trainer;
 
 const EVAL_EVERY: u64 = 100;
 const EVAL_EPISODES: usize = 200;

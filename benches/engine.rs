@@ -5,12 +5,12 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
-use sweep::engine::conj::Trainer;
 use sweep::engine::env::EnvState;
 use sweep::engine::gpomdp::{Offset, Record, fast_estimate, trace_estimate};
 use sweep::engine::policy::{OUTPUTS, Policy};
 use sweep::engine::rng::Rng;
 use sweep::engine::spec::Experiment;
+use sweep::engine::train::Trainer;
 
 fn experiment(json: &str) -> Experiment {
     Experiment::from_json(json).unwrap_or_else(|e| panic!("bench spec: {e}"))

@@ -4,11 +4,10 @@
 //!
 //! - [`engine`]: the numerical engine (no async, no I/O), embeddable on a robot;
 //! - [`service`]: `sweep serve`, the REST + gRPC job server;
-//! - [`reproduce`]: the thesis's tables;
+//! - [`studies`]: the thesis's tables reproduced, and the results beyond them;
 //! - [`cli`]: the `sweep` command line.
 
-pub mod beyond;
 pub mod cli;
 pub mod engine;
-pub mod reproduce;
 pub mod service;
+pub mod studies;

@@ -7,6 +7,7 @@ mod client;
 mod db;
 mod exit;
 mod keys;
+mod local;
 mod net;
 mod progress;
 mod serve;
@@ -16,19 +17,9 @@ mod token;
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Mutex;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
-use serde_json::json;
-
-use crate::engine::conj::CurvePoint;
-use crate::engine::env::Rewards;
-use crate::engine::experiment::{RunHooks, run_experiment};
-use crate::engine::map::{Map, PRESETS};
-use crate::engine::optimal;
-use crate::engine::spec::Experiment;
-use crate::reproduce;
 
 #[derive(Parser, Debug)]
 #[command(name = "sweep", version, about = "Train and serve cooperative search policies for robot teams")]
@@ -370,7 +361,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Key { what: KeyCommand::List { db, json } } => keys::list(&db, json),
         Command::Token { what } => token::run(what),
         Command::Db { what } => db::run(what),
-        Command::Maps { json } => maps(json),
+        Command::Maps { json } => local::maps(json),
         Command::Completions { shell } => {
             clap_complete::generate(shell, &mut command(), "sweep", &mut std::io::stdout());
             Ok(())
@@ -390,10 +381,12 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&schema)?);
             Ok(())
         }
-        Command::Optimal { map, agents, beta, json } => optimal_cmd(&map, agents, beta, json),
-        Command::Train { spec, json, curves, compute } => train(&spec, json, curves, compute.threads()),
-        Command::Reproduce { quick, json, beyond: true, compute } => beyond_cmd(quick, json, compute.threads()),
-        Command::Reproduce { quick, json, beyond: false, compute } => reproduce_cmd(quick, json, compute.threads()),
+        Command::Optimal { map, agents, beta, json } => local::optimal_cmd(&map, agents, beta, json),
+        Command::Train { spec, json, curves, compute } => local::train(&spec, json, curves, compute.threads()),
+        Command::Reproduce { quick, json, beyond: true, compute } => local::beyond_cmd(quick, json, compute.threads()),
+        Command::Reproduce { quick, json, beyond: false, compute } => {
+            local::reproduce_cmd(quick, json, compute.threads())
+        }
     }
 }
 
@@ -401,208 +394,5 @@ fn print_json(value: &serde_json::Value) -> Result<()> {
     let mut out = std::io::stdout().lock();
     serde_json::to_writer_pretty(&mut out, value)?;
     writeln!(out)?;
-    Ok(())
-}
-
-fn maps(json: bool) -> Result<()> {
-    let mut list = Vec::new();
-    for (name, _) in PRESETS {
-        let map = Map::preset(name).context("preset map")?;
-        let opt = optimal::single_agent_average(&map)?;
-        list.push(json!({
-            "name": name, "width": map.width(), "height": map.height(),
-            "targets": map.target_count(), "rows": map.rows(),
-            "optimal_average_steps": opt.value(),
-        }));
-        if !json {
-            println!(
-                "{name}  {}x{}  {} targets  optimal {:.4} steps",
-                map.width(),
-                map.height(),
-                map.target_count(),
-                opt.value()
-            );
-            for row in map.rows() {
-                println!("    {row}");
-            }
-        }
-    }
-    if json {
-        print_json(&json!({ "maps": list }))?;
-    }
-    Ok(())
-}
-
-/// A preset name, or else a file path.
-pub fn load_map(arg: &str) -> Result<Map> {
-    if let Some(map) = Map::preset(arg) {
-        return Ok(map);
-    }
-    let text = std::fs::read_to_string(arg)
-        .with_context(|| format!("{arg:?} is neither a preset ({}) nor a readable file", preset_names()))?;
-    Map::parse(&text).with_context(|| format!("map file {arg}"))
-}
-
-fn preset_names() -> String {
-    PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
-}
-
-fn optimal_cmd(map_arg: &str, agents: usize, beta: Option<f64>, json: bool) -> Result<()> {
-    match beta {
-        Some(b) if agents != 1 => bail!("--beta {b}: the discounted solver handles one agent"),
-        Some(b) if !(b > 0.0 && b <= 1.0) => bail!("--beta {b}: must be in (0, 1]"),
-        _ => {}
-    }
-    let map = load_map(map_arg)?;
-    let avg = match agents {
-        1 => optimal::single_agent_average(&map)?,
-        2 => optimal::two_agent_average(&map)?,
-        n => bail!("--agents {n}: the exact solver handles 1 or 2 agents"),
-    };
-    let single = optimal::single_agent_average(&map)?;
-    let mut doc = json!({
-        "map": map_arg, "agents": agents,
-        "optimal_average_steps": avg.value(),
-        "total_steps": avg.total_steps, "starts": avg.starts,
-    });
-    if agents == 2 {
-        doc["percent_of_single_agent"] = json!(100.0 * avg.value() / single.value());
-    }
-    let discounted = match beta {
-        Some(b) => Some((b, optimal::discounted_optimum(&map, &Rewards::default(), b)?)),
-        None => None,
-    };
-    if let Some((b, d)) = discounted {
-        doc["discounted"] = json!({
-            "beta": b, "optimal_average_return": d.average_return,
-            "average_steps_of_that_policy": d.average_steps,
-            "percent_above_optimal_steps": 100.0 * (d.average_steps / single.value() - 1.0),
-        });
-    }
-    if json {
-        return print_json(&doc);
-    }
-    println!(
-        "{map_arg}, {agents} agent(s): optimal average {:.4} steps (= {}/{})",
-        avg.value(),
-        avg.total_steps,
-        avg.starts
-    );
-    if agents == 2 {
-        println!("  {:.1} % of the optimal single agent's {:.4}", 100.0 * avg.value() / single.value(), single.value());
-    }
-    if let Some((b, d)) = discounted {
-        println!(
-            "  beta {b}: optimal eta_beta {:.4}; the policy attaining it takes {:.4} steps ({:+.2} % above optimal)",
-            d.average_return,
-            d.average_steps,
-            100.0 * (d.average_steps / single.value() - 1.0)
-        );
-    }
-    Ok(())
-}
-
-/// Progress fed by policy updates of all runs.
-struct Progress {
-    meter: progress::Meter,
-    seen: Mutex<u64>,
-}
-
-impl Progress {
-    fn new(total_updates: u64, label: &str) -> Progress {
-        Progress { meter: progress::Meter::new(total_updates, "updates (max)", label), seen: Mutex::new(0) }
-    }
-}
-
-impl RunHooks for Progress {
-    fn on_update(&self, _run: usize, _point: &CurvePoint) {
-        if let Ok(mut seen) = self.seen.lock() {
-            *seen += 1;
-            if *seen % 64 == 0 {
-                self.meter.set_position(*seen);
-            }
-        }
-    }
-}
-
-fn read_text(path: &PathBuf) -> Result<String> {
-    if path.as_os_str() == "-" {
-        Ok(std::io::read_to_string(std::io::stdin())?)
-    } else {
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))
-    }
-}
-
-/// A sweep trained locally: every child in turn, then one comparison table.
-fn train_sweep(
-    path: &std::path::Path,
-    children: Vec<crate::engine::sweep::Child>,
-    json: bool,
-    threads: usize,
-) -> Result<()> {
-    let mut reports = Vec::with_capacity(children.len());
-    for child in &children {
-        let e = &child.experiment;
-        let progress = Progress::new(e.runs as u64 * e.optimizer.max_updates, &child.label);
-        reports.push(run_experiment(e, threads, &progress));
-        progress.meter.finish();
-    }
-    if json {
-        let docs: Vec<_> =
-            children.iter().zip(&reports).map(|(c, r)| json!({ "label": c.label, "report": r })).collect();
-        return print_json(&json!({ "sweep": path.display().to_string(), "children": docs }));
-    }
-    println!("{}", table::sweep(&children, &reports));
-    Ok(())
-}
-
-fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()> {
-    let text = read_text(path)?;
-    if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&text) {
-        let children =
-            crate::engine::sweep::expand(&doc).map_err(|e| anyhow::anyhow!("invalid sweep {}: {e}", path.display()))?;
-        if let Some(children) = children {
-            return train_sweep(path, children, json, threads);
-        }
-    }
-    let experiment = Experiment::from_json(&text)
-        .map_err(|e| exit::fail(exit::Exit::Invalid, format!("invalid spec {}: {e}", path.display())))?;
-    let progress = Progress::new(experiment.runs as u64 * experiment.optimizer.max_updates, &experiment.label());
-    let report = run_experiment(&experiment, threads, &progress);
-    progress.meter.finish();
-    if json {
-        let mut doc = serde_json::to_value(&report)?;
-        if curves {
-            doc["curves"] = serde_json::to_value(report.runs.iter().map(|r| &r.curve).collect::<Vec<_>>())?;
-        }
-        return print_json(&doc);
-    }
-    println!("{}", table::report(&report));
-    Ok(())
-}
-
-fn beyond_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
-    let plan = crate::beyond::plan(quick);
-    let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
-    let progress = Progress::new(total, "beyond");
-    let report = crate::beyond::run(&plan, threads, &progress);
-    progress.meter.finish();
-    if json {
-        return print_json(&serde_json::to_value(&report)?);
-    }
-    println!("{}", table::beyond(&report));
-    Ok(())
-}
-
-fn reproduce_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
-    let plan = reproduce::plan(quick);
-    let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
-    let progress = Progress::new(total, "reproduce");
-    let rows = reproduce::run(&plan, threads, &progress);
-    progress.meter.finish();
-    if json {
-        return print_json(&json!({ "quick": quick, "threads": threads, "rows": rows }));
-    }
-    println!("{}", table::reproduction(&rows));
     Ok(())
 }

@@ -3,7 +3,7 @@
 use std::fmt::Write;
 
 use crate::engine::experiment::Report;
-use crate::reproduce::ReproducedRow;
+use crate::studies::reproduce::ReproducedRow;
 
 fn pct(v: Option<f64>) -> String {
     v.map_or("-".into(), |p| format!("{p:.1}"))
@@ -107,7 +107,7 @@ pub fn reproduction(rows: &[ReproducedRow]) -> String {
 
 /// `sweep reproduce --beyond`: the thesis's best row and sweep's recommended
 /// one per map and team size, then the generalisation table.
-pub fn beyond(report: &crate::beyond::BeyondReport) -> String {
+pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
@@ -176,7 +176,7 @@ pub fn beyond(report: &crate::beyond::BeyondReport) -> String {
 }
 
 /// A sweep trained locally: one row per child.
-pub fn sweep(children: &[crate::engine::sweep::Child], reports: &[Report]) -> String {
+pub fn sweep(children: &[crate::engine::variants::Child], reports: &[Report]) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,

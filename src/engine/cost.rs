@@ -5,10 +5,10 @@
 
 use serde::Serialize;
 
-use super::conj::Method;
 use super::policy::Shape;
 use super::sensor::observation_len;
 use super::spec::{Experiment, SpecError};
+use super::train::Method;
 
 /// Bytes one curve point takes in the database, key and row overhead
 /// included (measured on SQLite: about 100; rounded up).
@@ -227,7 +227,7 @@ mod tests {
                 }
                 let text = std::fs::read_to_string(&path).expect("read");
                 let doc: serde_json::Value = serde_json::from_str(&text).expect("json");
-                let experiments = match crate::engine::sweep::expand(&doc).expect("valid sweep") {
+                let experiments = match crate::engine::variants::expand(&doc).expect("valid sweep") {
                     Some(children) => children.into_iter().map(|c| c.experiment).collect(),
                     None => vec![crate::engine::spec::Experiment::from_json(&text).expect("valid")],
                 };

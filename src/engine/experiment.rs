@@ -12,12 +12,12 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::conj::{CurvePoint, StopReason, Trainer};
 use super::eval::{ActionChoice, EvalStats, Evaluator};
 use super::map::Map;
 use super::problem::Problem;
 use super::rng::Rng;
 use super::spec::Experiment;
+use super::train::{CurvePoint, StopReason, Trainer};
 use super::{Interrupted, check_stop, generate, optimal};
 
 /// A run is *bad* when its s is more than this times the best run's s...

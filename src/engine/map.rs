@@ -54,6 +54,23 @@ impl Map {
 
     /// Builds a map from its rows (the JSON spec's `{"rows": [...]}` form).
     pub fn from_rows<S: AsRef<str>>(rows: &[S]) -> Result<Map, MapError> {
+        let (width, height, targets) = Map::cells_from_rows(rows)?;
+        if width > MAX_SIDE || height > MAX_SIDE {
+            return Err(MapError::TooLarge { width, height });
+        }
+        if width * height < 2 {
+            return Err(MapError::SingleCell);
+        }
+        if !targets.iter().any(|&t| t) {
+            return Err(MapError::NoTarget);
+        }
+        Ok(Map { width, height, targets })
+    }
+
+    /// The cells of rows in the text form, checked for characters and shape
+    /// only: (width, height, target per cell, row-major). [`Map::from_rows`]
+    /// adds what makes a map; Act's situations take any grid this accepts.
+    pub fn cells_from_rows<S: AsRef<str>>(rows: &[S]) -> Result<(usize, usize, Vec<bool>), MapError> {
         let height = rows.len();
         let width = rows.first().map(|r| r.as_ref().chars().count()).unwrap_or(0);
         if height == 0 || width == 0 {
@@ -77,16 +94,7 @@ impl Map {
                 return Err(MapError::RaggedRow { line: i + 1, expected: width, found: n });
             }
         }
-        if width > MAX_SIDE || height > MAX_SIDE {
-            return Err(MapError::TooLarge { width, height });
-        }
-        if width * height < 2 {
-            return Err(MapError::SingleCell);
-        }
-        if !targets.iter().any(|&t| t) {
-            return Err(MapError::NoTarget);
-        }
-        Ok(Map { width, height, targets })
+        Ok((width, height, targets))
     }
 
     /// A built-in map by name (`thesis-3x3`, `thesis-6x6`, `thesis-8x8`).

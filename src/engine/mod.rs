@@ -3,21 +3,27 @@
 //!
 //! Pure Rust with no async runtime, database or transport, so a robot can
 //! embed it. Tour:
-//! - [`map`]: grids, text form, presets;
+//! - [`map`]: grids, text form, presets; [`generate`]: seeded generated maps;
 //! - [`env`]: agents moving, rewards and schemes;
-//! - [`sensor`]: the ring sensor, precomputed per map;
-//! - [`policy`]: the tanh/softmax network and its score;
+//! - [`sensor`]: the ring sensor, precomputed per map; [`situation`]: what
+//!   a robot reports when it asks for an action, checked;
+//! - [`policy`]: the tanh/softmax network and its score ([`fastmath`]: its
+//!   deterministic kernels);
+//! - [`problem`]: a compiled experiment, what never changes while it trains;
 //! - [`gpomdp`]: gradient estimates (trace reference and fast form);
-//! - [`conj`]: CONJPOMDP + GSEARCH (and Adam, OLPOMDP) as a resumable state machine;
-//! - [`olpomdp`]: the online form, theta moving every step;
+//!   [`batch`]: several rollouts averaged into one estimate;
+//! - [`train`]: one run as a resumable state machine: CONJPOMDP + GSEARCH,
+//!   Adam, OLPOMDP (the online form), the checkpoint format;
 //! - [`optimal`]: exact single- and two-agent optima;
 //! - [`eval`]: evaluation of final policies;
-//! - [`spec`]: the experiment spec and its validation;
+//! - [`spec`]: the experiment spec and its validation; [`variants`]: one spec
+//!   with a `sweep` field expanded into several; [`cost`]: what a spec can
+//!   cost at most;
 //! - [`experiment`]: runs in parallel and the thesis-style summary;
+//! - [`rng`]: the generator whose state checkpoints store;
 //! - [`signing`]: the signed byte string of a published policy.
 
 pub mod batch;
-pub mod conj;
 pub mod cost;
 pub mod env;
 pub mod eval;
@@ -26,15 +32,16 @@ pub mod fastmath;
 pub mod generate;
 pub mod gpomdp;
 pub mod map;
-pub mod olpomdp;
 pub mod optimal;
 pub mod policy;
 pub mod problem;
 pub mod rng;
 pub mod sensor;
 pub mod signing;
+pub mod situation;
 pub mod spec;
-pub mod sweep;
+pub mod train;
+pub mod variants;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 

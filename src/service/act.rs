@@ -14,7 +14,8 @@ use super::store::PolicyRow;
 use crate::engine::env::ACTIONS;
 use crate::engine::policy::{self, OUTPUTS, Policy};
 use crate::engine::rng::Rng;
-use crate::engine::sensor::{CLEAR_VALUE, ObserveOthers, Sensor, TARGET_VALUE};
+use crate::engine::sensor::{ObserveOthers, Sensor};
+use crate::engine::situation::Situation;
 
 /// A policy ready to act: its row and its network with parameters loaded.
 pub struct LoadedPolicy {
@@ -154,102 +155,24 @@ fn poisoned() -> ServiceError {
     ServiceError::Internal(anyhow::anyhow!("sensor cache lock poisoned"))
 }
 
-/// Parses a grid of '#' (target) and '.' (clear) into cell values.
-fn grid_values(rows: &[String], max_side: usize) -> Result<(usize, usize, Vec<f64>)> {
-    let height = rows.len();
-    let width = rows.first().map_or(0, |r| r.chars().count());
-    if width == 0 || height == 0 || width > max_side || height > max_side {
-        return Err(ServiceError::invalid(
-            "rows",
-            format!("rows: the grid must be 1x1 to {max_side}x{max_side} (--act-max-side; got {width}x{height})"),
-        ));
-    }
-    let mut values = Vec::with_capacity(width * height);
-    for (y, row) in rows.iter().enumerate() {
-        let len = row.chars().count();
-        if len != width {
-            return Err(ServiceError::invalid("rows", format!("rows: row {y} has {len} cells, row 0 has {width}")));
-        }
-        for (x, ch) in row.chars().enumerate() {
-            values.push(match ch {
-                '#' => TARGET_VALUE,
-                '.' => CLEAR_VALUE,
-                other => {
-                    return Err(ServiceError::invalid(
-                        "rows",
-                        format!("rows: row {y}, column {x}: {other:?} is neither '#' nor '.'"),
-                    ));
-                }
-            });
-        }
-    }
-    Ok((width, height, values))
-}
-
 /// The policy's action for one agent's observation. `max_side` bounds the
 /// grid (and with it the sensor table built for it).
 pub async fn act(policy: &LoadedPolicy, input: &ActInput, cache: &SensorCache, max_side: usize) -> Result<ActOutput> {
     let exp = &policy.row.experiment;
-    let (width, height, values) = grid_values(&input.rows, max_side)?;
-    let agents = input.positions.len();
-    if agents > crate::engine::spec::MAX_AGENTS {
-        return Err(ServiceError::invalid(
-            "positions",
-            format!("positions: at most {} agents (got {agents})", crate::engine::spec::MAX_AGENTS),
-        ));
-    }
-    if agents == 0 {
-        return Err(ServiceError::invalid(
-            "positions",
-            "positions: give every agent's (x, y), the asking agent included",
-        ));
-    }
-    if exp.observe_others == ObserveOthers::Relative && agents != exp.agents {
-        return Err(ServiceError::invalid(
-            "positions",
-            format!(
-                "positions: this policy observes others by relative position and was trained for {} agents (got {agents})",
-                exp.agents
-            ),
-        ));
-    }
-    if input.agent >= agents {
-        return Err(ServiceError::invalid(
-            "agent",
-            format!("agent: must index positions (0..{agents}, got {})", input.agent),
-        ));
-    }
-    let last_move = match input.last_move {
-        Some(u) if u as usize >= OUTPUTS => {
-            return Err(ServiceError::invalid(
-                "last_move",
-                format!("last_move: must be an action index 0 (up) to 3 (right), or absent (got {u})"),
-            ));
-        }
-        u => u.map(|u| u as usize),
-    };
-    let mut cells = Vec::with_capacity(agents);
-    for (i, &(x, y)) in input.positions.iter().enumerate() {
-        if x >= width || y >= height {
-            return Err(ServiceError::invalid(
-                "positions",
-                format!("positions[{i}]: ({x}, {y}) is outside the {width}x{height} grid"),
-            ));
-        }
-        cells.push(y * width + x);
-    }
+    let situation = Situation::parse(exp, &input.rows, &input.positions, input.agent, input.last_move, max_side)
+        .map_err(|e| ServiceError::invalid(e.field, e.message))?;
     let key = SensorKey {
         layers: exp.sensor_layers.clone(),
         mode: exp.observe_others,
-        agents,
+        agents: situation.cells.len(),
         window: exp.sensor_window,
         last_move: exp.observe_last_move,
-        width,
-        height,
+        width: situation.width,
+        height: situation.height,
     };
     let sensor = cache.get(key).await?;
     let mut x = vec![0.0; sensor.input_len()];
-    sensor.observe(&values, &cells, input.agent, last_move, &mut x);
+    situation.observe(&sensor, &mut x);
     let mut hidden = vec![0.0; exp.hidden];
     let mut probs = [0.0; OUTPUTS];
     policy.net.forward(&x, &mut hidden, &mut probs);

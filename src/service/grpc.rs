@@ -11,7 +11,8 @@ use super::app::{ActInput, ActOutput, App, LoadedPolicy};
 use super::auth::Identity;
 use super::error::ServiceError;
 use super::store::{ExperimentRow, State, policy_fields};
-use crate::engine::conj::CurvePoint;
+use super::watch::Watch;
+use crate::engine::train::CurvePoint;
 
 mod admin;
 
@@ -157,11 +158,11 @@ impl ExperimentService for Api {
     }
 
     async fn get_sweep(&self, req: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
-        Ok(Response::new(sweep_pb(&self.app.store.get_sweep(&req.into_inner().id).await?)))
+        Ok(Response::new(sweep_pb(&self.app.sweep(&req.into_inner().id).await?)))
     }
 
     async fn get_experiment(&self, req: Request<pb::GetExperimentRequest>) -> Result<Response<pb::Experiment>, Status> {
-        Ok(Response::new(experiment_pb(&self.app.store.get_experiment(&req.into_inner().id).await?)))
+        Ok(Response::new(experiment_pb(&self.app.experiment(&req.into_inner().id).await?)))
     }
 
     async fn list_experiments(
@@ -200,48 +201,15 @@ impl ExperimentService for Api {
     ) -> Result<Response<EventStream>, Status> {
         let identity = identity(&req)?;
         let id = req.into_inner().id;
-        // Subscribe before reading, so no change between the two is missed.
-        let mut events = self.app.events.subscribe();
-        let first = self.app.store.get_experiment(&id).await?;
-        let app = self.app.clone();
+        let mut watch = Watch::start(self.app.clone(), id, identity, None).await?;
         let stream = async_stream(move |tx| async move {
-            let mut done = first.state.is_final();
-            if tx
-                .send(Ok(pb::ExperimentEvent { experiment: Some(experiment_pb(&first)), run: 0, point: None }))
-                .await
-                .is_err()
-            {
-                return;
-            }
-            while !done {
-                // Re-read at least every 2 s, so a change that sent no event
-                // (another process, a failure path) still ends the watch.
-                let event = match tokio::time::timeout(std::time::Duration::from_secs(2), events.recv()).await {
-                    Ok(Ok(e)) if e.experiment_id == id => e,
-                    Ok(Ok(_)) => continue,
-                    Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) | Err(_) => {
-                        super::app::Event { experiment_id: id.clone(), run: None, point: None }
-                    }
-                    Ok(Err(_)) => break,
-                };
-                if !app.access.still_valid(&app.store, &identity).await {
-                    let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
-                    break;
-                }
-                let row = match app.store.get_experiment(&id).await {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        break;
-                    }
-                };
-                done = row.state.is_final();
-                let msg = pb::ExperimentEvent {
-                    experiment: Some(experiment_pb(&row)),
-                    run: event.run.unwrap_or(0) as u32,
-                    point: event.point.as_ref().map(point_pb),
-                };
-                if tx.send(Ok(msg)).await.is_err() {
+            while let Some(change) = watch.next().await {
+                let msg = change.map_err(Status::from).map(|c| pb::ExperimentEvent {
+                    experiment: Some(experiment_pb(&c.row)),
+                    run: c.run.unwrap_or(0) as u32,
+                    point: c.point.as_ref().map(point_pb),
+                });
+                if tx.send(msg).await.is_err() {
                     break;
                 }
             }
@@ -255,7 +223,7 @@ impl ExperimentService for Api {
     ) -> Result<Response<pb::LearningCurve>, Status> {
         let r = req.into_inner();
         let max = if r.max_points == 0 { 1000 } else { r.max_points as usize };
-        let runs = self.app.store.curve(&r.id, max).await?;
+        let runs = self.app.curve(&r.id, max).await?;
         Ok(Response::new(pb::LearningCurve {
             id: r.id,
             runs: runs
@@ -267,7 +235,7 @@ impl ExperimentService for Api {
 
     async fn get_evaluation(&self, req: Request<pb::GetEvaluationRequest>) -> Result<Response<pb::Evaluation>, Status> {
         let id = req.into_inner().id;
-        let eval = self.app.store.evaluation(&id).await?;
+        let eval = self.app.evaluation(&id).await?;
         Ok(Response::new(pb::Evaluation { id, evaluation_json: eval.to_string() }))
     }
 }
@@ -281,9 +249,9 @@ async fn promoted_since(
     cursor: &mut i64,
     above: i64,
 ) -> crate::service::error::Result<Vec<Arc<LoadedPolicy>>> {
-    let (promotions, newest) = app.store.promotions_since(channel, *cursor).await?;
+    let (promotions, newest) = app.promotions_since(channel, *cursor).await?;
     *cursor = newest;
-    if promotions.is_empty() || app.store.channel(channel).await?.pinned_version.is_some() {
+    if promotions.is_empty() || app.channel(channel).await?.pinned_version.is_some() {
         return Ok(Vec::new());
     }
     let mut out = Vec::new();
@@ -322,7 +290,7 @@ impl PolicyService for Api {
         // A plain channel name streams every version it promotes, in order,
         // even two promoted moments apart: the audit trail is the record.
         let plain = super::app::valid_channel(&channel);
-        let mut cursor = if plain { self.app.store.last_audit_id(&channel).await? } else { 0 };
+        let mut cursor = if plain { self.app.last_audit_id(&channel).await? } else { 0 };
         // NOT_FOUND for a channel with nothing published (a typo must not
         // look like a quiet channel); subscribed first, so nothing is missed.
         let current = self.app.policy_uncached(&channel, "", 0).await?;
@@ -339,7 +307,7 @@ impl PolicyService for Api {
                 let event = tokio::select! {
                     event = published.recv() => event,
                     _ = check.tick() => {
-                        if !app.access.still_valid(&app.store, &identity).await {
+                        if !app.still_valid(&identity).await {
                             let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
                             break;
                         }
@@ -428,7 +396,7 @@ impl PolicyService for Api {
         let stream = async_stream(move |tx| async move {
             let mut first = true;
             while let Ok(Some(r)) = incoming.message().await {
-                if !app.access.still_valid(&app.store, &identity).await {
+                if !app.still_valid(&identity).await {
                     let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
                     break;
                 }

@@ -201,7 +201,7 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
         (None, None) => (None, false),
     };
     let page = method == Method::GET && !path.starts_with("/v1/") && path != "/metrics";
-    let identity = match app.access.authenticate(&app.store, secret.as_deref(), peer.as_ref()).await {
+    let identity = match app.authenticate(secret.as_deref(), peer.as_ref()).await {
         Ok(identity) => identity,
         Err(ServiceError::Unauthenticated(_)) if page => {
             return Err(Refusal::Login(request.uri().path_and_query().map_or("/", |p| p.as_str()).to_string()));
@@ -289,7 +289,7 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
         return tonic::Status::from(e).into_http::<Body>().into_response();
     }
     let result = async {
-        let identity = app.access.authenticate(&app.store, secret.as_deref(), peer.as_ref()).await?;
+        let identity = app.authenticate(secret.as_deref(), peer.as_ref()).await?;
         identity.require(need)?;
         let metered = match path.rsplit('/').next().unwrap_or_default() {
             "Act" | "ActBatch" | "ActStream" => Some(super::access::Metered::Act),

@@ -256,7 +256,7 @@ async fn create_sweep(
 #[utoipa::path(get, path = "/v1/sweeps/{id}", tag = "experiments", operation_id = "get_sweep",
     params(("id" = String, Path)), responses((status = 200, body = SweepRow)))]
 async fn get_sweep(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<SweepRow>> {
-    Ok(Json(app.store.get_sweep(&id).await?))
+    Ok(Json(app.sweep(&id).await?))
 }
 
 #[derive(Deserialize, IntoParams)]
@@ -284,7 +284,7 @@ async fn list(State(app): State<Arc<App>>, Params(q): Params<ListQuery>) -> Resu
 #[utoipa::path(get, path = "/v1/experiments/{id}", tag = "experiments", operation_id = "get_experiment",
     params(("id" = String, Path)), responses((status = 200, body = ExperimentRow)))]
 async fn get_one(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<ExperimentRow>> {
-    Ok(Json(app.store.get_experiment(&id).await?))
+    Ok(Json(app.experiment(&id).await?))
 }
 
 /// Cancels a queued or running experiment (its runs stop at their next check).
@@ -327,7 +327,7 @@ async fn curve(
     Params(q): Params<CurveQuery>,
 ) -> Result<Json<Curves>> {
     let max = q.max_points.map_or(1000, |n| n as usize);
-    let runs = app.store.curve(&id, max).await?;
+    let runs = app.curve(&id, max).await?;
     let runs = runs.into_iter().map(|(run, points)| RunCurve { run, points }).collect();
     Ok(Json(Curves { id, runs }))
 }
@@ -336,7 +336,7 @@ async fn curve(
 #[utoipa::path(get, path = "/v1/experiments/{id}/evaluation", tag = "experiments", operation_id = "get_evaluation",
     params(("id" = String, Path)), responses((status = 200, body = Object)))]
 async fn evaluation(State(app): State<Arc<App>>, Path(id): Path<String>) -> Result<Json<Value>> {
-    Ok(Json(app.store.evaluation(&id).await?))
+    Ok(Json(app.evaluation(&id).await?))
 }
 
 /// The policy a channel serves, with everything needed to run it on board.
@@ -385,7 +385,7 @@ async fn ready(State(app): State<Arc<App>>) -> Result<&'static str> {
     if app.shutting_down.load(std::sync::atomic::Ordering::Relaxed) {
         return Err(ServiceError::Unavailable);
     }
-    if !app.store.probe_writable().await {
+    if !app.probe_store_writable().await {
         return Err(ServiceError::StorageUnavailable(anyhow::anyhow!("write probe failed")));
     }
     Ok("ready")
@@ -395,17 +395,17 @@ async fn ready(State(app): State<Arc<App>>) -> Result<&'static str> {
 #[utoipa::path(get, path = "/metrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain")))]
 async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
-    let states = app.store.counts_by_state().await?;
+    let states = app.counts_by_state().await?;
     let states: Vec<(&str, i64)> = states.iter().map(|(s, n)| (s.as_str(), *n)).collect();
     let running = app.running.lock().map(|m| m.values().map(Vec::len).sum()).unwrap_or(0);
     let gauges = super::metrics::Gauges {
-        store_writable: app.store.writable(),
-        store_write_failures: app.store.write_failures(),
+        store_writable: app.store_writable(),
+        store_write_failures: app.store_write_failures(),
         sensor_cache_bytes: app.sensors.bytes(),
         connections: app.connections.each_ref().map(|c| {
             (c.open.load(std::sync::atomic::Ordering::Relaxed), c.refused.load(std::sync::atomic::Ordering::Relaxed))
         }),
     };
-    let text = app.metrics.render(&states, app.store.queued_runs().await?, running, &gauges);
+    let text = app.metrics.render(&states, app.queued_runs().await?, running, &gauges);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
 }

@@ -24,6 +24,7 @@ pub mod openapi;
 pub mod resources;
 pub mod store;
 pub mod tls;
+pub mod watch;
 pub mod worker;
 
 use std::future::Future;
@@ -33,7 +34,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
+use tokio::sync::watch as stop_signal;
 use tracing::info;
 
 pub use app::{App, JobSettings, NetSettings, NodeRole};
@@ -49,7 +50,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
     grace: Duration,
 ) -> anyhow::Result<()> {
-    let (stop_tx, stop_rx) = watch::channel(false);
+    let (stop_tx, stop_rx) = stop_signal::channel(false);
     let fanout = fanout::start(&app);
     let mut workers = Vec::new();
     let training_threads = if app.settings.role.trains() { app.settings.workers } else { 0 };

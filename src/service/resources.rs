@@ -10,8 +10,8 @@ use utoipa::{PartialSchema, ToSchema};
 use super::grpc::pb;
 use super::store::KeyInfo;
 use super::store::{AuditEntry, ChannelRow, ExperimentRow};
-use crate::engine::conj::CurvePoint;
 use crate::engine::spec::{Experiment, ExperimentSpec};
+use crate::engine::train::CurvePoint;
 
 /// The error form of every REST failure.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]

@@ -12,8 +12,8 @@ use tracing::{Instrument, info, info_span, warn};
 use super::app::App;
 use super::error::ServiceError;
 use super::store::Claim;
-use crate::engine::conj::{CurvePoint, Trainer};
 use crate::engine::experiment::{RunOutcome, finish_run};
+use crate::engine::train::{CurvePoint, Trainer};
 
 /// What a training thread reports to its run's async side.
 enum Report {
@@ -152,7 +152,7 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
     // Steps already counted before this resume, so the metric counts each step once.
     let resumed_steps = checkpoint
         .as_ref()
-        .and_then(|(_, b)| crate::engine::conj::TrainingState::from_bytes(b).ok())
+        .and_then(|(_, b)| crate::engine::train::TrainingState::from_bytes(b).ok())
         .map_or(0, |s| s.steps_during_learning);
     let budget = match claim.experiment.max_wall_seconds {
         Some(s) => settings.run_wall_budget.min(Duration::from_secs_f64(s)),

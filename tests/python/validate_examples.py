@@ -1,7 +1,7 @@
 """Validates every spec under an examples folder against the spec's JSON
 Schema, and checks that the schema refuses specs the server refuses.
 
-Usage: validate_examples.py SCHEMA EXAMPLES_DIR (run by tests/contract.rs with
+Usage: validate_examples.py SCHEMA EXAMPLES_DIR (run by tests/suite/contract.rs with
 the contract virtual environment's python, which has jsonschema_rs).
 """
 

@@ -22,7 +22,7 @@ fn version_cell(v: Option<i64>) -> String {
 
 async fn render(app: &App, identity: &Identity, error: Option<&str>) -> Result<Html<String>> {
     let csrf = super::csrf_field(app, identity);
-    let channels = app.store.channels().await?;
+    let channels = app.channels().await?;
     let mut b = String::from("<h1>Policy channels</h1>");
     if let Some(e) = error {
         let _ = write!(b, "<p class=error id=error>{}</p>", escape(e));

@@ -45,7 +45,7 @@ pub async fn sweep(
     AxState(app): AxState<Arc<App>>,
     axum::extract::Path(id): axum::extract::Path<String>,
 ) -> Result<Html<String>> {
-    let sweep = app.store.get_sweep(&id).await?;
+    let sweep = app.sweep(&id).await?;
     let ids: Vec<&str> = sweep.experiments.iter().map(|e| e.id.as_str()).collect();
     let done = sweep.experiments.iter().filter(|e| e.state.is_final()).count();
     let heading = format!(
@@ -73,7 +73,7 @@ async fn render(app: &App, heading: &str, ids: &[&str]) -> Result<String> {
     let mut svg =
         String::from("<svg width=\"640\" height=\"240\" viewBox=\"0 0 640 240\" style=\"background:#fafafa\">");
     for (k, id) in ids.iter().enumerate() {
-        let r = app.store.get_experiment(id).await?;
+        let r = app.experiment(id).await?;
         let s = r.summary.clone().unwrap_or(Value::Null);
         let pct = if s["percent_from_optimal"].is_number() {
             &s["percent_from_optimal"]
@@ -104,7 +104,7 @@ async fn render(app: &App, heading: &str, ids: &[&str]) -> Result<String> {
         if k >= MAX_CURVES {
             continue;
         }
-        let runs = app.store.curve(id, curve::points_per_run(r.runs_total)).await?;
+        let runs = app.curve(id, curve::points_per_run(r.runs_total)).await?;
         let max_update = runs.iter().filter_map(|(_, p)| p.last().map(|q| q.update)).max().unwrap_or(1) as f64;
         let y = |v: f64| curve::HEIGHT - (v.max(1.0).log10() / 3.0).min(1.0) * curve::HEIGHT;
         svg.push_str(&curve::band_svg(&curve::band(&runs, |p| p.mean_steps), max_update, &y, colour));

@@ -4,7 +4,7 @@
 
 use std::fmt::Write;
 
-use crate::engine::conj::CurvePoint;
+use crate::engine::train::CurvePoint;
 
 /// Downsampled points per experiment, over all its runs together.
 pub const MAX_POINTS: usize = 1000;

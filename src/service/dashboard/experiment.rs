@@ -21,14 +21,14 @@ fn parse_spec(r: &ExperimentRow) -> Result<Experiment> {
 
 async fn curve_html(app: &App, r: &ExperimentRow, exp: &Experiment) -> Result<String> {
     let optimal_single = app.single_agent_optimum(exp.map()).await;
-    let runs = app.store.curve(&r.id, curve::points_per_run(r.runs_total)).await?;
+    let runs = app.curve(&r.id, curve::points_per_run(r.runs_total)).await?;
     Ok(curve::experiment_svg(&runs, optimal_single, exp.agents))
 }
 
 /// `GET /experiments/{id}/curve`: the curve alone, for the live page.
 #[utoipa::path(get, path = "/experiments/{id}/curve", tag = "dashboard", operation_id = "fragment_curve", params(("id" = String, Path)), responses((status = 200, description = "An HTML fragment: the curve", content_type = "text/html", body = String)))]
 pub async fn curve_fragment(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> Result<Html<String>> {
-    let r = app.store.get_experiment(&id).await?;
+    let r = app.experiment(&id).await?;
     let exp = parse_spec(&r)?;
     Ok(Html(curve_html(&app, &r, &exp).await?))
 }
@@ -78,7 +78,7 @@ fn evaluation_tables(b: &mut String, eval: &Value, agents: usize) {
 }
 
 async fn storage_tables(b: &mut String, app: &App, r: &ExperimentRow) -> Result<()> {
-    let checkpoints = app.store.checkpoints(&r.id).await?;
+    let checkpoints = app.checkpoints(&r.id).await?;
     let _ = write!(b, "<h2>Checkpoints</h2><p>{} kept</p>", checkpoints.len());
     if !checkpoints.is_empty() {
         b.push_str("<table id=checkpoints-table><tr><th>run</th><th>updates</th><th class=l>kind</th><th class=l>sha256</th><th class=l>written</th></tr>");
@@ -95,13 +95,13 @@ async fn storage_tables(b: &mut String, app: &App, r: &ExperimentRow) -> Result<
         }
         b.push_str("</table>");
     }
-    let versions = app.store.policy_versions(&r.policy_channel, 20).await?;
+    let versions = app.policy_versions(&r.policy_channel, 20).await?;
     let _ = write!(b, "<h2>Published policies on <code>{}</code></h2>", escape(&r.policy_channel));
     if versions.is_empty() {
         b.push_str("<p>(none yet: the best run is published when the experiment succeeds)</p>");
         return Ok(());
     }
-    let channel = app.store.channel(&r.policy_channel).await.ok();
+    let channel = app.channel(&r.policy_channel).await.ok();
     let _ = write!(
         b,
         "<p id=channel-state>rule <code>{}</code> · serving version {} · pinned: {} · <a href=\"/channels\">pin or unpin</a></p>",
@@ -141,7 +141,7 @@ pub async fn experiment(
     axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,
     Path(id): Path<String>,
 ) -> Result<Html<String>> {
-    let r = app.store.get_experiment(&id).await?;
+    let r = app.experiment(&id).await?;
     let exp = parse_spec(&r)?;
     let title = r.name.clone().unwrap_or_else(|| r.id.clone());
     let mut b = format!(
@@ -171,7 +171,7 @@ pub async fn experiment(
             super::csrf_field(&app, &identity)
         );
     }
-    if let Ok(eval) = app.store.evaluation(&id).await {
+    if let Ok(eval) = app.evaluation(&id).await {
         evaluation_tables(&mut b, &eval, exp.agents);
     }
     if r.state == State::Succeeded {

@@ -56,7 +56,7 @@ pub async fn login(AxState(app): AxState<Arc<App>>, axum::Form(form): axum::Form
     if token.is_empty() || token.contains(|c: char| !c.is_ascii_graphic()) {
         return (StatusCode::UNAUTHORIZED, login_html(&next, Some("enter a token"))).into_response();
     }
-    match app.access.authenticate(&app.store, Some(token), None).await {
+    match app.authenticate(Some(token), None).await {
         Ok(_) => {
             let secure = if app.net.tls.is_some() { "; Secure" } else { "" };
             let cookie = format!("{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/{secure}");

@@ -26,7 +26,7 @@ pub async fn keys(State(app): State<Arc<App>>) -> Result<Json<KeyList>> {
 #[utoipa::path(get, path = "/v1/channels", tag = "policies", operation_id = "list_channels",
     responses((status = 200, body = ChannelList)))]
 pub async fn channels(State(app): State<Arc<App>>) -> Result<Json<ChannelList>> {
-    Ok(Json(ChannelList { channels: app.store.channels().await? }))
+    Ok(Json(ChannelList { channels: app.channels().await? }))
 }
 
 /// One channel: its rule, pin and the version it serves.

@@ -17,180 +17,36 @@
 mod channels;
 mod copy;
 mod keys;
+mod lookup;
 mod policies;
 mod queue;
 mod results;
+mod rows;
 mod tokens;
 
 pub use channels::{AuditEntry, ChannelRow, Rule};
 pub use copy::TableReport;
 pub use keys::{KeyInfo, policy_fields};
+pub use lookup::downsample;
 pub use results::Published;
+pub use rows::{
+    Admission, CheckpointInfo, Claim, ExperimentRow, Idempotency, PolicyRow, PolicyVersion, State, SweepRow,
+};
+use rows::{experiment_row, parse_experiment};
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use serde::Serialize;
 use sha2::{Digest, Sha256};
 use sqlx::AnyConnection;
-use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::any::AnyPoolOptions;
 use sqlx::pool::PoolConnection;
-use sqlx::{Any, AnyPool, Executor, Row};
+use sqlx::{Any, AnyPool, Executor};
 
 use super::clock::now_ms;
 use super::error::{Result, ServiceError};
-use crate::engine::conj::CurvePoint;
-use crate::engine::spec::Experiment;
-
-/// Lifecycle of experiments and of runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum State {
-    Queued,
-    Running,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl State {
-    pub const ALL: [State; 5] = [State::Queued, State::Running, State::Succeeded, State::Failed, State::Cancelled];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            State::Queued => "queued",
-            State::Running => "running",
-            State::Succeeded => "succeeded",
-            State::Failed => "failed",
-            State::Cancelled => "cancelled",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<State> {
-        State::ALL.into_iter().find(|st| st.as_str() == s)
-    }
-
-    pub fn is_final(self) -> bool {
-        matches!(self, State::Succeeded | State::Failed | State::Cancelled)
-    }
-}
-
-/// An experiment as stored.
-#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
-pub struct ExperimentRow {
-    pub id: String,
-    #[serde(skip)]
-    pub seq: i64,
-    pub name: Option<String>,
-    pub state: State,
-    pub policy_channel: String,
-    pub priority: i64,
-    pub runs_total: i64,
-    pub runs_done: i64,
-    pub updates_done: i64,
-    pub updates_max: i64,
-    pub progress: f64,
-    /// Checkpoints stored for its runs (the last few per run plus finals).
-    pub checkpoints: i64,
-    pub error: Option<String>,
-    pub created_at: String,
-    pub updated_at: String,
-    #[schema(value_type = crate::engine::spec::Experiment)]
-    pub spec: serde_json::Value,
-    /// Evaluation statistics and optima once runs have finished.
-    #[schema(value_type = Option<Object>)]
-    pub summary: Option<serde_json::Value>,
-    /// The sweep this experiment is a child of.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub sweep_id: Option<String>,
-}
-
-/// A sweep and its children.
-#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
-pub struct SweepRow {
-    pub id: String,
-    pub name: Option<String>,
-    /// The sweep document as submitted.
-    #[schema(value_type = Object)]
-    pub spec: serde_json::Value,
-    pub created_at: String,
-    pub experiments: Vec<ExperimentRow>,
-}
-
-/// One stored checkpoint (without its bytes).
-#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
-pub struct CheckpointInfo {
-    pub run_index: i64,
-    pub updates: i64,
-    pub sha256: String,
-    pub is_final: bool,
-    pub created_at: String,
-}
-
-/// One published version of a policy channel (without its parameters).
-#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
-pub struct PolicyVersion {
-    pub version: i64,
-    pub experiment_id: String,
-    pub run_index: i64,
-    pub sha256: String,
-    pub created_at: String,
-    /// The published run's evaluated mean steps (what `if_better` compares).
-    pub mean_steps: Option<f64>,
-}
-
-/// A run claimed by a worker, with its lease.
-#[derive(Clone, Debug)]
-pub struct Claim {
-    pub experiment_id: String,
-    pub run_index: usize,
-    pub owner: String,
-    pub attempts: i64,
-    /// Wall time this run already spent training in earlier attempts.
-    pub train_ms: i64,
-    pub experiment: Experiment,
-}
-
-/// A published policy version.
-#[derive(Clone, Debug)]
-pub struct PolicyRow {
-    pub channel: String,
-    pub version: i64,
-    pub experiment_id: String,
-    pub run_index: i64,
-    pub theta: Vec<f64>,
-    pub sha256: String,
-    pub experiment: Experiment,
-    /// The resolved spec exactly as stored (and signed).
-    pub spec_json: String,
-    pub created_at: String,
-    /// Ed25519 signature over the canonical byte string, hex; None if unsigned.
-    pub signature: Option<String>,
-    pub key_id: Option<String>,
-}
-
-/// What a submission is (for idempotency: a retried request is the same
-/// key with the same body).
-#[derive(Clone, Copy, Debug)]
-pub struct Idempotency<'a> {
-    pub key: &'a str,
-    pub request_sha256: &'a str,
-}
-
-/// Limits checked inside the submission's own transaction.
-#[derive(Clone, Copy, Debug)]
-pub struct Admission {
-    /// Queued runs beyond which a submission is refused (429).
-    pub max_queued_runs: i64,
-}
-
-impl Default for Admission {
-    fn default() -> Self {
-        Admission { max_queued_runs: i64::MAX }
-    }
-}
 
 #[derive(Clone)]
 pub struct Store {
@@ -326,50 +182,6 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 fn internal(e: impl Into<anyhow::Error>) -> ServiceError {
     ServiceError::Internal(e.into())
-}
-
-fn parse_experiment(spec_json: &str) -> Result<Experiment> {
-    Experiment::from_json(spec_json).map_err(|e| internal(anyhow::anyhow!("stored spec no longer valid: {e}")))
-}
-
-const EXPERIMENT_COLUMNS: &str = "e.id, e.seq, e.name, e.state, e.policy_channel, e.priority, e.runs_total, e.updates_max, \
-    e.error, e.created_at, e.updated_at, e.spec_json, e.summary_json, e.sweep_id, \
-    (SELECT COUNT(*) FROM runs r WHERE r.experiment_id = e.id AND r.state = 'succeeded') AS runs_done, \
-    (SELECT CAST(COALESCE(SUM(r.updates_done), 0) AS BIGINT) FROM runs r WHERE r.experiment_id = e.id) AS updates_done, \
-    (SELECT COUNT(*) FROM checkpoints c WHERE c.experiment_id = e.id) AS checkpoints";
-
-fn experiment_row(row: &AnyRow) -> Result<ExperimentRow> {
-    let state: String = row.try_get("state")?;
-    let spec_json: String = row.try_get("spec_json")?;
-    let summary_json: Option<String> = row.try_get("summary_json")?;
-    let (runs_total, updates_max): (i64, i64) = (row.try_get("runs_total")?, row.try_get("updates_max")?);
-    let (runs_done, updates_done): (i64, i64) = (row.try_get("runs_done")?, row.try_get("updates_done")?);
-    let state = State::parse(&state).ok_or_else(|| internal(anyhow::anyhow!("bad state {state}")))?;
-    let progress = match state {
-        State::Succeeded => 1.0,
-        _ if updates_max > 0 => (updates_done as f64 / updates_max as f64).min(1.0),
-        _ => 0.0,
-    };
-    Ok(ExperimentRow {
-        id: row.try_get("id")?,
-        seq: row.try_get("seq")?,
-        name: row.try_get("name")?,
-        state,
-        policy_channel: row.try_get("policy_channel")?,
-        priority: row.try_get("priority")?,
-        runs_total,
-        runs_done,
-        updates_done,
-        updates_max,
-        progress,
-        checkpoints: row.try_get("checkpoints")?,
-        error: row.try_get("error")?,
-        created_at: row.try_get("created_at")?,
-        updated_at: row.try_get("updated_at")?,
-        spec: serde_json::from_str(&spec_json).map_err(internal)?,
-        summary: summary_json.map(|s| serde_json::from_str(&s)).transpose().map_err(internal)?,
-        sweep_id: row.try_get("sweep_id")?,
-    })
 }
 
 impl Store {
@@ -589,107 +401,6 @@ impl Store {
         sqlx::query("SELECT 1").execute(&self.reader).await.db("SELECT 1")?;
         Ok(())
     }
-
-    pub async fn get_experiment(&self, id: &str) -> Result<ExperimentRow> {
-        let row = sqlx::query(&format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.id = $1"))
-            .bind(id)
-            .fetch_optional(&self.reader)
-            .await
-            .db("SELECT experiment")?
-            .ok_or_else(|| ServiceError::NotFound { what: "experiment", id: id.to_string() })?;
-        experiment_row(&row)
-    }
-
-    pub async fn get_sweep(&self, id: &str) -> Result<SweepRow> {
-        let row = sqlx::query("SELECT id, name, spec_json, created_at FROM sweeps WHERE id = $1")
-            .bind(id)
-            .fetch_optional(&self.reader)
-            .await
-            .db("SELECT sweep")?
-            .ok_or_else(|| ServiceError::NotFound { what: "sweep", id: id.to_string() })?;
-        let spec_json: String = row.try_get(2).db("sweep row")?;
-        let children = sqlx::query(&format!(
-            "SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE e.sweep_id = $1 ORDER BY e.seq"
-        ))
-        .bind(id)
-        .fetch_all(&self.reader)
-        .await
-        .db("SELECT sweep children")?;
-        Ok(SweepRow {
-            id: row.try_get(0).db("sweep row")?,
-            name: row.try_get(1).db("sweep row")?,
-            spec: serde_json::from_str(&spec_json).map_err(internal)?,
-            created_at: row.try_get(3).db("sweep row")?,
-            experiments: children.iter().map(experiment_row).collect::<Result<_>>()?,
-        })
-    }
-
-    /// Newest first; `before_seq` continues a page.
-    pub async fn list_experiments(
-        &self,
-        state: Option<State>,
-        limit: i64,
-        before_seq: Option<i64>,
-    ) -> Result<Vec<ExperimentRow>> {
-        let rows = sqlx::query(&format!(
-            "SELECT {EXPERIMENT_COLUMNS} FROM experiments e WHERE ($1 IS NULL OR e.state = $1) AND ($2 IS NULL OR e.seq < $2) \
-             ORDER BY e.seq DESC LIMIT $3"
-        ))
-        .bind(state.map(State::as_str))
-        .bind(before_seq)
-        .bind(limit)
-        .fetch_all(&self.reader)
-        .await
-        .db("SELECT experiments")?;
-        rows.iter().map(experiment_row).collect()
-    }
-
-    pub async fn counts_by_state(&self) -> Result<Vec<(State, i64)>> {
-        let rows = sqlx::query("SELECT state, COUNT(*) FROM experiments GROUP BY state")
-            .fetch_all(&self.reader)
-            .await
-            .db("SELECT counts")?;
-        let mut out: Vec<(State, i64)> = State::ALL.iter().map(|s| (*s, 0)).collect();
-        for r in rows {
-            let (s, n): (String, i64) = (r.try_get(0).db("counts row")?, r.try_get(1).db("counts row")?);
-            if let Some(slot) = out.iter_mut().find(|(st, _)| st.as_str() == s) {
-                slot.1 = n;
-            }
-        }
-        Ok(out)
-    }
-
-    pub async fn queued_runs(&self) -> Result<i64> {
-        sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE state = 'queued'")
-            .fetch_one(&self.reader)
-            .await
-            .db("SELECT queued runs")
-    }
-}
-
-/// Averages consecutive buckets so that at most `max_points` remain; each
-/// bucket reports its last update index and cumulative step count. The
-/// reference for the SQL in [`Store::curve`] (equal up to rounding).
-pub fn downsample(points: &[CurvePoint], max_points: usize) -> Vec<CurvePoint> {
-    if max_points == 0 || points.len() <= max_points {
-        return points.to_vec();
-    }
-    let bucket = points.len().div_ceil(max_points);
-    points
-        .chunks(bucket)
-        .map(|c| {
-            let n = c.len() as f64;
-            let last = c[c.len() - 1];
-            CurvePoint {
-                update: last.update,
-                mean_steps: c.iter().map(|p| p.mean_steps).sum::<f64>() / n,
-                mean_reward: c.iter().map(|p| p.mean_reward).sum::<f64>() / n,
-                gradient_norm_sq: c.iter().map(|p| p.gradient_norm_sq).sum::<f64>() / n,
-                steps_during_learning: last.steps_during_learning,
-                step_size: c.iter().map(|p| p.step_size).sum::<f64>() / n,
-            }
-        })
-        .collect()
 }
 
 /// Connections each node keeps to PostgreSQL (writes and reads share them).

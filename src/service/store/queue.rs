@@ -10,8 +10,8 @@ use super::{
     Admission, Claim, Db, ExperimentRow, Idempotency, Isolation, Store, SweepRow, new_id_bits, parse_experiment,
     sha256_hex,
 };
-use crate::engine::conj::CurvePoint;
 use crate::engine::spec::Experiment;
+use crate::engine::train::CurvePoint;
 use crate::service::clock::{now_ms, now_rfc3339};
 use crate::service::error::{Result, ServiceError};
 

@@ -8,8 +8,8 @@ use super::channels::promote_on_publish;
 use super::keys::sign_row;
 use super::queue::{fence, insert_checkpoint, insert_points};
 use super::{CheckpointInfo, Claim, Db, PolicyRow, Store, internal, theta_bytes, theta_from};
-use crate::engine::conj::CurvePoint;
 use crate::engine::experiment::{self, RunOutcome};
+use crate::engine::train::CurvePoint;
 use crate::service::clock::{now_ms, now_rfc3339};
 use crate::service::error::{Result, ServiceError};
 

@@ -1,0 +1,279 @@
+//! The experiment spec: one serde type users write, validated once into an
+//! [`Experiment`] with every default filled in.
+//!
+//! Unknown fields are rejected; every error names the field, the value and
+//! the rule. Defaults reproduce the thesis's settings on its maps and follow
+//! the same pattern elsewhere (see [`Experiment`]'s field docs and README).
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::engine::env::{RewardScheme, Rewards, World};
+use crate::engine::generate::Bombarded;
+use crate::engine::map::Map;
+use crate::engine::policy::Shape;
+use crate::engine::problem::{Baseline, EpisodeMode, Problem};
+use crate::engine::sensor::{ObserveOthers, Sensor, default_layers, observation_len};
+use crate::engine::train::{EntropyBonus, Method, OptimizerSettings, RewardConvergence};
+
+mod resolve;
+
+/// A rejected spec: which field, what value, which rule.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, thiserror::Error)]
+pub struct SpecError {
+    /// Dotted path of the field (`optimizer.initial_step`); empty for the
+    /// document as a whole.
+    pub field: String,
+    pub value: String,
+    pub rule: String,
+}
+
+impl fmt::Display for SpecError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.field.is_empty() {
+            write!(f, "{}", self.rule)
+        } else if self.value.is_empty() {
+            write!(f, "{}: {}", self.field, self.rule)
+        } else {
+            write!(f, "{}: {} (got {})", self.field, self.rule, self.value)
+        }
+    }
+}
+
+fn err(field: &str, value: impl fmt::Display, rule: impl Into<String>) -> SpecError {
+    SpecError { field: field.to_string(), value: value.to_string(), rule: rule.into() }
+}
+
+/// What a user writes. Every field but `map` is optional.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentSpec {
+    pub name: Option<String>,
+    /// A preset name (`"thesis-6x6"`) or `{"rows": ["#..", ...]}`.
+    #[schema(value_type = Option<MapSource>)]
+    pub map: Option<Value>,
+    pub agents: Option<usize>,
+    pub reward: Option<RewardScheme>,
+    pub observe_others: Option<ObserveOthers>,
+    pub beta: Option<f64>,
+    pub hidden: Option<usize>,
+    pub sensor_layers: Option<Vec<usize>>,
+    /// Radius of the egocentric window of raw cells (0 = none, the thesis's).
+    pub sensor_window: Option<usize>,
+    /// Append a one-hot of the agent's previous move (default false).
+    pub observe_last_move: Option<bool>,
+    /// Team sizes to train on, one per rollout in turn (default: `agents`).
+    pub train_agents: Option<Vec<usize>>,
+    pub steps_per_estimate: Option<usize>,
+    pub episodes: Option<EpisodeMode>,
+    pub baseline: Option<Baseline>,
+    pub rewards: Option<Rewards>,
+    pub optimizer: Option<OptimizerSpec>,
+    pub runs: Option<usize>,
+    pub seed: Option<u64>,
+    pub evaluation_episodes: Option<usize>,
+    pub max_episode_steps: Option<usize>,
+    /// Initial weights are drawn from U(-x, x); default 0.1.
+    pub initial_weight_range: Option<f64>,
+    /// Wall-time budget of each run, in seconds (the server may set a lower
+    /// one); past it the run stops with that reason. Default: none.
+    pub max_wall_seconds: Option<f64>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizerSpec {
+    /// `conjpomdp` (default, the thesis's), `adam` or `olpomdp`.
+    pub method: Option<Method>,
+    /// Simulations of T steps averaged into each gradient estimate (default 1).
+    pub rollouts: Option<usize>,
+    /// Adam's step size, or OLPOMDP's per time step (default 0.01).
+    pub learning_rate: Option<f64>,
+    pub initial_step: Option<f64>,
+    pub gradient_tolerance: Option<f64>,
+    pub max_updates: Option<u64>,
+    pub line_search_tries: Option<u32>,
+    /// `null` disables the test; absent takes the default (on for 2+ agents).
+    #[serde(default, deserialize_with = "present")]
+    #[schema(value_type = Option<RewardConvergence>)]
+    pub reward_convergence: Option<Option<RewardConvergence>>,
+    /// Entropy bonus `{"coefficient": c, "anneal_updates": n}` (default none).
+    pub entropy: Option<EntropyBonus>,
+}
+
+/// Distinguishes an explicit `null` (Some(None)) from an absent field (None).
+fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<RewardConvergence>>, D::Error> {
+    Option::<RewardConvergence>::deserialize(d).map(Some)
+}
+
+/// The map as stored in a resolved experiment.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(untagged)]
+pub enum MapSource {
+    Preset(String),
+    Rows {
+        rows: Vec<String>,
+    },
+    /// A seeded bombarded-area map, regenerated (bit for bit) when needed.
+    Generated {
+        generate: Bombarded,
+    },
+}
+
+/// A validated experiment: every field concrete. Serialises to a spec that
+/// validates back to itself.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: Option<String>,
+    pub map: MapSource,
+    pub agents: usize,
+    /// Default: `local` for one agent, `combined` (the thesis's best) for more.
+    pub reward: RewardScheme,
+    /// Default: `none` for one agent, `relative` (the thesis's) for more.
+    pub observe_others: ObserveOthers,
+    pub beta: f64,
+    /// Default by max(W,H) <= 3 / <= 6 / larger: 12/24/48 for one agent,
+    /// 16/32/64 for two or more (thesis 5.1, 5.2).
+    pub hidden: usize,
+    /// Default: 3x3 [1,1], 6x6 [1,2,2], 8x8 [1,1,2,3]; elsewhere the same
+    /// prefix by size, the last layer making the sum max(W,H)-1.
+    pub sensor_layers: Vec<usize>,
+    /// Beyond the thesis: radius of an egocentric window of raw cell values
+    /// appended to the observation; 0 (the default) = none.
+    #[serde(default)]
+    pub sensor_window: usize,
+    /// Beyond the thesis: 4 more inputs, a one-hot of the agent's previous
+    /// move (all 0 at an episode's start); false (the default) = none.
+    /// Absent from the serialised form when false, so older experiments
+    /// keep their exact JSON.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub observe_last_move: bool,
+    /// Beyond the thesis: team sizes trained on, rollout r on entry
+    /// r % len; empty = `agents` only. Evaluation uses `agents`.
+    #[serde(default)]
+    pub train_agents: Vec<usize>,
+    /// Default: 100 for one agent; 100/200/400 by size for more.
+    pub steps_per_estimate: usize,
+    pub episodes: EpisodeMode,
+    pub baseline: Baseline,
+    pub rewards: Rewards,
+    pub optimizer: OptimizerSettings,
+    pub runs: usize,
+    pub seed: u64,
+    pub evaluation_episodes: usize,
+    /// Evaluation episode cap. Default 32 x W x H.
+    pub max_episode_steps: usize,
+    pub initial_weight_range: f64,
+    /// Wall-time budget of each run in seconds; absent = none (the server's
+    /// `--run-wall-seconds` applies). Absent from the serialised form when
+    /// none, so older experiments keep their exact JSON.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_wall_seconds: Option<f64>,
+}
+
+/// Mixed-team training builds one problem per team size; its sensor tables
+/// grow with cells squared, so it is limited to maps up to 32x32.
+pub const MAX_TRAIN_AGENTS_CELLS: usize = 1024;
+
+/// The most agents a spec (and an Act request) may have.
+pub const MAX_AGENTS: usize = 8;
+/// Upper bound on one gradient estimate's record (keeps a spec from asking
+/// the server for tens of GB).
+pub const MAX_RECORD_BYTES: usize = 1 << 30;
+/// Longest wall-time budget a spec may ask for (30 days).
+pub const MAX_WALL_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
+/// Upper bound on the agent-steps one run's evaluation may take.
+pub const MAX_EVALUATION_AGENT_STEPS: usize = 2_000_000_000;
+
+impl Experiment {
+    /// Parses and validates a JSON spec in one go.
+    pub fn from_json(text: &str) -> Result<Experiment, SpecError> {
+        ExperimentSpec::from_json(text)?.resolve()
+    }
+
+    pub fn map(&self) -> Map {
+        match &self.map {
+            MapSource::Preset(name) => Map::preset(name),
+            MapSource::Rows { rows } => Map::from_rows(rows).ok(),
+            MapSource::Generated { generate } => Some(generate.generate()),
+        }
+        .unwrap_or_else(|| unreachable!("validated at resolve"))
+    }
+
+    /// A display name: the given name, else "<map> <agents>x <reward>".
+    pub fn label(&self) -> String {
+        self.name.clone().unwrap_or_else(|| {
+            let map = match &self.map {
+                MapSource::Preset(n) => n.clone(),
+                MapSource::Rows { rows } => {
+                    format!("{}x{} map", rows.first().map_or(0, |r| r.len()), rows.len())
+                }
+                MapSource::Generated { generate: g } => format!("bombarded {}x{} seed {}", g.width, g.height, g.seed),
+            };
+            format!("{map}, {} agent(s), {:?} reward", self.agents, self.reward).to_lowercase()
+        })
+    }
+
+    /// The network's shape (cheap: no sensor tables are built).
+    pub fn shape(&self) -> Shape {
+        Shape {
+            inputs: observation_len(
+                self.sensor_layers.len(),
+                self.observe_others,
+                self.agents,
+                self.sensor_window,
+                self.observe_last_move,
+            ),
+            hidden: self.hidden,
+        }
+    }
+
+    /// The sensor this experiment's policy reads, for a grid of `w` x `h`
+    /// with `agents` agents (training uses its own map and count; Act and
+    /// robots may ask for others).
+    pub fn sensor_for_grid(&self, w: usize, h: usize, agents: usize) -> Sensor {
+        Sensor::for_grid(w, h, &self.sensor_layers, self.observe_others, agents)
+            .with_window(self.sensor_window)
+            .with_last_move(self.observe_last_move)
+    }
+
+    /// The problems of `train_agents` (empty when training uses `agents` only).
+    pub fn team_problems(&self) -> Vec<Problem> {
+        self.train_agents
+            .iter()
+            .map(|&n| {
+                let mut other = self.clone();
+                other.agents = n;
+                other.train_agents.clear();
+                other.problem()
+            })
+            .collect()
+    }
+
+    /// Builds the immutable problem (sensor tables etc.).
+    pub fn problem(&self) -> Problem {
+        let map = self.map();
+        let sensor = self.sensor_for_grid(map.width(), map.height(), self.agents);
+        let shape = Shape { inputs: sensor.input_len(), hidden: self.hidden };
+        Problem {
+            world: World::new(map, self.agents, self.rewards, self.reward),
+            sensor,
+            shape,
+            beta: self.beta,
+            steps_per_estimate: self.steps_per_estimate,
+            episodes: self.episodes,
+            baseline: self.baseline,
+            max_episode_steps: self.max_episode_steps,
+            init_scale: self.initial_weight_range,
+        }
+    }
+
+    /// The seed of run `index` (0-based): `seed + index`, so a single run can
+    /// be repeated alone with `runs: 1` and that seed.
+    pub fn run_seed(&self, index: usize) -> u64 {
+        self.seed.wrapping_add(index as u64)
+    }
+}

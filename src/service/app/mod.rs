@@ -1,0 +1,189 @@
+//! The core both transports call: submissions, reads, cancellation, policy
+//! lookup and Act. REST (`http`) and gRPC (`grpc`) only translate.
+//!
+//! [`submit`]: submissions and the queue's other writes; [`serving`]:
+//! policy lookup and Act; [`reads`]: what the transports read;
+//! [`settings`]: the node's configuration.
+
+mod reads;
+mod serving;
+mod settings;
+mod submit;
+
+pub use settings::{JobSettings, NetSettings, NodeRole};
+pub(crate) use submit::{next_page_token, page};
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::sync::{Notify, broadcast};
+
+use super::access::Access;
+use super::act::SensorCache;
+pub use super::act::{ActInput, ActOutput, LoadedPolicy};
+use super::conn::ConnCounters;
+use super::fanout::Announcement;
+use super::metrics::Metrics;
+use super::store::Store;
+use crate::engine::train::CurvePoint;
+
+/// Something happened to an experiment (watchers re-read it).
+#[derive(Clone, Debug)]
+pub struct Event {
+    pub experiment_id: String,
+    pub run: Option<usize>,
+    pub point: Option<CurvePoint>,
+}
+
+/// Shared state of one server process.
+pub struct App {
+    pub store: Store,
+    pub settings: JobSettings,
+    pub net: NetSettings,
+    /// Open and refused connections of the HTTP and the gRPC port.
+    pub connections: [Arc<ConnCounters>; 2],
+    /// Authentication, CSRF tokens, rate limits.
+    pub access: Access,
+    pub metrics: Metrics,
+    /// Progress of experiments, for WatchExperiment and the SSE feed.
+    pub events: broadcast::Sender<Event>,
+    /// (channel, version) of every newly published policy, for WatchPolicy.
+    pub published: broadcast::Sender<(String, i64)>,
+    /// Wakes idle workers when work arrives.
+    pub work_available: Notify,
+    /// This node among the others sharing the database (logs, fan-out).
+    pub node_id: String,
+    /// Announcements to the other nodes (PostgreSQL only; see `fanout`).
+    pub fanout: std::sync::OnceLock<tokio::sync::mpsc::Sender<super::fanout::Announcement>>,
+    /// Set on SIGTERM: workers stop claiming and checkpoint what runs.
+    pub shutting_down: AtomicBool,
+    /// Stop flags of the runs training in this process, by experiment.
+    pub running: Mutex<HashMap<String, Vec<Arc<AtomicBool>>>>,
+    /// Loaded policies by (channel, version), at most `MAX_LOADED` of them.
+    policies: Mutex<HashMap<(String, i64), Arc<LoadedPolicy>>>,
+    /// Sensor tables for Act, bounded in bytes.
+    pub sensors: SensorCache,
+    /// What a (channel, experiment, version) request resolved to, and when:
+    /// Act must not query the database per request. Cleared on every publish
+    /// in this process; entries expire after RESOLVE_TTL in any case, and
+    /// at most `MAX_RESOLVED` are kept (clients choose the keys).
+    resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Arc<LoadedPolicy>)>>,
+    /// Exact single-agent optima by map rows, for the dashboard's curves
+    /// (Held-Karp on 8x8 takes a fraction of a second: not per page view).
+    optima: Mutex<HashMap<Vec<String>, Option<f64>>>,
+}
+
+/// (channel, experiment id, version) as asked.
+type ResolveKey = (String, String, i64);
+
+/// How long a resolved channel name is trusted without asking the store.
+const RESOLVE_TTL: Duration = Duration::from_secs(1);
+/// Bounds of the two policy caches (entries), so no client can grow them.
+const MAX_RESOLVED: usize = 1024;
+const MAX_LOADED: usize = 64;
+
+pub const MAX_BODY_BYTES: usize = 1 << 20;
+
+/// Unique among the nodes (and among the servers one test process starts).
+fn new_node_id() -> String {
+    static STARTED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into());
+    format!("{host}-{}-{}", std::process::id(), STARTED.fetch_add(1, Ordering::Relaxed))
+}
+
+pub(crate) fn valid_channel(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 100
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        && name != "latest"
+}
+
+impl App {
+    pub fn new(store: Store, settings: JobSettings) -> Arc<App> {
+        App::with_net(store, settings, NetSettings::default())
+    }
+
+    pub fn with_net(store: Store, settings: JobSettings, net: NetSettings) -> Arc<App> {
+        let csrf_key = store.csrf_key();
+        Arc::new(App {
+            store,
+            access: Access::new(net.auth_required, net.rates, csrf_key),
+            net,
+            connections: Default::default(),
+            sensors: SensorCache::new(settings.sensor_cache_bytes),
+            settings,
+            metrics: Metrics::default(),
+            events: broadcast::channel(1024).0,
+            published: broadcast::channel(64).0,
+            work_available: Notify::new(),
+            node_id: new_node_id(),
+            fanout: std::sync::OnceLock::new(),
+            shutting_down: AtomicBool::new(false),
+            running: Mutex::new(HashMap::new()),
+            policies: Mutex::new(HashMap::new()),
+            resolved: Mutex::new(HashMap::new()),
+            optima: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// The exact optimal average steps of one agent on `map`, if the exact
+    /// solver can handle it; computed on a blocking thread, then cached.
+    pub async fn single_agent_optimum(&self, map: crate::engine::map::Map) -> Option<f64> {
+        let key = map.rows();
+        if let Some(v) = self.optima.lock().ok().and_then(|c| c.get(&key).copied()) {
+            return v;
+        }
+        let value = tokio::task::spawn_blocking(move || {
+            crate::engine::optimal::single_agent_average(&map).ok().map(|a| a.value())
+        })
+        .await
+        .ok()
+        .flatten();
+        if let Ok(mut cache) = self.optima.lock() {
+            if cache.len() >= 256 {
+                cache.clear();
+            }
+            cache.insert(key, value);
+        }
+        value
+    }
+
+    pub fn notify(&self, experiment_id: &str, run: Option<usize>, point: Option<CurvePoint>) {
+        let _ = self.events.send(Event { experiment_id: experiment_id.to_string(), run, point });
+        self.announce(Announcement::Progress { experiment: experiment_id.to_string(), run });
+    }
+
+    /// Runs were queued: wake the idle workers here and on other nodes.
+    pub fn work_queued(&self) {
+        self.work_available.notify_waiters();
+        self.announce(Announcement::Work);
+    }
+
+    /// Tells the other nodes (a no-op on SQLite). Never waits: when the
+    /// queue is full the hint is dropped, and the others notice by polling.
+    fn announce(&self, what: Announcement) {
+        if let Some(tx) = self.fanout.get() {
+            let _ = tx.try_send(what);
+        }
+    }
+
+    /// Another node announced a change: act as if it had happened here.
+    pub fn on_remote(&self, what: Announcement) {
+        match what {
+            Announcement::Progress { experiment, run } => {
+                let _ = self.events.send(Event { experiment_id: experiment, run, point: None });
+            }
+            Announcement::Published { channel, version } => self.forget_resolutions(channel, version),
+            Announcement::Work => self.work_available.notify_waiters(),
+            Announcement::Cancelled { experiment } => {
+                if let Ok(running) = self.running.lock()
+                    && let Some(flags) = running.get(&experiment)
+                {
+                    flags.iter().for_each(|f| f.store(true, Ordering::Relaxed));
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,87 @@
+//! What the transports read, through `App` like everything else they do,
+//! so that no REST, gRPC or dashboard handler holds the store itself.
+
+use super::App;
+use crate::engine::train::CurvePoint;
+use crate::service::auth::Identity;
+use crate::service::conn::Peer;
+use crate::service::error::Result;
+use crate::service::store::{ChannelRow, CheckpointInfo, ExperimentRow, PolicyVersion, State, SweepRow};
+
+impl App {
+    pub async fn experiment(&self, id: &str) -> Result<ExperimentRow> {
+        self.store.get_experiment(id).await
+    }
+
+    pub async fn sweep(&self, id: &str) -> Result<SweepRow> {
+        self.store.get_sweep(id).await
+    }
+
+    /// Each run's learning curve, downsampled to at most `max_points`.
+    pub async fn curve(&self, id: &str, max_points: usize) -> Result<Vec<(usize, Vec<CurvePoint>)>> {
+        self.store.curve(id, max_points).await
+    }
+
+    pub async fn evaluation(&self, id: &str) -> Result<serde_json::Value> {
+        self.store.evaluation(id).await
+    }
+
+    pub async fn checkpoints(&self, id: &str) -> Result<Vec<CheckpointInfo>> {
+        self.store.checkpoints(id).await
+    }
+
+    /// The newest `limit` versions published to `channel`.
+    pub async fn policy_versions(&self, channel: &str, limit: i64) -> Result<Vec<PolicyVersion>> {
+        self.store.policy_versions(channel, limit).await
+    }
+
+    pub async fn channel(&self, name: &str) -> Result<ChannelRow> {
+        self.store.channel(name).await
+    }
+
+    pub async fn channels(&self) -> Result<Vec<ChannelRow>> {
+        self.store.channels().await
+    }
+
+    /// Promotions of `channel` after audit entry `after_id`, and the newest
+    /// entry's id (the next cursor).
+    pub async fn promotions_since(&self, channel: &str, after_id: i64) -> Result<(Vec<(i64, i64)>, i64)> {
+        self.store.promotions_since(channel, after_id).await
+    }
+
+    pub async fn last_audit_id(&self, channel: &str) -> Result<i64> {
+        self.store.last_audit_id(channel).await
+    }
+
+    pub async fn counts_by_state(&self) -> Result<Vec<(State, i64)>> {
+        self.store.counts_by_state().await
+    }
+
+    pub async fn queued_runs(&self) -> Result<i64> {
+        self.store.queued_runs().await
+    }
+
+    /// The store's last write succeeded (cheap: no I/O).
+    pub fn store_writable(&self) -> bool {
+        self.store.writable()
+    }
+
+    pub fn store_write_failures(&self) -> u64 {
+        self.store.write_failures()
+    }
+
+    /// Writes a probe when the last one is old enough (readiness).
+    pub async fn probe_store_writable(&self) -> bool {
+        self.store.probe_writable().await
+    }
+
+    /// Who a bearer secret (or a client certificate) belongs to.
+    pub async fn authenticate(&self, secret: Option<&str>, peer: Option<&Peer>) -> Result<Identity> {
+        self.access.authenticate(&self.store, secret, peer).await
+    }
+
+    /// `identity`'s token is still valid (not revoked, not expired).
+    pub async fn still_valid(&self, identity: &Identity) -> bool {
+        self.access.still_valid(&self.store, identity).await
+    }
+}

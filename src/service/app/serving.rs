@@ -1,0 +1,109 @@
+//! Serving policies: a channel name resolved to a loaded, verified policy
+//! (two bounded caches), and Act on it.
+
+use std::sync::Arc;
+
+use super::{App, MAX_LOADED, MAX_RESOLVED, RESOLVE_TTL};
+use crate::engine::policy::Policy;
+use crate::service::act::{ActInput, ActOutput, LoadedPolicy, act};
+use crate::service::error::{Result, ServiceError, short};
+use crate::service::fanout::Announcement;
+
+impl App {
+    /// Resolves `channel` ("name": what it serves, its pinned version, else
+    /// its current one; "name@7"; or "latest": what the channel changed last
+    /// serves) to a loaded policy.
+    pub async fn policy(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
+        let key = (channel.to_string(), experiment_id.to_string(), version);
+        if let Some((at, p)) = self.resolved.lock().ok().and_then(|m| m.get(&key).cloned())
+            && at.elapsed() < RESOLVE_TTL
+        {
+            return Ok(p);
+        }
+        let loaded = self.resolve_policy(channel, experiment_id, version).await?;
+        if let Ok(mut m) = self.resolved.lock() {
+            if m.len() >= MAX_RESOLVED {
+                m.clear();
+            }
+            m.insert(key, (std::time::Instant::now(), loaded.clone()));
+        }
+        Ok(loaded)
+    }
+
+    /// Like [`App::policy`], but always asks the store: a watcher must see a
+    /// change the moment it is announced, never a resolution cached before it.
+    pub async fn policy_uncached(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
+        self.resolve_policy(channel, experiment_id, version).await
+    }
+
+    /// What a channel serves changed here (a new version, a pin, an unpin):
+    /// forget every resolution and tell the watchers.
+    pub fn on_published(&self, channel: String, version: i64) {
+        self.announce(Announcement::Published { channel: channel.clone(), version });
+        self.forget_resolutions(channel, version);
+    }
+
+    pub(super) fn forget_resolutions(&self, channel: String, version: i64) {
+        if let Ok(mut m) = self.resolved.lock() {
+            m.clear();
+        }
+        let _ = self.published.send((channel, version));
+    }
+
+    async fn resolve_policy(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
+        let row = if !experiment_id.is_empty() {
+            self.store.policy(None, Some(experiment_id), 0).await?
+        } else {
+            let (name, v) = match channel.split_once('@') {
+                Some((n, "latest")) => (n, 0),
+                Some((n, v)) => (
+                    n,
+                    v.parse::<i64>().map_err(|_| {
+                        ServiceError::invalid(
+                            "channel",
+                            format!("channel: version after '@' must be a number or 'latest' (got {:?})", short(v)),
+                        )
+                    })?,
+                ),
+                None => (channel, version),
+            };
+            if name.is_empty() {
+                return Err(ServiceError::invalid(
+                    "channel",
+                    "channel: give a channel name, \"latest\", or an experiment id",
+                ));
+            }
+            if name == "latest" {
+                self.store.latest_policy().await?
+            } else {
+                self.store.policy(Some(name), None, v).await?
+            }
+        };
+        let key = (row.channel.clone(), row.version);
+        if let Some(p) = self.policies.lock().ok().and_then(|m| m.get(&key).cloned()) {
+            return Ok(p);
+        }
+        let problem = row.experiment.problem();
+        let loaded = Arc::new(LoadedPolicy { net: Policy::new(problem.shape, &row.theta), row });
+        if let Ok(mut m) = self.policies.lock() {
+            if m.len() >= MAX_LOADED {
+                m.clear();
+            }
+            m.insert(key, loaded.clone());
+        }
+        Ok(loaded)
+    }
+
+    /// The policy's action for one agent's observation.
+    pub async fn act_with(&self, policy: &LoadedPolicy, input: &ActInput) -> Result<ActOutput> {
+        act(policy, input, &self.sensors, self.settings.act_max_side).await
+    }
+
+    pub async fn act(&self, input: &ActInput) -> Result<ActOutput> {
+        let started = std::time::Instant::now();
+        let policy = self.policy(&input.channel, "", input.version).await?;
+        let out = self.act_with(&policy, input).await;
+        self.metrics.observe_act(started.elapsed());
+        out
+    }
+}

@@ -1,0 +1,215 @@
+//! `sweep reproduce --beyond`: for each map and team size, the thesis's best
+//! published row beside sweep's recommended settings (`examples/beyond/`),
+//! same maps, same evaluation, 10 runs each; then the two-robot 8x8 policy
+//! evaluated with 1, 2, 4 and 8 robots.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::engine::experiment::{self, RunHooks, RunOutcome, Summary, evaluate_with_agents, parallel_map, train_run};
+use crate::engine::optimal;
+use crate::engine::spec::Experiment;
+use crate::studies::reproduce::{self, ThesisRow};
+
+/// Label of the best-policy rows.
+pub const RECOMMENDED_LABEL: &str = "sweep recommended";
+/// Label of the rows that spend the fewest steps during learning.
+pub const ONLINE_LABEL: &str = "sweep online";
+
+/// sweep's rows, grouped by (map, robots) in thesis order: the recommended
+/// spec (best policy) and, where it beats the thesis, the online spec
+/// (fewest steps during learning). Also in `examples/beyond/`.
+pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
+    ("thesis-3x3", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/3x3-1.json")),
+    ("thesis-3x3", 1, ONLINE_LABEL, include_str!("../../examples/beyond/3x3-1-online.json")),
+    ("thesis-6x6", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/6x6-1.json")),
+    ("thesis-6x6", 1, ONLINE_LABEL, include_str!("../../examples/beyond/6x6-1-online.json")),
+    ("thesis-8x8", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/8x8-1.json")),
+    ("thesis-8x8", 1, ONLINE_LABEL, include_str!("../../examples/beyond/8x8-1-online.json")),
+    ("thesis-3x3", 2, RECOMMENDED_LABEL, include_str!("../../examples/beyond/3x3-2.json")),
+    ("thesis-3x3", 2, ONLINE_LABEL, include_str!("../../examples/beyond/3x3-2-online.json")),
+    ("thesis-6x6", 2, RECOMMENDED_LABEL, include_str!("../../examples/beyond/6x6-2.json")),
+    ("thesis-6x6", 2, ONLINE_LABEL, include_str!("../../examples/beyond/6x6-2-online.json")),
+    ("thesis-8x8", 2, RECOMMENDED_LABEL, include_str!("../../examples/beyond/8x8-2.json")),
+    ("thesis-8x8", 2, ONLINE_LABEL, include_str!("../../examples/beyond/8x8-2-online.json")),
+];
+
+/// A policy trained with mixed team sizes, for the generalisation table.
+pub const MIXED: &str = include_str!("../../examples/beyond/8x8-mixed.json");
+
+/// Team sizes the two-robot 8x8 policy is evaluated with.
+pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
+
+pub struct BeyondPlan {
+    pub map: &'static str,
+    pub agents: usize,
+    pub label: &'static str,
+    /// The thesis's best row for this map and team size (lowest %).
+    pub thesis_variant: &'static str,
+    pub thesis: ThesisRow,
+    pub experiment: Experiment,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BeyondRow {
+    pub map: &'static str,
+    pub agents: usize,
+    /// Which of sweep's specs ("sweep recommended", "sweep online").
+    pub label: &'static str,
+    pub thesis_variant: &'static str,
+    pub thesis: ThesisRow,
+    pub ours: Summary,
+    pub optimal_average_steps: Option<f64>,
+    pub optimal_two_agent_average_steps: Option<f64>,
+    /// Wall time of the row, its runs spread over all threads.
+    pub wall_seconds: f64,
+    pub spec: Experiment,
+}
+
+/// One team size for the trained-with-two policy: means over its good runs.
+#[derive(Clone, Debug, Serialize)]
+pub struct GeneraliseRow {
+    pub agents: usize,
+    pub mean_steps: f64,
+    pub percent_of_single_agent: f64,
+    pub capped_episodes: usize,
+}
+
+/// One trained policy evaluated with several team sizes.
+#[derive(Clone, Debug, Serialize)]
+pub struct GeneraliseSet {
+    pub trained_with: Vec<usize>,
+    pub wall_seconds: f64,
+    pub rows: Vec<GeneraliseRow>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BeyondReport {
+    pub quick: bool,
+    pub threads: usize,
+    pub rows: Vec<BeyondRow>,
+    pub generalisation_map: &'static str,
+    pub generalisation: Vec<GeneraliseSet>,
+}
+
+fn recommended(map: &str, agents: usize, text: &str, quick: bool) -> Experiment {
+    let mut e = Experiment::from_json(text).unwrap_or_else(|e| unreachable!("built-in spec {map} x{agents}: {e}"));
+    if quick {
+        e.runs = reproduce::QUICK_RUNS;
+        e.evaluation_episodes = reproduce::QUICK_EVALUATION_EPISODES;
+        let full = e.optimizer.max_updates;
+        e.optimizer.max_updates = full.min(reproduce::QUICK_MAX_UPDATES);
+        // The entropy bonus anneals over the same share of the shorter run.
+        if let Some(bonus) = e.optimizer.entropy.as_mut() {
+            bonus.anneal_updates = bonus.anneal_updates.map(|n| (n * e.optimizer.max_updates / full).max(1));
+        }
+    }
+    e
+}
+
+pub fn plan(quick: bool) -> Vec<BeyondPlan> {
+    let thesis = reproduce::plan(true);
+    RECOMMENDED
+        .iter()
+        .map(|&(map, agents, label, text)| {
+            let table = if agents == 1 { "5.1" } else { "5.2" };
+            let best = thesis
+                .iter()
+                .filter(|r| r.map == map && r.table == table)
+                .min_by(|a, b| a.thesis.percent.total_cmp(&b.thesis.percent))
+                .unwrap_or_else(|| unreachable!("every map has thesis rows"));
+            BeyondPlan {
+                map,
+                agents,
+                label,
+                thesis_variant: best.experiment_name,
+                thesis: best.thesis.clone(),
+                experiment: recommended(map, agents, text, quick),
+            }
+        })
+        .collect()
+}
+
+/// Runs the rows one after the other (so each row's wall time is its own),
+/// each row's runs over all threads; then the generalisation table.
+pub fn run(plan: &[BeyondPlan], threads: usize, hooks: &dyn RunHooks) -> BeyondReport {
+    let mut rows = Vec::new();
+    let mut two_robot_8x8: Option<(Experiment, Vec<RunOutcome>)> = None;
+    for p in plan {
+        let started = Instant::now();
+        let problem = p.experiment.problem();
+        let mut runs: Vec<RunOutcome> = parallel_map((0..p.experiment.runs).collect(), threads, |_, i| {
+            train_run(&problem, &p.experiment, i, hooks)
+        });
+        let optima = experiment::optima(&p.experiment);
+        let ours = experiment::summarise(&mut runs, &p.experiment, &optima);
+        rows.push(BeyondRow {
+            map: p.map,
+            agents: p.agents,
+            label: p.label,
+            thesis_variant: p.thesis_variant,
+            thesis: p.thesis.clone(),
+            ours,
+            optimal_average_steps: optima.single,
+            optimal_two_agent_average_steps: optima.two,
+            wall_seconds: started.elapsed().as_secs_f64(),
+            spec: p.experiment.clone(),
+        });
+        if p.map == "thesis-8x8" && p.agents == 2 && p.label == RECOMMENDED_LABEL {
+            two_robot_8x8 = Some((p.experiment.clone(), runs));
+        }
+    }
+    let quick = plan.first().is_some_and(|p| p.experiment.runs < 10);
+    let mut generalisation = Vec::new();
+    if let Some((e, runs)) = two_robot_8x8 {
+        let wall = rows
+            .iter()
+            .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
+            .map_or(0.0, |r| r.wall_seconds);
+        generalisation.push(GeneraliseSet {
+            trained_with: vec![2],
+            wall_seconds: wall,
+            rows: generalise(&e, &runs, threads),
+        });
+    }
+    // The same task trained with teams of 1, 2 and 4, one per rollout.
+    let started = Instant::now();
+    let mixed = recommended("thesis-8x8", 2, MIXED, quick);
+    let problem = mixed.problem();
+    let mut runs: Vec<RunOutcome> =
+        parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, &mixed, i, hooks));
+    experiment::summarise(&mut runs, &mixed, &experiment::optima(&mixed));
+    let wall_seconds = started.elapsed().as_secs_f64();
+    generalisation.push(GeneraliseSet {
+        trained_with: mixed.train_agents.clone(),
+        wall_seconds,
+        rows: generalise(&mixed, &runs, threads),
+    });
+    BeyondReport { quick, threads, rows, generalisation_map: "thesis-8x8", generalisation }
+}
+
+/// Each good run's policy with 1, 2, 4 and 8 robots, same evaluation seeds.
+fn generalise(e: &Experiment, runs: &[RunOutcome], threads: usize) -> Vec<GeneraliseRow> {
+    let single = optimal::single_agent_average(&e.map()).map(|a| a.value()).unwrap_or(f64::NAN);
+    let good: Vec<&RunOutcome> = runs.iter().filter(|r| !r.bad).collect();
+    let good = if good.is_empty() { runs.iter().collect() } else { good };
+    GENERALISE_TO
+        .iter()
+        .map(|&n| {
+            let stats: Vec<(f64, usize)> = parallel_map(good.clone(), threads, |_, r| {
+                match evaluate_with_agents(e, &r.theta, n, e.run_seed(r.index)) {
+                    Ok((sampled, _)) => (sampled.mean_steps, sampled.capped_episodes),
+                    Err(_) => (f64::NAN, 0),
+                }
+            });
+            let mean = stats.iter().map(|s| s.0).sum::<f64>() / stats.len().max(1) as f64;
+            GeneraliseRow {
+                agents: n,
+                mean_steps: mean,
+                percent_of_single_agent: 100.0 * mean / single,
+                capped_episodes: stats.iter().map(|s| s.1).sum(),
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,7 @@
+//! Studies run by `sweep reproduce`: [`reproduce`] the thesis's own tables
+//! with its settings, beside its numbers; [`beyond`] the settings sweep
+//! recommends, beside the thesis's best rows, and one policy for several
+//! team sizes.
+
+pub mod beyond;
+pub mod reproduce;

@@ -1,0 +1,268 @@
+//! Every validation rule of the experiment spec, with its message.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use sweep::engine::spec::{Experiment, SpecError};
+
+fn rejects(json: &str) -> SpecError {
+    match Experiment::from_json(json) {
+        Ok(_) => panic!("accepted {json}"),
+        Err(e) => e,
+    }
+}
+
+#[test]
+fn minimal_spec_takes_thesis_defaults() {
+    let one = Experiment::from_json(r##"{"map": "thesis-6x6"}"##).expect("valid");
+    assert_eq!((one.hidden, one.steps_per_estimate, one.sensor_layers.clone()), (24, 100, vec![1, 2, 2]));
+    assert_eq!((one.beta, one.optimizer.initial_step, one.optimizer.gradient_tolerance), (0.95, 0.01, 1e-4));
+    assert_eq!((one.optimizer.max_updates, one.runs, one.evaluation_episodes), (10_000, 10, 1000));
+    let two = Experiment::from_json(r##"{"map": "thesis-8x8", "agents": 2}"##).expect("valid");
+    assert_eq!((two.hidden, two.steps_per_estimate), (64, 400));
+    let two_small = Experiment::from_json(r##"{"map": "thesis-3x3", "agents": 2}"##).expect("valid");
+    assert_eq!((two_small.hidden, two_small.steps_per_estimate), (16, 100));
+    // The resolved experiment is itself a valid spec that resolves to itself.
+    let text = serde_json::to_string(&two).expect("serialise");
+    assert_eq!(Experiment::from_json(&text).expect("round trip"), two);
+    // Options left off stay out of the JSON, so stored experiments keep their bytes.
+    assert!(!text.contains("observe_last_move"), "{text}");
+    let memory = Experiment::from_json(r##"{"map": "thesis-6x6", "observe_last_move": true}"##).expect("valid");
+    assert_eq!(memory.shape().inputs, one.shape().inputs + 4);
+    assert_eq!(memory.problem().sensor.input_len(), memory.shape().inputs);
+    let text = serde_json::to_string(&memory).expect("serialise");
+    assert_eq!(Experiment::from_json(&text).expect("round trip"), memory);
+}
+
+#[test]
+fn every_rule_names_field_value_and_rule() {
+    let cases: &[(&str, &str, &str)] = &[
+        (r##"{}"##, "map", "is required"),
+        (r##"{"map": "nowhere"}"##, "map", "unknown preset"),
+        (r##"{"map": 3}"##, "map", "must be a preset name"),
+        (r##"{"map": {"rows": ["#.", ".x"]}}"##, "map.rows", "line 2, column 2"),
+        (r##"{"map": {"rows": ["#..", ".#"]}}"##, "map.rows", "line 2: row has 2 cells"),
+        (r##"{"map": {"rows": []}}"##, "map.rows", "empty"),
+        (r##"{"map": {"rows": ["..", ".."]}}"##, "map.rows", "no target"),
+        (r##"{"map": {"rows": [1]}}"##, "map.rows[0]", "must be a string"),
+        (r##"{"map": {"rows": ["#."], "cols": 2}}"##, "map.cols", "unknown field"),
+        (r##"{"map": {"generate": {"width": 40, "height": 8}}}"##, "map.generate.width", "between 2 and 32"),
+        (r##"{"map": {"generate": {"width": 8}}}"##, "map.generate.height", "is required"),
+        (r##"{"map": {"generate": {"width": 8, "height": 8, "holes": 1}}}"##, "map.generate.holes", "unknown field"),
+        (r##"{"map": {"generate": {"width": 8, "height": 8, "seed": -1}}}"##, "map.generate.seed", "non-negative"),
+        (r##"{"map": {"generate": 3}}"##, "map.generate", "must be an object"),
+        (r##"{"map": "thesis-3x3", "sensor_window": 16}"##, "sensor_window", "between 0 and 15"),
+        (r##"{"map": "thesis-3x3", "agents": 2, "train_agents": [1, 2]}"##, "train_agents", "needs observe_others"),
+        (
+            r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [1, 2]}"##,
+            "optimizer.rollouts",
+            "at least the number of train_agents",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [9]}"##,
+            "train_agents[0]",
+            "between 1 and 8",
+        ),
+        (r##"{"map": "thesis-3x3", "optimizer": {"method": "sgd"}}"##, "optimizer.method", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"rollouts": 0}}"##, "optimizer.rollouts", "between 1 and 256"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"learning_rate": 0}}"##, "optimizer.learning_rate", "above 0"),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"method": "olpomdp", "rollouts": 2}}"##,
+            "optimizer.rollouts",
+            "must be 1 with optimizer.method \"olpomdp\"",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "baseline": "per_step", "optimizer": {"method": "olpomdp"}}"##,
+            "baseline",
+            "none, previous or filtered",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "episodes": "non_repeating", "optimizer": {"method": "olpomdp"}}"##,
+            "episodes",
+            "must be repeating",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [1], "optimizer": {"method": "olpomdp"}}"##,
+            "train_agents",
+            "not available",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": -1}}}"##,
+            "optimizer.entropy.coefficient",
+            "at least 0 and at most 10",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "anneal_updates": 0}}}"##,
+            "optimizer.entropy.anneal_updates",
+            "between 1",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "final_coefficient": -1}}}"##,
+            "optimizer.entropy.final_coefficient",
+            "needs optimizer.entropy.anneal_updates",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "anneal_updates": 5, "final_coefficient": -11}}}"##,
+            "optimizer.entropy.final_coefficient",
+            "between -10 and 10",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": 1, "decay": 2}}}"##,
+            "optimizer.entropy.decay",
+            "unknown field",
+        ),
+        (r##"{"map": "thesis-3x3", "agents": 0}"##, "agents", "between 1 and 8"),
+        (r##"{"map": "thesis-3x3", "agents": 9}"##, "agents", "between 1 and 8"),
+        (r##"{"map": "thesis-3x3", "beta": 1.0}"##, "beta", "below 1"),
+        (r##"{"map": "thesis-3x3", "beta": -0.1}"##, "beta", "at least 0"),
+        (r##"{"map": "thesis-3x3", "hidden": 0}"##, "hidden", "between 1 and 512"),
+        (r##"{"map": "thesis-3x3", "sensor_layers": []}"##, "sensor_layers", "1 to 8"),
+        (r##"{"map": "thesis-3x3", "sensor_layers": [1, 0]}"##, "sensor_layers[1]", "between 1 and 64"),
+        (r##"{"map": "thesis-3x3", "steps_per_estimate": 0}"##, "steps_per_estimate", "between 1 and 1000000"),
+        (r##"{"map": "thesis-3x3", "rewards": {"step": 1e7}}"##, "rewards.step", "between -1000000 and 1000000"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"initial_step": 0}}"##, "optimizer.initial_step", "above 0"),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"gradient_tolerance": -1}}"##,
+            "optimizer.gradient_tolerance",
+            "at least 0",
+        ),
+        (r##"{"map": "thesis-3x3", "optimizer": {"max_updates": 0}}"##, "optimizer.max_updates", "between 1"),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"line_search_tries": 31}}"##,
+            "optimizer.line_search_tries",
+            "between 1 and 30",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"reward_convergence": {"window": 0, "tolerance": 0.1}}}"##,
+            "optimizer.reward_convergence.window",
+            "between 1",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"reward_convergence": {"window": 5, "tolerance": -1}}}"##,
+            "optimizer.reward_convergence.tolerance",
+            "at least 0",
+        ),
+        (r##"{"map": "thesis-3x3", "runs": 0}"##, "runs", "between 1 and 100"),
+        (r##"{"map": "thesis-3x3", "evaluation_episodes": 0}"##, "evaluation_episodes", "between 1"),
+        (r##"{"map": "thesis-3x3", "max_episode_steps": 0}"##, "max_episode_steps", "between 1"),
+        (r##"{"map": "thesis-3x3", "initial_weight_range": 0}"##, "initial_weight_range", "above 0"),
+        (r##"{"map": "thesis-3x3", "name": "a\u0007b"}"##, "name", "control characters"),
+        (
+            r##"{"map": "thesis-8x8", "agents": 8, "hidden": 512, "steps_per_estimate": 1000000}"##,
+            "steps_per_estimate",
+            "MiB",
+        ),
+        (
+            r##"{"map": "thesis-8x8", "evaluation_episodes": 100000, "max_episode_steps": 1000000}"##,
+            "max_episode_steps",
+            "agent-steps",
+        ),
+        (
+            r##"{"map": "thesis-8x8", "agents": 8, "hidden": 512, "steps_per_estimate": 1000000}"##,
+            "steps_per_estimate",
+            "MiB",
+        ),
+        (
+            r##"{"map": "thesis-8x8", "evaluation_episodes": 100000, "max_episode_steps": 1000000}"##,
+            "max_episode_steps",
+            "agent-steps",
+        ),
+        (r##"{"map": "thesis-3x3", "colour": "red"}"##, "colour", "unknown field `colour`"),
+        (r##"{"map": "thesis-3x3", "optimizer": {"speed": 1}}"##, "optimizer.speed", "unknown field `speed`"),
+        (r##"{"map": "thesis-3x3", "rewards": {"bonus": 1}}"##, "rewards.bonus", "unknown field `bonus`"),
+        (r##"{"map": "thesis-3x3", "agents": "two"}"##, "agents", "invalid type"),
+        (r##"{"map": "thesis-3x3", "reward": "selfish"}"##, "reward", "unknown variant `selfish`"),
+        (r##"{"map": "thesis-3x3", "baseline": "median"}"##, "baseline", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "episodes": "forever"}"##, "episodes", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "observe_others": "all"}"##, "observe_others", "unknown variant"),
+        (r##"{"map": "thesis-3x3", "runs": 2.5}"##, "runs", "invalid type"),
+        (r##"{"map": "thesis-3x3", "seed": -1}"##, "seed", "invalid value"),
+        (r##"{"map": "thesis-3x3""##, "", "not valid JSON"),
+        (r##"[1, 2]"##, "", "must be a JSON object"),
+    ];
+    for (json, field, rule) in cases {
+        let e = rejects(json);
+        assert_eq!(e.field, *field, "{json}: {e}");
+        assert!(e.to_string().contains(rule), "{json}: message {e:?} lacks {rule:?}");
+    }
+    let long_name = format!(r##"{{"map": "thesis-3x3", "name": "{}"}}"##, "x".repeat(201));
+    assert_eq!(rejects(&long_name).field, "name");
+}
+
+#[test]
+fn value_is_reported() {
+    let e = rejects(r##"{"map": "thesis-3x3", "beta": 1.5}"##);
+    assert_eq!(e.value, "1.5");
+    assert_eq!(e.to_string(), "beta: must be at least 0 and below 1 (got 1.5)");
+}
+
+fn sorted_keys(v: &serde_json::Value) -> Vec<String> {
+    let mut keys: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+    keys.sort();
+    keys
+}
+
+/// The JSON Schema in schema/ (generated from `ExperimentSpec`) lists every
+/// field a resolved experiment has, so that a resolved spec can be submitted
+/// again as it is.
+#[test]
+fn json_schema_matches_the_spec() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/experiment-spec.schema.json");
+    let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    // Optional fields that serialise only when set are set here.
+    let exp = Experiment::from_json(
+        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "optimizer": {"entropy": {"coefficient": 1}}}"#,
+    )
+    .unwrap();
+    let spec_fields = sorted_keys(&schema["$defs"]["Submission"]["properties"]);
+    for field in sorted_keys(&serde_json::to_value(&exp).unwrap()) {
+        assert!(spec_fields.contains(&field), "{field} is not in the schema");
+    }
+    let optimizer_fields = sorted_keys(&schema["$defs"]["OptimizerSpec"]["properties"]);
+    assert_eq!(optimizer_fields, sorted_keys(&serde_json::to_value(exp.optimizer).unwrap()));
+}
+
+/// Generated maps and windows resolve, round-trip, and regenerate the same map.
+#[test]
+fn generated_maps_and_beyond_specs_resolve() {
+    let e = Experiment::from_json(
+        r#"{"map": {"generate": {"width": 32, "height": 32, "seed": 4}}, "sensor_window": 3, "optimizer": {"method": "adam", "rollouts": 4}}"#,
+    )
+    .unwrap();
+    let again = Experiment::from_json(&serde_json::to_string(&e).unwrap()).unwrap();
+    assert_eq!(e, again);
+    assert_eq!(e.map(), again.map());
+    assert_eq!((e.map().width(), e.map().height()), (32, 32));
+    assert_eq!(e.shape().inputs, 4 * e.sensor_layers.len() + 48);
+    assert_eq!(e.problem().sensor.input_len(), e.shape().inputs);
+    // The recommended specs of `sweep reproduce --beyond` are full experiments.
+    let full = sweep::studies::beyond::plan(false);
+    for p in &full {
+        assert_eq!(p.experiment.runs, 10, "{}", p.map);
+        assert_eq!(p.experiment.agents, p.agents);
+    }
+    // Every (map, robots) has a recommended row and an online one.
+    for (map, agents) in [
+        ("thesis-3x3", 1),
+        ("thesis-6x6", 1),
+        ("thesis-8x8", 1),
+        ("thesis-6x6", 2),
+        ("thesis-8x8", 2),
+        ("thesis-3x3", 2),
+    ] {
+        let labels: Vec<&str> = full.iter().filter(|p| p.map == map && p.agents == agents).map(|p| p.label).collect();
+        let want = vec!["sweep recommended", "sweep online"];
+        assert_eq!(labels, want, "{map} x{agents}");
+    }
+    // Quick mode shortens the entropy schedule with the run.
+    for p in sweep::studies::beyond::plan(true) {
+        let o = p.experiment.optimizer;
+        if let Some(n) = o.entropy.and_then(|e| e.anneal_updates) {
+            assert!(n < o.max_updates, "{} {}: anneal {n} of {}", p.map, p.label, o.max_updates);
+        }
+    }
+    // A relative-observation policy cannot change its team size.
+    let rel = Experiment::from_json(r#"{"map": "thesis-3x3", "agents": 2}"#).unwrap();
+    let theta = vec![0.0; rel.shape().params()];
+    let e = sweep::engine::experiment::evaluate_with_agents(&rel, &theta, 3, 1).unwrap_err();
+    assert!(e.to_string().contains("observe_others"), "{e}");
+}
