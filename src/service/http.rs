@@ -402,6 +402,7 @@ async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
         store_writable: app.store_writable(),
         store_write_failures: app.store_write_failures(),
         sensor_cache_bytes: app.sensors.bytes(),
+        submission_groups: app.submission_groups(),
         connections: app.connections.each_ref().map(|c| {
             (c.open.load(std::sync::atomic::Ordering::Relaxed), c.refused.load(std::sync::atomic::Ordering::Relaxed))
         }),

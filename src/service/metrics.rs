@@ -14,6 +14,8 @@ pub struct Gauges {
     pub sensor_cache_bytes: usize,
     /// (open, refused) connections of the HTTP and the gRPC port.
     pub connections: [(u64, u64); 2],
+    /// (transactions, submissions) of the submissions' group commit.
+    pub submission_groups: (u64, u64),
 }
 
 #[derive(Default)]
@@ -67,6 +69,16 @@ impl Metrics {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {value}");
         }
         for (name, help, value) in [
+            (
+                "sweep_submission_commits_total",
+                "Transactions that committed experiment submissions (several per transaction under load: group commit).",
+                gauges.submission_groups.0,
+            ),
+            (
+                "sweep_submissions_committed_total",
+                "Experiment submissions that went through those transactions (accepted or refused).",
+                gauges.submission_groups.1,
+            ),
             (
                 "sweep_store_write_failures_total",
                 "Writes the database refused (disk full, read-only, I/O error, busy); nothing of them was acknowledged.",

@@ -242,3 +242,81 @@ fn corrupted_newest_checkpoint_falls_back_to_the_previous_one() {
     assert_eq!(final_shas(&server, &id), uninterrupted_shas(spec));
     server.kill();
 }
+
+/// A metric of the server's Prometheus text, by name.
+fn metric(server: &common::child::Server, name: &str) -> u64 {
+    let text = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+        .block_on(async { reqwest::get(format!("{}/metrics", server.http)).await.unwrap().text().await.unwrap() });
+    text.lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|v| v.trim().parse().ok()))
+        .unwrap_or_else(|| panic!("no {name} in the metrics"))
+}
+
+/// Eight clients submit as fast as they can, so that submissions share
+/// transactions (group commit); the server is SIGKILLed while they still
+/// send. After a restart every submission that was acknowledged is there,
+/// with the name it was sent with.
+#[test]
+fn every_acknowledged_submission_of_a_group_survives_sigkill() {
+    let db = common::temp_db("groups");
+    let db = db.to_str().unwrap();
+    let server = start(db, &[]);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let acknowledged = std::sync::Arc::new(std::sync::Mutex::new(Vec::<(String, String)>::new()));
+    let clients: Vec<_> = (0..8)
+        .map(|client| {
+            let (url, stop, acknowledged) = (format!("{}/v1/experiments", server.http), stop.clone(), acknowledged.clone());
+            std::thread::spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+                rt.block_on(async {
+                    let http = reqwest::Client::builder().timeout(Duration::from_secs(10)).build().unwrap();
+                    for i in 0.. {
+                        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                            break;
+                        }
+                        let name = format!("group-{client}-{i}");
+                        let body = format!(
+                            r#"{{"name": "{name}", "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 1, "optimizer": {{"max_updates": 1}}}}"#
+                        );
+                        let sent = http.post(&url).header("content-type", "application/json").body(body).send().await;
+                        // Once the server is gone, requests fail: nothing more is acknowledged.
+                        let Ok(resp) = sent else { break };
+                        if resp.status().as_u16() != 201 {
+                            continue;
+                        }
+                        let Ok(v) = resp.json::<Value>().await else { break };
+                        acknowledged.lock().unwrap().push((v["id"].as_str().unwrap().to_string(), name));
+                    }
+                })
+            })
+        })
+        .collect();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while acknowledged.lock().unwrap().len() < 300 {
+        assert!(Instant::now() < deadline, "the clients got too few acknowledgements");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let (commits, committed) =
+        (metric(&server, "sweep_submission_commits_total"), metric(&server, "sweep_submissions_committed_total"));
+    assert!(committed > commits, "no two submissions shared a transaction ({committed} in {commits} commits)");
+    server.kill(); // while the clients are still submitting
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for c in clients {
+        c.join().unwrap();
+    }
+    let acknowledged = acknowledged.lock().unwrap().clone();
+
+    let server = start(db, &[]);
+    for (id, name) in &acknowledged {
+        let row = get(&format!("{}/v1/experiments/{id}", server.http));
+        assert_eq!(
+            row["name"].as_str(),
+            Some(name.as_str()),
+            "acknowledged {id} ({name}) is missing after the restart"
+        );
+    }
+    server.kill();
+}

@@ -1,6 +1,8 @@
 //! What the transports read, through `App` like everything else they do,
 //! so that no REST, gRPC or dashboard handler holds the store itself.
 
+use std::sync::atomic::Ordering;
+
 use super::App;
 use crate::engine::train::CurvePoint;
 use crate::service::auth::Identity;
@@ -64,6 +66,12 @@ impl App {
     /// The store's last write succeeded (cheap: no I/O).
     pub fn store_writable(&self) -> bool {
         self.store.writable()
+    }
+
+    /// (transactions, submissions) of the submissions' group commit.
+    pub fn submission_groups(&self) -> (u64, u64) {
+        let stats = self.store.group_stats();
+        (stats.groups.load(Ordering::Relaxed), stats.submissions.load(Ordering::Relaxed))
     }
 
     pub fn store_write_failures(&self) -> u64 {

@@ -16,6 +16,7 @@
 
 mod channels;
 mod copy;
+mod group;
 mod keys;
 mod lookup;
 mod policies;
@@ -26,6 +27,7 @@ mod tokens;
 
 pub use channels::{AuditEntry, ChannelRow, Rule};
 pub use copy::TableReport;
+pub use group::GroupStats;
 pub use keys::{KeyInfo, policy_fields};
 pub use lookup::downsample;
 pub use results::Published;
@@ -58,6 +60,10 @@ pub struct Store {
     /// Keys the dashboard's CSRF tokens, the same on every node.
     csrf_key: [u8; 32],
     health: std::sync::Arc<WriteHealth>,
+    /// Queues experiment submissions for group commit (`group`); `None` in
+    /// the committer's own copy.
+    submitter: Option<std::sync::Arc<group::Submitter>>,
+    group_stats: std::sync::Arc<GroupStats>,
 }
 
 /// Which database holds the store. The SQL is shared; the few places the
@@ -257,7 +263,18 @@ impl Store {
 
     fn with_pools(writer: AnyPool, reader: AnyPool, backend: Backend) -> Store {
         let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
-        Store { writer, reader, backend, postgres_url: None, csrf_key: [0; 32], health: std::sync::Arc::new(health) }
+        let mut store = Store {
+            writer,
+            reader,
+            backend,
+            postgres_url: None,
+            csrf_key: [0; 32],
+            health: std::sync::Arc::new(health),
+            submitter: None,
+            group_stats: std::sync::Arc::default(),
+        };
+        store.submitter = Some(std::sync::Arc::new(group::Submitter::start(store.clone())));
+        store
     }
 
     pub fn backend(&self) -> Backend {

@@ -6,6 +6,7 @@ use std::time::Duration;
 use sqlx::AnyConnection;
 use sqlx::Row;
 
+use super::group::Pending;
 use super::{
     Admission, Claim, Db, ExperimentRow, Idempotency, Isolation, Store, SweepRow, new_id_bits, parse_experiment,
     sha256_hex,
@@ -19,7 +20,8 @@ use crate::service::error::{Result, ServiceError};
 const FULL_QUEUE_RETRY_AFTER: u64 = 30;
 
 impl Store {
-    /// Commits one experiment and its queued runs before answering. With an
+    /// Commits one experiment and its queued runs before answering, in a
+    /// group with the submissions that arrive meanwhile (`group`). With an
     /// idempotency key already used for the same request, returns that
     /// experiment instead (`false`: nothing new was created).
     pub async fn create_experiment(
@@ -30,17 +32,23 @@ impl Store {
         idempotency: Option<Idempotency<'_>>,
         admission: Admission,
     ) -> Result<(ExperimentRow, bool)> {
-        let (id, created) = self
-            .write("create experiment", async |c| {
-                if let Some(key) = idempotency
-                    && let Some(id) = earlier_submission(c, "experiments", key).await?
-                {
-                    return Ok((id, false));
-                }
-                admit(c, exp.runs as i64, admission).await?;
-                Ok((insert_experiment(c, exp, channel, priority, None, idempotency).await?, true))
-            })
-            .await?;
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        let pending = Pending {
+            experiment: exp.clone(),
+            channel: channel.map(str::to_string),
+            priority,
+            idempotency: idempotency.map(|k| (k.key.to_string(), k.request_sha256.to_string())),
+            admission,
+            reply,
+        };
+        let (id, created) = match &self.submitter {
+            Some(submitter) => submitter.submit(pending, answer).await?,
+            // The committer's own copy of the store: a group of one.
+            None => {
+                self.commit_group(vec![pending]).await;
+                answer.await.unwrap_or(Err(ServiceError::Unavailable))?
+            }
+        };
         Ok((self.get_experiment(&id).await?, created))
     }
 
@@ -309,7 +317,7 @@ async fn experiment_state(c: &mut AnyConnection, id: &str) -> Result<String> {
 
 /// The id an idempotency key was first used for; refuses a key reused for
 /// a different request.
-async fn earlier_submission(
+pub(super) async fn earlier_submission(
     c: &mut AnyConnection,
     table: &'static str,
     key: Idempotency<'_>,
@@ -332,7 +340,7 @@ async fn earlier_submission(
 }
 
 /// Refuses a submission that would take the queue past its cap.
-async fn admit(c: &mut AnyConnection, runs: i64, admission: Admission) -> Result<()> {
+pub(super) async fn admit(c: &mut AnyConnection, runs: i64, admission: Admission) -> Result<()> {
     if admission.max_queued_runs == i64::MAX {
         return Ok(());
     }
@@ -352,7 +360,7 @@ async fn admit(c: &mut AnyConnection, runs: i64, admission: Admission) -> Result
     Ok(())
 }
 
-async fn insert_experiment(
+pub(super) async fn insert_experiment(
     c: &mut AnyConnection,
     exp: &Experiment,
     channel: Option<&str>,

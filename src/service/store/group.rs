@@ -1,0 +1,158 @@
+//! Group commit of submissions. Every submission must be durable before it
+//! is acknowledged, and with one fsync'd transaction each, the disk's flush
+//! time caps how many a server takes per second. Here the submissions that
+//! arrive while a commit is in flight wait together and go into the next
+//! transaction as one group, one flush for all of them; each is still
+//! answered only after the COMMIT that holds it returned.
+//!
+//! Inside a group, each submission sits in its own savepoint: one refused
+//! for a business rule (a full queue, a reused idempotency key) is rolled
+//! back alone and answered with its own error. A storage fault fails the
+//! whole group and nothing in it is acknowledged (its clients retry, with
+//! their idempotency keys). A lone submission waits for nobody: the group
+//! is whatever is queued when the writer is free, never a timer.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+
+use sqlx::AnyConnection;
+use tokio::sync::{mpsc, oneshot};
+
+use super::queue::{admit, earlier_submission, insert_experiment};
+use super::{Admission, Db, Idempotency, Store};
+use crate::engine::spec::Experiment;
+use crate::service::error::{Result, ServiceError};
+
+/// The most submissions one transaction holds (each is a few rows).
+const MAX_GROUP: usize = 64;
+
+/// Submissions waiting for the committer beyond which new ones wait to be
+/// queued (back-pressure, so the queue is bounded).
+const QUEUE: usize = 1024;
+
+/// One experiment submission waiting for its group.
+pub(super) struct Pending {
+    pub experiment: Experiment,
+    pub channel: Option<String>,
+    pub priority: i64,
+    /// (key, sha256 of the request)
+    pub idempotency: Option<(String, String)>,
+    pub admission: Admission,
+    /// (experiment id, newly created), sent after the COMMIT.
+    pub reply: oneshot::Sender<Result<(String, bool)>>,
+}
+
+/// The handle submissions are queued through; the committer task ends once
+/// every handle (every clone of the store that owns one) is gone.
+pub(super) struct Submitter {
+    queue: mpsc::Sender<Pending>,
+}
+
+/// Submissions grouped so far and the groups they made, for the metrics.
+#[derive(Debug, Default)]
+pub struct GroupStats {
+    pub groups: std::sync::atomic::AtomicU64,
+    pub submissions: std::sync::atomic::AtomicU64,
+}
+
+impl Submitter {
+    /// Starts the committer for `store` (a copy without a submitter of its
+    /// own, so the task does not keep its own queue open).
+    pub(super) fn start(store: Store) -> Submitter {
+        let (queue, rx) = mpsc::channel(QUEUE);
+        tokio::spawn(commit_groups(store, rx));
+        Submitter { queue }
+    }
+
+    /// Queues `pending`; the answer comes once its group committed.
+    pub(super) async fn submit(
+        &self,
+        pending: Pending,
+        answer: oneshot::Receiver<Result<(String, bool)>>,
+    ) -> Result<(String, bool)> {
+        if self.queue.send(pending).await.is_err() {
+            return Err(ServiceError::Unavailable);
+        }
+        // A dropped reply means the committer stopped (the runtime is
+        // shutting down) before answering: not acknowledged.
+        answer.await.unwrap_or(Err(ServiceError::Unavailable))
+    }
+}
+
+async fn commit_groups(store: Store, mut rx: mpsc::Receiver<Pending>) {
+    while let Some(first) = rx.recv().await {
+        let mut group = vec![first];
+        while group.len() < MAX_GROUP {
+            match rx.try_recv() {
+                Ok(p) => group.push(p),
+                Err(_) => break,
+            }
+        }
+        store.commit_group(group).await;
+    }
+}
+
+impl Store {
+    pub(super) async fn commit_group(&self, group: Vec<Pending>) {
+        let outcome = self
+            .write("create experiments", async |c| {
+                let mut answers = Vec::with_capacity(group.len());
+                for p in &group {
+                    sqlx::query("SAVEPOINT submission").execute(&mut *c).await.db("SAVEPOINT")?;
+                    match one_submission(c, p).await {
+                        Ok(done) => {
+                            sqlx::query("RELEASE SAVEPOINT submission").execute(&mut *c).await.db("RELEASE")?;
+                            answers.push(Ok(done));
+                        }
+                        Err(e @ (ServiceError::StorageUnavailable(_) | ServiceError::Internal(_))) => return Err(e),
+                        Err(refused) => {
+                            sqlx::query("ROLLBACK TO SAVEPOINT submission").execute(&mut *c).await.db("ROLLBACK TO")?;
+                            sqlx::query("RELEASE SAVEPOINT submission").execute(&mut *c).await.db("RELEASE")?;
+                            answers.push(Err(refused));
+                        }
+                    }
+                }
+                Ok(answers)
+            })
+            .await;
+        self.group_stats.groups.fetch_add(1, Ordering::Relaxed);
+        self.group_stats.submissions.fetch_add(group.len() as u64, Ordering::Relaxed);
+        match outcome {
+            Ok(answers) => {
+                for (p, answer) in group.into_iter().zip(answers) {
+                    let _ = p.reply.send(answer);
+                }
+            }
+            Err(e) => {
+                for p in group {
+                    let _ = p.reply.send(Err(each(&e)));
+                }
+            }
+        }
+    }
+
+    /// Submissions grouped into transactions so far.
+    pub fn group_stats(&self) -> Arc<GroupStats> {
+        self.group_stats.clone()
+    }
+}
+
+/// The group's error, once for each of its submissions.
+fn each(e: &ServiceError) -> ServiceError {
+    match e {
+        ServiceError::StorageUnavailable(cause) => ServiceError::StorageUnavailable(anyhow::anyhow!("{cause:#}")),
+        other => ServiceError::Internal(anyhow::anyhow!("{other}")),
+    }
+}
+
+async fn one_submission(c: &mut AnyConnection, p: &Pending) -> Result<(String, bool)> {
+    let idempotency = p.idempotency.as_ref().map(|(key, sha)| Idempotency { key, request_sha256: sha });
+    if let Some(key) = idempotency
+        && let Some(id) = earlier_submission(c, "experiments", key).await?
+    {
+        return Ok((id, false));
+    }
+    admit(c, p.experiment.runs as i64, p.admission).await?;
+    let id = insert_experiment(c, &p.experiment, p.channel.as_deref(), p.priority, None, idempotency).await?;
+    Ok((id, true))
+}
