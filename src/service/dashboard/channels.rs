@@ -3,95 +3,119 @@
 //! HTML forms, so they work without JavaScript), and the recent audit trail.
 
 use std::collections::HashMap;
-use std::fmt::Write;
 use std::sync::Arc;
 
 use axum::extract::{Path, State as AxState};
 use axum::http::StatusCode;
 use axum::response::{Html, IntoResponse, Redirect, Response};
 use axum::{Extension, Form};
+use maud::{Markup, html};
 
-use super::{Live, escape, page};
+use super::{Live, page};
 use crate::service::app::App;
 use crate::service::auth::{Identity, Role};
 use crate::service::error::{Result, ServiceError};
+use crate::service::store::ChannelRow;
 
 fn version_cell(v: Option<i64>) -> String {
     v.map_or("–".into(), |v| v.to_string())
 }
 
+/// One channel's row: its versions and the forms that change it.
+fn channel_row(c: &ChannelRow, csrf: &Markup) -> Markup {
+    let name = &c.channel;
+    html! {
+        tr id={ "channel-" (name) } {
+            td.l { code { (name) } }
+            td.l.rule { (c.rule.as_str()) }
+            td.current { (version_cell(c.current_version)) }
+            td.pinned { (version_cell(c.pinned_version)) }
+            td { (version_cell(c.newest_version)) }
+            td.serving { (version_cell(c.serving_version)) }
+            td.l {
+                form method="post" action={ "/channels/" (name) "/pin" } style="display:inline" {
+                    (csrf)
+                    input name="version" type="number" min="1" max=(c.newest_version.unwrap_or(1)) required
+                        style="width:5em";
+                    " "
+                    button.pin { "pin" }
+                }
+                " "
+                @if c.pinned_version.is_some() {
+                    form method="post" action={ "/channels/" (name) "/unpin" } style="display:inline" {
+                        (csrf)
+                        button.unpin { "unpin" }
+                    }
+                }
+            }
+            td.l {
+                form method="post" action={ "/channels/" (name) "/rule" } style="display:inline" {
+                    (csrf)
+                    select name="rule" {
+                        @for r in ["always", "if_better"] {
+                            option selected[r == c.rule.as_str()] { (r) }
+                        }
+                    }
+                    " "
+                    button.set-rule { "set" }
+                }
+            }
+        }
+    }
+}
+
 async fn render(app: &App, identity: &Identity, error: Option<&str>) -> Result<Html<String>> {
     let csrf = super::csrf_field(app, identity);
     let channels = app.channels().await?;
-    let mut b = String::from("<h1>Policy channels</h1>");
-    if let Some(e) = error {
-        let _ = write!(b, "<p class=error id=error>{}</p>", escape(e));
-    }
-    b.push_str(
-        "<p>A channel serves its pinned version if it has one, else its current (promoted) version. \
-         Rule <code>always</code> promotes every new version; <code>if_better</code> only one whose \
-         evaluated mean steps beat the current version's on the same map and team size.</p>\
-         <table id=channels><tr><th class=l>channel</th><th class=l>rule</th><th>current</th><th>pinned</th>\
-         <th>newest</th><th>serving</th><th class=l>pin</th><th class=l>rule</th></tr>",
-    );
-    for c in &channels {
-        let name = escape(&c.channel);
-        let unpin = if c.pinned_version.is_some() {
-            format!(
-                "<form method=post action=\"/channels/{name}/unpin\" style=display:inline>{csrf}<button class=unpin>unpin</button></form>"
-            )
-        } else {
-            String::new()
-        };
-        let options: String = ["always", "if_better"]
-            .iter()
-            .map(|r| {
-                let selected = if *r == c.rule.as_str() { " selected" } else { "" };
-                format!("<option{selected}>{r}</option>")
-            })
-            .collect();
-        let _ = write!(
-            b,
-            "<tr id=\"channel-{name}\"><td class=l><code>{name}</code></td><td class=\"l rule\">{rule}</td>\
-             <td class=current>{current}</td><td class=pinned>{pinned}</td><td>{newest}</td><td class=serving>{serving}</td>\
-             <td class=l><form method=post action=\"/channels/{name}/pin\" style=display:inline>{csrf}\
-             <input name=version type=number min=1 max=\"{max}\" required style=width:5em> <button class=pin>pin</button></form> {unpin}</td>\
-             <td class=l><form method=post action=\"/channels/{name}/rule\" style=display:inline>{csrf}<select name=rule>{options}</select> \
-             <button class=set-rule>set</button></form></td></tr>",
-            rule = c.rule.as_str(),
-            current = version_cell(c.current_version),
-            pinned = version_cell(c.pinned_version),
-            newest = version_cell(c.newest_version),
-            serving = version_cell(c.serving_version),
-            max = c.newest_version.unwrap_or(1),
-        );
-    }
-    b.push_str("</table>");
-    if channels.is_empty() {
-        b.push_str("<p>(no channel yet: one appears when an experiment publishes its policy)</p>");
-    }
-    if identity.role != Role::Admin {
-        return Ok(page("channels", Live::No, &b));
-    }
-    let (audit, _) = app.audit("", 50, "").await?;
-    b.push_str(
-        "<h2>Audit trail</h2><table id=audit><tr><th class=l>when</th><th class=l>who</th><th class=l>what</th>\
-         <th class=l>channel</th><th class=l>details</th></tr>",
-    );
-    for a in &audit {
-        let _ = write!(
-            b,
-            "<tr><td class=l>{}</td><td class=l>{}</td><td class=l>{}</td><td class=l>{}</td>\
-             <td class=l style=\"max-width:50em;overflow-wrap:anywhere\"><code>{}</code></td></tr>",
-            escape(&a.at.get(..19).unwrap_or(&a.at).replace('T', " ")),
-            escape(&a.actor),
-            escape(&a.action),
-            escape(a.channel.as_deref().unwrap_or("")),
-            escape(&a.details.to_string()),
-        );
-    }
-    b.push_str("</table>");
-    Ok(page("channels", Live::No, &b))
+    // The audit trail is for admins only.
+    let audit = if identity.role == Role::Admin { Some(app.audit("", 50, "").await?.0) } else { None };
+    let body = html! {
+        h1 { "Policy channels" }
+        @if let Some(e) = error { p.error #error { (e) } }
+        p {
+            "A channel serves its pinned version if it has one, else its current (promoted) version. Rule "
+            code { "always" } " promotes every new version; " code { "if_better" }
+            " only one whose evaluated mean steps beat the current version's on the same map and team size."
+        }
+        table #channels {
+            tr {
+                th.l { "channel" }
+                th.l { "rule" }
+                th { "current" }
+                th { "pinned" }
+                th { "newest" }
+                th { "serving" }
+                th.l { "pin" }
+                th.l { "rule" }
+            }
+            @for c in &channels { (channel_row(c, &csrf)) }
+        }
+        @if channels.is_empty() {
+            p { "(no channel yet: one appears when an experiment publishes its policy)" }
+        }
+        @if let Some(audit) = &audit {
+            h2 { "Audit trail" }
+            table #audit {
+                tr {
+                    th.l { "when" }
+                    th.l { "who" }
+                    th.l { "what" }
+                    th.l { "channel" }
+                    th.l { "details" }
+                }
+                @for a in audit {
+                    tr {
+                        td.l { (a.at.get(..19).unwrap_or(&a.at).replace('T', " ")) }
+                        td.l { (a.actor) }
+                        td.l { (a.action) }
+                        td.l { (a.channel.as_deref().unwrap_or("")) }
+                        td.l style="max-width:50em;overflow-wrap:anywhere" { code { (a.details) } }
+                    }
+                }
+            }
+        }
+    };
+    Ok(page("channels", Live::No, body))
 }
 
 /// `GET /channels`.

@@ -1,14 +1,14 @@
 //! `/compare?ids=a,b`: experiments side by side, as a Table 5.2-like table
 //! and overlaid curves.
 
-use std::fmt::Write;
 use std::sync::Arc;
 
 use axum::extract::State as AxState;
 use axum::response::Html;
+use maud::{Markup, html};
 use serde_json::Value;
 
-use super::{Live, curve, escape, map_label, num, page};
+use super::{Live, curve, map_label, num, page};
 use crate::service::app::App;
 use crate::service::error::{Result, ServiceError};
 
@@ -36,7 +36,7 @@ pub async fn compare(
             "ids: give experiment ids separated by commas, e.g. /compare?ids=exp_a,exp_b",
         ));
     }
-    Ok(page("compare", Live::No, &render(&app, "<h1>Comparison</h1>", &ids).await?))
+    Ok(page("compare", Live::No, render(&app, html! { h1 { "Comparison" } }, &ids).await?))
 }
 
 /// `/sweeps/{id}`: a sweep's children side by side.
@@ -48,30 +48,22 @@ pub async fn sweep(
     let sweep = app.sweep(&id).await?;
     let ids: Vec<&str> = sweep.experiments.iter().map(|e| e.id.as_str()).collect();
     let done = sweep.experiments.iter().filter(|e| e.state.is_final()).count();
-    let heading = format!(
-        "<h1>Sweep {}</h1><p>{} · {done}/{} experiments finished · <a href=\"/v1/sweeps/{}\">JSON</a></p>",
-        escape(sweep.name.as_deref().unwrap_or(&sweep.id)),
-        escape(&sweep.id),
-        ids.len(),
-        escape(&sweep.id)
-    );
+    let name = sweep.name.as_deref().unwrap_or(&sweep.id);
+    let heading = html! {
+        h1 { "Sweep " (name) }
+        p {
+            (sweep.id) " · " (done) "/" (ids.len()) " experiments finished · "
+            a href={ "/v1/sweeps/" (sweep.id) } { "JSON" }
+        }
+    };
     let live = if done < ids.len() { Live::WhileRunning } else { Live::No };
-    Ok(page(
-        &format!("sweep {}", sweep.name.as_deref().unwrap_or(&sweep.id)),
-        live,
-        &render(&app, &heading, &ids).await?,
-    ))
+    Ok(page(&format!("sweep {name}"), live, render(&app, heading, &ids).await?))
 }
 
 /// The comparison table and overlaid curves of `ids`, under `heading`.
-async fn render(app: &App, heading: &str, ids: &[&str]) -> Result<String> {
-    let mut b = String::from(heading);
-    b.push_str(
-        "<table id=comparison><tr><th class=l>experiment</th><th class=l>state</th><th class=l>map</th><th>agents</th><th class=l>reward</th><th>s(θ)</th><th>% opt / single</th><th>σ(θ)</th><th>bad</th><th>policy updates</th><th>steps during learning</th></tr>",
-    );
+async fn render(app: &App, heading: Markup, ids: &[&str]) -> Result<Markup> {
     let colours = ["#3a7", "#37a", "#a37", "#a73", "#7a3", "#73a"];
-    let mut svg =
-        String::from("<svg width=\"640\" height=\"240\" viewBox=\"0 0 640 240\" style=\"background:#fafafa\">");
+    let (mut rows, mut curves) = (Vec::with_capacity(ids.len()), Vec::new());
     for (k, id) in ids.iter().enumerate() {
         let r = app.experiment(id).await?;
         let s = r.summary.clone().unwrap_or(Value::Null);
@@ -81,23 +73,23 @@ async fn render(app: &App, heading: &str, ids: &[&str]) -> Result<String> {
             &s["percent_of_single_agent"]
         };
         let colour = colours[k % colours.len()];
-        let _ = write!(
-            b,
-            "<tr><td class=l><a href=\"/experiments/{id}\" style=\"color:{colour}\">{name}</a></td><td class=l>{state}</td><td class=l>{map}</td><td>{agents}</td><td class=l>{reward}</td>\
-             <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-            num(&s["mean_steps"], 4),
-            num(pct, 1),
-            num(&s["std_steps"], 2),
-            if s["bad_runs"].is_null() { "–".into() } else { s["bad_runs"].to_string() },
-            num(&s["mean_policy_updates"], 0),
-            num(&s["mean_steps_during_learning"], 0),
-            id = escape(&r.id),
-            name = escape(r.name.as_deref().unwrap_or(&r.id)),
-            state = r.state.as_str(),
-            map = escape(&map_label(&r.spec)),
-            agents = r.spec["agents"],
-            reward = escape(r.spec["reward"].as_str().unwrap_or("")),
-        );
+        rows.push(html! {
+            tr {
+                td.l {
+                    a href={ "/experiments/" (r.id) } style={ "color:" (colour) } { (r.name.as_deref().unwrap_or(&r.id)) }
+                }
+                td.l { (r.state.as_str()) }
+                td.l { (map_label(&r.spec)) }
+                td { (r.spec["agents"]) }
+                td.l { (r.spec["reward"].as_str().unwrap_or("")) }
+                td { (num(&s["mean_steps"], 4)) }
+                td { (num(pct, 1)) }
+                td { (num(&s["std_steps"], 2)) }
+                td { @if s["bad_runs"].is_null() { "–" } @else { (s["bad_runs"]) } }
+                td { (num(&s["mean_policy_updates"], 0)) }
+                td { (num(&s["mean_steps_during_learning"], 0)) }
+            }
+        });
         // Each experiment's mean over runs and band, against the share of its
         // own policy updates, on a shared log scale of raw steps per episode.
         // Curves only for the first few: a big sweep's table stays cheap.
@@ -107,13 +99,33 @@ async fn render(app: &App, heading: &str, ids: &[&str]) -> Result<String> {
         let runs = app.curve(id, curve::points_per_run(r.runs_total)).await?;
         let max_update = runs.iter().filter_map(|(_, p)| p.last().map(|q| q.update)).max().unwrap_or(1) as f64;
         let y = |v: f64| curve::HEIGHT - (v.max(1.0).log10() / 3.0).min(1.0) * curve::HEIGHT;
-        svg.push_str(&curve::band_svg(&curve::band(&runs, |p| p.mean_steps), max_update, &y, colour));
+        curves.push(curve::band_svg(&curve::band(&runs, |p| p.mean_steps), max_update, &y, colour));
     }
-    b.push_str("</table><h2>Learning curves</h2>");
-    b.push_str(&svg);
-    b.push_str(
-        "</svg><p>steps per episode (log scale, 1 to 1000) against the share of each experiment's policy updates: \
-         each experiment's mean over its runs, with the band from their min to max</p>",
-    );
-    Ok(b)
+    Ok(html! {
+        (heading)
+        table #comparison {
+            tr {
+                th.l { "experiment" }
+                th.l { "state" }
+                th.l { "map" }
+                th { "agents" }
+                th.l { "reward" }
+                th { "s(θ)" }
+                th { "% opt / single" }
+                th { "σ(θ)" }
+                th { "bad" }
+                th { "policy updates" }
+                th { "steps during learning" }
+            }
+            @for row in &rows { (row) }
+        }
+        h2 { "Learning curves" }
+        svg width="640" height="240" viewBox="0 0 640 240" style="background:#fafafa" {
+            @for c in &curves { (c) }
+        }
+        p {
+            "steps per episode (log scale, 1 to 1000) against the share of each experiment's policy updates: \
+             each experiment's mean over its runs, with the band from their min to max"
+        }
+    })
 }

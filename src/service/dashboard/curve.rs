@@ -2,7 +2,7 @@
 //! spread (min to max across runs), drawn from server-side downsampled
 //! points so a page never carries more than about `MAX_POINTS`.
 
-use std::fmt::Write;
+use maud::{Markup, html};
 
 use crate::engine::train::CurvePoint;
 
@@ -63,34 +63,30 @@ pub fn band(runs: &[(usize, Vec<CurvePoint>)], value: impl Fn(&CurvePoint) -> f6
 }
 
 /// The band as a shaded polygon and its mean as a line, in SVG units.
-pub fn band_svg(band: &[BandPoint], max_update: f64, y: &dyn Fn(f64) -> f64, colour: &str) -> String {
+/// SVG elements get explicit end tags: in HTML a bare `<polygon>` would
+/// stay open and swallow the next shape.
+pub fn band_svg(band: &[BandPoint], max_update: f64, y: &dyn Fn(f64) -> f64, colour: &str) -> Markup {
     let x = |u: f64| u / max_update.max(1.0) * WIDTH;
-    let mut out = String::new();
-    if band.is_empty() {
-        return out;
-    }
     let upper = band.iter().map(|b| format!("{:.1},{:.1}", x(b.update), y(b.max)));
     let lower = band.iter().rev().map(|b| format!("{:.1},{:.1}", x(b.update), y(b.min)));
     let polygon: Vec<String> = upper.chain(lower).collect();
     let mean: Vec<String> = band.iter().map(|b| format!("{:.1},{:.1}", x(b.update), y(b.mean))).collect();
-    let _ = write!(
-        out,
-        "<polygon class=band fill=\"{colour}\" fill-opacity=\"0.18\" stroke=\"none\" points=\"{}\"/>\
-         <polyline class=mean fill=\"none\" stroke=\"{colour}\" stroke-width=\"1.5\" points=\"{}\"/>",
-        polygon.join(" "),
-        mean.join(" ")
-    );
-    out
+    html! {
+        @if !band.is_empty() {
+            polygon.band fill=(colour) fill-opacity="0.18" stroke="none" points=(polygon.join(" ")) {}
+            polyline.mean fill="none" stroke=(colour) stroke-width="1.5" points=(mean.join(" ")) {}
+        }
+    }
 }
 
 /// An experiment's curve normalised as in the thesis: 5.1 (one agent:
 /// 1 = optimal, 0 = the untrained policy's steps) or 5.2 (several agents:
 /// 1 = half the single-agent optimum, 0 = the single-agent optimum).
-pub fn experiment_svg(runs: &[(usize, Vec<CurvePoint>)], optimal_single: Option<f64>, agents: usize) -> String {
-    let Some(opt) = optimal_single else { return String::from("<p>(no exact optimum for this map)</p>") };
+pub fn experiment_svg(runs: &[(usize, Vec<CurvePoint>)], optimal_single: Option<f64>, agents: usize) -> Markup {
+    let Some(opt) = optimal_single else { return html! { p { "(no exact optimum for this map)" } } };
     let first: Vec<f64> = runs.iter().filter_map(|(_, p)| p.first().map(|q| q.mean_steps)).collect();
     if first.is_empty() {
-        return String::from("<p>(no policy updates yet)</p>");
+        return html! { p { "(no policy updates yet)" } };
     }
     let start = first.iter().sum::<f64>() / first.len() as f64;
     let norm = move |s: f64| {
@@ -99,42 +95,35 @@ pub fn experiment_svg(runs: &[(usize, Vec<CurvePoint>)], optimal_single: Option<
     let y = |v: f64| HEIGHT - (v.clamp(-0.2, 1.1) + 0.2) / 1.3 * HEIGHT;
     let max_update = runs.iter().filter_map(|(_, p)| p.last().map(|q| q.update)).max().unwrap_or(1) as f64;
     let points: usize = runs.iter().map(|(_, p)| p.len()).sum();
-    let mut svg = format!(
-        "<svg id=curve-svg data-points=\"{points}\" width=\"{WIDTH}\" height=\"{HEIGHT}\" viewBox=\"0 0 {WIDTH} {HEIGHT}\" style=\"background:#fafafa\">"
-    );
     let (top, bottom) =
         if agents == 1 { ("optimal", "untrained") } else { ("½ single-agent optimum", "single-agent optimum") };
-    for (level, label) in [(0.0, bottom), (1.0, top)] {
-        let _ = write!(
-            svg,
-            "<line x1=\"0\" x2=\"{WIDTH}\" y1=\"{0:.1}\" y2=\"{0:.1}\" stroke=\"#bbb\" stroke-dasharray=\"4\"/>\
-             <text x=\"4\" y=\"{1:.1}\" font-size=\"10\" fill=\"#888\">{level} = {label}</text>",
-            y(level),
-            y(level) - 3.0
-        );
-    }
-    for (_, run) in runs {
-        let line: Vec<String> = run
+    let run_line = |run: &[CurvePoint]| {
+        let xy: Vec<String> = run
             .iter()
             .map(|p| format!("{:.1},{:.1}", p.update as f64 / max_update.max(1.0) * WIDTH, y(norm(p.mean_steps))))
             .collect();
-        let _ = write!(
-            svg,
-            "<polyline class=run fill=\"none\" stroke=\"#3a7\" stroke-opacity=\"0.25\" points=\"{}\"/>",
-            line.join(" ")
-        );
+        xy.join(" ")
+    };
+    html! {
+        svg #curve-svg data-points=(points) width=(WIDTH) height=(HEIGHT) viewBox={ "0 0 " (WIDTH) " " (HEIGHT) }
+            style="background:#fafafa" {
+            @for (level, label) in [(0.0, bottom), (1.0, top)] {
+                @let at = format!("{:.1}", y(level));
+                line x1="0" x2=(WIDTH) y1=(at) y2=(at) stroke="#bbb" stroke-dasharray="4" {}
+                text x="4" y=(format!("{:.1}", y(level) - 3.0)) font-size="10" fill="#888" { (level) " = " (label) }
+            }
+            @for (_, run) in runs {
+                polyline.run fill="none" stroke="#3a7" stroke-opacity="0.25" points=(run_line(run)) {}
+            }
+            (band_svg(&band(runs, |p| norm(p.mean_steps)), max_update, &y, "#3a7"))
+            text x=(format!("{:.0}", WIDTH - 4.0)) y=(format!("{:.0}", HEIGHT - 4.0)) font-size="10" fill="#888"
+                text-anchor="end" { (max_update) " updates" }
+        }
+        p {
+            "normalised average steps per episode against policy updates: the runs' mean, the band from their min \
+             to max, and each run faintly (" (points) " points, downsampled on the server)"
+        }
     }
-    svg.push_str(&band_svg(&band(runs, |p| norm(p.mean_steps)), max_update, &y, "#3a7"));
-    let _ = write!(
-        svg,
-        "<text x=\"{:.0}\" y=\"{:.0}\" font-size=\"10\" fill=\"#888\" text-anchor=\"end\">{} updates</text></svg>\
-         <p>normalised average steps per episode against policy updates: the runs' mean, the band from their min to max, \
-         and each run faintly ({points} points, downsampled on the server)</p>",
-        WIDTH - 4.0,
-        HEIGHT - 4.0,
-        max_update
-    );
-    svg
 }
 
 #[cfg(test)]

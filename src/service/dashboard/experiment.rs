@@ -2,24 +2,24 @@
 //! the normalised curve with its band, checkpoints, published versions,
 //! the replay player and a cancel button.
 
-use std::fmt::Write;
 use std::sync::Arc;
 
 use axum::extract::{Path, State as AxState};
 use axum::response::{Html, IntoResponse, Redirect, Response};
+use maud::{Markup, PreEscaped, html};
 use serde_json::Value;
 
-use super::{Live, curve, escape, num, page};
+use super::{Live, curve, num, page};
 use crate::engine::spec::Experiment;
 use crate::service::app::App;
 use crate::service::error::{Result, ServiceError};
-use crate::service::store::{ExperimentRow, State};
+use crate::service::store::{ChannelRow, ExperimentRow, PolicyVersion, State};
 
 fn parse_spec(r: &ExperimentRow) -> Result<Experiment> {
     Experiment::from_json(&r.spec.to_string()).map_err(|e| ServiceError::Internal(anyhow::anyhow!("{e}")))
 }
 
-async fn curve_html(app: &App, r: &ExperimentRow, exp: &Experiment) -> Result<String> {
+async fn curve_html(app: &App, r: &ExperimentRow, exp: &Experiment) -> Result<Markup> {
     let optimal_single = app.single_agent_optimum(exp.map()).await;
     let runs = app.curve(&r.id, curve::points_per_run(r.runs_total)).await?;
     Ok(curve::experiment_svg(&runs, optimal_single, exp.agents))
@@ -30,108 +30,146 @@ async fn curve_html(app: &App, r: &ExperimentRow, exp: &Experiment) -> Result<St
 pub async fn curve_fragment(AxState(app): AxState<Arc<App>>, Path(id): Path<String>) -> Result<Html<String>> {
     let r = app.experiment(&id).await?;
     let exp = parse_spec(&r)?;
-    Ok(Html(curve_html(&app, &r, &exp).await?))
+    Ok(Html(curve_html(&app, &r, &exp).await?.into_string()))
 }
 
-fn evaluation_tables(b: &mut String, eval: &Value, agents: usize) {
+fn evaluation_tables(eval: &Value, agents: usize) -> Markup {
     let s = &eval["summary"];
     let (label, pct) = if agents == 1 {
         ("% from optimal", &s["percent_from_optimal"])
     } else {
         ("% of single agent", &s["percent_of_single_agent"])
     };
-    let _ = write!(
-        b,
-        "<h2>Evaluation</h2><table id=summary><tr><th>s(θ)</th><th>{label}</th><th>σ(θ)</th><th>η_β</th><th>bad policies</th>\
-         <th>policy updates</th><th>steps during learning</th><th>greedy s</th></tr>\
-         <tr><td id=s>{}</td><td id=pct>{}</td><td id=sigma>{}</td><td id=eta>{}</td><td id=bad>{}</td><td id=updates-mean>{}</td>\
-         <td id=learning-steps>{}</td><td id=greedy>{}</td></tr></table>",
-        num(&s["mean_steps"], 4),
-        num(pct, 1),
-        num(&s["std_steps"], 2),
-        num(&s["mean_discounted_return"], 4),
-        s["bad_runs"],
-        num(&s["mean_policy_updates"], 0),
-        num(&s["mean_steps_during_learning"], 0),
-        num(&s["greedy_mean_steps"], 3),
-    );
-    b.push_str(
-        "<h3>Runs</h3><table id=runs><tr><th>run</th><th>seed</th><th>s(θ)</th><th>σ(θ)</th><th>capped</th><th>bad</th>\
-         <th>updates</th><th>steps during learning</th><th class=l>stop</th></tr>",
-    );
-    for run in eval["runs"].as_array().into_iter().flatten() {
-        let _ = write!(
-            b,
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=l>{}</td></tr>",
-            run["index"],
-            run["seed"],
-            num(&run["mean_steps"], 4),
-            num(&run["std_steps"], 2),
-            run["capped_episodes"],
-            if run["bad"] == true { "yes" } else { "" },
-            run["policy_updates"],
-            run["steps_during_learning"],
-            escape(run["stop_reason"].as_str().unwrap_or("")),
-        );
+    html! {
+        h2 { "Evaluation" }
+        table #summary {
+            tr {
+                th { "s(θ)" }
+                th { (label) }
+                th { "σ(θ)" }
+                th { "η_β" }
+                th { "bad policies" }
+                th { "policy updates" }
+                th { "steps during learning" }
+                th { "greedy s" }
+            }
+            tr {
+                td #s { (num(&s["mean_steps"], 4)) }
+                td #pct { (num(pct, 1)) }
+                td #sigma { (num(&s["std_steps"], 2)) }
+                td #eta { (num(&s["mean_discounted_return"], 4)) }
+                td #bad { (s["bad_runs"]) }
+                td #updates-mean { (num(&s["mean_policy_updates"], 0)) }
+                td #learning-steps { (num(&s["mean_steps_during_learning"], 0)) }
+                td #greedy { (num(&s["greedy_mean_steps"], 3)) }
+            }
+        }
+        h3 { "Runs" }
+        table #runs {
+            tr {
+                th { "run" }
+                th { "seed" }
+                th { "s(θ)" }
+                th { "σ(θ)" }
+                th { "capped" }
+                th { "bad" }
+                th { "updates" }
+                th { "steps during learning" }
+                th.l { "stop" }
+            }
+            @for run in eval["runs"].as_array().into_iter().flatten() {
+                tr {
+                    td { (run["index"]) }
+                    td { (run["seed"]) }
+                    td { (num(&run["mean_steps"], 4)) }
+                    td { (num(&run["std_steps"], 2)) }
+                    td { (run["capped_episodes"]) }
+                    td { @if run["bad"] == true { "yes" } }
+                    td { (run["policy_updates"]) }
+                    td { (run["steps_during_learning"]) }
+                    td.l { (run["stop_reason"].as_str().unwrap_or("")) }
+                }
+            }
+        }
     }
-    b.push_str("</table>");
 }
 
-async fn storage_tables(b: &mut String, app: &App, r: &ExperimentRow) -> Result<()> {
+/// What a published version is to its channel.
+fn version_status(channel: Option<&ChannelRow>, v: &PolicyVersion) -> &'static str {
+    match channel {
+        Some(c) if c.pinned_version == Some(v.version) => "pinned, serving",
+        Some(c) if c.current_version == Some(v.version) && c.pinned_version.is_some() => "current (pin overrides)",
+        Some(c) if c.current_version == Some(v.version) => "current, serving",
+        Some(c) if c.current_version.is_some_and(|cur| v.version > cur) => "held (not promoted)",
+        _ => "",
+    }
+}
+
+async fn storage_tables(app: &App, r: &ExperimentRow) -> Result<Markup> {
     let checkpoints = app.checkpoints(&r.id).await?;
-    let _ = write!(b, "<h2>Checkpoints</h2><p>{} kept</p>", checkpoints.len());
-    if !checkpoints.is_empty() {
-        b.push_str("<table id=checkpoints-table><tr><th>run</th><th>updates</th><th class=l>kind</th><th class=l>sha256</th><th class=l>written</th></tr>");
-        for c in &checkpoints {
-            let _ = write!(
-                b,
-                "<tr><td>{}</td><td>{}</td><td class=l>{}</td><td class=l><code>{}</code></td><td class=l>{}</td></tr>",
-                c.run_index,
-                c.updates,
-                if c.is_final { "final" } else { "periodic" },
-                escape(c.sha256.get(..16).unwrap_or(&c.sha256)),
-                escape(&c.created_at),
-            );
-        }
-        b.push_str("</table>");
-    }
     let versions = app.policy_versions(&r.policy_channel, 20).await?;
-    let _ = write!(b, "<h2>Published policies on <code>{}</code></h2>", escape(&r.policy_channel));
-    if versions.is_empty() {
-        b.push_str("<p>(none yet: the best run is published when the experiment succeeds)</p>");
-        return Ok(());
-    }
-    let channel = app.channel(&r.policy_channel).await.ok();
-    let _ = write!(
-        b,
-        "<p id=channel-state>rule <code>{}</code> · serving version {} · pinned: {} · <a href=\"/channels\">pin or unpin</a></p>",
-        channel.as_ref().map_or("always", |c| c.rule.as_str()),
-        channel.as_ref().and_then(|c| c.serving_version).map_or("–".into(), |v| v.to_string()),
-        channel.as_ref().and_then(|c| c.pinned_version).map_or("no".into(), |v| v.to_string()),
-    );
-    b.push_str("<table id=versions><tr><th>version</th><th class=l>experiment</th><th>run</th><th>s(θ) of the run</th><th class=l>status</th><th class=l>sha256</th><th class=l>published</th></tr>");
-    for v in &versions {
-        let mark = if v.experiment_id == r.id { " (this experiment)" } else { "" };
-        let status = match &channel {
-            Some(c) if c.pinned_version == Some(v.version) => "pinned, serving",
-            Some(c) if c.current_version == Some(v.version) && c.pinned_version.is_some() => "current (pin overrides)",
-            Some(c) if c.current_version == Some(v.version) => "current, serving",
-            Some(c) if c.current_version.is_some_and(|cur| v.version > cur) => "held (not promoted)",
-            _ => "",
-        };
-        let _ = write!(
-            b,
-            "<tr><td>{}</td><td class=l><a href=\"/experiments/{id}\">{id}</a>{mark}</td><td>{}</td><td>{}</td><td class=l>{status}</td><td class=l><code>{}</code></td><td class=l>{}</td></tr>",
-            v.version,
-            v.run_index,
-            v.mean_steps.map_or("–".into(), |s| format!("{s:.3}")),
-            escape(v.sha256.get(..16).unwrap_or(&v.sha256)),
-            escape(&v.created_at),
-            id = escape(&v.experiment_id),
-        );
-    }
-    b.push_str("</table>");
-    Ok(())
+    let channel = if versions.is_empty() { None } else { app.channel(&r.policy_channel).await.ok() };
+    let channel = channel.as_ref();
+    Ok(html! {
+        h2 { "Checkpoints" }
+        p { (checkpoints.len()) " kept" }
+        @if !checkpoints.is_empty() {
+            table #checkpoints-table {
+                tr {
+                    th { "run" }
+                    th { "updates" }
+                    th.l { "kind" }
+                    th.l { "sha256" }
+                    th.l { "written" }
+                }
+                @for c in &checkpoints {
+                    tr {
+                        td { (c.run_index) }
+                        td { (c.updates) }
+                        td.l { @if c.is_final { "final" } @else { "periodic" } }
+                        td.l { code { (c.sha256.get(..16).unwrap_or(&c.sha256)) } }
+                        td.l { (c.created_at) }
+                    }
+                }
+            }
+        }
+        h2 { "Published policies on " code { (r.policy_channel) } }
+        @if versions.is_empty() {
+            p { "(none yet: the best run is published when the experiment succeeds)" }
+        } @else {
+            p #channel-state {
+                "rule " code { (channel.map_or("always", |c| c.rule.as_str())) }
+                " · serving version " (channel.and_then(|c| c.serving_version).map_or("–".into(), |v| v.to_string()))
+                " · pinned: " (channel.and_then(|c| c.pinned_version).map_or("no".into(), |v| v.to_string()))
+                " · " a href="/channels" { "pin or unpin" }
+            }
+            table #versions {
+                tr {
+                    th { "version" }
+                    th.l { "experiment" }
+                    th { "run" }
+                    th { "s(θ) of the run" }
+                    th.l { "status" }
+                    th.l { "sha256" }
+                    th.l { "published" }
+                }
+                @for v in &versions {
+                    tr {
+                        td { (v.version) }
+                        td.l {
+                            a href={ "/experiments/" (v.experiment_id) } { (v.experiment_id) }
+                            @if v.experiment_id == r.id { " (this experiment)" }
+                        }
+                        td { (v.run_index) }
+                        td { (v.mean_steps.map_or("–".into(), |s| format!("{s:.3}"))) }
+                        td.l { (version_status(channel, v)) }
+                        td.l { code { (v.sha256.get(..16).unwrap_or(&v.sha256)) } }
+                        td.l { (v.created_at) }
+                    }
+                }
+            }
+        }
+    })
 }
 
 /// `/experiments/{id}`.
@@ -143,53 +181,53 @@ pub async fn experiment(
 ) -> Result<Html<String>> {
     let r = app.experiment(&id).await?;
     let exp = parse_spec(&r)?;
-    let title = r.name.clone().unwrap_or_else(|| r.id.clone());
-    let mut b = format!(
-        "<h1>{}</h1><p id=live data-id=\"{}\"><b id=state>{}</b> · {} · <span id=runs-done>{}</span>/{} runs · \
-         <span class=bar><span id=bar style=\"width:{:.0}%\"></span></span> <span id=progress>{:.1}</span> % · \
-         <span id=updates>{}</span> updates · checkpoints <span id=checkpoints>{}</span> · channel <code>{}</code></p>",
-        escape(&title),
-        escape(&r.id),
-        r.state.as_str(),
-        escape(&r.id),
-        r.runs_done,
-        r.runs_total,
-        100.0 * r.progress,
-        100.0 * r.progress,
-        r.updates_done,
-        r.checkpoints,
-        escape(&r.policy_channel)
-    );
-    if let Some(e) = &r.error {
-        let _ = write!(b, "<p class=error>error: {}</p>", escape(e));
-    }
-    if !r.state.is_final() {
-        let _ = write!(
-            b,
-            "<form method=post action=\"/experiments/{}/cancel\">{}<button id=cancel>cancel</button></form>",
-            escape(&r.id),
-            super::csrf_field(&app, &identity)
-        );
-    }
-    if let Ok(eval) = app.evaluation(&id).await {
-        evaluation_tables(&mut b, &eval, exp.agents);
-    }
-    if r.state == State::Succeeded {
-        b.push_str(
-            "<h2>Replay</h2><div id=replay><p><button id=replay-play>play</button> <button id=replay-pause>pause</button> \
-             <button id=replay-step>step</button> <button id=replay-new>new random start</button> \
-             <label><input type=checkbox id=replay-greedy> greedy</label> <span id=replay-info></span></p><svg id=replay-svg></svg>\
-             <noscript><p>(the replay needs JavaScript)</p></noscript></div>",
-        );
-    }
-    b.push_str("<h2>Learning curve</h2><div id=curve>");
-    b.push_str(&curve_html(&app, &r, &exp).await?);
-    b.push_str("</div>");
-    storage_tables(&mut b, &app, &r).await?;
+    let title = r.name.as_deref().unwrap_or(&r.id);
+    let eval = app.evaluation(&id).await.ok();
+    let curve = curve_html(&app, &r, &exp).await?;
+    let storage = storage_tables(&app, &r).await?;
     let spec = serde_json::to_string_pretty(&r.spec).unwrap_or_default();
-    let _ = write!(b, "<h2>Spec</h2><pre id=spec>{}</pre>", escape(&spec));
-    let _ = write!(b, "<script>{LIVE_JS}{}</script>", super::replay::REPLAY_JS);
-    Ok(page(&title, if r.state.is_final() { Live::No } else { Live::WhileRunning }, &b))
+    let body = html! {
+        h1 { (title) }
+        p #live data-id=(r.id) {
+            b #state { (r.state.as_str()) } " · " (r.id) " · "
+            span #runs-done { (r.runs_done) } "/" (r.runs_total) " runs · "
+            span.bar { span #bar style=(format!("width:{:.0}%", 100.0 * r.progress)) {} }
+            " " span #progress { (format!("{:.1}", 100.0 * r.progress)) } " % · "
+            span #updates { (r.updates_done) } " updates · checkpoints "
+            span #checkpoints { (r.checkpoints) } " · channel " code { (r.policy_channel) }
+        }
+        @if let Some(e) = &r.error { p.error { "error: " (e) } }
+        @if !r.state.is_final() {
+            form method="post" action={ "/experiments/" (r.id) "/cancel" } {
+                (super::csrf_field(&app, &identity))
+                button #cancel { "cancel" }
+            }
+        }
+        @if let Some(eval) = &eval { (evaluation_tables(eval, exp.agents)) }
+        @if r.state == State::Succeeded {
+            h2 { "Replay" }
+            div #replay {
+                p {
+                    button #replay-play { "play" } " "
+                    button #replay-pause { "pause" } " "
+                    button #replay-step { "step" } " "
+                    button #replay-new { "new random start" } " "
+                    label { input #replay-greedy type="checkbox"; " greedy" } " "
+                    span #replay-info {}
+                }
+                svg #replay-svg {}
+                noscript { p { "(the replay needs JavaScript)" } }
+            }
+        }
+        h2 { "Learning curve" }
+        div #curve { (curve) }
+        (storage)
+        h2 { "Spec" }
+        pre #spec { (spec) }
+        // Constant scripts, never user data: they go out as written.
+        script { (PreEscaped(LIVE_JS)) (PreEscaped(super::replay::REPLAY_JS)) }
+    };
+    Ok(page(title, if r.state.is_final() { Live::No } else { Live::WhileRunning }, body))
 }
 
 /// The cancel button (a form, so it works without JavaScript).
@@ -201,7 +239,10 @@ pub async fn cancel(
 ) -> Response {
     match app.cancel(&identity, &id).await {
         Ok(_) | Err(ServiceError::FailedPrecondition(_)) => {
-            Redirect::to(&format!("/experiments/{}", escape(&id))).into_response()
+            // A URL path, not HTML, so percent-encoded; form encoding
+            // writes a space as `+` (and `+` as `%2B`), a path wants `%20`.
+            let segment: String = form_urlencoded::byte_serialize(id.as_bytes()).collect();
+            Redirect::to(&format!("/experiments/{}", segment.replace('+', "%20"))).into_response()
         }
         Err(e) => e.into_response(),
     }

@@ -8,8 +8,9 @@ use std::sync::Arc;
 use axum::extract::{Query, State as AxState};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{Html, IntoResponse, Redirect, Response};
+use maud::html;
 
-use super::{Live, escape, page};
+use super::{Live, page};
 use crate::service::app::App;
 use crate::service::guard::SESSION_COOKIE;
 
@@ -28,17 +29,19 @@ fn safe_next(next: Option<&String>) -> String {
 }
 
 fn login_html(next: &str, error: Option<&str>) -> Html<String> {
-    let error = error.map_or(String::new(), |e| format!("<p class=error id=error>{}</p>", escape(e)));
     page(
         "sign in",
         Live::No,
-        &format!(
-            "<h1>Sign in</h1>{error}<form method=post action=\"/login\" id=login-form>\
-             <p><label>Token <input type=password name=token size=72 autocomplete=off autofocus></label></p>\
-             <input type=hidden name=next value=\"{}\"><p><button id=login>sign in</button></p></form>\
-             <p>An admin creates tokens with <code>sweep token create</code>.</p>",
-            escape(next)
-        ),
+        html! {
+            h1 { "Sign in" }
+            @if let Some(e) = error { p.error #error { (e) } }
+            form #login-form method="post" action="/login" {
+                p { label { "Token " input type="password" name="token" size="72" autocomplete="off" autofocus; } }
+                input type="hidden" name="next" value=(next);
+                p { button #login { "sign in" } }
+            }
+            p { "An admin creates tokens with " code { "sweep token create" } "." }
+        },
     )
 }
 

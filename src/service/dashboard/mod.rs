@@ -1,7 +1,9 @@
 //! The results dashboard: server-rendered pages that read without
 //! JavaScript (tables, SVG curves; a `<noscript>` refresh while anything
-//! runs) and update in place with it (SSE, fetch). Every user-supplied text
-//! is escaped. No asset or request leaves the sweep server.
+//! runs) and update in place with it (SSE, fetch). Pages are maud templates:
+//! every spliced value is escaped, and only constants (the inline script and
+//! style) and markup maud made itself go out as `PreEscaped`. No asset or
+//! request leaves the sweep server.
 
 mod channels;
 mod compare;
@@ -18,16 +20,16 @@ pub use login::{login, login_page, logout};
 pub use replay::replay;
 pub use submit::{submit, submit_form};
 
-use std::fmt::Write;
 use std::sync::Arc;
 
 use axum::extract::{Query, State as AxState};
 use axum::response::Html;
+use maud::{DOCTYPE, Markup, PreEscaped, html};
 use serde_json::Value;
 
 use super::app::App;
 use super::error::Result;
-use super::store::State;
+use super::store::{ExperimentRow, State};
 
 /// The dashboard's routes (and the replay's JSON, which its page plays),
 /// each with its handler's documentation.
@@ -52,24 +54,8 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<Arc<App>> {
 
 /// The hidden field every form that changes something carries: the
 /// caller's CSRF token (`guard::auth_guard` checks it).
-pub fn csrf_field(app: &App, identity: &crate::service::auth::Identity) -> String {
-    format!("<input type=hidden name=csrf value=\"{}\">", app.access.csrf_token(identity))
-}
-
-/// Escapes text for HTML element content and attribute values.
-pub fn escape(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    for c in s.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\'' => out.push_str("&#39;"),
-            c => out.push(c),
-        }
-    }
-    out
+pub fn csrf_field(app: &App, identity: &crate::service::auth::Identity) -> Markup {
+    html! { input type="hidden" name="csrf" value=(app.access.csrf_token(identity)); }
 }
 
 const STYLE: &str = "body{font:14px system-ui,sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse}\
@@ -87,17 +73,34 @@ enum Live {
     WhileRunning,
 }
 
-fn page(title: &str, live: Live, body: &str) -> Html<String> {
-    let meta = match live {
-        Live::No => "",
-        Live::WhileRunning => "<noscript><meta http-equiv=\"refresh\" content=\"3\"></noscript>",
-    };
-    Html(format!(
-        "<!doctype html><html lang=en><head><meta charset=\"utf-8\">{meta}<title>{} · sweep</title><style>{STYLE}</style></head>\
-         <body><nav><a href=\"/\">experiments</a><a href=\"/submit\">submit</a><a href=\"/channels\">channels</a><a href=\"/openapi.json\">API</a><a href=\"/login\">sign in</a></nav>\
-         <main id=main>{body}</main></body></html>",
-        escape(title)
-    ))
+fn page(title: &str, live: Live, content: Markup) -> Html<String> {
+    Html(
+        html! {
+            (DOCTYPE)
+            html lang="en" {
+                head {
+                    meta charset="utf-8";
+                    @if live == Live::WhileRunning {
+                        noscript { meta http-equiv="refresh" content="3"; }
+                    }
+                    title { (title) " · sweep" }
+                    // Constants, never user data, go out as written.
+                    style { (PreEscaped(STYLE)) }
+                }
+                body {
+                    nav {
+                        a href="/" { "experiments" }
+                        a href="/submit" { "submit" }
+                        a href="/channels" { "channels" }
+                        a href="/openapi.json" { "API" }
+                        a href="/login" { "sign in" }
+                    }
+                    main #main { (content) }
+                }
+            }
+        }
+        .into_string(),
+    )
 }
 
 fn map_label(spec: &Value) -> String {
@@ -133,64 +136,79 @@ pub async fn list(
 ) -> Result<Html<String>> {
     let state = q.get("state").map_or("", String::as_str);
     let (rows, next) = app.list(state, 50, q.get("page_token").map_or("", String::as_str)).await?;
-    let mut body = String::from("<h1>Experiments</h1><p>");
-    for s in std::iter::once("").chain(State::ALL.iter().map(|s| s.as_str())) {
-        let label = if s.is_empty() { "all" } else { s };
-        let _ = write!(
-            body,
-            "<a href=\"/?state={s}\">{}</a> ",
-            if s == state { format!("<b>{label}</b>") } else { label.into() }
-        );
-    }
     let active = rows.iter().any(|r| !r.state.is_final());
-    let _ = write!(
-        body,
-        "</p><form action=\"/compare\"><table id=experiments data-active=\"{active}\"><thead><tr><th></th>\
-         <th class=l data-sort=text>experiment</th><th class=l data-sort=text>state</th><th data-sort=num>progress</th>\
-         <th class=l data-sort=text>map</th><th data-sort=num>agents</th><th class=l data-sort=text>reward</th>\
-         <th data-sort=num>s(θ)</th><th data-sort=num>% opt / single</th><th data-sort=num>bad</th>\
-         <th class=l data-sort=text>submitted</th></tr></thead><tbody>"
-    );
-    for r in &rows {
-        let s = r.summary.as_ref();
-        let pct = s.map(|s| {
-            if s["percent_from_optimal"].is_number() {
-                &s["percent_from_optimal"]
-            } else {
-                &s["percent_of_single_agent"]
+    let body = html! {
+        h1 { "Experiments" }
+        p {
+            @for s in std::iter::once("").chain(State::ALL.iter().map(|s| s.as_str())) {
+                @let label = if s.is_empty() { "all" } else { s };
+                a href={ "/?state=" (s) } {
+                    @if s == state { b { (label) } } @else { (label) }
+                }
+                " "
             }
-        });
-        let _ = write!(
-            body,
-            "<tr id=\"row-{id}\"><td><input type=checkbox name=id value=\"{id}\"></td>\
-             <td class=l><a href=\"/experiments/{id}\">{name}</a>{sweep}</td><td class=l>{state}</td>\
-             <td data-value=\"{p:.4}\"><span class=bar title=\"{w:.1} %\"><span style=\"width:{w:.0}%\"></span></span></td>\
-             <td class=l>{map}</td><td>{agents}</td><td class=l>{reward}</td><td>{steps}</td><td>{pct}</td>\
-             <td>{bad}</td><td class=l>{age}</td></tr>",
-            id = escape(&r.id),
-            name = escape(r.name.as_deref().unwrap_or(&r.id)),
-            sweep = r.sweep_id.as_deref().map_or(String::new(), |s| format!(
-                " <a href=\"/sweeps/{0}\" title=\"its sweep\">(sweep)</a>",
-                escape(s)
-            )),
-            state = r.state.as_str(),
-            p = r.progress,
-            w = 100.0 * r.progress,
-            map = escape(&map_label(&r.spec)),
-            agents = r.spec["agents"],
-            reward = escape(r.spec["reward"].as_str().unwrap_or("")),
-            steps = s.map_or("–".into(), |s| num(&s["mean_steps"], 3)),
-            pct = pct.map_or("–".into(), |p| num(p, 1)),
-            bad = s.map_or("–".into(), |s| s["bad_runs"].to_string()),
-            age = escape(&age(&r.created_at)),
-        );
+        }
+        form action="/compare" {
+            table #experiments data-active=(active) {
+                thead {
+                    tr {
+                        th {}
+                        th.l data-sort="text" { "experiment" }
+                        th.l data-sort="text" { "state" }
+                        th data-sort="num" { "progress" }
+                        th.l data-sort="text" { "map" }
+                        th data-sort="num" { "agents" }
+                        th.l data-sort="text" { "reward" }
+                        th data-sort="num" { "s(θ)" }
+                        th data-sort="num" { "% opt / single" }
+                        th data-sort="num" { "bad" }
+                        th.l data-sort="text" { "submitted" }
+                    }
+                }
+                tbody {
+                    @for r in &rows { (list_row(r)) }
+                }
+            }
+            p { button { "compare selected" } }
+        }
+        @if !next.is_empty() {
+            p { a href={ "/?state=" (state) "&page_token=" (next) } { "older →" } }
+        }
+        script { (PreEscaped(LIST_JS)) }
+    };
+    Ok(page("experiments", if active { Live::WhileRunning } else { Live::No }, body))
+}
+
+/// One experiment's row of the list.
+fn list_row(r: &ExperimentRow) -> Markup {
+    let s = r.summary.as_ref();
+    let pct = s.map(|s| {
+        if s["percent_from_optimal"].is_number() { &s["percent_from_optimal"] } else { &s["percent_of_single_agent"] }
+    });
+    let w = 100.0 * r.progress;
+    html! {
+        tr id={ "row-" (r.id) } {
+            td { input type="checkbox" name="id" value=(r.id); }
+            td.l {
+                a href={ "/experiments/" (r.id) } { (r.name.as_deref().unwrap_or(&r.id)) }
+                @if let Some(sweep) = &r.sweep_id {
+                    " "
+                    a href={ "/sweeps/" (sweep) } title="its sweep" { "(sweep)" }
+                }
+            }
+            td.l { (r.state.as_str()) }
+            td data-value=(format!("{:.4}", r.progress)) {
+                span.bar title=(format!("{w:.1} %")) { span style=(format!("width:{w:.0}%")) {} }
+            }
+            td.l { (map_label(&r.spec)) }
+            td { (r.spec["agents"]) }
+            td.l { (r.spec["reward"].as_str().unwrap_or("")) }
+            td { (s.map_or("–".into(), |s| num(&s["mean_steps"], 3))) }
+            td { (pct.map_or("–".into(), |p| num(p, 1))) }
+            td { (s.map_or("–".into(), |s| s["bad_runs"].to_string())) }
+            td.l { (age(&r.created_at)) }
+        }
     }
-    body.push_str("</tbody></table><p><button>compare selected</button></p></form>");
-    if !next.is_empty() {
-        let _ = write!(body, "<p><a href=\"/?state={}&page_token={}\">older →</a></p>", escape(state), escape(&next));
-    }
-    let _ = write!(body, "<script>{LIST_JS}</script>");
-    Ok(page("experiments", if active { Live::WhileRunning } else { Live::No }, &body))
 }
 
 /// Column sorting of the shown page, and in-place refresh (the table body

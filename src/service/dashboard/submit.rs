@@ -3,14 +3,14 @@
 //! to the field it names. Works without JavaScript.
 
 use std::collections::HashMap;
-use std::fmt::Write;
 use std::sync::Arc;
 
 use axum::extract::State as AxState;
 use axum::response::{Html, IntoResponse, Redirect, Response};
+use maud::{Markup, html};
 use serde_json::{Map, Value};
 
-use super::{Live, escape, page};
+use super::{Live, page};
 use crate::service::app::App;
 use crate::service::auth::Identity;
 use crate::service::error::ServiceError;
@@ -93,60 +93,64 @@ fn error_text(error: &ServiceError) -> (String, String) {
     (field, error.to_string())
 }
 
-fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>, csrf: &str) -> String {
+/// One field's row: its input (empty when the form came as JSON) and,
+/// if the error names it, the error next to it.
+fn field_row(f: &Field, value: &str, note: Option<&str>) -> Markup {
+    html! {
+        tr {
+            td.l { label { (f.label) } }
+            td.l {
+                @if f.choices.is_empty() {
+                    input name=(f.path) value=(value) size="24";
+                } @else {
+                    select name=(f.path) {
+                        @for c in f.choices {
+                            option value=(c) selected[*c == value] { @if c.is_empty() { "default" } @else { (c) } }
+                        }
+                    }
+                }
+            }
+            td.l {
+                @if let Some(message) = note { span.error id={ "error-" (f.path) } { (message) } }
+            }
+        }
+    }
+}
+
+fn submit_page(form: &HashMap<String, String>, error: Option<&ServiceError>, csrf: &Markup) -> Markup {
     let (bad_field, message) = error.map(error_text).unwrap_or_default();
     let from_json = form.contains_key("spec");
-    let mut b = String::from("<h1>Submit an experiment</h1>");
-    if error.is_some() {
-        let _ = write!(b, "<p class=error id=error data-field=\"{}\">{}</p>", escape(&bad_field), escape(&message));
-    }
-    b.push_str("<h2>With fields</h2><form method=post action=\"/submit\" id=fields-form><table>");
-    b.push_str(csrf);
-    let mut placed = false;
-    for f in FIELDS {
-        let value = if from_json { "" } else { form.get(f.path).map_or("", String::as_str) };
-        let input = if f.choices.is_empty() {
-            format!("<input name=\"{}\" value=\"{}\" size=24>", f.path, escape(value))
-        } else {
-            let options: String = f
-                .choices
-                .iter()
-                .map(|c| {
-                    let selected = if *c == value { " selected" } else { "" };
-                    let label = if c.is_empty() { "default" } else { c };
-                    format!("<option value=\"{c}\"{selected}>{label}</option>")
-                })
-                .collect();
-            format!("<select name=\"{}\">{options}</select>", f.path)
-        };
-        let note = if !from_json && error.is_some() && bad_field == f.path {
-            placed = true;
-            format!("<span class=error id=\"error-{}\">{}</span>", f.path, escape(&message))
-        } else {
-            String::new()
-        };
-        let _ = write!(
-            b,
-            "<tr><td class=l><label>{}</label></td><td class=l>{input}</td><td class=l>{note}</td></tr>",
-            f.label
-        );
-    }
-    b.push_str("</table><p><button id=submit-fields>submit</button> (blank fields take the defaults)</p></form>");
+    // The error goes next to its field when the fields were sent and one
+    // of them is named, else under the JSON.
+    let placed = !from_json && error.is_some() && FIELDS.iter().any(|f| f.path == bad_field);
     let json = form.get("spec").map_or(DEFAULT_SPEC, String::as_str);
-    let _ = write!(
-        b,
-        "<h2>As JSON</h2><form method=post action=\"/submit\" id=json-form>\
-         <p>Every field of the spec: see the README or <a href=\"/openapi.json\">the API</a>. \
-         Maps: thesis-3x3, thesis-6x6, thesis-8x8, or {{\"rows\": [\"#..\", ...]}}.</p>\
-         {csrf}<textarea name=spec rows=14 cols=70>{}</textarea>",
-        escape(json)
-    );
-    if error.is_some() && (from_json || !placed) {
-        let _ =
-            write!(b, "<p class=error id=error-json data-field=\"{}\">{}</p>", escape(&bad_field), escape(&message));
+    html! {
+        h1 { "Submit an experiment" }
+        @if error.is_some() { p.error #error data-field=(bad_field) { (message) } }
+        h2 { "With fields" }
+        form #fields-form method="post" action="/submit" {
+            table {
+                (csrf)
+                @for f in FIELDS {
+                    @let value = if from_json { "" } else { form.get(f.path).map_or("", String::as_str) };
+                    @let note = (placed && bad_field == f.path).then_some(message.as_str());
+                    (field_row(f, value, note))
+                }
+            }
+            p { button #submit-fields { "submit" } " (blank fields take the defaults)" }
+        }
+        h2 { "As JSON" }
+        form #json-form method="post" action="/submit" {
+            p {
+                "Every field of the spec: see the README or " a href="/openapi.json" { "the API" }
+                ". Maps: thesis-3x3, thesis-6x6, thesis-8x8, or {\"rows\": [\"#..\", ...]}."
+            }
+            (csrf)
+            textarea name="spec" rows="14" cols="70" { (json) }
+            @if error.is_some() && !placed { p.error #error-json data-field=(bad_field) { (message) } }
+            p { button #submit-json { "submit" } }
+        }
     }
-    b.push_str("<p><button id=submit-json>submit</button></p></form>");
-    b
 }
 
 /// `GET /submit`.
@@ -155,7 +159,7 @@ pub async fn submit_form(
     AxState(app): AxState<Arc<App>>,
     axum::Extension(identity): axum::Extension<Identity>,
 ) -> Html<String> {
-    page("submit", Live::No, &submit_page(&HashMap::new(), None, &super::csrf_field(&app, &identity)))
+    page("submit", Live::No, submit_page(&HashMap::new(), None, &super::csrf_field(&app, &identity)))
 }
 
 /// `POST /submit`: a `spec` (JSON) or the fields. On success to the new
@@ -174,7 +178,7 @@ pub async fn submit(
         Ok((row, _)) => Redirect::to(&format!("/experiments/{}", row.id)).into_response(),
         Err(e @ ServiceError::InvalidArgument { .. }) => (
             axum::http::StatusCode::BAD_REQUEST,
-            page("submit", Live::No, &submit_page(&form, Some(&e), &super::csrf_field(&app, &identity))),
+            page("submit", Live::No, submit_page(&form, Some(&e), &super::csrf_field(&app, &identity))),
         )
             .into_response(),
         Err(e) => e.into_response(),
