@@ -219,7 +219,7 @@ async fn cross_site_requests_are_refused() {
     assert_eq!(server.app.store.get_experiment(&id).await.unwrap().state.as_str(), "queued");
     // The page's own form, with its token, from the page's origin.
     let page = client.get(format!("{}/experiments/{id}", server.http)).send().await.unwrap().text().await.unwrap();
-    let csrf = page.split("name=csrf value=\"").nth(1).and_then(|v| v.split('"').next()).unwrap();
+    let csrf = page.split("name=\"csrf\" value=\"").nth(1).and_then(|v| v.split('"').next()).unwrap();
     let r = client.post(&cancel).header("origin", server.http.clone()).form(&[("csrf", csrf)]).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 303);
     assert_eq!(server.app.store.get_experiment(&id).await.unwrap().state.as_str(), "cancelled");

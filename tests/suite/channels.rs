@@ -164,7 +164,7 @@ async fn a_pin_reaches_watchers_within_a_second_and_unpin_restores() {
     assert_eq!(next(&mut watch).await.version, 3);
     let no_redirect = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
     let page = reqwest::get(format!("{}/channels", server.http)).await.unwrap().text().await.unwrap();
-    let csrf = page.split("name=csrf value=\"").nth(1).and_then(|v| v.split('"').next()).unwrap().to_string();
+    let csrf = page.split("name=\"csrf\" value=\"").nth(1).and_then(|v| v.split('"').next()).unwrap().to_string();
     let r = no_redirect
         .post(format!("{}/channels/pinme/pin", server.http))
         .header("content-type", "application/x-www-form-urlencoded")
@@ -175,8 +175,8 @@ async fn a_pin_reaches_watchers_within_a_second_and_unpin_restores() {
     assert_eq!(r.status().as_u16(), 303);
     assert_eq!(next(&mut watch).await.version, 1);
     let page = reqwest::get(format!("{}/channels", server.http)).await.unwrap().text().await.unwrap();
-    assert!(page.contains("id=\"channel-pinme\"") && page.contains("<td class=pinned>1</td>"), "{page}");
-    assert!(page.contains("class=unpin"), "an unpin button while pinned");
+    assert!(page.contains("id=\"channel-pinme\"") && page.contains("<td class=\"pinned\">1</td>"), "{page}");
+    assert!(page.contains("class=\"unpin\""), "an unpin button while pinned");
     let r = no_redirect.post(format!("{}/channels/pinme/unpin", server.http)).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 403, "a form post without its CSRF token");
     let r = no_redirect
@@ -198,7 +198,7 @@ async fn a_pin_reaches_watchers_within_a_second_and_unpin_restores() {
     assert_eq!(r.status().as_u16(), 400);
     assert!(r.text().await.unwrap().contains("has no version 99"));
     let page = reqwest::get(format!("{}/experiments/{exp2}", server.http)).await.unwrap().text().await.unwrap();
-    assert!(page.contains("id=channel-state") && page.contains("current, serving"), "{page}");
+    assert!(page.contains("id=\"channel-state\"") && page.contains("current, serving"), "{page}");
 
     // The audit trail, over REST and gRPC.
     let entries = audit(&server, "pinme").await;

@@ -1,5 +1,6 @@
 //! The server-rendered dashboard over real HTTP: numbers equal the API's,
-//! user text stays inert, pages are light and self-contained.
+//! user text stays inert (escaped on every page that shows it), pages are
+//! light and self-contained.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -48,13 +49,13 @@ async fn pages_show_the_api_numbers_and_escape_user_text() {
 
     let (status, page) = text(&format!("{}/experiments/{id}", server.http)).await;
     assert_eq!(status, 200);
-    let s = format!("<td id=s>{:.4}</td>", summary["summary"]["mean_steps"].as_f64().unwrap());
+    let s = format!("<td id=\"s\">{:.4}</td>", summary["summary"]["mean_steps"].as_f64().unwrap());
     assert!(page.contains(&s), "experiment page lacks {s}");
-    let pct = format!("<td id=pct>{:.1}</td>", summary["summary"]["percent_from_optimal"].as_f64().unwrap());
+    let pct = format!("<td id=\"pct\">{:.1}</td>", summary["summary"]["percent_from_optimal"].as_f64().unwrap());
     assert!(page.contains(&pct), "experiment page lacks {pct}");
     assert!(page.contains("<svg"), "no learning curve");
     assert!(!page.contains("<script>alert(1)"));
-    assert!(page.contains("id=replay-play"));
+    assert!(page.contains("id=\"replay-play\""));
     // The replay feed: an episode of the published policy, start to finish.
     let (status, body) = text(&format!("{}/v1/experiments/{id}/replay?starts=0,0&greedy=true", server.http)).await;
     assert_eq!(status, 200, "{body}");
@@ -69,11 +70,98 @@ async fn pages_show_the_api_numbers_and_escape_user_text() {
     server.stop().await;
 }
 
+/// A name with every character HTML gives a meaning to.
+const HOSTILE: &str = r#"<script>alert(1)</script>"'&"#;
+
+/// Every place `page` shows [`HOSTILE`] is its escaped form: as text, or
+/// inside JSON or a Rust-quoted message (a `\` before its `"`).
+fn assert_only_escaped(page: &str, what: &str) {
+    assert!(!page.contains("<script>alert") && !page.contains("alert(1)</script>"), "{what}: raw name\n{page}");
+    let mut shown = 0;
+    for (at, _) in page.match_indices("alert(1)") {
+        let after = &page[at + "alert(1)".len()..];
+        let rest = after.strip_prefix("&lt;/script&gt;").unwrap_or_else(|| panic!("{what}: {}", &page[at..]));
+        assert!(page[..at].ends_with("&lt;script&gt;"), "{what}: {}", &page[at.saturating_sub(40)..at + 40]);
+        assert!(
+            rest.starts_with("&quot;'&amp;") || rest.starts_with("\\&quot;'&amp;"),
+            "{what}: {}",
+            &rest[..rest.len().min(40)]
+        );
+        shown += 1;
+    }
+    assert!(shown > 0, "{what} does not show the name\n{page}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_names_show_escaped_on_every_page() {
+    let server = start("hostile", 2).await;
+    let client = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
+    let name = serde_json::to_string(HOSTILE).unwrap();
+    let id = submit(
+        &server.http,
+        &format!(r#"{{"name": {name}, "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {{"max_updates": 10}}}}"#),
+    )
+    .await;
+    let sweep: Value = client
+        .post(format!("{}/v1/sweeps", server.http))
+        .header("content-type", "application/json")
+        .body(format!(
+            r#"{{"name": {name}, "map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {{"max_updates": 10}},
+                 "sweep": {{"grid": {{"beta": [0.9, 0.95]}}}}}}"#
+        ))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let sweep_id = sweep["id"].as_str().expect("a sweep").to_string();
+    let child = sweep["experiments"][0]["id"].as_str().unwrap().to_string();
+    for e in std::iter::once(id.as_str())
+        .chain(sweep["experiments"].as_array().unwrap().iter().filter_map(|e| e["id"].as_str()))
+    {
+        assert_eq!(watch_to_end(&server, e).await.state_name, "succeeded");
+    }
+    for path in [
+        "/".to_string(),
+        format!("/experiments/{id}"),
+        format!("/compare?ids={id},{child}"),
+        format!("/sweeps/{sweep_id}"),
+    ] {
+        let (status, page) = text(&format!("{}{path}", server.http)).await;
+        assert_eq!(status, 200, "{path}");
+        assert_only_escaped(&page, &path);
+    }
+    // The submit form shows a refused spec back, name and all.
+    let (_, form) = text(&format!("{}/submit", server.http)).await;
+    let csrf = csrf_of(&form);
+    let spec = format!(r#"{{"name": {name}, "map": "thesis-3x3", "beta": 7}}"#);
+    let bad = client
+        .post(format!("{}/submit", server.http))
+        .form(&[("spec", spec.as_str()), ("csrf", &csrf)])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(bad.status().as_u16(), 400);
+    assert_only_escaped(&bad.text().await.unwrap(), "/submit");
+    // The channels page shows a refused channel name in its error.
+    let channel: String = form_urlencoded::byte_serialize(HOSTILE.as_bytes()).collect();
+    let refused = client
+        .post(format!("{}/channels/{channel}/pin", server.http))
+        .form(&[("version", "1"), ("csrf", &csrf)])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(refused.status().as_u16(), 400);
+    assert_only_escaped(&refused.text().await.unwrap(), "/channels");
+    server.stop().await;
+}
+
 const SMALL: &str = r#"{"map": "thesis-3x3", "runs": 1, "optimizer": {"max_updates": 5}}"#;
 
 /// The CSRF token a page's forms carry.
 fn csrf_of(page: &str) -> String {
-    let at = page.find("name=csrf value=\"").expect("a CSRF field") + "name=csrf value=\"".len();
+    let at = page.find("name=\"csrf\" value=\"").expect("a CSRF field") + "name=\"csrf\" value=\"".len();
     page[at..].split('"').next().unwrap().to_string()
 }
 
@@ -83,7 +171,7 @@ async fn submit_form_shows_field_errors_and_compare_lists_both() {
     let client = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
     let (status, form) = text(&format!("{}/submit", server.http)).await;
     assert_eq!(status, 200);
-    assert!(form.contains("<textarea name=spec"));
+    assert!(form.contains("<textarea name=\"spec\""));
     let csrf = csrf_of(&form);
     // Without the page's CSRF token a form post is refused.
     let forged = client.post(format!("{}/submit", server.http)).form(&[("spec", SMALL)]).send().await.unwrap();
@@ -155,10 +243,10 @@ async fn events_stream_progress_until_the_end() {
 
     let (status, svg) = text(&format!("{}/experiments/{id}/curve", server.http)).await;
     assert_eq!(status, 200);
-    assert!(svg.contains("class=band") && svg.contains("class=mean"), "{svg}");
+    assert!(svg.contains("class=\"band\"") && svg.contains("class=\"mean\""), "{svg}");
     let (_, page) = text(&format!("{}/experiments/{id}", server.http)).await;
-    assert!(page.contains("id=checkpoints-table") && page.contains("final"), "no checkpoint table");
-    assert!(page.contains("id=versions") && page.contains("(this experiment)"), "no version table");
+    assert!(page.contains("id=\"checkpoints-table\"") && page.contains("final"), "no checkpoint table");
+    assert!(page.contains("id=\"versions\"") && page.contains("(this experiment)"), "no version table");
     let (status, _) = text(&format!("{}/v1/experiments/exp_missing/events", server.http)).await;
     assert_eq!(status, 404);
     server.stop().await;

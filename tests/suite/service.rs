@@ -328,7 +328,7 @@ async fn sweeps_create_their_children_over_both_transports() {
     assert_eq!(status, 200);
     assert!(again["experiments"].as_array().unwrap().iter().all(|e| e["state"] == "succeeded"));
     let page = reqwest::get(format!("{}/sweeps/{id}", server.http)).await.unwrap().text().await.unwrap();
-    assert!(page.contains("id=comparison") && page.contains("4/4 experiments finished"), "{page}");
+    assert!(page.contains("id=\"comparison\"") && page.contains("4/4 experiments finished"), "{page}");
 
     let mut grpc = server.experiments().await;
     let via_grpc = grpc
