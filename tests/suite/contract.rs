@@ -120,18 +120,7 @@ async fn schemathesis_finds_no_contract_violation() {
     let server = start_with_net("contract-st", test_settings(1), net).await;
     let token = admin(&server).await;
     let spec = SMALL_SPEC.replacen('{', r#"{"policy_channel": "contract", "#, 1);
-    let created: Value = reqwest::Client::new()
-        .post(format!("{}/v1/experiments", server.http))
-        .bearer_auth(&token)
-        .header("content-type", "application/json")
-        .body(spec)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = created["id"].as_str().expect("an experiment id").to_string();
+    let id = common::submit(&server.http, &spec, Some(&token)).await;
     let url = format!("{}/v1/experiments/{id}", server.http);
     for _ in 0..600 {
         let row: Value =
@@ -142,7 +131,7 @@ async fn schemathesis_finds_no_contract_violation() {
         assert!(row["state"] == "queued" || row["state"] == "running", "{row}");
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     }
-    let dir = tempfile_dir("contract-st");
+    let dir = common::temp_dir("contract-st");
     let config = dir.join("schemathesis.toml");
     std::fs::write(&config, format!("[parameters]\nid = \"{id}\"\nchannel = \"contract\"\n")).unwrap();
     let out = Command::new(venv.join("bin/st"))
@@ -167,10 +156,3 @@ async fn schemathesis_finds_no_contract_violation() {
 const CHECKS: &str = "not_a_server_error,status_code_conformance,content_type_conformance,\
 response_headers_conformance,response_schema_conformance,negative_data_rejection,\
 missing_required_header,unsupported_method,use_after_free,ensure_resource_availability,ignored_auth";
-
-fn tempfile_dir(tag: &str) -> PathBuf {
-    let dir =
-        std::env::temp_dir().join(format!("sweep-{tag}-{}-{}", std::process::id(), sweep::service::clock::now_ms()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}

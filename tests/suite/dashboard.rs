@@ -9,19 +9,8 @@ use crate::common;
 use common::{start, watch_to_end};
 use serde_json::Value;
 
-/// Submits a spec over REST and returns the new experiment's id.
 async fn submit(http: &str, spec: &str) -> String {
-    let created: Value = reqwest::Client::new()
-        .post(format!("{http}/v1/experiments"))
-        .header("content-type", "application/json")
-        .body(spec.to_string())
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    created["id"].as_str().unwrap().to_string()
+    common::submit(http, spec, None).await
 }
 
 async fn text(url: &str) -> (u16, String) {

@@ -20,17 +20,7 @@ async fn get(url: &str) -> Value {
 
 /// Submits `spec`, waits for the end, and compares it with a local run.
 async fn same_on_both_paths(server: &common::TestServer, spec: &str) -> Vec<String> {
-    let created: Value = reqwest::Client::new()
-        .post(format!("{}/v1/experiments", server.http))
-        .header("content-type", "application/json")
-        .body(spec.to_string())
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = created["id"].as_str().unwrap_or_else(|| panic!("{created}")).to_string();
+    let id = common::submit(&server.http, spec, None).await;
     let end = common::watch_to_end(server, &id).await;
     assert_eq!(end.state_name, "succeeded", "{spec}: {}", end.error);
     let served = get(&format!("{}/v1/experiments/{id}/evaluation", server.http)).await;

@@ -24,13 +24,18 @@ pub struct TestServer {
 }
 
 pub fn temp_db(tag: &str) -> PathBuf {
+    temp_dir(tag).join("sweep.db")
+}
+
+/// A fresh directory of this test's own.
+pub fn temp_dir(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!(
         "sweep-test-{tag}-{}-{}",
         std::process::id(),
         sweep::service::clock::now_ms()
     ));
     std::fs::create_dir_all(&dir).unwrap();
-    dir.join("sweep.db")
+    dir
 }
 
 /// The settings tests run with (short lease, frequent checkpoints).
@@ -149,4 +154,18 @@ pub async fn post_ok(base: &str, path: &str, body: &str) -> serde_json::Value {
         .unwrap();
     assert!(r.status().is_success(), "{path}: {}", r.status());
     r.json().await.unwrap()
+}
+
+/// Submits `spec` over REST (with a bearer token when given) and returns
+/// the new experiment's id.
+pub async fn submit(base: &str, spec: &str, token: Option<&str>) -> String {
+    let mut req = reqwest::Client::new()
+        .post(format!("{base}/v1/experiments"))
+        .header("content-type", "application/json")
+        .body(spec.to_string());
+    if let Some(token) = token {
+        req = req.bearer_auth(token);
+    }
+    let created: serde_json::Value = req.send().await.unwrap().json().await.unwrap();
+    created["id"].as_str().unwrap_or_else(|| panic!("no experiment id in {created}")).to_string()
 }
