@@ -1,5 +1,6 @@
 //! The long-running service: REST (axum) and gRPC (tonic) on two ports over
-//! one shared [`App`], a durable SQLite queue, and the worker pool.
+//! one shared [`App`], a durable queue (SQLite, or PostgreSQL for several
+//! nodes), and the worker pool.
 //!
 //! [`serve`] takes its listeners and its shutdown signal from the caller, so
 //! tests bind 127.0.0.1:0 and drive the very entry point the binary uses.

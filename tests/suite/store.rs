@@ -41,6 +41,7 @@ on_both_backends!(
     a_lost_lease_fences_every_write,
     tokens_channels_and_audit,
     sweeps_commit_all_children_or_none,
+    concurrent_submissions_keep_their_own_answers,
 );
 
 async fn post(url: &str, body: &str, key: Option<&str>) -> (u16, Value) {
@@ -124,6 +125,51 @@ async fn submissions_are_idempotent_and_admitted(backend: Backend) {
     let (_, rest) = get(&format!("{url}?page_size=10&page_token={token}")).await;
     assert_eq!(rest["experiments"].as_array().unwrap().len(), 1, "{rest}");
     server.stop().await;
+}
+
+/// Submissions that arrive together share transactions (group commit), yet
+/// each gets its own answer: at a cap of 6 queued runs, 16 concurrent
+/// one-run submissions give exactly 6 acceptances and 10 refusals, and 8
+/// concurrent retries with one key create one experiment, all answered with it.
+async fn concurrent_submissions_keep_their_own_answers(backend: Backend) {
+    let location = fresh_store(backend, "groups").await;
+    let settings = JobSettings { max_queued_runs: 6, ..test_settings(0) };
+    let server = start_on(&location, settings, NetSettings::default()).await;
+    let url = format!("{}/v1/experiments", server.http);
+    let one_run = r#"{"map": "thesis-3x3", "runs": 1}"#;
+    let answers = at_once(&url, 16, one_run, None).await;
+    let mut statuses: Vec<u16> = answers.iter().map(|(s, _)| *s).collect();
+    statuses.sort_unstable();
+    assert_eq!(statuses, [[201; 6].as_slice(), [429; 10].as_slice()].concat(), "{answers:?}");
+    server.stop().await;
+
+    let location = fresh_store(backend, "groups-key").await;
+    let server = start_on(&location, test_settings(0), NetSettings::default()).await;
+    let url = format!("{}/v1/experiments", server.http);
+    let answers = at_once(&url, 8, one_run, Some("one-key")).await;
+    let created = answers.iter().filter(|(s, _)| *s == 201).count();
+    assert_eq!(created, 1, "{answers:?}");
+    assert!(answers.iter().all(|(s, v)| matches!(s, 200 | 201) && v["id"] == answers[0].1["id"]), "{answers:?}");
+    assert_eq!(server.app.store.queued_runs().await.unwrap(), 1);
+    let commits = server.app.submission_groups();
+    assert_eq!(commits.1, 8, "every submission went through a group: {commits:?}");
+    server.stop().await;
+}
+
+/// `n` submissions of `body` at once (with idempotency key `key`), their
+/// answers in order.
+async fn at_once(url: &str, n: usize, body: &'static str, key: Option<&'static str>) -> Vec<(u16, Value)> {
+    let tasks: Vec<_> = (0..n)
+        .map(|_| {
+            let url = url.to_string();
+            tokio::spawn(async move { post(&url, body, key).await })
+        })
+        .collect();
+    let mut answers = Vec::with_capacity(n);
+    for t in tasks {
+        answers.push(t.await.unwrap());
+    }
+    answers
 }
 
 async fn cancel_and_retry_follow_the_rules(backend: Backend) {

@@ -5,12 +5,16 @@
 //! transaction as one group, one flush for all of them; each is still
 //! answered only after the COMMIT that holds it returned.
 //!
-//! Inside a group, each submission sits in its own savepoint: one refused
-//! for a business rule (a full queue, a reused idempotency key) is rolled
-//! back alone and answered with its own error. A storage fault fails the
-//! whole group and nothing in it is acknowledged (its clients retry, with
-//! their idempotency keys). A lone submission waits for nobody: the group
-//! is whatever is queued when the writer is free, never a timer.
+//! Inside a group, each submission's rules (its idempotency key, the
+//! queue's cap) are checked before anything of it is written, so one that
+//! is refused leaves nothing to undo and is answered with its own error,
+//! while the others go on. The queue's depth and the next submission order
+//! are read once per group and carried forward, so a group costs two
+//! statements per submission (experiment and runs) plus one flush. A
+//! storage fault fails the whole group and nothing in it is acknowledged
+//! (its clients retry, with their idempotency keys). A lone submission
+//! waits for nobody: the group is whatever is queued when the writer is
+//! free, never a timer.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -18,8 +22,8 @@ use std::sync::atomic::Ordering;
 use sqlx::AnyConnection;
 use tokio::sync::{mpsc, oneshot};
 
-use super::queue::{admit, earlier_submission, insert_experiment};
-use super::{Admission, Db, Idempotency, Store};
+use super::queue::{check_admission, earlier_submission, insert_experiment_at, next_seq, queued_runs};
+use super::{Admission, Idempotency, Store};
 use crate::engine::spec::Experiment;
 use crate::service::error::{Result, ServiceError};
 
@@ -97,19 +101,16 @@ impl Store {
         let outcome = self
             .write("create experiments", async |c| {
                 let mut answers = Vec::with_capacity(group.len());
+                let mut seq = next_seq(c).await?;
+                let mut queued = None;
                 for p in &group {
-                    sqlx::query("SAVEPOINT submission").execute(&mut *c).await.db("SAVEPOINT")?;
-                    match one_submission(c, p).await {
+                    match one_submission(c, p, seq, &mut queued).await {
                         Ok(done) => {
-                            sqlx::query("RELEASE SAVEPOINT submission").execute(&mut *c).await.db("RELEASE")?;
+                            seq += i64::from(done.1);
                             answers.push(Ok(done));
                         }
                         Err(e @ (ServiceError::StorageUnavailable(_) | ServiceError::Internal(_))) => return Err(e),
-                        Err(refused) => {
-                            sqlx::query("ROLLBACK TO SAVEPOINT submission").execute(&mut *c).await.db("ROLLBACK TO")?;
-                            sqlx::query("RELEASE SAVEPOINT submission").execute(&mut *c).await.db("RELEASE")?;
-                            answers.push(Err(refused));
-                        }
+                        Err(refused) => answers.push(Err(refused)),
                     }
                 }
                 Ok(answers)
@@ -145,14 +146,30 @@ fn each(e: &ServiceError) -> ServiceError {
     }
 }
 
-async fn one_submission(c: &mut AnyConnection, p: &Pending) -> Result<(String, bool)> {
+/// One submission of a group, as submission order `seq`; `queued` is the
+/// queue's depth as this transaction sees it, read on first need.
+async fn one_submission(
+    c: &mut AnyConnection,
+    p: &Pending,
+    seq: i64,
+    queued: &mut Option<i64>,
+) -> Result<(String, bool)> {
     let idempotency = p.idempotency.as_ref().map(|(key, sha)| Idempotency { key, request_sha256: sha });
     if let Some(key) = idempotency
         && let Some(id) = earlier_submission(c, "experiments", key).await?
     {
         return Ok((id, false));
     }
-    admit(c, p.experiment.runs as i64, p.admission).await?;
-    let id = insert_experiment(c, &p.experiment, p.channel.as_deref(), p.priority, None, idempotency).await?;
+    let runs = p.experiment.runs as i64;
+    if p.admission.max_queued_runs != i64::MAX {
+        let depth = match *queued {
+            Some(depth) => depth,
+            None => queued_runs(c).await?,
+        };
+        check_admission(depth, runs, p.admission)?;
+        *queued = Some(depth);
+    }
+    let id = insert_experiment_at(c, seq, &p.experiment, p.channel.as_deref(), p.priority, None, idempotency).await?;
+    *queued = queued.map(|depth| depth + runs);
     Ok((id, true))
 }

@@ -1,18 +1,22 @@
-//! The durable queue and results store (SQLite through sqlx).
+//! The durable queue and results store: SQLite or PostgreSQL through sqlx's
+//! `Any` driver, one code path for both.
 //!
-//! Writes go through a single-connection pool, so they are serialised in
-//! process and never meet "database is locked"; reads use their own pool (WAL
-//! lets them run beside the writer). Every write is one `BEGIN IMMEDIATE` ..
-//! `COMMIT` through [`Store::write`]: a failure anywhere closes the writer
-//! connection (SQLite rolls back), so no transaction is ever left open behind
-//! later writes, and the caller gets an error, never an acknowledgement.
-//! Every write a worker makes is fenced by its lease: `AND lock_by = ?` plus
-//! a rows-affected check.
+//! On SQLite, writes go through a single-connection pool, so they are
+//! serialised in process and never meet "database is locked"; reads use
+//! their own pool (WAL lets them run beside the writer). On PostgreSQL the
+//! writes that read before they write take a transaction-scoped advisory
+//! lock instead. Every write is one transaction through `Store::write`: a
+//! failure anywhere closes the writer connection (the database rolls back),
+//! so no transaction is ever left open behind later writes, and the caller
+//! gets an error, never an acknowledgement. Every write a worker makes is
+//! fenced by its lease: `AND lock_by = ?` plus a rows-affected check.
 //!
-//! By concern: `queue` (submissions, claims, leases, retries), `results`
+//! By concern: `rows` (what the store hands out), `lookup` (reads of
+//! experiments and sweeps), `queue` (submissions, claims, leases, retries),
+//! `group` (submissions committed in groups, one flush for many), `results`
 //! (finished runs, curves, evaluations), `policies` (published versions),
 //! `keys` (signing keys and signatures), `channels` (publish rules, pins and
-//! the audit trail).
+//! the audit trail), `tokens` (API tokens), `copy` (`sweep db copy`).
 
 mod channels;
 mod copy;

@@ -344,10 +344,19 @@ pub(super) async fn admit(c: &mut AnyConnection, runs: i64, admission: Admission
     if admission.max_queued_runs == i64::MAX {
         return Ok(());
     }
-    let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE state = 'queued'")
+    check_admission(queued_runs(c).await?, runs, admission)
+}
+
+/// Runs waiting for a worker, as this transaction sees them.
+pub(super) async fn queued_runs(c: &mut AnyConnection) -> Result<i64> {
+    sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE state = 'queued'")
         .fetch_one(&mut *c)
         .await
-        .db("SELECT queued runs")?;
+        .db("SELECT queued runs")
+}
+
+/// The cap's verdict on `runs` more with `queued` already waiting.
+pub(super) fn check_admission(queued: i64, runs: i64, admission: Admission) -> Result<()> {
     if queued + runs > admission.max_queued_runs {
         return Err(ServiceError::ResourceExhausted {
             message: format!(
@@ -360,6 +369,11 @@ pub(super) async fn admit(c: &mut AnyConnection, runs: i64, admission: Admission
     Ok(())
 }
 
+/// The next experiment's submission order.
+pub(super) async fn next_seq(c: &mut AnyConnection) -> Result<i64> {
+    sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) + 1 FROM experiments").fetch_one(&mut *c).await.db("SELECT seq")
+}
+
 pub(super) async fn insert_experiment(
     c: &mut AnyConnection,
     exp: &Experiment,
@@ -368,9 +382,23 @@ pub(super) async fn insert_experiment(
     sweep_id: Option<&str>,
     idempotency: Option<Idempotency<'_>>,
 ) -> Result<String> {
+    let seq = next_seq(c).await?;
+    insert_experiment_at(c, seq, exp, channel, priority, sweep_id, idempotency).await
+}
+
+/// Inserts the experiment with submission order `seq` (unused so far in
+/// this transaction) and its queued runs.
+pub(super) async fn insert_experiment_at(
+    c: &mut AnyConnection,
+    seq: i64,
+    exp: &Experiment,
+    channel: Option<&str>,
+    priority: i64,
+    sweep_id: Option<&str>,
+    idempotency: Option<Idempotency<'_>>,
+) -> Result<String> {
     let spec_json = serde_json::to_string(exp).map_err(super::internal)?;
     let now = now_rfc3339();
-    let seq: i64 = sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) + 1 FROM experiments").fetch_one(&mut *c).await?;
     let id = format!("exp_{:016x}", new_id_bits(seq));
     let channel = channel.map_or_else(|| id.clone(), str::to_string);
     let updates_max = (exp.runs as i64).saturating_mul(exp.optimizer.max_updates as i64);
