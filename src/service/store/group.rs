@@ -22,7 +22,7 @@ use std::sync::atomic::Ordering;
 use sqlx::AnyConnection;
 use tokio::sync::{mpsc, oneshot};
 
-use super::queue::{check_admission, earlier_submission, insert_experiment_at, next_seq, queued_runs};
+use super::submission::{check_admission, earlier_submission, insert_experiment_at, next_seq, queued_runs};
 use super::{Admission, Idempotency, Store};
 use crate::engine::spec::Experiment;
 use crate::service::error::{Result, ServiceError};

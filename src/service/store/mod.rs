@@ -13,10 +13,11 @@
 //!
 //! By concern: `rows` (what the store hands out), `lookup` (reads of
 //! experiments and sweeps), `queue` (submissions, claims, leases, retries),
-//! `group` (submissions committed in groups, one flush for many), `results`
-//! (finished runs, curves, evaluations), `policies` (published versions),
-//! `keys` (signing keys and signatures), `channels` (publish rules, pins and
-//! the audit trail), `tokens` (API tokens), `copy` (`sweep db copy`).
+//! `submission` (one submission's rules and rows), `group` (submissions
+//! committed in groups, one flush for many), `results` (finished runs,
+//! curves, evaluations), `policies` (published versions), `keys` (signing
+//! keys and signatures), `channels` (publish rules, pins and the audit
+//! trail), `tokens` (API tokens), `copy` (`sweep db copy`).
 
 mod channels;
 mod copy;
@@ -27,6 +28,7 @@ mod policies;
 mod queue;
 mod results;
 mod rows;
+mod submission;
 mod tokens;
 
 pub use channels::{AuditEntry, ChannelRow, Rule};
