@@ -13,7 +13,7 @@ from .sensor import OUTPUTS, InvalidInput, Sensor, grid_values
 #: The engine's action order (src/engine/env.rs ACTIONS); a policy document
 #: carries it as `actions` too.
 ACTIONS = ("up", "left", "down", "right")
-#: Most agents Act accepts (src/engine/spec.rs MAX_AGENTS).
+#: Most agents Act accepts (src/engine/spec/mod.rs MAX_AGENTS).
 MAX_AGENTS = 8
 #: Act samples with Rng::new(seed, 3).
 ACT_STREAM = 3
