@@ -34,16 +34,21 @@ const MAX_GROUP: usize = 64;
 /// queued (back-pressure, so the queue is bounded).
 const QUEUE: usize = 1024;
 
-/// One experiment submission waiting for its group.
-pub(super) struct Pending {
+/// One experiment submission, as the store receives it.
+pub(super) struct Submission {
     pub experiment: Experiment,
     pub channel: Option<String>,
     pub priority: i64,
     /// (key, sha256 of the request)
     pub idempotency: Option<(String, String)>,
     pub admission: Admission,
-    /// (experiment id, newly created), sent after the COMMIT.
-    pub reply: oneshot::Sender<Result<(String, bool)>>,
+}
+
+/// A submission waiting for its group, and where its answer goes:
+/// (experiment id, newly created), sent after the COMMIT.
+struct Pending {
+    submission: Submission,
+    reply: oneshot::Sender<Result<(String, bool)>>,
 }
 
 /// The handle submissions are queued through; the committer task ends once
@@ -67,20 +72,6 @@ impl Submitter {
         tokio::spawn(commit_groups(store, rx));
         Submitter { queue }
     }
-
-    /// Queues `pending`; the answer comes once its group committed.
-    pub(super) async fn submit(
-        &self,
-        pending: Pending,
-        answer: oneshot::Receiver<Result<(String, bool)>>,
-    ) -> Result<(String, bool)> {
-        if self.queue.send(pending).await.is_err() {
-            return Err(ServiceError::Unavailable);
-        }
-        // A dropped reply means the committer stopped (the runtime is
-        // shutting down) before answering: not acknowledged.
-        answer.await.unwrap_or(Err(ServiceError::Unavailable))
-    }
 }
 
 async fn commit_groups(store: Store, mut rx: mpsc::Receiver<Pending>) {
@@ -97,14 +88,33 @@ async fn commit_groups(store: Store, mut rx: mpsc::Receiver<Pending>) {
 }
 
 impl Store {
-    pub(super) async fn commit_group(&self, group: Vec<Pending>) {
+    /// Queues `submission` for the next group and answers once the COMMIT
+    /// that holds it returned.
+    pub(super) async fn submit_in_group(&self, submission: Submission) -> Result<(String, bool)> {
+        let (reply, answer) = oneshot::channel();
+        let pending = Pending { submission, reply };
+        match &self.submitter {
+            Some(submitter) => {
+                if submitter.queue.send(pending).await.is_err() {
+                    return Err(ServiceError::Unavailable);
+                }
+            }
+            // The committer's own copy of the store: a group of one.
+            None => self.commit_group(vec![pending]).await,
+        }
+        // A dropped reply means the committer stopped (the runtime is
+        // shutting down) before answering: not acknowledged.
+        answer.await.unwrap_or(Err(ServiceError::Unavailable))
+    }
+
+    async fn commit_group(&self, group: Vec<Pending>) {
         let outcome = self
             .write("create experiments", async |c| {
                 let mut answers = Vec::with_capacity(group.len());
                 let mut seq = next_seq(c).await?;
                 let mut queued = None;
                 for p in &group {
-                    match one_submission(c, p, seq, &mut queued).await {
+                    match one_submission(c, &p.submission, seq, &mut queued).await {
                         Ok(done) => {
                             seq += i64::from(done.1);
                             answers.push(Ok(done));
@@ -150,7 +160,7 @@ fn each(e: &ServiceError) -> ServiceError {
 /// queue's depth as this transaction sees it, read on first need.
 async fn one_submission(
     c: &mut AnyConnection,
-    p: &Pending,
+    p: &Submission,
     seq: i64,
     queued: &mut Option<i64>,
 ) -> Result<(String, bool)> {

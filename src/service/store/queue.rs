@@ -6,7 +6,7 @@ use std::time::Duration;
 use sqlx::AnyConnection;
 use sqlx::Row;
 
-use super::group::Pending;
+use super::group::Submission;
 use super::submission::{admit, earlier_submission, insert_experiment};
 use super::{
     Admission, Claim, Db, ExperimentRow, Idempotency, Isolation, Store, SweepRow, new_id_bits, parse_experiment,
@@ -30,23 +30,14 @@ impl Store {
         idempotency: Option<Idempotency<'_>>,
         admission: Admission,
     ) -> Result<(ExperimentRow, bool)> {
-        let (reply, answer) = tokio::sync::oneshot::channel();
-        let pending = Pending {
+        let submission = Submission {
             experiment: exp.clone(),
             channel: channel.map(str::to_string),
             priority,
             idempotency: idempotency.map(|k| (k.key.to_string(), k.request_sha256.to_string())),
             admission,
-            reply,
         };
-        let (id, created) = match &self.submitter {
-            Some(submitter) => submitter.submit(pending, answer).await?,
-            // The committer's own copy of the store: a group of one.
-            None => {
-                self.commit_group(vec![pending]).await;
-                answer.await.unwrap_or(Err(ServiceError::Unavailable))?
-            }
-        };
+        let (id, created) = self.submit_in_group(submission).await?;
         Ok((self.get_experiment(&id).await?, created))
     }
 
