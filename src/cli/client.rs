@@ -36,7 +36,7 @@ impl Interceptor for Bearer {
 }
 
 type Experiments = ExperimentServiceClient<InterceptedService<Channel, Bearer>>;
-type Policies = PolicyServiceClient<InterceptedService<Channel, Bearer>>;
+pub(super) type Policies = PolicyServiceClient<InterceptedService<Channel, Bearer>>;
 
 async fn connect(target: &Target) -> Result<(Channel, Bearer)> {
     let server = &target.server;

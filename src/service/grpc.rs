@@ -459,7 +459,7 @@ impl PolicyService for Api {
 }
 
 /// Most Act requests in one ActBatch.
-const MAX_BATCH: usize = 1024;
+pub const MAX_BATCH: usize = 1024;
 
 /// The caller `guard::grpc_guard` authenticated; every method it lets
 /// through has one.

@@ -292,3 +292,59 @@ fn progress_lines_with_an_eta_when_stderr_is_not_a_terminal() {
     assert!(!stderr.contains('\u{1b}'), "no escape codes off a terminal: {stderr:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `sweep bench act` against a live server in each mode: no errors, the
+/// actions it counts match its calls, and the body it prints for outside
+/// load generators is the same request, accepted by gRPC and REST alike.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bench_act_drives_every_mode_and_prints_request_bodies() {
+    use prost::Message;
+    use sweep::service::grpc::pb;
+
+    let server = crate::common::start("bench-act", 1).await;
+    let spec = r#"{"map": "thesis-6x6", "runs": 1, "evaluation_episodes": 5, "policy_channel": "bench", "optimizer": {"max_updates": 3}}"#;
+    let id = crate::common::submit(&server.http, spec, None).await;
+    assert_eq!(crate::common::watch_to_end(&server, &id).await.state_name, "succeeded");
+    let grpc = server.grpc.clone();
+    let run = move |extra: &[&str]| {
+        let mut args = vec!["bench", "act", "--server", &grpc, "--channel", "bench"];
+        args.extend_from_slice(extra);
+        let args: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        std::thread::spawn(move || {
+            let out = Command::new(env!("CARGO_BIN_EXE_sweep")).args(&args).output().expect("run sweep");
+            assert!(out.status.success(), "sweep {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+            out.stdout
+        })
+        .join()
+        .unwrap()
+    };
+    for (mode, per_call) in [("unary", 1), ("batch", 5), ("stream", 1)] {
+        let common = ["--seconds", "0.4", "--warmup", "0.1", "--connections", "2", "--streams", "2", "--batch", "5"];
+        let mut args = vec!["--mode", mode];
+        args.extend_from_slice(&common);
+        let doc: serde_json::Value = serde_json::from_slice(&tokio::task::block_in_place(|| run(&args))).unwrap();
+        assert_eq!(doc["errors"], 0, "{mode}: {doc}");
+        let calls = doc["calls"].as_u64().unwrap();
+        assert!(calls > 0, "{mode}: {doc}");
+        assert_eq!(doc["actions"].as_u64().unwrap(), calls * per_call, "{mode}: {doc}");
+        assert!(doc["p50_us"].as_f64().unwrap() <= doc["p999_us"].as_f64().unwrap(), "{mode}: {doc}");
+    }
+    let framed = tokio::task::block_in_place(|| run(&["--request-body", "grpc"]));
+    let length = u32::from_be_bytes(framed[1..5].try_into().unwrap()) as usize;
+    assert_eq!((framed[0], framed.len()), (0, 5 + length));
+    let request = pb::ActRequest::decode(&framed[5..]).unwrap();
+    assert_eq!(request.channel, "bench");
+    assert_eq!(request.rows.len(), 6);
+    let answer = server.policies().await.act(request).await.unwrap().into_inner();
+    assert!(answer.action < 4);
+    let body = tokio::task::block_in_place(|| run(&["--request-body", "json"]));
+    let r = reqwest::Client::new()
+        .post(format!("{}/v1/policies/bench/act", server.http))
+        .header("content-type", "application/json")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    server.stop().await;
+}
