@@ -249,18 +249,42 @@ static OPTIMA: OnceLock<Mutex<HashMap<(Map, bool), OptimaSlot>>> = OnceLock::new
 /// hundreds of MB on 8x8: each map's are computed once per process, and a
 /// caller asking while another computes them waits for that result.
 pub fn optima(experiment: &Experiment) -> Optima {
+    *optima_slot(experiment).get_or_init(|| compute_optima(&experiment.map(), experiment.agents == 2))
+}
+
+/// The optima of `experiment`'s map if this process has them already.
+pub fn known_optima(experiment: &Experiment) -> Option<Optima> {
+    optima_slot(experiment).get().copied()
+}
+
+/// Gives this process optima computed elsewhere (a database cache), so that
+/// [`optima`] returns them without solving; a value already there stays.
+pub fn remember_optima(experiment: &Experiment, optima: Optima) {
+    let _ = optima_slot(experiment).set(optima);
+}
+
+/// A stable name for what [`optima`] depends on: the map's cells and
+/// whether the two-agent optimum is wanted, with the solvers' version
+/// (bump it when a solver's answer could change).
+pub fn optima_key(experiment: &Experiment) -> String {
+    use sha2::{Digest, Sha256};
+    let map = experiment.map();
+    let mut digest = Sha256::new();
+    digest.update(format!("optima v1\n{}\n{}x{}\n", experiment.agents == 2, map.width(), map.height()));
+    digest.update(map.rows().join("\n"));
+    digest.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn optima_slot(experiment: &Experiment) -> OptimaSlot {
     let key = (experiment.map(), experiment.agents == 2);
-    let slot = {
-        let mut cache = match OPTIMA.get_or_init(Default::default).lock() {
-            Ok(cache) => cache,
-            Err(poisoned) => poisoned.into_inner(),
-        };
-        if cache.len() >= OPTIMA_CACHE_MAPS && !cache.contains_key(&key) {
-            cache.clear();
-        }
-        cache.entry(key.clone()).or_default().clone()
+    let mut cache = match OPTIMA.get_or_init(Default::default).lock() {
+        Ok(cache) => cache,
+        Err(poisoned) => poisoned.into_inner(),
     };
-    *slot.get_or_init(|| compute_optima(&key.0, key.1))
+    if cache.len() >= OPTIMA_CACHE_MAPS && !cache.contains_key(&key) {
+        cache.clear();
+    }
+    cache.entry(key).or_default().clone()
 }
 
 fn compute_optima(map: &Map, two_agents: bool) -> Optima {

@@ -125,6 +125,24 @@ fn train_blocking(
     let _ = tx.blocking_send(Report::Finished(Box::new(outcome), final_state, optima));
 }
 
+/// Hands the training thread the map's optima when the database has them
+/// (another run, here or on another node, solved them): the two-agent
+/// solver then does not run again. Whether the database has them.
+async fn share_optima(app: &App, experiment: &crate::engine::spec::Experiment) -> bool {
+    let key = crate::engine::experiment::optima_key(experiment);
+    match app.store.map_optima(&key).await {
+        Ok(Some(optima)) => {
+            crate::engine::experiment::remember_optima(experiment, optima);
+            true
+        }
+        Ok(None) => false,
+        Err(e) => {
+            warn!(error = %e, "cannot read the map optima cache; solving instead");
+            false
+        }
+    }
+}
+
 /// Why the async side asked a run to stop (the stop flag says only that).
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum StopCause {
@@ -164,6 +182,7 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
     if let Ok(mut running) = app.running.lock() {
         running.entry(claim.experiment_id.clone()).or_default().push(stop.clone());
     }
+    let optima_stored = share_optima(app, &claim.experiment).await;
     let (tx, mut rx) = mpsc::channel(1024);
     let thread = {
         let (run_claim, stop) = (claim.clone(), stop.clone());
@@ -261,6 +280,14 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
                 break;
             }
             Report::Finished(outcome, state, optima) => {
+                // Kept before the run's result, so that whoever sees the
+                // experiment finished finds its map's optima cached too.
+                if !optima_stored {
+                    let key = crate::engine::experiment::optima_key(&claim.experiment);
+                    if let Err(e) = app.store.save_map_optima(&key, &optima).await {
+                        warn!(error = %e, "cannot keep the map's optima for later runs");
+                    }
+                }
                 store_finished(app, &claim, &outcome, &state, &mut saver, train_ms(started), optima).await;
                 break;
             }

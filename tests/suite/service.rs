@@ -500,3 +500,52 @@ async fn python_client_runs_policies_on_board_like_act() {
     }
     server.stop().await;
 }
+
+/// A map's exact optima are solved by the first run that needs them, kept in
+/// the database, and read from there by later runs (here or on another
+/// node): a value planted in the database is what a run then reports, so
+/// the solver did not run again.
+#[tokio::test]
+async fn map_optima_are_solved_once_and_then_read_from_the_database() {
+    use sweep::engine::experiment::{Optima, optima, optima_key};
+    use sweep::engine::spec::Experiment;
+    let server = start("optima-cache", 1).await;
+    let evaluation_of = |id: String| {
+        let url = format!("{}/v1/experiments/{id}/evaluation", server.http);
+        async move {
+            let (status, doc) = get(&url).await;
+            assert_eq!(status, 200, "{doc}");
+            doc
+        }
+    };
+    let solved =
+        r#"{"map": "thesis-3x3", "agents": 2, "runs": 1, "evaluation_episodes": 5, "optimizer": {"max_updates": 3}}"#;
+    let exp = Experiment::from_json(solved).unwrap();
+    assert_eq!(server.app.store.map_optima(&optima_key(&exp)).await.unwrap(), None);
+    let id = common::submit(&server.http, solved, None).await;
+    assert_eq!(watch_to_end(&server, &id).await.state_name, "succeeded");
+    let stored = server.app.store.map_optima(&optima_key(&exp)).await.unwrap().expect("kept after the run");
+    assert_eq!(stored, optima(&exp));
+    assert!(stored.two.is_some() && stored.single.is_some());
+    assert_eq!(evaluation_of(id).await["optimal_two_agent_average_steps"], json!(stored.two));
+
+    let planted =
+        r#"{"map": "thesis-6x6", "agents": 2, "runs": 1, "evaluation_episodes": 5, "optimizer": {"max_updates": 3}}"#;
+    let key = optima_key(&Experiment::from_json(planted).unwrap());
+    let fake = Optima { single: Some(1.5), two: Some(1.25), single_lower_bound: None };
+    server.app.store.save_map_optima(&key, &fake).await.unwrap();
+    // A second save of the same key keeps the first row.
+    server.app.store.save_map_optima(&key, &Optima::default()).await.unwrap();
+    let id = common::submit(&server.http, planted, None).await;
+    assert_eq!(watch_to_end(&server, &id).await.state_name, "succeeded");
+    let doc = evaluation_of(id).await;
+    assert_eq!(
+        (doc["optimal_average_steps"].clone(), doc["optimal_two_agent_average_steps"].clone()),
+        (json!(1.5), json!(1.25))
+    );
+    // The key tells maps and the two-agent question apart.
+    let one_agent = Experiment::from_json(r#"{"map": "thesis-6x6"}"#).unwrap();
+    assert_ne!(optima_key(&one_agent), key);
+    assert_ne!(optima_key(&Experiment::from_json(r#"{"map": "thesis-8x8", "agents": 2}"#).unwrap()), key);
+    server.stop().await;
+}

@@ -143,6 +143,17 @@ const TABLES: &[Table] = &[
         ],
     },
     Table {
+        name: "map_optima",
+        order_by: "map_key",
+        columns: &[
+            ("map_key", Text),
+            ("single", Real),
+            ("two", Real),
+            ("single_lower_bound", Real),
+            ("computed_at", Text),
+        ],
+    },
+    Table {
         name: "signing_keys",
         order_by: "seq",
         columns: &[("key_id", Text), ("seq", Int), ("public_key", Bytes), ("secret_key", Bytes), ("created_at", Text)],

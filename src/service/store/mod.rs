@@ -17,13 +17,15 @@
 //! committed in groups, one flush for many), `results` (finished runs,
 //! curves, evaluations), `policies` (published versions), `keys` (signing
 //! keys and signatures), `channels` (publish rules, pins and the audit
-//! trail), `tokens` (API tokens), `copy` (`sweep db copy`).
+//! trail), `tokens` (API tokens), `optima` (each map's exact optima, computed
+//! once), `copy` (`sweep db copy`).
 
 mod channels;
 mod copy;
 mod group;
 mod keys;
 mod lookup;
+mod optima;
 mod policies;
 mod queue;
 mod results;
