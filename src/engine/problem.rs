@@ -1,6 +1,8 @@
 //! A compiled experiment: everything a run needs that never changes while it
 //! trains (world, sensor tables, network shape, GPOMDP settings).
 
+use std::sync::Arc;
+
 use serde::{Deserialize, Serialize};
 
 use super::env::World;
@@ -51,7 +53,8 @@ pub const BASELINE_FILTER_ALPHA: f64 = 0.1;
 #[derive(Clone, Debug)]
 pub struct Problem {
     pub world: World,
-    pub sensor: Sensor,
+    /// Shared by every problem of the same sensor ([`Experiment::shared_sensor`](super::spec::Experiment::shared_sensor)).
+    pub sensor: Arc<Sensor>,
     pub shape: Shape,
     /// GPOMDP discount beta in [0, 1).
     pub beta: f64,

@@ -5,7 +5,9 @@
 //! the rule. Defaults reproduce the thesis's settings on its maps and follow
 //! the same pattern elsewhere (see [`Experiment`]'s field docs and README).
 
+use std::collections::HashMap;
 use std::fmt;
+use std::sync::{Arc, Mutex, OnceLock, Weak};
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -240,6 +242,31 @@ impl Experiment {
             .with_last_move(self.observe_last_move)
     }
 
+    /// [`Experiment::sensor_for_grid`], shared with every live problem of the
+    /// same sensor in this process (the tables of a 64x64 grid take about
+    /// 190 MB: workers training one map hold them once). Held weakly: the
+    /// tables go when the last problem using them does, so the cache keeps
+    /// nothing no run needs.
+    pub fn shared_sensor(&self, w: usize, h: usize, agents: usize) -> Arc<Sensor> {
+        type Key = (usize, usize, Vec<usize>, ObserveOthers, usize, usize, bool);
+        static SHARED: OnceLock<Mutex<HashMap<Key, Weak<Sensor>>>> = OnceLock::new();
+        let key: Key =
+            (w, h, self.sensor_layers.clone(), self.observe_others, agents, self.sensor_window, self.observe_last_move);
+        let mut shared = match SHARED.get_or_init(Default::default).lock() {
+            Ok(m) => m,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        if let Some(sensor) = shared.get(&key).and_then(Weak::upgrade) {
+            return sensor;
+        }
+        // Built under the lock: a second worker asking for the same tables
+        // waits for these instead of building its own copy.
+        let sensor = Arc::new(self.sensor_for_grid(w, h, agents));
+        shared.retain(|_, s| s.strong_count() > 0);
+        shared.insert(key, Arc::downgrade(&sensor));
+        sensor
+    }
+
     /// The problems of `train_agents` (empty when training uses `agents` only).
     pub fn team_problems(&self) -> Vec<Problem> {
         self.train_agents
@@ -256,7 +283,7 @@ impl Experiment {
     /// Builds the immutable problem (sensor tables etc.).
     pub fn problem(&self) -> Problem {
         let map = self.map();
-        let sensor = self.sensor_for_grid(map.width(), map.height(), self.agents);
+        let sensor = self.shared_sensor(map.width(), map.height(), self.agents);
         let shape = Shape { inputs: sensor.input_len(), hidden: self.hidden };
         Problem {
             world: World::new(map, self.agents, self.rewards, self.reward),
@@ -275,5 +302,26 @@ impl Experiment {
     /// be repeated alone with `runs: 1` and that seed.
     pub fn run_seed(&self, index: usize) -> u64 {
         self.seed.wrapping_add(index as u64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Problems of one sensor share its tables; another sensor gets its own;
+    /// the cache itself holds none alive.
+    #[test]
+    fn problems_share_sensor_tables_while_they_live() {
+        let exp = |json: &str| Experiment::from_json(json).unwrap_or_else(|e| panic!("{json}: {e}"));
+        let a = exp(r#"{"map": "thesis-8x8", "sensor_layers": [1, 2, 3]}"#);
+        let (p1, p2) = (a.problem(), a.clone().problem());
+        assert!(Arc::ptr_eq(&p1.sensor, &p2.sensor));
+        assert_eq!(Arc::strong_count(&p1.sensor), 2);
+        let other = exp(r#"{"map": "thesis-8x8", "sensor_layers": [1, 2]}"#).problem();
+        assert!(!Arc::ptr_eq(&p1.sensor, &other.sensor));
+        let weak = Arc::downgrade(&p1.sensor);
+        drop((p1, p2));
+        assert!(weak.upgrade().is_none(), "the cache must not keep tables alive");
     }
 }
