@@ -50,6 +50,12 @@ pub fn load_map(arg: &str) -> Result<Map> {
     if let Some(map) = Map::preset(arg) {
         return Ok(map);
     }
+    // A spec's map value inline, e.g. a generated map:
+    // '{"generate": {"width": 16, "height": 16, "seed": 3}}'.
+    if arg.trim_start().starts_with('{') {
+        let spec = format!(r#"{{"map": {arg}}}"#);
+        return Experiment::from_json(&spec).map(|e| e.map()).map_err(|e| anyhow::anyhow!("--map: {e}"));
+    }
     let text = std::fs::read_to_string(arg)
         .with_context(|| format!("{arg:?} is neither a preset ({}) nor a readable file", preset_names()))?;
     Map::parse(&text).with_context(|| format!("map file {arg}"))
@@ -216,5 +222,43 @@ pub(super) fn reproduce_cmd(quick: bool, json: bool, threads: usize) -> Result<(
         return print_json(&json!({ "quick": quick, "threads": threads, "rows": rows }));
     }
     println!("{}", table::reproduction(&rows));
+    Ok(())
+}
+
+/// `sweep baselines`: the lawnmower sweep and the greedy oracle on the same
+/// starts, beside the exact optimum and the MST lower bound where known.
+pub(super) fn baselines_cmd(map_arg: &str, agents: usize, samples: usize, seed: u64, json: bool) -> Result<()> {
+    if !(1..=crate::engine::spec::MAX_AGENTS).contains(&agents) {
+        bail!("--agents {agents}: must be between 1 and {}", crate::engine::spec::MAX_AGENTS);
+    }
+    if !(1..=1_000_000).contains(&samples) {
+        bail!("--samples {samples}: must be between 1 and 1000000");
+    }
+    let map = load_map(map_arg)?;
+    let b = crate::engine::baselines::baselines(&map, agents, samples, seed);
+    // Null beyond the exact solvers' limits (see `sweep optimal`).
+    let exact = match agents {
+        1 => optimal::single_agent_average(&map).ok().map(|a| a.value()),
+        2 => optimal::two_agent_average(&map).ok().map(|a| a.value()),
+        _ => None,
+    };
+    let lower_bound = (agents == 1).then(|| crate::engine::generate::single_agent_lower_bound_average(&map));
+    let doc = json!({
+        "map": map_arg, "agents": agents, "starts": b.lawnmower.starts,
+        "lawnmower": b.lawnmower, "greedy_oracle": b.greedy_oracle,
+        "optimal_average_steps": exact, "lower_bound_average_steps": lower_bound,
+    });
+    if json {
+        return print_json(&doc);
+    }
+    println!("{map_arg}, {agents} robot(s), {} start tuple(s):", b.lawnmower.starts);
+    println!("  lawnmower      {:9.3} steps (sd {:.3})", b.lawnmower.mean_steps, b.lawnmower.std_steps);
+    println!("  greedy oracle  {:9.3} steps (sd {:.3})", b.greedy_oracle.mean_steps, b.greedy_oracle.std_steps);
+    if let Some(v) = exact {
+        println!("  exact optimum  {v:9.3} steps");
+    }
+    if let Some(v) = lower_bound {
+        println!("  MST lower bound{v:9.3} steps");
+    }
     Ok(())
 }

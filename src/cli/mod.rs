@@ -198,7 +198,8 @@ enum Command {
     },
     /// Exact optimal average steps of a map (one or two agents).
     Optimal {
-        /// Preset name or path to a map file ('#' target, '.' clear).
+        /// Preset name, path to a map file ('#' target, '.' clear), or a spec's
+        /// map value inline, e.g. '{"generate": {"width": 16, "height": 16}}'.
         #[arg(long, env = "SWEEP_MAP")]
         map: String,
         /// Number of agents (the exact solver handles 1 or 2).
@@ -208,6 +209,27 @@ enum Command {
         /// and report the steps of the policy that maximises it.
         #[arg(long, env = "SWEEP_BETA")]
         beta: Option<f64>,
+        /// Print exactly one JSON document on stdout instead of text.
+        #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
+        json: bool,
+    },
+    /// Two baselines on the same starts: a lawnmower sweep (a band of
+    /// columns per robot) and the greedy nearest-target oracle (full map
+    /// knowledge), with the exact optimum and the MST lower bound where known.
+    Baselines {
+        /// Preset name, path to a map file ('#' target, '.' clear), or a spec's
+        /// map value inline, e.g. '{"generate": {"width": 16, "height": 16}}'.
+        #[arg(long, env = "SWEEP_MAP")]
+        map: String,
+        /// Number of robots.
+        #[arg(long, default_value_t = 1, env = "SWEEP_AGENTS")]
+        agents: usize,
+        /// Random start tuples when there are more than 4096 in all.
+        #[arg(long, default_value_t = 1000, env = "SWEEP_SAMPLES")]
+        samples: usize,
+        /// Seed of those start tuples.
+        #[arg(long, default_value_t = 1, env = "SWEEP_SEED")]
+        seed: u64,
         /// Print exactly one JSON document on stdout instead of text.
         #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
@@ -437,6 +459,9 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Optimal { map, agents, beta, json } => local::optimal_cmd(&map, agents, beta, json),
+        Command::Baselines { map, agents, samples, seed, json } => {
+            local::baselines_cmd(&map, agents, samples, seed, json)
+        }
         Command::Train { spec, json, curves, compute } => local::train(&spec, json, curves, compute.threads()),
         Command::Reproduce { quick, json, beyond: true, compute } => local::beyond_cmd(quick, json, compute.threads()),
         Command::Reproduce { quick, json, beyond: false, compute } => {

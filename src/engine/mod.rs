@@ -14,7 +14,8 @@
 //!   [`batch`]: several rollouts averaged into one estimate;
 //! - [`train`]: one run as a resumable state machine: CONJPOMDP + GSEARCH,
 //!   Adam, OLPOMDP (the online form), the checkpoint format;
-//! - [`optimal`]: exact single- and two-agent optima;
+//! - [`optimal`]: exact single- and two-agent optima; [`baselines`]: the
+//!   lawnmower sweep and the greedy nearest-target oracle;
 //! - [`eval`]: evaluation of final policies;
 //! - [`spec`]: the experiment spec and its validation; [`variants`]: one spec
 //!   with a `sweep` field expanded into several; [`cost`]: what a spec can
@@ -23,6 +24,7 @@
 //! - [`rng`]: the generator whose state checkpoints store;
 //! - [`signing`]: the signed byte string of a published policy.
 
+pub mod baselines;
 pub mod batch;
 pub mod cost;
 pub mod env;

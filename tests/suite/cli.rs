@@ -348,3 +348,20 @@ async fn bench_act_drives_every_mode_and_prints_request_bodies() {
     assert_eq!(r.status(), 200);
     server.stop().await;
 }
+
+/// `sweep baselines`: both baselines on the same starts, never below the
+/// exact optimum, and bad flags named.
+#[test]
+fn baselines_sit_above_the_optimum_and_name_bad_flags() {
+    let doc = json(&["baselines", "--map", "thesis-6x6", "--agents", "2", "--json"]);
+    let optimum = doc["optimal_average_steps"].as_f64().unwrap();
+    assert!((optimum - 9809.0 / 1296.0).abs() < 1e-12, "{doc}");
+    for baseline in ["lawnmower", "greedy_oracle"] {
+        assert_eq!(doc[baseline]["starts"], 1296, "{doc}");
+        assert!(doc[baseline]["mean_steps"].as_f64().unwrap() >= optimum, "{doc}");
+    }
+    let one = json(&["baselines", "--map", "thesis-8x8", "--json"]);
+    assert!(one["lower_bound_average_steps"].as_f64().unwrap() <= one["optimal_average_steps"].as_f64().unwrap());
+    let (ok, _, stderr) = sweep(&["baselines", "--map", "thesis-8x8", "--agents", "9"]);
+    assert!(!ok && stderr.contains("--agents 9"), "{stderr}");
+}
