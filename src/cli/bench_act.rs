@@ -1,6 +1,7 @@
 //! `sweep bench act`: Act load from several HTTP/2 connections, several
 //! calls in flight on each, as single calls, batches or long-lived streams.
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -33,17 +34,54 @@ pub enum BodyFormat {
     Json,
 }
 
+/// `sweep bench act`'s flags.
+#[derive(clap::Args, Debug)]
 pub struct ActBench {
-    pub target: Target,
+    /// Policy channel to act with.
+    #[arg(long, env = "SWEEP_BENCH_CHANNEL", default_value = "latest")]
     pub channel: String,
+    /// HTTP/2 connections to open.
+    #[arg(long, visible_alias = "clients", env = "SWEEP_BENCH_CONNECTIONS", default_value_t = 8)]
     pub connections: usize,
+    /// Calls in flight on each connection (each its own caller).
+    #[arg(long, env = "SWEEP_BENCH_STREAMS", default_value_t = 1)]
     pub streams: usize,
+    /// How each caller asks.
+    #[arg(long, value_enum, env = "SWEEP_BENCH_MODE", default_value_t = ActMode::Unary)]
     pub mode: ActMode,
+    /// Requests per ActBatch call (`--mode batch`).
+    #[arg(long, env = "SWEEP_BENCH_BATCH", default_value_t = 16)]
     pub batch: usize,
+    /// How long to measure.
+    #[arg(long, env = "SWEEP_BENCH_SECONDS", default_value_t = 10.0)]
     pub seconds: f64,
+    /// Load before measuring starts (connections warm, tables built).
+    #[arg(long, env = "SWEEP_BENCH_WARMUP", default_value_t = 1.0)]
     pub warmup: f64,
+    /// Extra connections asking with a new grid size every time (not measured).
+    #[arg(long, env = "SWEEP_BENCH_FLOOD", default_value_t = 0)]
     pub flood: usize,
+    /// Largest grid side the flood asks for.
+    #[arg(long, env = "SWEEP_BENCH_FLOOD_SIDE", default_value_t = 32)]
     pub flood_side: usize,
+    /// Print the request the bench sends (for h2load or wrk) and exit.
+    #[arg(long, value_enum, env = "SWEEP_BENCH_REQUEST_BODY")]
+    pub request_body: Option<BodyFormat>,
+    /// gRPC address of the sweep server (https:// with TLS).
+    #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    /// Access token (`sweep token create`), sent as a bearer token.
+    #[arg(long, env = "SWEEP_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// PEM CA certificate that signed the server's TLS certificate.
+    #[arg(long, env = "SWEEP_CA")]
+    pub ca: Option<PathBuf>,
+}
+
+impl ActBench {
+    pub fn target(&self) -> Target {
+        Target { server: self.server.clone(), token: self.token.clone(), ca: self.ca.clone() }
+    }
 }
 
 /// What one caller measured after the warm-up.
@@ -213,7 +251,7 @@ async fn flooder(
     deadline: Instant,
 ) -> Tally {
     let mut tally = Tally::default();
-    let sides = side.max(3) - 1;
+    let sides = side.max(2) - 1;
     let mut i = index * 7919;
     while Instant::now() < deadline {
         let (w, h) = (2 + i % sides, 2 + (i / sides) % sides);
@@ -235,16 +273,18 @@ pub fn run(bench: &ActBench) -> Result<serde_json::Value> {
         bail!("--seconds must be above 0 and --warmup at least 0");
     }
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let (target, connections, streams) =
+        (bench.target(), bench.connections.clamp(1, 1024), bench.streams.clamp(1, 1024));
     rt.block_on(async {
-        let request = sample_request(&bench.target, &bench.channel).await?;
+        let request = sample_request(&target, &bench.channel).await?;
         let measure_from = Instant::now() + Duration::from_secs_f64(bench.warmup);
         let deadline = measure_from + Duration::from_secs_f64(bench.seconds);
         let mut callers = Vec::new();
-        for c in 0..bench.connections {
+        for c in 0..connections {
             // One HTTP/2 connection; its clones multiplex streams on it.
-            let policies = client::policies(&bench.target).await?;
-            for s in 0..bench.streams {
-                let seed_base = ((c * bench.streams + s) as u64) << 32;
+            let policies = client::policies(&target).await?;
+            for s in 0..streams {
+                let seed_base = ((c * streams + s) as u64) << 32;
                 let task = caller(
                     policies.clone(),
                     bench.mode,
@@ -258,7 +298,7 @@ pub fn run(bench: &ActBench) -> Result<serde_json::Value> {
         }
         let mut flooders = Vec::new();
         for f in 0..bench.flood {
-            let policies = client::policies(&bench.target).await?;
+            let policies = client::policies(&target).await?;
             flooders.push(tokio::spawn(flooder(policies, request.clone(), f, bench.flood_side, deadline)));
         }
         let mut all = Tally::default();
@@ -272,7 +312,7 @@ pub fn run(bench: &ActBench) -> Result<serde_json::Value> {
         let elapsed = Instant::now().saturating_duration_since(measure_from).as_secs_f64();
         all.latencies.sort_unstable();
         let mut doc = json!({
-            "bench": "act", "mode": bench.mode_name(), "connections": bench.connections, "streams": bench.streams,
+            "bench": "act", "mode": bench.mode_name(), "connections": connections, "streams": streams,
             "batch": if bench.mode == ActMode::Batch { bench.batch } else { 1 },
             "seconds": elapsed, "calls": all.latencies.len(), "actions": all.actions, "errors": all.errors,
             "calls_per_second": all.latencies.len() as f64 / elapsed,

@@ -69,47 +69,7 @@ enum BenchCommand {
     /// Act load over gRPC: several connections, several calls in flight on
     /// each, as single calls, batches or streams; actions/s and p50/p99/p999
     /// per call.
-    Act {
-        /// Policy channel to act with.
-        #[arg(long, env = "SWEEP_BENCH_CHANNEL", default_value = "latest")]
-        channel: String,
-        /// HTTP/2 connections to open.
-        #[arg(long, visible_alias = "clients", env = "SWEEP_BENCH_CONNECTIONS", default_value_t = 8)]
-        connections: usize,
-        /// Calls in flight on each connection (each its own caller).
-        #[arg(long, env = "SWEEP_BENCH_STREAMS", default_value_t = 1)]
-        streams: usize,
-        /// How each caller asks.
-        #[arg(long, value_enum, env = "SWEEP_BENCH_MODE", default_value_t = bench_act::ActMode::Unary)]
-        mode: bench_act::ActMode,
-        /// Requests per ActBatch call (`--mode batch`).
-        #[arg(long, env = "SWEEP_BENCH_BATCH", default_value_t = 16)]
-        batch: usize,
-        /// How long to measure.
-        #[arg(long, env = "SWEEP_BENCH_SECONDS", default_value_t = 10.0)]
-        seconds: f64,
-        /// Load before measuring starts (connections warm, tables built).
-        #[arg(long, env = "SWEEP_BENCH_WARMUP", default_value_t = 1.0)]
-        warmup: f64,
-        /// Extra connections asking with a new grid size every time (not measured).
-        #[arg(long, env = "SWEEP_BENCH_FLOOD", default_value_t = 0)]
-        flood: usize,
-        /// Largest grid side the flood asks for.
-        #[arg(long, env = "SWEEP_BENCH_FLOOD_SIDE", default_value_t = 32)]
-        flood_side: usize,
-        /// Print the request the bench sends (for h2load or wrk) and exit.
-        #[arg(long, value_enum, env = "SWEEP_BENCH_REQUEST_BODY")]
-        request_body: Option<bench_act::BodyFormat>,
-        /// gRPC address of the sweep server (https:// with TLS).
-        #[arg(long, env = "SWEEP_SERVER", default_value = "http://127.0.0.1:50051")]
-        server: String,
-        /// Access token (`sweep token create`), sent as a bearer token.
-        #[arg(long, env = "SWEEP_TOKEN", hide_env_values = true)]
-        token: Option<String>,
-        /// PEM CA certificate that signed the server's TLS certificate.
-        #[arg(long, env = "SWEEP_CA")]
-        ca: Option<PathBuf>,
-    },
+    Act(bench_act::ActBench),
     /// The queue on a scratch database (SQLite path or postgres:// URL):
     /// claims/s with N claimers, end-to-end runs/s with N worker processes
     /// (one-update runs), and submissions/s from concurrent clients.
@@ -377,39 +337,13 @@ pub fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Bench { what } => print_json(&match what {
-            BenchCommand::Act {
-                channel,
-                connections,
-                streams,
-                mode,
-                batch,
-                seconds,
-                warmup,
-                flood,
-                flood_side,
-                request_body,
-                server,
-                token,
-                ca,
-            } => {
-                let target = client::Target { server, token, ca };
-                if let Some(format) = request_body {
-                    let body = bench_act::request_body(&target, &channel, format)?;
+            BenchCommand::Act(bench) => {
+                if let Some(format) = bench.request_body {
+                    let body = bench_act::request_body(&bench.target(), &bench.channel, format)?;
                     std::io::stdout().lock().write_all(&body)?;
                     return Ok(());
                 }
-                bench_act::run(&bench_act::ActBench {
-                    target,
-                    channel,
-                    connections: connections.clamp(1, 1024),
-                    streams: streams.clamp(1, 1024),
-                    mode,
-                    batch,
-                    seconds,
-                    warmup,
-                    flood,
-                    flood_side,
-                })?
+                bench_act::run(&bench)?
             }
             BenchCommand::Submit { clients, count, server } => bench::submit(&server, clients.max(1), count)?,
             BenchCommand::Queue { db, processes, claims, runs, clients, submissions } => {
