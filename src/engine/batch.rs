@@ -7,6 +7,7 @@ use std::sync::atomic::AtomicBool;
 
 use super::Interrupted;
 use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate_with_stop, per_step_baseline};
+use super::policy::Shape;
 use super::problem::{Baseline, Problem};
 use super::rng::Rng;
 
@@ -73,14 +74,57 @@ impl Batch {
         out: &mut [f64],
         stop: Option<&AtomicBool>,
     ) -> Result<EstimateStats, Interrupted> {
+        let pooled = self.simulate(problem, teams, theta, seeds, threads, stop)?;
+        let per_step;
+        let offset = match problem.baseline {
+            Baseline::Current => Offset::Constant(pooled.mean_return_to_go),
+            Baseline::PerStep => {
+                per_step = per_step_baseline(self.records());
+                Offset::ByEpisodeStep(&per_step)
+            }
+            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(weights.constant_baseline),
+        };
+        let rows: usize = self.rollouts.iter().map(|r| r.record.rows()).sum();
+        let k = out.len();
+        let mut work: Vec<(&mut Rollout, &Problem)> =
+            self.rollouts.iter_mut().enumerate().map(|(i, r)| (r, problem_of(problem, teams, i))).collect();
+        for_each(&mut work, threads, |(r, p)| {
+            r.grad.resize(k, 0.0);
+            r.interrupted =
+                fast_estimate_with_stop(p, theta, &mut r.record, offset, weights.entropy, &mut r.grad, stop).is_err();
+        });
+        if self.rollouts.iter().any(|r| r.interrupted) {
+            return Err(Interrupted);
+        }
+        out.fill(0.0);
+        for r in &self.rollouts {
+            let w = r.record.rows() as f64 / rows.max(1) as f64;
+            for (o, g) in out.iter_mut().zip(&r.grad) {
+                *o += w * g;
+            }
+        }
+        Ok(pooled)
+    }
+
+    /// Simulates one rollout per seed at `theta` (rollout r on
+    /// `teams[r % teams.len()]`, or `problem`) and returns their pooled
+    /// statistics; the records stay for an estimate to read.
+    pub fn simulate(
+        &mut self,
+        problem: &Problem,
+        teams: &[Problem],
+        theta: &[f64],
+        seeds: &[u64],
+        threads: usize,
+        stop: Option<&AtomicBool>,
+    ) -> Result<EstimateStats, Interrupted> {
         self.rollouts.resize_with(seeds.len(), Rollout::default);
-        let problem_of = |r: usize| if teams.is_empty() { problem } else { &teams[r % teams.len()] };
         let mut work: Vec<(&mut Rollout, u64, &Problem)> = self
             .rollouts
             .iter_mut()
             .zip(seeds.iter().copied())
             .enumerate()
-            .map(|(i, (r, s))| (r, s, problem_of(i)))
+            .map(|(i, (r, s))| (r, s, problem_of(problem, teams, i)))
             .collect();
         for_each(&mut work, threads, |(r, seed, p)| {
             match r.record.simulate_with_stop(p, theta, &mut Rng::new(*seed, ROLLOUT_STREAM), stop) {
@@ -104,33 +148,82 @@ impl Batch {
         }
         pooled.mean_reward = reward / rows.max(1) as f64;
         pooled.mean_return_to_go = to_go / rows.max(1) as f64;
+        Ok(pooled)
+    }
+
+    /// The records of the last simulation, in rollout order.
+    pub fn records(&self) -> impl Iterator<Item = &Record> {
+        self.rollouts.iter().map(|r| &r.record)
+    }
+
+    /// Sets the advantages of every recorded row to J(t+1) - b, normalised
+    /// over the whole batch to mean 0 and standard deviation 1 (so that the
+    /// step size does not depend on the reward scale).
+    pub fn set_normalised_advantages(&mut self, baseline: Baseline, constant: f64, pooled: &EstimateStats) {
         let per_step;
-        let offset = match problem.baseline {
+        let offset = match baseline {
             Baseline::Current => Offset::Constant(pooled.mean_return_to_go),
             Baseline::PerStep => {
-                per_step = per_step_baseline(self.rollouts.iter().map(|r| &r.record));
+                per_step = per_step_baseline(self.records());
                 Offset::ByEpisodeStep(&per_step)
             }
-            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(weights.constant_baseline),
+            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(constant),
         };
+        let (mut sum, mut squares, mut rows) = (0.0, 0.0, 0usize);
+        for r in &mut self.rollouts {
+            let (s, q) = r.record.set_advantages(offset);
+            sum += s;
+            squares += q;
+            rows += r.record.rows();
+        }
+        let n = rows.max(1) as f64;
+        let mean = sum / n;
+        let variance = (squares / n - mean * mean).max(0.0);
+        let scale = 1.0 / (variance.sqrt() + 1e-8);
+        for r in &mut self.rollouts {
+            r.record.normalise_advantages(mean, scale);
+        }
+    }
+
+    /// Writes into `out` the clipped surrogate's gradient at `theta` (see
+    /// [`Record::surrogate_gradient`]), averaged over minibatch `part.0` of
+    /// `part.1`: the same contiguous share of every rollout's rows.
+    #[allow(clippy::too_many_arguments)] // one minibatch's inputs
+    pub fn surrogate(
+        &mut self,
+        shape: Shape,
+        theta: &[f64],
+        clip: f64,
+        entropy: f64,
+        (part, parts): (usize, usize),
+        threads: usize,
+        out: &mut [f64],
+        stop: Option<&AtomicBool>,
+    ) -> Result<(), Interrupted> {
         let k = out.len();
-        let mut work: Vec<(&mut Rollout, &Problem)> =
-            self.rollouts.iter_mut().enumerate().map(|(i, r)| (r, problem_of(i))).collect();
-        for_each(&mut work, threads, |(r, p)| {
+        let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
+        for_each(&mut self.rollouts, threads, |r| {
             r.grad.resize(k, 0.0);
-            r.interrupted =
-                fast_estimate_with_stop(p, theta, &mut r.record, offset, weights.entropy, &mut r.grad, stop).is_err();
+            let range = share(r.record.rows());
+            r.interrupted = r.record.surrogate_gradient(shape, theta, range, clip, entropy, &mut r.grad, stop).is_err();
         });
         if self.rollouts.iter().any(|r| r.interrupted) {
             return Err(Interrupted);
         }
+        let rows: usize = self.rollouts.iter().map(|r| share(r.record.rows()).len()).sum();
         out.fill(0.0);
         for r in &self.rollouts {
-            let w = r.record.rows() as f64 / rows.max(1) as f64;
             for (o, g) in out.iter_mut().zip(&r.grad) {
-                *o += w * g;
+                *o += g;
             }
         }
-        Ok(pooled)
+        let scale = 1.0 / rows.max(1) as f64;
+        out.iter_mut().for_each(|o| *o *= scale);
+        Ok(())
     }
+}
+
+/// The problem rollout `r` simulates.
+fn problem_of<'a>(problem: &'a Problem, teams: &'a [Problem], r: usize) -> &'a Problem {
+    if teams.is_empty() { problem } else { &teams[r % teams.len()] }
 }

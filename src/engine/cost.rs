@@ -60,6 +60,9 @@ impl Experiment {
             // One gradient, the first trial step, then up to `tries` more.
             Method::Conjpomdp => 2 + u64::from(self.optimizer.line_search_tries),
             Method::Adam | Method::Olpomdp => 1,
+            // The simulation, then each epoch's pass over its rows (a
+            // forward and a backward pass, about one simulated step each).
+            Method::Ppo => 1 + self.optimizer.ppo.map_or(0, |p| p.epochs as u64),
         }
     }
 

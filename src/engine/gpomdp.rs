@@ -17,6 +17,8 @@ use super::problem::{EpisodeMode, Problem};
 use super::rng::Rng;
 use super::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
+mod ppo;
+
 /// What one gradient estimate measured besides the gradient itself.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct EstimateStats {
@@ -71,6 +73,8 @@ pub struct Record {
     /// Fast-form scratch: weighted d log mu / d logit and d / d hidden-input.
     dlogits: Vec<f64>,
     dhs: Vec<f64>,
+    /// Clipped-surrogate scratch (advantages, activations at the new theta).
+    surrogate: ppo::Scratch,
 }
 
 impl Record {
@@ -258,6 +262,16 @@ pub enum Offset<'a> {
     ByEpisodeStep(&'a [f64]),
 }
 
+impl Offset<'_> {
+    /// The offset of a step `index` moves into its episode.
+    fn at(&self, index: u32) -> f64 {
+        match *self {
+            Offset::Constant(b) => b,
+            Offset::ByEpisodeStep(bs) => bs.get(index as usize).or(bs.last()).copied().unwrap_or(0.0),
+        }
+    }
+}
+
 /// The per-episode-step baseline: mean J(t+1) at each step index over the
 /// records given (every agent and episode in them).
 pub fn per_step_baseline<'r>(records: impl IntoIterator<Item = &'r Record>) -> Vec<f64> {
@@ -273,10 +287,6 @@ pub fn per_step_baseline<'r>(records: impl IntoIterator<Item = &'r Record>) -> V
 /// observations (the A3C-style bonus: it keeps actions stochastic, so that
 /// the search does not freeze into a deterministic local optimum early; its
 /// effect on which states are visited is ignored).
-///
-/// The score is linear in its weight, so each record's weighted output and
-/// hidden deltas are formed first and the weight gradients become two small
-/// matrix products (deltas^T x activations) with register-blocked sums.
 pub fn fast_estimate(
     problem: &Problem,
     theta: &[f64],
@@ -305,57 +315,88 @@ pub fn fast_estimate_with_stop(
     grad: &mut [f64],
     stop: Option<&AtomicBool>,
 ) -> Result<(), Interrupted> {
-    let shape = problem.shape;
-    let (ni, nh) = (record.inputs, record.hidden);
     let rows = record.steps * record.agents;
-    record.dlogits.resize(rows * OUTPUTS, 0.0);
-    record.dhs.resize(rows * nh, 0.0);
+    let agents = record.agents;
+    let returns = &record.returns;
+    let episode_step = &record.episode_step;
+    let weight_of = |k: usize| returns[k] - baseline.at(episode_step[k / agents]);
+    let taken = Taken { xs: &record.xs, hs: &record.hs, ps: &record.ps, actions: &record.actions };
+    let scratch = (&mut record.dlogits, &mut record.dhs);
+    weighted_score_sum(problem.shape, theta, &taken, 0..rows, weight_of, entropy, scratch, grad, stop)?;
+    let scale = 1.0 / (record.steps.max(1) * record.agents) as f64;
+    grad.iter_mut().for_each(|g| *g *= scale);
+    Ok(())
+}
+
+/// Recorded rows (agent-steps): inputs, hidden activations and action
+/// probabilities of the network the scores are taken at, and the actions.
+pub(crate) struct Taken<'a> {
+    pub xs: &'a [f64],
+    pub hs: &'a [f64],
+    pub ps: &'a [[f64; OUTPUTS]],
+    pub actions: &'a [u8],
+}
+
+/// grad = sum over the rows k in `range` of weight(k) d log mu(u_k | x_k),
+/// plus `entropy` times the gradient of each row's policy entropy (unscaled
+/// sums). Each row's weighted output and hidden deltas are formed first
+/// (into the scratch buffers), so that the weight gradients become two small
+/// matrix products (deltas^T x activations) with register-blocked sums.
+#[allow(clippy::too_many_arguments)] // the rows, their weights and the buffers
+pub(crate) fn weighted_score_sum(
+    shape: super::policy::Shape,
+    theta: &[f64],
+    taken: &Taken,
+    range: std::ops::Range<usize>,
+    weight_of: impl Fn(usize) -> f64,
+    entropy: f64,
+    (dlogits, dhs): (&mut Vec<f64>, &mut Vec<f64>),
+    grad: &mut [f64],
+    stop: Option<&AtomicBool>,
+) -> Result<(), Interrupted> {
+    let (ni, nh) = (shape.inputs, shape.hidden);
+    let rows = range.len();
+    dlogits.resize(rows * OUTPUTS, 0.0);
+    dhs.resize(rows * nh, 0.0);
     let w2 = &theta[shape.w2()];
     let (g_w1, rest) = grad.split_at_mut(nh * ni);
     let (g_b1, rest) = rest.split_at_mut(nh);
     let (g_w2, g_b2) = rest.split_at_mut(OUTPUTS * nh);
     g_b1.fill(0.0);
     g_b2.fill(0.0);
-    for k in 0..rows {
-        if k % STOP_CHECK_STEPS == 0 {
+    for (row, k) in range.clone().enumerate() {
+        if row % STOP_CHECK_STEPS == 0 {
             check_stop(stop)?;
         }
-        let b = match baseline {
-            Offset::Constant(b) => b,
-            Offset::ByEpisodeStep(bs) => {
-                let i = record.episode_step[k / record.agents] as usize;
-                bs.get(i).or(bs.last()).copied().unwrap_or(0.0)
-            }
-        };
-        let weight = record.returns[k] - b;
-        let u = usize::from(record.actions[k]);
-        let dl = &mut record.dlogits[k * OUTPUTS..(k + 1) * OUTPUTS];
-        for (o, (d, p)) in dl.iter_mut().zip(&record.ps[k]).enumerate() {
+        let weight = weight_of(k);
+        let u = usize::from(taken.actions[k]);
+        let dl = &mut dlogits[row * OUTPUTS..(row + 1) * OUTPUTS];
+        for (o, (d, p)) in dl.iter_mut().zip(&taken.ps[k]).enumerate() {
             *d = weight * (f64::from(u8::from(o == u)) - p);
         }
         if entropy != 0.0 {
-            add_entropy_logit_gradient(&record.ps[k], entropy, dl);
+            add_entropy_logit_gradient(&taken.ps[k], entropy, dl);
         }
         for (g, d) in g_b2.iter_mut().zip(dl.iter()) {
             *g += d;
         }
-        let dh = &mut record.dhs[k * nh..(k + 1) * nh];
+        let dh = &mut dhs[row * nh..(row + 1) * nh];
         dh.fill(0.0);
         for o in 0..OUTPUTS {
             for (d, w) in dh.iter_mut().zip(&w2[o * nh..(o + 1) * nh]) {
                 *d += dl[o] * w;
             }
         }
-        let h = &record.hs[k * nh..(k + 1) * nh];
+        let h = &taken.hs[k * nh..(k + 1) * nh];
         for ((d, hj), g) in dh.iter_mut().zip(h).zip(g_b1.iter_mut()) {
             *d *= 1.0 - hj * hj;
             *g += *d;
         }
     }
-    outer_sum(g_w2, &record.dlogits, &record.hs[..rows * nh], (rows, OUTPUTS, nh), stop)?;
-    outer_sum(g_w1, &record.dhs, &record.xs[..rows * ni], (rows, nh, ni), stop)?;
-    let scale = 1.0 / (record.steps.max(1) * record.agents) as f64;
-    grad.iter_mut().for_each(|g| *g *= scale);
+    let hs = &taken.hs[range.start * nh..range.end * nh];
+    let xs = &taken.xs[range.start * ni..range.end * ni];
+    outer_sum(g_w2, &dlogits[..rows * OUTPUTS], hs, (rows, OUTPUTS, nh), stop)?;
+    outer_sum(g_w1, &dhs[..rows * nh], xs, (rows, nh, ni), stop)?;
     Ok(())
 }
 

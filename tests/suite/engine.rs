@@ -88,6 +88,7 @@ fn resume_from_bytes_equals_uninterrupted_run() {
         r#"{"map": "thesis-3x3", "agents": 2, "reward": "difference", "optimizer": {"rollouts": 2, "max_updates": 50}}"#,
         r#"{"map": "thesis-6x6", "baseline": "filtered", "observe_last_move": true, "optimizer": {"method": "olpomdp", "max_updates": 60, "gradient_tolerance": 0, "entropy": {"coefficient": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 60, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
+        r#"{"map": "thesis-6x6", "agents": 2, "observe_others": "density", "baseline": "per_step", "optimizer": {"method": "ppo", "rollouts": 2, "max_updates": 60, "ppo": {"epochs": 2, "minibatches": 3}, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();
@@ -472,7 +473,7 @@ fn conjpomdp_divergence_stops_with_the_last_finite_parameters() {
 /// finite numbers, and run to max_updates.
 #[test]
 fn absurd_learning_rates_stop_diverged_with_finite_parameters() {
-    for (method, diverges_at) in [("adam", 2), ("olpomdp", 1)] {
+    for (method, diverges_at) in [("adam", 2), ("olpomdp", 1), ("ppo", 1)] {
         let exp = experiment(&format!(
             r#"{{"map": "thesis-3x3", "seed": 101, "optimizer": {{"method": "{method}", "max_updates": 50, "gradient_tolerance": 0}}}}"#
         ));
@@ -539,6 +540,7 @@ fn interrupted_updates_resume_bit_identically() {
         r#"{"map": "thesis-6x6", "steps_per_estimate": 3000, "optimizer": {"max_updates": 4}}"#,
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "per_step", "steps_per_estimate": 1500, "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 5}}"#,
         r#"{"map": "thesis-6x6", "baseline": "filtered", "steps_per_estimate": 6000, "optimizer": {"method": "olpomdp", "max_updates": 5, "gradient_tolerance": 0}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "per_step", "steps_per_estimate": 1500, "optimizer": {"method": "ppo", "rollouts": 2, "max_updates": 5, "gradient_tolerance": 0}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();

@@ -18,6 +18,7 @@ mod engine;
 mod faults;
 mod limits;
 mod paths;
+mod ppo;
 mod properties;
 mod service;
 mod signing;

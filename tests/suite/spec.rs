@@ -86,6 +86,31 @@ fn every_rule_names_field_value_and_rule() {
             "not available",
         ),
         (
+            r##"{"map": "thesis-3x3", "optimizer": {"ppo": {"epochs": 2}}}"##,
+            "optimizer.ppo",
+            "only read with optimizer.method \"ppo\"",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"method": "ppo", "ppo": {"epochs": 0}}}"##,
+            "optimizer.ppo.epochs",
+            "between 1 and 64",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "steps_per_estimate": 8, "optimizer": {"method": "ppo", "ppo": {"minibatches": 9}}}"##,
+            "optimizer.ppo.minibatches",
+            "at most steps_per_estimate (8)",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"method": "ppo", "ppo": {"clip": 1}}}"##,
+            "optimizer.ppo.clip",
+            "above 0 and below 1",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "optimizer": {"method": "ppo", "ppo": {"lambda": 1}}}"##,
+            "optimizer.ppo.lambda",
+            "unknown field",
+        ),
+        (
             r##"{"map": "thesis-3x3", "optimizer": {"entropy": {"coefficient": -1}}}"##,
             "optimizer.entropy.coefficient",
             "at least 0 and at most 10",
@@ -210,7 +235,7 @@ fn json_schema_matches_the_spec() {
     let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     // Optional fields that serialise only when set are set here.
     let exp = Experiment::from_json(
-        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "optimizer": {"entropy": {"coefficient": 1}}}"#,
+        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "optimizer": {"method": "ppo", "entropy": {"coefficient": 1}}}"#,
     )
     .unwrap();
     let spec_fields = sorted_keys(&schema["$defs"]["Submission"]["properties"]);

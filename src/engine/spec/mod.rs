@@ -18,7 +18,7 @@ use crate::engine::map::Map;
 use crate::engine::policy::Shape;
 use crate::engine::problem::{Baseline, EpisodeMode, Problem};
 use crate::engine::sensor::{ObserveOthers, Sensor, default_layers, observation_len};
-use crate::engine::train::{EntropyBonus, Method, OptimizerSettings, RewardConvergence};
+use crate::engine::train::{EntropyBonus, Method, OptimizerSettings, PpoSettings, RewardConvergence};
 
 mod resolve;
 
@@ -87,11 +87,11 @@ pub struct ExperimentSpec {
 #[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OptimizerSpec {
-    /// `conjpomdp` (default, the thesis's), `adam` or `olpomdp`.
+    /// `conjpomdp` (default, the thesis's), `adam`, `olpomdp` or `ppo`.
     pub method: Option<Method>,
     /// Simulations of T steps averaged into each gradient estimate (default 1).
     pub rollouts: Option<usize>,
-    /// Adam's step size, or OLPOMDP's per time step (default 0.01).
+    /// Adam's (and PPO's) step size, or OLPOMDP's per time step (default 0.01).
     pub learning_rate: Option<f64>,
     pub initial_step: Option<f64>,
     pub gradient_tolerance: Option<f64>,
@@ -103,6 +103,22 @@ pub struct OptimizerSpec {
     pub reward_convergence: Option<Option<RewardConvergence>>,
     /// Entropy bonus `{"coefficient": c, "anneal_updates": n}` (default none).
     pub entropy: Option<EntropyBonus>,
+    /// With `method` `ppo`: `{"epochs": 4, "minibatches": 4, "clip": 0.2}`
+    /// (each field optional, those are the defaults).
+    pub ppo: Option<PpoSpec>,
+}
+
+/// The spec's form of [`PpoSettings`]: every field optional.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PpoSpec {
+    /// Passes over each simulation's rows (1-64, default 4).
+    pub epochs: Option<usize>,
+    /// Adam steps per pass, each on a contiguous share of every rollout
+    /// (1-64, default 4).
+    pub minibatches: Option<usize>,
+    /// The probability ratio's clip range epsilon (above 0, below 1; default 0.2).
+    pub clip: Option<f64>,
 }
 
 /// Distinguishes an explicit `null` (Some(None)) from an absent field (None).

@@ -280,6 +280,31 @@ impl ExperimentSpec {
                 ));
             }
         }
+        let ppo = match (method, opt.ppo) {
+            (Method::Ppo, spec) => {
+                let spec = spec.unwrap_or_default();
+                let d = PpoSettings::default();
+                let epochs = check_range("optimizer.ppo.epochs", spec.epochs.unwrap_or(d.epochs), 1, 64)?;
+                let minibatches =
+                    check_range("optimizer.ppo.minibatches", spec.minibatches.unwrap_or(d.minibatches), 1, 64)?;
+                if minibatches > steps_per_estimate {
+                    return Err(err(
+                        "optimizer.ppo.minibatches",
+                        minibatches,
+                        format!("must be at most steps_per_estimate ({steps_per_estimate}): each needs rows"),
+                    ));
+                }
+                let clip = check_finite("optimizer.ppo.clip", spec.clip.unwrap_or(d.clip))?;
+                if clip <= 0.0 || clip >= 1.0 {
+                    return Err(err("optimizer.ppo.clip", clip, "must be above 0 and below 1"));
+                }
+                Some(PpoSettings { epochs, minibatches, clip })
+            }
+            (_, Some(_)) => {
+                return Err(err("optimizer.ppo", "{…}", "is only read with optimizer.method \"ppo\""));
+            }
+            (_, None) => None,
+        };
         let reward_convergence = match opt.reward_convergence {
             None => multi.then_some(RewardConvergence { window: 500, tolerance: 0.01 }),
             Some(rc) => rc,
@@ -370,6 +395,7 @@ impl ExperimentSpec {
                 line_search_tries,
                 reward_convergence,
                 entropy: opt.entropy,
+                ppo,
             },
             runs,
             seed: self.seed.unwrap_or(1),

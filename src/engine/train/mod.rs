@@ -3,7 +3,7 @@
 //! updates serialises to bytes ([`checkpoint`]). The methods share the
 //! gradient estimates, the stop flag and the bookkeeping kept here; each
 //! has its own file: [`conjpomdp`] (the thesis's, with GSEARCH), [`adam`],
-//! [`olpomdp`] (the online form).
+//! [`olpomdp`] (the online form), [`ppo`] (clipped steps on one simulation).
 //!
 //! Two ways an update can be abandoned, both restoring the state to what it
 //! was before that update: a non-finite number (estimate, projection, step,
@@ -15,13 +15,14 @@ pub mod adam;
 pub mod checkpoint;
 pub mod conjpomdp;
 pub mod olpomdp;
+pub mod ppo;
 pub mod settings;
 
 use std::collections::VecDeque;
 use std::sync::atomic::AtomicBool;
 
 pub use checkpoint::TrainingState;
-pub use settings::{CurvePoint, EntropyBonus, Method, OptimizerSettings, RewardConvergence, StopReason};
+pub use settings::{CurvePoint, EntropyBonus, Method, OptimizerSettings, PpoSettings, RewardConvergence, StopReason};
 
 use super::batch::{Batch, EstimateWeights};
 use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate_with_stop, per_step_baseline};
@@ -257,14 +258,10 @@ impl<'p> Trainer<'p> {
 
     /// GRAD(theta): one fresh simulation; writes Delta into `out`.
     fn grad(&mut self, theta_is_trial: bool, out_is_delta: bool) -> Result<EstimateStats, Interrupted> {
+        let tracked = self.tracked_baseline();
+        let entropy = self.entropy_now();
         let theta = if theta_is_trial { &self.trial } else { &self.state.theta };
         let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
-        let tracked = match self.problem.baseline {
-            Baseline::Previous => self.state.previous_baseline,
-            Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
-            Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
-        };
-        let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
         let stats = if self.settings.rollouts <= 1 && self.teams.is_empty() {
             // One simulation on the run's own generator (the thesis's setting).
             let stats = self.record.simulate_with_stop(self.problem, theta, &mut self.state.rng, self.stop)?;
@@ -287,6 +284,21 @@ impl<'p> Trainer<'p> {
         };
         self.note_estimate(stats.mean_return_to_go, stats.steps);
         Ok(stats)
+    }
+
+    /// The baseline value carried between updates (`previous`, `filtered`;
+    /// 0 for the others, which measure theirs on each batch).
+    fn tracked_baseline(&self) -> f64 {
+        match self.problem.baseline {
+            Baseline::Previous => self.state.previous_baseline,
+            Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
+            Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
+        }
+    }
+
+    /// The entropy bonus's coefficient for the update in progress.
+    fn entropy_now(&self) -> f64 {
+        self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates))
     }
 
     /// Books one estimate: its baseline quantity b for the `previous` and
@@ -317,6 +329,7 @@ impl<'p> Trainer<'p> {
             Method::Conjpomdp => self.conjpomdp_update(),
             Method::Adam => self.adam_update(),
             Method::Olpomdp => self.olpomdp_update(),
+            Method::Ppo => self.ppo_update(),
         };
         match result {
             Ok(point) => point,

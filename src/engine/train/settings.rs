@@ -17,6 +17,9 @@ pub enum Method {
     /// OLPOMDP: GPOMDP's online form, theta moves after every time step by
     /// `learning_rate` (r - b) z; one policy update is T such steps.
     Olpomdp,
+    /// PPO (Schulman et al.): each simulation feeds `ppo.epochs` passes of
+    /// `ppo.minibatches` Adam steps on the clipped surrogate.
+    Ppo,
 }
 
 fn one() -> usize {
@@ -52,6 +55,33 @@ pub struct OptimizerSettings {
     /// Beyond the thesis: an entropy bonus added to every estimate.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub entropy: Option<EntropyBonus>,
+    /// PPO's settings (present exactly when `method` is `ppo`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ppo: Option<PpoSettings>,
+}
+
+/// How PPO reuses one simulation: `epochs` passes over its rows, each cut
+/// into `minibatches` contiguous shares of every rollout (one Adam step per
+/// share), with the probability ratio clipped to [1 - clip, 1 + clip].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PpoSettings {
+    pub epochs: usize,
+    pub minibatches: usize,
+    pub clip: f64,
+}
+
+impl Default for PpoSettings {
+    fn default() -> Self {
+        PpoSettings { epochs: 4, minibatches: 4, clip: 0.2 }
+    }
+}
+
+impl PpoSettings {
+    /// Adam steps per policy update.
+    pub fn steps(&self) -> usize {
+        self.epochs * self.minibatches
+    }
 }
 
 /// c_t * grad of the mean policy entropy over the estimate's observations is
