@@ -16,17 +16,21 @@ use crate::studies::reproduce::{self, ThesisRow};
 pub const RECOMMENDED_LABEL: &str = "sweep recommended";
 /// Label of the rows that spend the fewest steps during learning.
 pub const ONLINE_LABEL: &str = "sweep online";
+/// Label of the rows held to the thesis's steps during learning (PPO).
+pub const BUDGET_LABEL: &str = "sweep budget";
 
 /// sweep's rows, grouped by (map, robots) in thesis order: the recommended
-/// spec (best policy) and, where it beats the thesis, the online spec
-/// (fewest steps during learning). Also in `examples/beyond/`.
-pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
+/// spec (best policy), where it beats the thesis the online spec (fewest
+/// steps during learning), and on 8x8 the budget spec (PPO, held to the
+/// thesis's steps during learning). Also in `examples/beyond/`.
+pub const RECOMMENDED: [(&str, usize, &str, &str); 13] = [
     ("thesis-3x3", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/3x3-1.json")),
     ("thesis-3x3", 1, ONLINE_LABEL, include_str!("../../examples/beyond/3x3-1-online.json")),
     ("thesis-6x6", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/6x6-1.json")),
     ("thesis-6x6", 1, ONLINE_LABEL, include_str!("../../examples/beyond/6x6-1-online.json")),
     ("thesis-8x8", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/8x8-1.json")),
     ("thesis-8x8", 1, ONLINE_LABEL, include_str!("../../examples/beyond/8x8-1-online.json")),
+    ("thesis-8x8", 1, BUDGET_LABEL, include_str!("../../examples/beyond/8x8-1-budget.json")),
     ("thesis-3x3", 2, RECOMMENDED_LABEL, include_str!("../../examples/beyond/3x3-2.json")),
     ("thesis-3x3", 2, ONLINE_LABEL, include_str!("../../examples/beyond/3x3-2-online.json")),
     ("thesis-6x6", 2, RECOMMENDED_LABEL, include_str!("../../examples/beyond/6x6-2.json")),

@@ -106,6 +106,11 @@ fn every_rule_names_field_value_and_rule() {
             "above 0 and below 1",
         ),
         (
+            r##"{"map": "thesis-3x3", "optimizer": {"method": "ppo", "ppo": {"final_learning_rate": -0.1}}}"##,
+            "optimizer.ppo.final_learning_rate",
+            "at least 0 and at most 10",
+        ),
+        (
             r##"{"map": "thesis-3x3", "optimizer": {"method": "ppo", "ppo": {"lambda": 1}}}"##,
             "optimizer.ppo.lambda",
             "unknown field",
@@ -275,7 +280,10 @@ fn generated_maps_and_beyond_specs_resolve() {
         ("thesis-3x3", 2),
     ] {
         let labels: Vec<&str> = full.iter().filter(|p| p.map == map && p.agents == agents).map(|p| p.label).collect();
-        let want = vec!["sweep recommended", "sweep online"];
+        let mut want = vec!["sweep recommended", "sweep online"];
+        if (map, agents) == ("thesis-8x8", 1) {
+            want.push("sweep budget");
+        }
         assert_eq!(labels, want, "{map} x{agents}");
     }
     // Quick mode shortens the entropy schedule with the run.

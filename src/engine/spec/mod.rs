@@ -103,8 +103,9 @@ pub struct OptimizerSpec {
     pub reward_convergence: Option<Option<RewardConvergence>>,
     /// Entropy bonus `{"coefficient": c, "anneal_updates": n}` (default none).
     pub entropy: Option<EntropyBonus>,
-    /// With `method` `ppo`: `{"epochs": 4, "minibatches": 4, "clip": 0.2}`
-    /// (each field optional, those are the defaults).
+    /// With `method` `ppo`: `{"epochs": 4, "minibatches": 4, "clip": 0.2,
+    /// "final_learning_rate": r}` (each field optional; the first three are
+    /// the defaults, and no `final_learning_rate` keeps the step size).
     pub ppo: Option<PpoSpec>,
 }
 
@@ -119,6 +120,9 @@ pub struct PpoSpec {
     pub minibatches: Option<usize>,
     /// The probability ratio's clip range epsilon (above 0, below 1; default 0.2).
     pub clip: Option<f64>,
+    /// Where the step size ends, moving linearly from `learning_rate` over
+    /// `max_updates` (0 to 10; default: constant).
+    pub final_learning_rate: Option<f64>,
 }
 
 /// Distinguishes an explicit `null` (Some(None)) from an absent field (None).

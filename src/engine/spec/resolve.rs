@@ -298,7 +298,21 @@ impl ExperimentSpec {
                 if clip <= 0.0 || clip >= 1.0 {
                     return Err(err("optimizer.ppo.clip", clip, "must be above 0 and below 1"));
                 }
-                Some(PpoSettings { epochs, minibatches, clip })
+                let final_learning_rate = match spec.final_learning_rate {
+                    None => None,
+                    Some(r) => {
+                        let r = check_finite("optimizer.ppo.final_learning_rate", r)?;
+                        if !(0.0..=10.0).contains(&r) {
+                            return Err(err(
+                                "optimizer.ppo.final_learning_rate",
+                                r,
+                                "must be at least 0 and at most 10",
+                            ));
+                        }
+                        Some(r)
+                    }
+                };
+                Some(PpoSettings { epochs, minibatches, clip, final_learning_rate })
             }
             (_, Some(_)) => {
                 return Err(err("optimizer.ppo", "{…}", "is only read with optimizer.method \"ppo\""));

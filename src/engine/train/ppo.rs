@@ -35,7 +35,7 @@ impl Trainer<'_> {
         self.note_estimate(stats.mean_return_to_go, stats.steps);
         finite(stats.mean_reward)?;
         self.batch.set_normalised_advantages(self.problem.baseline, tracked, &stats);
-        let lr = self.settings.learning_rate;
+        let lr = ppo.learning_rate_at(self.settings.learning_rate, self.state.updates, self.settings.max_updates);
         let steps = ppo.steps() as u64;
         let mut first_norm = 0.0;
         for i in 0..steps {

@@ -69,11 +69,15 @@ pub struct PpoSettings {
     pub epochs: usize,
     pub minibatches: usize,
     pub clip: f64,
+    /// Where the step size ends, moving linearly from `learning_rate` over
+    /// the run's `max_updates` (absent: constant).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_learning_rate: Option<f64>,
 }
 
 impl Default for PpoSettings {
     fn default() -> Self {
-        PpoSettings { epochs: 4, minibatches: 4, clip: 0.2 }
+        PpoSettings { epochs: 4, minibatches: 4, clip: 0.2, final_learning_rate: None }
     }
 }
 
@@ -81,6 +85,14 @@ impl PpoSettings {
     /// Adam steps per policy update.
     pub fn steps(&self) -> usize {
         self.epochs * self.minibatches
+    }
+
+    /// The step size at update `t` (0-based) of `max_updates`.
+    pub fn learning_rate_at(&self, start: f64, t: u64, max_updates: u64) -> f64 {
+        match self.final_learning_rate {
+            None => start,
+            Some(end) => start + (end - start) * (t as f64 / max_updates.max(1) as f64).min(1.0),
+        }
     }
 }
 
@@ -177,6 +189,15 @@ mod tests {
         assert_eq!(got, vec![2.0, 1.25, 0.5, -0.25, -1.0, -1.0]);
         let constant = EntropyBonus { anneal_updates: None, ..fade };
         assert_eq!(constant.at(1_000), 2.0);
+    }
+
+    #[test]
+    fn ppo_step_size_moves_linearly_to_its_end() {
+        let fixed = PpoSettings::default();
+        assert_eq!(fixed.learning_rate_at(0.004, 7, 10), 0.004);
+        let fading = PpoSettings { final_learning_rate: Some(0.0), ..fixed };
+        let got: Vec<f64> = [0, 5, 10, 20].iter().map(|&t| fading.learning_rate_at(0.004, t, 10)).collect();
+        assert_eq!(got, vec![0.004, 0.002, 0.0, 0.0]);
     }
 
     /// `Diverged` came last, so the variant indices that older checkpoints

@@ -51,10 +51,10 @@ const FIELDS: &[Field] = &[
     Field {
         path: "optimizer.method",
         label: "optimizer",
-        choices: &["", "conjpomdp", "adam", "olpomdp"],
+        choices: &["", "conjpomdp", "adam", "olpomdp", "ppo"],
         number: false,
     },
-    Field { path: "optimizer.learning_rate", label: "learning rate (Adam, OLPOMDP)", choices: &[], number: true },
+    Field { path: "optimizer.learning_rate", label: "learning rate (Adam, OLPOMDP, PPO)", choices: &[], number: true },
     Field { path: "optimizer.rollouts", label: "rollouts per estimate", choices: &[], number: true },
     Field { path: "optimizer.max_updates", label: "max policy updates", choices: &[], number: true },
     Field { path: "policy_channel", label: "policy channel", choices: &[], number: false },
