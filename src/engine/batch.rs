@@ -187,7 +187,8 @@ impl Batch {
 
     /// Writes into `out` the clipped surrogate's gradient at `theta` (see
     /// [`Record::surrogate_gradient`]), averaged over minibatch `part.0` of
-    /// `part.1`: the same contiguous share of every rollout's rows.
+    /// `part.1`: the same contiguous share of every rollout's rows. Returns
+    /// the rows it covered (0 when short records leave the share empty).
     #[allow(clippy::too_many_arguments)] // one minibatch's inputs
     pub fn surrogate(
         &mut self,
@@ -199,7 +200,7 @@ impl Batch {
         threads: usize,
         out: &mut [f64],
         stop: Option<&AtomicBool>,
-    ) -> Result<(), Interrupted> {
+    ) -> Result<usize, Interrupted> {
         let k = out.len();
         let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
         for_each(&mut self.rollouts, threads, |r| {
@@ -219,7 +220,7 @@ impl Batch {
         }
         let scale = 1.0 / rows.max(1) as f64;
         out.iter_mut().for_each(|o| *o *= scale);
-        Ok(())
+        Ok(rows)
     }
 }
 

@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use super::policy::Shape;
+use super::policy::{OUTPUTS, Shape};
 use super::sensor::observation_len;
 use super::spec::{Experiment, SpecError};
 use super::train::Method;
@@ -31,10 +31,19 @@ pub struct Cost {
 }
 
 /// Bytes of one gradient estimate's record: per agent-step the inputs, the
-/// hidden activations and their scores, and a few scalars, as f64 (the
-/// spec's hard limit and the server's flag use this one formula).
-pub fn record_bytes(steps: usize, team: usize, inputs: usize, hidden: usize, rollouts: usize) -> usize {
-    steps.saturating_mul(team).saturating_mul(inputs + 2 * hidden + 10).saturating_mul(8).saturating_mul(rollouts)
+/// hidden activations and their scores, and a few scalars, as f64, plus
+/// PPO's activations at the new parameters and advantage (`surrogate`); the
+/// spec's hard limit and the server's flag use this one formula.
+pub fn record_bytes(
+    steps: usize,
+    team: usize,
+    inputs: usize,
+    hidden: usize,
+    rollouts: usize,
+    surrogate: bool,
+) -> usize {
+    let per_row = inputs + 2 * hidden + 10 + if surrogate { hidden + OUTPUTS + 1 } else { 0 };
+    steps.saturating_mul(team).saturating_mul(per_row).saturating_mul(8).saturating_mul(rollouts)
 }
 
 impl Experiment {
@@ -62,7 +71,7 @@ impl Experiment {
             Method::Adam | Method::Olpomdp => 1,
             // The simulation, then each epoch's pass over its rows (a
             // forward and a backward pass, about one simulated step each).
-            Method::Ppo => 1 + self.optimizer.ppo.map_or(0, |p| p.epochs as u64),
+            Method::Ppo => 1 + self.optimizer.ppo.unwrap_or_default().epochs as u64,
         }
     }
 
@@ -93,6 +102,7 @@ impl Experiment {
             self.inputs(),
             self.hidden,
             self.optimizer.rollouts,
+            self.optimizer.method == Method::Ppo,
         ) as u64;
         let params = self.parameter_count() as u64;
         // theta, g, h and Adam's two moments, as f64, plus the small fields

@@ -13,8 +13,8 @@ use std::ops::Range;
 use std::sync::atomic::AtomicBool;
 
 use super::{Offset, Record, Taken, weighted_score_sum};
-use crate::engine::Interrupted;
 use crate::engine::policy::{OUTPUTS, Policy, Shape};
+use crate::engine::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
 /// Per-record scratch of the surrogate, reused between updates.
 #[derive(Clone, Debug, Default)]
@@ -26,7 +26,9 @@ pub(super) struct Scratch {
 
 impl Record {
     /// Sets every row's advantage to J(t+1) - b and returns their sum and
-    /// sum of squares (for a pooled normalisation).
+    /// sum of squares (a pooled normalisation in one pass: cancellation in
+    /// E[A^2] - E[A]^2 costs about 1e-16 mean^2 / variance of relative
+    /// precision, negligible for returns minus a baseline).
     pub fn set_advantages(&mut self, baseline: Offset) -> (f64, f64) {
         let rows = self.rows();
         let agents = self.agents;
@@ -70,6 +72,10 @@ impl Record {
             _ => Policy::new(shape, theta),
         };
         for k in range.clone() {
+            if k % STOP_CHECK_STEPS == 0 && check_stop(stop).is_err() {
+                self.policy = Some(net);
+                return Err(Interrupted);
+            }
             net.forward(&self.xs[k * ni..(k + 1) * ni], &mut scratch.hs[k * nh..(k + 1) * nh], &mut scratch.ps[k]);
         }
         self.policy = Some(net);

@@ -343,6 +343,7 @@ impl ExperimentSpec {
             observation_len(sensor_layers.len(), observe_others, agents, sensor_window, observe_last_move),
             hidden,
             rollouts,
+            method == Method::Ppo,
         );
         if record_bytes > MAX_RECORD_BYTES {
             return Err(err(

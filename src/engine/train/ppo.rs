@@ -15,7 +15,8 @@ const EPS: f64 = 1e-8;
 impl Trainer<'_> {
     /// One PPO update. The curve point reports the simulation (at theta
     /// before the update) and the first minibatch's ||gradient||^2 (taken
-    /// there, where the surrogate's gradient is the policy gradient's).
+    /// there, where the surrogate's gradient is the policy gradient's); the
+    /// run stops when that is below `gradient_tolerance`.
     pub(super) fn ppo_update(&mut self) -> Result<Option<CurvePoint>, Abandon> {
         if self.state.updates >= self.settings.max_updates {
             self.state.stopped = Some(StopReason::MaxUpdates);
@@ -37,16 +38,34 @@ impl Trainer<'_> {
         self.batch.set_normalised_advantages(self.problem.baseline, tracked, &stats);
         let lr = ppo.learning_rate_at(self.settings.learning_rate, self.state.updates, self.settings.max_updates);
         let steps = ppo.steps() as u64;
-        let mut first_norm = 0.0;
+        let mut first_norm = None;
         for i in 0..steps {
             let part = (i as usize % ppo.minibatches, ppo.minibatches);
             let shape = self.problem.shape;
             let theta = &self.state.theta;
-            self.batch.surrogate(shape, theta, ppo.clip, entropy, part, self.threads, &mut self.delta, self.stop)?;
+            let rows = self.batch.surrogate(
+                shape,
+                theta,
+                ppo.clip,
+                entropy,
+                part,
+                self.threads,
+                &mut self.delta,
+                self.stop,
+            )?;
+            if rows == 0 {
+                // Short records (non-repeating episodes) left this share empty.
+                continue;
+            }
             let norm = dot(&self.delta, &self.delta);
             finite(norm)?;
-            if i == 0 {
-                first_norm = norm;
+            if first_norm.is_none() {
+                first_norm = Some(norm);
+                // As Adam's: the estimate at theta_old is below the tolerance.
+                if norm < self.settings.gradient_tolerance {
+                    self.state.stopped = Some(StopReason::GradientTolerance);
+                    return Ok(None);
+                }
             }
             // Bias corrections reach 1 long before the exponent would overflow.
             let t = (self.state.updates * steps + i + 1).min(1_000_000) as i32;
@@ -60,6 +79,6 @@ impl Trainer<'_> {
             all_finite(&self.state.theta)?;
         }
         all_finite(&self.state.moments)?;
-        Ok(Some(self.finish_update(&stats, first_norm, lr)))
+        Ok(Some(self.finish_update(&stats, first_norm.unwrap_or(0.0), lr)))
     }
 }
