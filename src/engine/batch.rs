@@ -6,7 +6,7 @@
 use std::sync::atomic::AtomicBool;
 
 use super::Interrupted;
-use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate_with_stop, per_step_baseline};
+use super::gpomdp::{EstimateStats, Record, baseline_offsets, fast_estimate_with_stop};
 use super::policy::Shape;
 use super::problem::{Baseline, Problem};
 use super::rng::Rng;
@@ -75,15 +75,9 @@ impl Batch {
         stop: Option<&AtomicBool>,
     ) -> Result<EstimateStats, Interrupted> {
         let pooled = self.simulate(problem, teams, theta, seeds, threads, stop)?;
-        let per_step;
-        let offset = match problem.baseline {
-            Baseline::Current => Offset::Constant(pooled.mean_return_to_go),
-            Baseline::PerStep => {
-                per_step = per_step_baseline(self.records());
-                Offset::ByEpisodeStep(&per_step)
-            }
-            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(weights.constant_baseline),
-        };
+        let offsets =
+            baseline_offsets(problem.baseline, pooled.mean_return_to_go, weights.constant_baseline, self.records());
+        let offset = offsets.as_offset();
         let rows: usize = self.rollouts.iter().map(|r| r.record.rows()).sum();
         let k = out.len();
         let mut work: Vec<(&mut Rollout, &Problem)> =
@@ -160,15 +154,8 @@ impl Batch {
     /// over the whole batch to mean 0 and standard deviation 1 (so that the
     /// step size does not depend on the reward scale).
     pub fn set_normalised_advantages(&mut self, baseline: Baseline, constant: f64, pooled: &EstimateStats) {
-        let per_step;
-        let offset = match baseline {
-            Baseline::Current => Offset::Constant(pooled.mean_return_to_go),
-            Baseline::PerStep => {
-                per_step = per_step_baseline(self.records());
-                Offset::ByEpisodeStep(&per_step)
-            }
-            Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(constant),
-        };
+        let offsets = baseline_offsets(baseline, pooled.mean_return_to_go, constant, self.records());
+        let offset = offsets.as_offset();
         let (mut sum, mut squares, mut rows) = (0.0, 0.0, 0usize);
         for r in &mut self.rollouts {
             let (s, q) = r.record.set_advantages(offset);

@@ -13,7 +13,7 @@ use std::sync::atomic::AtomicBool;
 
 use super::env::EnvState;
 use super::policy::{self, OUTPUTS, Policy};
-use super::problem::{EpisodeMode, Problem};
+use super::problem::{Baseline, EpisodeMode, Problem};
 use super::rng::Rng;
 use super::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
@@ -280,6 +280,38 @@ pub fn per_step_baseline<'r>(records: impl IntoIterator<Item = &'r Record>) -> V
         r.add_returns_by_episode_step(&mut sums, &mut counts);
     }
     sums.iter().zip(&counts).map(|(s, c)| if *c > 0.0 { s / c } else { 0.0 }).collect()
+}
+
+/// The offsets a baseline gives, owned (see [`baseline_offsets`]).
+#[derive(Clone, Debug)]
+pub enum Offsets {
+    Constant(f64),
+    ByEpisodeStep(Vec<f64>),
+}
+
+impl Offsets {
+    pub fn as_offset(&self) -> Offset<'_> {
+        match self {
+            Offsets::Constant(b) => Offset::Constant(*b),
+            Offsets::ByEpisodeStep(bs) => Offset::ByEpisodeStep(bs),
+        }
+    }
+}
+
+/// What `baseline` subtracts from the records' returns: their mean
+/// reward-to-go `measured` (`current`), the per-step means (`per_step`), or
+/// the value the caller tracks between updates (`tracked`; 0 for `none`).
+pub fn baseline_offsets<'r>(
+    baseline: Baseline,
+    measured: f64,
+    tracked: f64,
+    records: impl IntoIterator<Item = &'r Record>,
+) -> Offsets {
+    match baseline {
+        Baseline::Current => Offsets::Constant(measured),
+        Baseline::PerStep => Offsets::ByEpisodeStep(per_step_baseline(records)),
+        Baseline::None | Baseline::Previous | Baseline::Filtered => Offsets::Constant(tracked),
+    }
 }
 
 /// Fast form: Delta = 1/(T N) sum_{t,n} score_{t,n} (J_n(t+1) - b), plus

@@ -2,6 +2,7 @@
 
 use sweep::engine::experiment::{Quiet, run_experiment};
 use sweep::engine::gpomdp::{Offset, Record, fast_estimate};
+use sweep::engine::problem::Problem;
 use sweep::engine::rng::Rng;
 use sweep::engine::spec::Experiment;
 use sweep::engine::train::Trainer;
@@ -16,17 +17,24 @@ const SPECS: [&str; 3] = [
     r#"{"map": "thesis-3x3", "observe_last_move": true, "steps_per_estimate": 300}"#,
 ];
 
+/// One simulation of `spec` at random parameters (scale 1) from `seed`;
+/// returns the generator too, for draws after it.
+fn recorded(spec: &str, seed: u64) -> (Problem, Vec<f64>, Record, Rng) {
+    let problem = experiment(spec).problem();
+    let mut rng = Rng::new(seed, 0);
+    let theta = problem.shape.init(1.0, &mut rng);
+    let mut record = Record::default();
+    record.simulate(&problem, &theta, &mut rng);
+    (problem, theta, record, rng)
+}
+
 /// At the parameters that recorded the simulation every ratio is exactly 1,
 /// so the surrogate's gradient over all rows is the fast-form estimate with
 /// the same offsets, bit for bit, entropy term included.
 #[test]
 fn surrogate_at_the_recorded_policy_is_the_fast_estimate() {
     for spec in SPECS {
-        let problem = experiment(spec).problem();
-        let mut rng = Rng::new(8, 0);
-        let theta = problem.shape.init(1.0, &mut rng);
-        let mut record = Record::default();
-        record.simulate(&problem, &theta, &mut rng);
+        let (problem, theta, mut record, _) = recorded(spec, 8);
         let k = problem.shape.params();
         for (baseline, entropy) in [(0.0, 0.0), (0.7, 0.3)] {
             let mut fast = vec![0.0; k];
@@ -50,11 +58,7 @@ fn surrogate_at_the_recorded_policy_is_the_fast_estimate() {
 #[test]
 fn clipped_surrogate_gradient_matches_finite_differences() {
     for spec in SPECS {
-        let problem = experiment(spec).problem();
-        let mut rng = Rng::new(3, 0);
-        let old = problem.shape.init(1.0, &mut rng);
-        let mut record = Record::default();
-        record.simulate(&problem, &old, &mut rng);
+        let (problem, old, mut record, mut rng) = recorded(spec, 3);
         record.set_advantages(Offset::Constant(-0.2));
         let mean = 0.1;
         record.normalise_advantages(mean, 0.5);

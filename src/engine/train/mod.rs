@@ -25,7 +25,7 @@ pub use checkpoint::TrainingState;
 pub use settings::{CurvePoint, EntropyBonus, Method, OptimizerSettings, PpoSettings, RewardConvergence, StopReason};
 
 use super::batch::{Batch, EstimateWeights};
-use super::gpomdp::{EstimateStats, Offset, Record, fast_estimate_with_stop, per_step_baseline};
+use super::gpomdp::{EstimateStats, Record, baseline_offsets, fast_estimate_with_stop};
 use super::problem::{BASELINE_FILTER_ALPHA, Baseline, Problem};
 use super::rng::Rng;
 use super::{EngineError, Interrupted, check_stop};
@@ -265,15 +265,8 @@ impl<'p> Trainer<'p> {
         let stats = if self.settings.rollouts <= 1 && self.teams.is_empty() {
             // One simulation on the run's own generator (the thesis's setting).
             let stats = self.record.simulate_with_stop(self.problem, theta, &mut self.state.rng, self.stop)?;
-            let per_step;
-            let offset = match self.problem.baseline {
-                Baseline::Current => Offset::Constant(stats.mean_return_to_go),
-                Baseline::PerStep => {
-                    per_step = per_step_baseline([&self.record]);
-                    Offset::ByEpisodeStep(&per_step)
-                }
-                Baseline::None | Baseline::Previous | Baseline::Filtered => Offset::Constant(tracked),
-            };
+            let offsets = baseline_offsets(self.problem.baseline, stats.mean_return_to_go, tracked, [&self.record]);
+            let offset = offsets.as_offset();
             fast_estimate_with_stop(self.problem, theta, &mut self.record, offset, entropy, out, self.stop)?;
             stats
         } else {
