@@ -42,6 +42,23 @@ pub fn report(r: &Report) -> String {
     if let Some(p) = s.percent_of_two_agent_optimum {
         let _ = writeln!(out, "{p:.1} % of the exact two-agent optimum");
     }
+    if let Some(h) = &s.held_out {
+        let seen = if h.evaluation_map_trained_on { " (this map is a training map)" } else { " (not trained on)" };
+        let _ = writeln!(out, "the rows above are on the experiment's map{seen}");
+        let _ = writeln!(
+            out,
+            "held-out maps: {}, mean s {:.3}, {} with an exact optimum: s / optimum mean {} %, p10 {} %, median {} %, p90 {} %, worst {} %, capped episodes {}",
+            h.maps,
+            h.mean_steps,
+            h.maps_with_optimum,
+            pct(h.mean_percent_of_optimum),
+            pct(h.percent_of_optimum_p10),
+            pct(h.percent_of_optimum_p50),
+            pct(h.percent_of_optimum_p90),
+            pct(h.percent_of_optimum_worst),
+            h.capped_episodes
+        );
+    }
     let _ = writeln!(out, "\nrun  seed        s(theta)  sigma  capped  bad  updates  stop               params sha256");
     for run in &r.runs {
         let _ = writeln!(

@@ -13,6 +13,62 @@ use super::rng::Rng;
 
 /// Stream of the rollout generators (training runs use 0, evaluation 1-2).
 const ROLLOUT_STREAM: u64 = 5;
+/// Stream that draws a rollout's map from its seed (a map distribution).
+const MAP_STREAM: u64 = 6;
+
+/// The problems a run trains on instead of its own: team sizes (rollout r
+/// on team `r % teams`) for each map, and with a map distribution several
+/// maps (each rollout's drawn from its seed). Problems are stored map by
+/// map, every map with the same teams, so all share the network's shape.
+#[derive(Clone, Debug)]
+pub struct TrainingSet {
+    problems: Vec<Problem>,
+    teams: usize,
+}
+
+/// The run's own problem alone.
+pub static OWN_PROBLEM: TrainingSet = TrainingSet { problems: Vec::new(), teams: 1 };
+
+impl TrainingSet {
+    /// `problems` holds `teams` problems per map, map by map.
+    pub fn new(problems: Vec<Problem>, teams: usize) -> TrainingSet {
+        let teams = teams.max(1);
+        debug_assert!(problems.len().is_multiple_of(teams), "every map has every team");
+        TrainingSet { problems, teams }
+    }
+
+    /// True when training uses the run's own problem only.
+    pub fn is_empty(&self) -> bool {
+        self.problems.is_empty()
+    }
+
+    /// Every problem, map by map, each map's teams in order.
+    pub fn problems(&self) -> &[Problem] {
+        &self.problems
+    }
+
+    /// Rollouts an estimate needs at least: one per team size.
+    pub fn teams(&self) -> usize {
+        if self.problems.is_empty() { 1 } else { self.teams }
+    }
+
+    /// Maps trained on (0 when training uses the run's own problem).
+    pub fn maps(&self) -> usize {
+        self.problems.len() / self.teams
+    }
+
+    /// The problem rollout `r` with generator seed `seed` simulates.
+    pub fn pick<'a>(&'a self, own: &'a Problem, r: usize, seed: u64) -> &'a Problem {
+        match self.maps() {
+            0 => own,
+            1 => &self.problems[r % self.teams],
+            maps => {
+                let map = Rng::new(seed, MAP_STREAM).below(maps as u32) as usize;
+                &self.problems[map * self.teams + r % self.teams]
+            }
+        }
+    }
+}
 
 /// What an estimate adds beyond the plain score-weighted returns.
 #[derive(Clone, Copy, Debug, Default)]
@@ -59,14 +115,14 @@ fn for_each<T: Send>(items: &mut [T], threads: usize, f: impl Fn(&mut T) + Sync)
 impl Batch {
     /// Simulates one rollout per seed at `theta` and writes the pooled
     /// estimate into `out`.
-    /// Rollout r simulates `teams[r % teams.len()]` (team sizes that share
-    /// the network's shape), or `problem` when `teams` is empty. Given up
-    /// (`out` then meaningless) once `stop` is raised.
+    /// Rollout r simulates the problem `training` picks for it
+    /// ([`TrainingSet::pick`]). Given up (`out` then meaningless) once
+    /// `stop` is raised.
     #[allow(clippy::too_many_arguments)] // one estimate's inputs; no natural grouping
     pub fn estimate(
         &mut self,
         problem: &Problem,
-        teams: &[Problem],
+        training: &TrainingSet,
         theta: &[f64],
         seeds: &[u64],
         weights: EstimateWeights,
@@ -74,14 +130,19 @@ impl Batch {
         out: &mut [f64],
         stop: Option<&AtomicBool>,
     ) -> Result<EstimateStats, Interrupted> {
-        let pooled = self.simulate(problem, teams, theta, seeds, threads, stop)?;
+        let pooled = self.simulate(problem, training, theta, seeds, threads, stop)?;
         let offsets =
             baseline_offsets(problem.baseline, pooled.mean_return_to_go, weights.constant_baseline, self.records());
         let offset = offsets.as_offset();
         let rows: usize = self.rollouts.iter().map(|r| r.record.rows()).sum();
         let k = out.len();
-        let mut work: Vec<(&mut Rollout, &Problem)> =
-            self.rollouts.iter_mut().enumerate().map(|(i, r)| (r, problem_of(problem, teams, i))).collect();
+        let mut work: Vec<(&mut Rollout, &Problem)> = self
+            .rollouts
+            .iter_mut()
+            .zip(seeds)
+            .enumerate()
+            .map(|(i, (r, &seed))| (r, training.pick(problem, i, seed)))
+            .collect();
         for_each(&mut work, threads, |(r, p)| {
             r.grad.resize(k, 0.0);
             r.interrupted =
@@ -100,13 +161,13 @@ impl Batch {
         Ok(pooled)
     }
 
-    /// Simulates one rollout per seed at `theta` (rollout r on
-    /// `teams[r % teams.len()]`, or `problem`) and returns their pooled
+    /// Simulates one rollout per seed at `theta` (each on the problem
+    /// `training` picks for it) and returns their pooled
     /// statistics; the records stay for an estimate to read.
     pub fn simulate(
         &mut self,
         problem: &Problem,
-        teams: &[Problem],
+        training: &TrainingSet,
         theta: &[f64],
         seeds: &[u64],
         threads: usize,
@@ -118,7 +179,7 @@ impl Batch {
             .iter_mut()
             .zip(seeds.iter().copied())
             .enumerate()
-            .map(|(i, (r, s))| (r, s, problem_of(problem, teams, i)))
+            .map(|(i, (r, s))| (r, s, training.pick(problem, i, s)))
             .collect();
         for_each(&mut work, threads, |(r, seed, p)| {
             match r.record.simulate_with_stop(p, theta, &mut Rng::new(*seed, ROLLOUT_STREAM), stop) {
@@ -209,9 +270,4 @@ impl Batch {
         out.iter_mut().for_each(|o| *o *= scale);
         Ok(rows)
     }
-}
-
-/// The problem rollout `r` simulates.
-fn problem_of<'a>(problem: &'a Problem, teams: &'a [Problem], r: usize) -> &'a Problem {
-    if teams.is_empty() { problem } else { &teams[r % teams.len()] }
 }

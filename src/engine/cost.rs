@@ -93,7 +93,8 @@ impl Experiment {
             .saturating_mul(steps)
             .saturating_mul(rollouts)
             .saturating_mul(team);
-        let evaluation = (self.evaluation_episodes as u64)
+        let held_out = self.map_distribution.map_or(0, |d| d.held_out_maps * d.held_out_episodes);
+        let evaluation = ((self.evaluation_episodes + held_out) as u64)
             .saturating_mul(self.max_episode_steps as u64)
             .saturating_mul(self.agents as u64);
         let record_bytes = record_bytes(

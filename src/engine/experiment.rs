@@ -12,6 +12,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use super::distribution::{HeldOutResult, HeldOutSummary, evaluate_held_out, summarise_held_out};
 use super::eval::{ActionChoice, EvalStats, Evaluator};
 use super::map::Map;
 use super::problem::Problem;
@@ -46,6 +47,9 @@ pub struct RunOutcome {
     /// those of the update before.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub diverged_at_update: Option<u64>,
+    /// With a map distribution: the policy on each held-out map, in order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub held_out: Vec<HeldOutResult>,
     /// sha256 of the final parameters as little-endian f64s.
     pub parameters_sha256: String,
     #[serde(skip)]
@@ -83,6 +87,9 @@ pub struct Summary {
     pub mean_steps_during_learning: f64,
     pub greedy_mean_steps: f64,
     pub capped_episodes: usize,
+    /// With a map distribution: the counted runs on the held-out maps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_out: Option<HeldOutSummary>,
 }
 
 /// Everything `sweep train --json` prints.
@@ -152,6 +159,7 @@ pub fn finish_run(
     let stop_reason = trainer.stopped().unwrap_or(StopReason::MaxUpdates);
     let state = trainer.into_state();
     let (sampled, greedy) = evaluate_policy(problem, experiment, seed, &state.theta, stop)?;
+    let held_out = evaluate_held_out(experiment, &state.theta, seed, stop)?;
     Ok(RunOutcome {
         index,
         seed,
@@ -167,6 +175,7 @@ pub fn finish_run(
         gradient_evaluations: state.gradient_evaluations,
         stop_reason,
         diverged_at_update: state.diverged_at_update(),
+        held_out,
         parameters_sha256: parameters_sha256(&state.theta),
         theta: state.theta,
         curve,
@@ -175,8 +184,8 @@ pub fn finish_run(
 
 /// Trains and evaluates run `index` of an experiment from scratch.
 pub fn train_run(problem: &Problem, experiment: &Experiment, index: usize, hooks: &dyn RunHooks) -> RunOutcome {
-    let teams = experiment.team_problems();
-    let mut trainer = Trainer::new(problem, experiment.optimizer, experiment.run_seed(index)).with_teams(&teams);
+    let training = experiment.training_set();
+    let mut trainer = Trainer::new(problem, experiment.optimizer, experiment.run_seed(index)).with_training(&training);
     let mut curve = Vec::new();
     trainer.run(
         |p| {
@@ -220,6 +229,7 @@ pub fn summarise(runs: &mut [RunOutcome], experiment: &Experiment, optima: &Opti
         mean_steps_during_learning: mean(&|r| r.steps_during_learning as f64),
         greedy_mean_steps: mean(&|r| r.greedy_mean_steps),
         capped_episodes: runs.iter().map(|r| r.capped_episodes).sum(),
+        held_out: summarise_held_out(experiment, &rows.iter().map(|r| r.held_out.as_slice()).collect::<Vec<_>>()),
     }
 }
 
@@ -249,7 +259,13 @@ static OPTIMA: OnceLock<Mutex<HashMap<(Map, bool), OptimaSlot>>> = OnceLock::new
 /// hundreds of MB on 8x8: each map's are computed once per process, and a
 /// caller asking while another computes them waits for that result.
 pub fn optima(experiment: &Experiment) -> Optima {
-    *optima_slot(experiment).get_or_init(|| compute_optima(&experiment.map(), experiment.agents == 2))
+    map_optima(&experiment.map(), experiment.agents == 2)
+}
+
+/// [`optima`] of one map (the two-agent optimum only when asked for),
+/// from the same per-process cache.
+pub fn map_optima(map: &Map, two_agents: bool) -> Optima {
+    *slot((map.clone(), two_agents)).get_or_init(|| compute_optima(map, two_agents))
 }
 
 /// The optima of `experiment`'s map if this process has them already.
@@ -276,7 +292,10 @@ pub fn optima_key(experiment: &Experiment) -> String {
 }
 
 fn optima_slot(experiment: &Experiment) -> OptimaSlot {
-    let key = (experiment.map(), experiment.agents == 2);
+    slot((experiment.map(), experiment.agents == 2))
+}
+
+fn slot(key: (Map, bool)) -> OptimaSlot {
     let mut cache = match OPTIMA.get_or_init(Default::default).lock() {
         Ok(cache) => cache,
         Err(poisoned) => poisoned.into_inner(),

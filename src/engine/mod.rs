@@ -4,6 +4,7 @@
 //! Pure Rust with no async runtime, database or transport, so a robot can
 //! embed it. Tour:
 //! - [`map`]: grids, text form, presets; [`generate`]: seeded generated maps;
+//!   [`distribution`]: training on many generated maps, and held-out ones;
 //! - [`env`]: agents moving, rewards and schemes;
 //! - [`sensor`]: the ring sensor, precomputed per map; [`situation`]: what
 //!   a robot reports when it asks for an action, checked;
@@ -27,6 +28,7 @@
 pub mod baselines;
 pub mod batch;
 pub mod cost;
+pub mod distribution;
 pub mod env;
 pub mod eval;
 pub mod experiment;

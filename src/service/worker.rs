@@ -86,16 +86,16 @@ fn train_blocking(
 ) {
     let exp = &claim.experiment;
     let problem = exp.problem();
-    let teams = exp.team_problems();
+    let training = exp.training_set();
     let trainer = match checkpoint {
         Some(bytes) => match Trainer::from_bytes(&problem, exp.optimizer, &bytes) {
-            Ok(t) => t.with_teams(&teams),
+            Ok(t) => t.with_training(&training),
             Err(e) => {
                 let _ = tx.blocking_send(Report::Failed(format!("cannot resume run {}: {e}", claim.run_index)));
                 return;
             }
         },
-        None => Trainer::new(&problem, exp.optimizer, exp.run_seed(claim.run_index)).with_teams(&teams),
+        None => Trainer::new(&problem, exp.optimizer, exp.run_seed(claim.run_index)).with_training(&training),
     };
     let mut trainer = trainer.with_stop(&stop);
     loop {

@@ -138,10 +138,10 @@ fn mixed_teams_train_deterministically() {
         r#"{"map": "thesis-3x3", "agents": 2, "observe_others": "density", "train_agents": [1, 2, 3], "optimizer": {"method": "adam", "rollouts": 3, "max_updates": 15}}"#,
     );
     let problem = exp.problem();
-    let teams = exp.team_problems();
-    assert_eq!(teams.iter().map(|p| p.world.agents).collect::<Vec<_>>(), vec![1, 2, 3]);
-    let mut one = Trainer::new(&problem, exp.optimizer, 2).with_teams(&teams);
-    let mut three = Trainer::new(&problem, exp.optimizer, 2).with_teams(&teams).with_threads(3);
+    let training = exp.training_set();
+    assert_eq!(training.problems().iter().map(|p| p.world.agents).collect::<Vec<_>>(), vec![1, 2, 3]);
+    let mut one = Trainer::new(&problem, exp.optimizer, 2).with_training(&training);
+    let mut three = Trainer::new(&problem, exp.optimizer, 2).with_training(&training).with_threads(3);
     assert_eq!(run_to_end(&mut one), run_to_end(&mut three));
     assert_eq!(one.state(), three.state());
     let mut plain = Trainer::new(&problem, exp.optimizer, 2);

@@ -14,6 +14,7 @@ mod contract;
 mod crash;
 mod dashboard;
 mod dbcopy;
+mod distribution;
 mod engine;
 mod faults;
 mod limits;

@@ -549,3 +549,38 @@ async fn map_optima_are_solved_once_and_then_read_from_the_database() {
     assert_ne!(optima_key(&Experiment::from_json(r#"{"map": "thesis-8x8", "agents": 2}"#).unwrap()), key);
     server.stop().await;
 }
+
+/// The service queues training on generated maps, reports the held-out
+/// maps, and its policy acts on any map a robot sends, of any size.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn map_distribution_training_is_queued_and_acts_on_unseen_maps() {
+    let server = start("distribution", 2).await;
+    let spec = r#"{"map": "thesis-3x3", "runs": 2, "evaluation_episodes": 20, "policy_channel": "generated",
+        "map_distribution": {"width": 4, "height": 4, "training_maps": 16, "held_out_maps": 6, "held_out_episodes": 10},
+        "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 10}}"#;
+    let (status, created) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    assert_eq!(status, 201, "{created}");
+    let id = created["id"].as_str().unwrap();
+    assert_eq!(watch_to_end(&server, id).await.state_name, "succeeded");
+    let (status, evaluation) = get(&format!("{}/v1/experiments/{id}/evaluation", server.http)).await;
+    assert_eq!(status, 200, "{evaluation}");
+    let held_out = &evaluation["summary"]["held_out"];
+    assert_eq!(held_out["maps"], 6, "{evaluation}");
+    assert_eq!(held_out["evaluation_map_trained_on"], false);
+    let first = &evaluation["runs"][0]["held_out"][0];
+    let seed = first["seed"].as_u64().unwrap();
+    assert!(first["mean_steps"].as_f64().unwrap() > 0.0, "{first}");
+    // A held-out map, regenerated from its seed, and a larger thesis map.
+    let mut experiment: Value = serde_json::from_str(spec).unwrap();
+    experiment.as_object_mut().unwrap().remove("policy_channel");
+    let d = sweep::engine::spec::Experiment::from_json(&experiment.to_string()).unwrap().map_distribution.unwrap();
+    let unseen = d.generator(seed).generate().rows();
+    let thesis = ["....#.", "#...#.", "#####.", ".####.", "..#...", "......"];
+    for (rows, position) in [(json!(unseen), [1, 2]), (json!(thesis), [5, 5])] {
+        let body = json!({"rows": rows, "positions": [position], "agent": 0, "greedy": true});
+        let (status, act) = post(&format!("{}/v1/policies/generated/act", server.http), &body.to_string()).await;
+        assert_eq!(status, 200, "{act}");
+        assert!(act["action"].as_u64().unwrap() < 4, "{act}");
+    }
+    server.stop().await;
+}

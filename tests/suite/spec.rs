@@ -85,6 +85,32 @@ fn every_rule_names_field_value_and_rule() {
             "train_agents",
             "not available",
         ),
+        (r##"{"map": "thesis-3x3", "map_distribution": {"width": 8}}"##, "map_distribution.height", "is required"),
+        (
+            r##"{"map": "thesis-3x3", "map_distribution": {"width": 40, "height": 8}}"##,
+            "map_distribution.width",
+            "between 2 and 32",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "map_distribution": {"width": 8, "height": 8, "training_maps": 0}}"##,
+            "map_distribution.training_maps",
+            "between 1 and 1024",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "map_distribution": {"width": 2, "height": 2, "training_maps": 10, "held_out_maps": 20}}"##,
+            "map_distribution.held_out_maps",
+            "distinct maps besides its training maps",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "map_distribution": {"width": 4, "height": 4, "shape": "round"}}"##,
+            "map_distribution.shape",
+            "unknown field",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "map_distribution": {"width": 4, "height": 4}, "optimizer": {"method": "olpomdp"}}"##,
+            "map_distribution",
+            "not available",
+        ),
         (
             r##"{"map": "thesis-3x3", "optimizer": {"ppo": {"epochs": 2}}}"##,
             "optimizer.ppo",
@@ -240,7 +266,7 @@ fn json_schema_matches_the_spec() {
     let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     // Optional fields that serialise only when set are set here.
     let exp = Experiment::from_json(
-        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "optimizer": {"method": "ppo", "entropy": {"coefficient": 1}}}"#,
+        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "map_distribution": {"width": 4, "height": 4}, "optimizer": {"method": "ppo", "entropy": {"coefficient": 1}}}"#,
     )
     .unwrap();
     let spec_fields = sorted_keys(&schema["$defs"]["Submission"]["properties"]);
@@ -264,6 +290,14 @@ fn generated_maps_and_beyond_specs_resolve() {
     assert_eq!((e.map().width(), e.map().height()), (32, 32));
     assert_eq!(e.shape().inputs, 4 * e.sensor_layers.len() + 48);
     assert_eq!(e.problem().sensor.input_len(), e.shape().inputs);
+    // A map distribution round-trips with its defaults filled in, and its
+    // episode cap suits its maps when they are larger than `map`.
+    let d = Experiment::from_json(r#"{"map": "thesis-3x3", "map_distribution": {"width": 8, "height": 8}}"#).unwrap();
+    assert_eq!(d, Experiment::from_json(&serde_json::to_string(&d).unwrap()).unwrap());
+    let dist = d.map_distribution.unwrap();
+    assert_eq!((dist.blobs, dist.blob_radius, dist.seed), (1, 1, 1));
+    assert_eq!((dist.training_maps, dist.held_out_maps, dist.held_out_episodes), (256, 100, 100));
+    assert_eq!(d.max_episode_steps, 32 * 64);
     // The recommended specs of `sweep reproduce --beyond` are full experiments.
     let full = sweep::studies::beyond::plan(false);
     for p in &full {

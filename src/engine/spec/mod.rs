@@ -12,6 +12,8 @@ use std::sync::{Arc, Mutex, OnceLock, Weak};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::engine::batch::TrainingSet;
+use crate::engine::distribution::MapDistribution;
 use crate::engine::env::{RewardScheme, Rewards, World};
 use crate::engine::generate::Bombarded;
 use crate::engine::map::Map;
@@ -20,6 +22,7 @@ use crate::engine::problem::{Baseline, EpisodeMode, Problem};
 use crate::engine::sensor::{ObserveOthers, Sensor, default_layers, observation_len};
 use crate::engine::train::{EntropyBonus, Method, OptimizerSettings, PpoSettings, RewardConvergence};
 
+mod distribution;
 mod resolve;
 
 /// A rejected spec: which field, what value, which rule.
@@ -68,6 +71,9 @@ pub struct ExperimentSpec {
     pub observe_last_move: Option<bool>,
     /// Team sizes to train on, one per rollout in turn (default: `agents`).
     pub train_agents: Option<Vec<usize>>,
+    /// Train on generated maps instead of `map` (which is then evaluated
+    /// on without being trained on), and measure on held-out ones.
+    pub map_distribution: Option<MapDistributionSpec>,
     pub steps_per_estimate: Option<usize>,
     pub episodes: Option<EpisodeMode>,
     pub baseline: Option<Baseline>,
@@ -125,6 +131,29 @@ pub struct PpoSpec {
     pub final_learning_rate: Option<f64>,
 }
 
+/// The spec's form of [`MapDistribution`]: every field but the size optional.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct MapDistributionSpec {
+    /// Grid width, 2-32.
+    pub width: Option<usize>,
+    /// Grid height, 2-32.
+    pub height: Option<usize>,
+    /// Blobs of targets per map, 1-200 (default one per 100 cells, at least 1).
+    pub blobs: Option<usize>,
+    /// Largest blob radius, 1-16 (default max(1, min(W, H) / 8)); each blob
+    /// draws its own radius up to it.
+    pub blob_radius: Option<usize>,
+    /// Seed of the first training map (default 1); map i has seed + i.
+    pub seed: Option<u64>,
+    /// Maps trained on, 1-1024 (default 256); each rollout draws one.
+    pub training_maps: Option<usize>,
+    /// Maps never trained on, evaluated at each run's end, 0-1000 (default 100).
+    pub held_out_maps: Option<usize>,
+    /// Sampled episodes on each held-out map, 1-10000 (default 100).
+    pub held_out_episodes: Option<usize>,
+}
+
 /// Distinguishes an explicit `null` (Some(None)) from an absent field (None).
 fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<RewardConvergence>>, D::Error> {
     Option::<RewardConvergence>::deserialize(d).map(Some)
@@ -177,6 +206,11 @@ pub struct Experiment {
     /// r % len; empty = `agents` only. Evaluation uses `agents`.
     #[serde(default)]
     pub train_agents: Vec<usize>,
+    /// Beyond the thesis: rollouts train on these generated maps, each
+    /// drawing one; `map` is evaluated on, not trained on. Absent from the
+    /// serialised form when none, so older experiments keep their exact JSON.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map_distribution: Option<MapDistribution>,
     /// Default: 100 for one agent; 100/200/400 by size for more.
     pub steps_per_estimate: usize,
     pub episodes: EpisodeMode,
@@ -287,17 +321,32 @@ impl Experiment {
         sensor
     }
 
-    /// The problems of `train_agents` (empty when training uses `agents` only).
-    pub fn team_problems(&self) -> Vec<Problem> {
-        self.train_agents
-            .iter()
-            .map(|&n| {
-                let mut other = self.clone();
-                other.agents = n;
-                other.train_agents.clear();
-                other.problem()
-            })
-            .collect()
+    /// What a run trains on: each map of `map_distribution` (or `map`)
+    /// with each team size of `train_agents` (or `agents`); empty when that
+    /// is the run's own problem alone.
+    pub fn training_set(&self) -> TrainingSet {
+        let teams: Vec<usize> =
+            if self.train_agents.is_empty() { vec![self.agents] } else { self.train_agents.clone() };
+        let mut single = self.clone();
+        single.train_agents.clear();
+        single.map_distribution = None;
+        let maps: Vec<MapSource> = match &self.map_distribution {
+            Some(d) => {
+                d.training_maps().iter().map(|m| MapSource::Generated { generate: d.generator(m.seed) }).collect()
+            }
+            None if self.train_agents.is_empty() => return TrainingSet::new(Vec::new(), 1),
+            None => vec![self.map.clone()],
+        };
+        let mut problems = Vec::with_capacity(maps.len() * teams.len());
+        for map in maps {
+            for &n in &teams {
+                let mut one = single.clone();
+                one.map = map.clone();
+                one.agents = n;
+                problems.push(one.problem());
+            }
+        }
+        TrainingSet::new(problems, teams.len())
     }
 
     /// Builds the immutable problem (sensor tables etc.).

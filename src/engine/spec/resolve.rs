@@ -197,8 +197,16 @@ impl ExperimentSpec {
         let line_search_tries = check_range("optimizer.line_search_tries", opt.line_search_tries.unwrap_or(4), 1, 30)?;
         let rollouts = check_range("optimizer.rollouts", opt.rollouts.unwrap_or(1), 1, 256)?;
         let train_agents = self.train_agents.clone().unwrap_or_default();
+        let map_distribution = self.map_distribution.map(|d| d.resolve()).transpose()?;
         let method = opt.method.unwrap_or_default();
         if method == Method::Olpomdp {
+            if map_distribution.is_some() {
+                return Err(err(
+                    "map_distribution",
+                    "{…}",
+                    "is not available with optimizer.method \"olpomdp\" (its one simulation never changes map)",
+                ));
+            }
             // The online form has no batch to pool and no estimate to subtract
             // an after-the-fact baseline from.
             if rollouts > 1 {
@@ -333,8 +341,10 @@ impl ExperimentSpec {
         let runs = check_range("runs", self.runs.unwrap_or(10), 1, 100)?;
         let evaluation_episodes =
             check_range("evaluation_episodes", self.evaluation_episodes.unwrap_or(1000), 1, 100_000)?;
+        // The cap must suit every map the policy is evaluated on.
+        let largest_cells = map_distribution.map_or(0, |d| d.width * d.height).max(map.cells());
         let max_episode_steps =
-            check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * map.cells()), 1, 1_000_000)?;
+            check_range("max_episode_steps", self.max_episode_steps.unwrap_or(32 * largest_cells), 1, 1_000_000)?;
         // Every rollout may hold the largest team trained on.
         let largest_team = train_agents.iter().copied().max().unwrap_or(agents).max(agents);
         let record_bytes = crate::engine::cost::record_bytes(
@@ -356,13 +366,15 @@ impl ExperimentSpec {
                 ),
             ));
         }
-        let evaluation_steps = evaluation_episodes.saturating_mul(max_episode_steps).saturating_mul(agents);
+        let held_out_episodes = map_distribution.map_or(0, |d| d.held_out_maps * d.held_out_episodes);
+        let evaluation_steps =
+            (evaluation_episodes + held_out_episodes).saturating_mul(max_episode_steps).saturating_mul(agents);
         if evaluation_steps > MAX_EVALUATION_AGENT_STEPS {
             return Err(err(
                 "max_episode_steps",
                 max_episode_steps,
                 format!(
-                    "evaluation_episodes x max_episode_steps x agents may reach {evaluation_steps} agent-steps; at most {MAX_EVALUATION_AGENT_STEPS}"
+                    "(evaluation_episodes + held-out episodes) x max_episode_steps x agents may reach {evaluation_steps} agent-steps; at most {MAX_EVALUATION_AGENT_STEPS}"
                 ),
             ));
         }
@@ -396,6 +408,7 @@ impl ExperimentSpec {
             sensor_window,
             observe_last_move,
             train_agents,
+            map_distribution,
             steps_per_estimate,
             episodes: self.episodes.unwrap_or(EpisodeMode::Repeating),
             baseline: self.baseline.unwrap_or(Baseline::None),

@@ -24,7 +24,7 @@ use std::sync::atomic::AtomicBool;
 pub use checkpoint::TrainingState;
 pub use settings::{CurvePoint, EntropyBonus, Method, OptimizerSettings, PpoSettings, RewardConvergence, StopReason};
 
-use super::batch::{Batch, EstimateWeights};
+use super::batch::{Batch, EstimateWeights, OWN_PROBLEM, TrainingSet};
 use super::gpomdp::{EstimateStats, Record, baseline_offsets, fast_estimate_with_stop};
 use super::problem::{BASELINE_FILTER_ALPHA, Baseline, Problem};
 use super::rng::Rng;
@@ -138,7 +138,7 @@ pub struct Trainer<'p> {
     batch: Batch,
     online: Online,
     /// Team sizes trained on, one per rollout in turn (empty: `problem`'s).
-    teams: &'p [Problem],
+    training: &'p TrainingSet,
     /// Threads for a batch's rollouts (results do not depend on it).
     threads: usize,
     trial: Vec<f64>,
@@ -185,7 +185,7 @@ impl<'p> Trainer<'p> {
             record: Record::default(),
             batch: Batch::default(),
             online: Online::default(),
-            teams: &[],
+            training: &OWN_PROBLEM,
             threads: 1,
             trial: vec![0.0; k],
             delta: vec![0.0; k],
@@ -204,10 +204,10 @@ impl<'p> Trainer<'p> {
         self
     }
 
-    /// Trains on these team sizes (problems of one shape), rollout r on
-    /// `teams[r % len]`; evaluation stays with the problem's own team.
-    pub fn with_teams(mut self, teams: &'p [Problem]) -> Trainer<'p> {
-        self.teams = teams;
+    /// Trains on these problems (team sizes, maps) instead of its own
+    /// ([`TrainingSet::pick`]); evaluation stays with the run's own problem.
+    pub fn with_training(mut self, training: &'p TrainingSet) -> Trainer<'p> {
+        self.training = training;
         self
     }
 
@@ -262,7 +262,7 @@ impl<'p> Trainer<'p> {
         let entropy = self.entropy_now();
         let theta = if theta_is_trial { &self.trial } else { &self.state.theta };
         let out = if out_is_delta { &mut self.delta } else { &mut self.state.gradient };
-        let stats = if self.settings.rollouts <= 1 && self.teams.is_empty() {
+        let stats = if self.settings.rollouts <= 1 && self.training.is_empty() {
             // One simulation on the run's own generator (the thesis's setting).
             let stats = self.record.simulate_with_stop(self.problem, theta, &mut self.state.rng, self.stop)?;
             let offsets = baseline_offsets(self.problem.baseline, stats.mean_return_to_go, tracked, [&self.record]);
@@ -270,10 +270,10 @@ impl<'p> Trainer<'p> {
             fast_estimate_with_stop(self.problem, theta, &mut self.record, offset, entropy, out, self.stop)?;
             stats
         } else {
-            let rollouts = self.settings.rollouts.max(self.teams.len());
+            let rollouts = self.settings.rollouts.max(self.training.teams());
             let seeds: Vec<u64> = (0..rollouts).map(|_| self.state.rng.next_u64()).collect();
             let weights = EstimateWeights { constant_baseline: tracked, entropy };
-            self.batch.estimate(self.problem, self.teams, theta, &seeds, weights, self.threads, out, self.stop)?
+            self.batch.estimate(self.problem, self.training, theta, &seeds, weights, self.threads, out, self.stop)?
         };
         self.note_estimate(stats.mean_return_to_go, stats.steps);
         Ok(stats)

@@ -29,10 +29,10 @@ impl Trainer<'_> {
         }
         let tracked = self.tracked_baseline();
         let entropy = self.entropy_now();
-        let rollouts = self.settings.rollouts.max(self.teams.len());
+        let rollouts = self.settings.rollouts.max(self.training.teams());
         let seeds: Vec<u64> = (0..rollouts).map(|_| self.state.rng.next_u64()).collect();
         let stats =
-            self.batch.simulate(self.problem, self.teams, &self.state.theta, &seeds, self.threads, self.stop)?;
+            self.batch.simulate(self.problem, self.training, &self.state.theta, &seeds, self.threads, self.stop)?;
         self.note_estimate(stats.mean_return_to_go, stats.steps);
         finite(stats.mean_reward)?;
         self.batch.set_normalised_advantages(self.problem.baseline, tracked, &stats);
