@@ -201,7 +201,9 @@ pub(super) fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) ->
 
 pub(super) fn beyond_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
     let plan = crate::studies::beyond::plan(quick);
-    let total: u64 = plan.iter().map(|r| r.experiment.runs as u64 * r.experiment.optimizer.max_updates).sum();
+    let unseen = crate::studies::unseen::plan(quick);
+    let total: u64 =
+        plan.iter().map(|r| &r.experiment).chain(&unseen).map(|e| e.runs as u64 * e.optimizer.max_updates).sum();
     let progress = Progress::new(total, "beyond");
     let report = crate::studies::beyond::run(&plan, threads, &progress);
     progress.meter.finish();

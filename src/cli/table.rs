@@ -58,6 +58,13 @@ pub fn report(r: &Report) -> String {
             pct(h.percent_of_optimum_worst),
             h.capped_episodes
         );
+        let _ = writeln!(
+            out,
+            "on the same maps: greedy oracle {} % and lawnmower {} % of the optimum; the policy {:.1} % of the greedy oracle",
+            pct(h.greedy_oracle_mean_percent_of_optimum),
+            pct(h.lawnmower_mean_percent_of_optimum),
+            h.mean_percent_of_greedy_oracle
+        );
     }
     let _ = writeln!(out, "\nrun  seed        s(theta)  sigma  capped  bad  updates  stop               params sha256");
     for run in &r.runs {
@@ -189,7 +196,69 @@ pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
             );
         }
     }
+    unseen(&mut out, &report.unseen);
     out
+}
+
+/// The policies trained on generated maps, on maps they never saw.
+fn unseen(out: &mut String, rows: &[crate::studies::unseen::UnseenRow]) {
+    let Some(d) = rows.first().and_then(|r| r.spec.map_distribution) else { return };
+    let _ = writeln!(
+        out,
+        "\nTrained on {} generated {}x{} maps ({} blobs, radius up to {}), on maps never trained on \
+         (% of each map's exact optimum for the team, 100 = optimal):",
+        d.training_maps, d.width, d.height, d.blobs, d.blob_radius
+    );
+    let mut header = format!(
+        "{:>6} {:>5} {:>9} {:>8} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
+        "robots",
+        "bad",
+        "learn",
+        "wall s",
+        "held-out",
+        "mean %",
+        "p10",
+        "median",
+        "p90",
+        "worst",
+        "capped",
+        "oracle",
+        "mower"
+    );
+    for m in rows[0].thesis_maps.iter().map(|m| m.map) {
+        let _ = write!(header, " {m:>11}");
+    }
+    let _ = writeln!(out, "{header}");
+    for r in rows {
+        let h = r.held_out.as_ref();
+        let q = |f: fn(&crate::engine::distribution::HeldOutSummary) -> Option<f64>| pct(h.and_then(f));
+        let _ = write!(
+            out,
+            "{:>6} {:>5} {:>9} {:>8.0} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
+            r.agents,
+            format!("{}/{}", r.bad_runs, r.runs),
+            format!("{:.2}M", r.mean_steps_during_learning / 1e6),
+            r.wall_seconds,
+            h.map_or("-".into(), |h| format!("{}/{}", h.maps_with_optimum, h.maps)),
+            q(|h| h.mean_percent_of_optimum),
+            q(|h| h.percent_of_optimum_p10),
+            q(|h| h.percent_of_optimum_p50),
+            q(|h| h.percent_of_optimum_p90),
+            q(|h| h.percent_of_optimum_worst),
+            h.map_or(0, |h| h.capped_episodes),
+            q(|h| h.greedy_oracle_mean_percent_of_optimum),
+            q(|h| h.lawnmower_mean_percent_of_optimum)
+        );
+        for m in &r.thesis_maps {
+            let _ = write!(out, " {:>11}", pct(m.percent_of_optimum));
+        }
+        let _ = writeln!(out);
+    }
+    let _ = writeln!(
+        out,
+        "held-out: maps with an exact optimum / maps; the quantiles are over those maps, each the mean of the counted runs; \
+         oracle and mower: the greedy oracle and the lawnmower on the same maps and starts."
+    );
 }
 
 /// A sweep trained locally: one row per child.

@@ -13,10 +13,12 @@ use std::sync::atomic::AtomicBool;
 use serde::{Deserialize, Serialize};
 
 use super::Interrupted;
+use super::baselines;
 use super::eval::{ActionChoice, Evaluator};
 use super::experiment::map_optima;
 use super::generate::Bombarded;
 use super::map::Map;
+use super::optimal;
 use super::rng::Rng;
 use super::spec::{Experiment, MapSource};
 
@@ -28,6 +30,13 @@ const HELD_OUT_STREAM: u64 = 8;
 pub const MAX_TRAINING_MAPS: usize = 1024;
 /// Most held-out maps a spec may ask for.
 pub const MAX_HELD_OUT_MAPS: usize = 1000;
+/// Held-out maps get their exact two-agent optimum up to this solver work
+/// ([`optimal::two_agent_work`], about 3 s each here): a thousand maps at
+/// the solver's own limit would hold a worker for hours.
+pub const HELD_OUT_TWO_AGENT_WORK: u64 = 1 << 28;
+/// Start tuples the baselines average over on each held-out map beyond
+/// the 4 096 they enumerate.
+const BASELINE_SAMPLES: usize = 500;
 /// Seeds tried per held-out map before the distribution is declared too
 /// small to hold that many maps unseen in training.
 const HELD_OUT_TRIES_PER_MAP: usize = 20;
@@ -112,8 +121,12 @@ pub struct HeldOutResult {
     /// Mean steps of the sampled episodes.
     pub mean_steps: f64,
     pub capped_episodes: usize,
-    /// The exact optimum for the run's team (one or two robots, where the
-    /// solvers can go; none otherwise).
+    /// The baselines' mean steps on the same map and team
+    /// ([`baselines::baselines`], every start tuple up to 4 096, else 500).
+    pub greedy_oracle: f64,
+    pub lawnmower: f64,
+    /// The exact optimum for the run's team: one robot up to the solver's
+    /// 20 targets, two up to [`HELD_OUT_TWO_AGENT_WORK`]; none otherwise.
     pub optimum: Option<f64>,
 }
 
@@ -143,17 +156,19 @@ pub fn evaluate_held_out(
             &mut rng,
             stop,
         )?;
-        let optima = map_optima(&m.map, experiment.agents == 2);
         let optimum = match experiment.agents {
-            1 => optima.single,
-            2 => optima.two,
+            1 => map_optima(&m.map, false).single,
+            2 if optimal::two_agent_work(&m.map) <= HELD_OUT_TWO_AGENT_WORK => map_optima(&m.map, true).two,
             _ => None,
         };
+        let yardsticks = baselines::baselines(&m.map, experiment.agents, BASELINE_SAMPLES, m.seed);
         results.push(HeldOutResult {
             seed: m.seed,
             targets: m.map.target_count(),
             mean_steps: stats.mean_steps,
             capped_episodes: stats.capped_episodes,
+            greedy_oracle: yardsticks.greedy_oracle.mean_steps,
+            lawnmower: yardsticks.lawnmower.mean_steps,
             optimum,
         });
     }
@@ -175,6 +190,12 @@ pub struct HeldOutSummary {
     pub percent_of_optimum_p50: Option<f64>,
     pub percent_of_optimum_p90: Option<f64>,
     pub percent_of_optimum_worst: Option<f64>,
+    /// The baselines on the same maps, mean s / optimum in percent.
+    pub greedy_oracle_mean_percent_of_optimum: Option<f64>,
+    pub lawnmower_mean_percent_of_optimum: Option<f64>,
+    /// Mean over every map of the policy's s / the greedy oracle's, in
+    /// percent (known where the exact optimum is not).
+    pub mean_percent_of_greedy_oracle: f64,
     pub capped_episodes: usize,
     /// Whether the experiment's own `map` is one of the training maps (if
     /// so, its figures are not of an unseen map).
@@ -187,17 +208,20 @@ pub fn summarise_held_out(experiment: &Experiment, runs: &[&[HeldOutResult]]) ->
     let d = experiment.map_distribution?;
     let maps = runs.iter().map(|r| r.len()).min().filter(|&n| n > 0)?;
     let n = runs.len() as f64;
-    let per_map: Vec<(f64, Option<f64>)> =
-        (0..maps).map(|i| (runs.iter().map(|r| r[i].mean_steps).sum::<f64>() / n, runs[0][i].optimum)).collect();
-    let mut percents: Vec<f64> =
-        per_map.iter().filter_map(|&(s, opt)| opt.filter(|&o| o > 0.0).map(|o| 100.0 * s / o)).collect();
+    let per_map: Vec<(f64, &HeldOutResult)> =
+        (0..maps).map(|i| (runs.iter().map(|r| r[i].mean_steps).sum::<f64>() / n, &runs[0][i])).collect();
+    let of_optimum = |steps: &dyn Fn(f64, &HeldOutResult) -> f64| -> Vec<f64> {
+        per_map.iter().filter_map(|&(s, m)| m.optimum.filter(|&o| o > 0.0).map(|o| 100.0 * steps(s, m) / o)).collect()
+    };
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let mut percents = of_optimum(&|s, _| s);
     percents.sort_by(f64::total_cmp);
     let quantile = |q: f64| -> Option<f64> {
         // Nearest rank: the smallest value with at least q of the maps at or below it.
         let rank = ((q * percents.len() as f64).ceil() as usize).clamp(1, percents.len().max(1));
         percents.get(rank - 1).copied()
     };
-    let mean_percent = (!percents.is_empty()).then(|| percents.iter().sum::<f64>() / percents.len() as f64);
+    let mean_percent = mean(&percents);
     Some(HeldOutSummary {
         maps,
         mean_steps: per_map.iter().map(|p| p.0).sum::<f64>() / maps as f64,
@@ -207,6 +231,10 @@ pub fn summarise_held_out(experiment: &Experiment, runs: &[&[HeldOutResult]]) ->
         percent_of_optimum_p50: quantile(0.5),
         percent_of_optimum_p90: quantile(0.9),
         percent_of_optimum_worst: percents.last().copied(),
+        greedy_oracle_mean_percent_of_optimum: mean(&of_optimum(&|_, m| m.greedy_oracle)),
+        lawnmower_mean_percent_of_optimum: mean(&of_optimum(&|_, m| m.lawnmower)),
+        mean_percent_of_greedy_oracle: per_map.iter().map(|&(s, m)| 100.0 * s / m.greedy_oracle).sum::<f64>()
+            / maps as f64,
         capped_episodes: runs.iter().flat_map(|r| r.iter()).map(|m| m.capped_episodes).sum(),
         evaluation_map_trained_on: d.trains_on(&experiment.map()),
     })

@@ -1,7 +1,8 @@
 //! `sweep reproduce --beyond`: for each map and team size, the thesis's best
 //! published row beside sweep's recommended settings (`examples/beyond/`),
 //! same maps, same evaluation, 10 runs each; then the two-robot 8x8 policy
-//! evaluated with 1, 2, 4 and 8 robots.
+//! evaluated with 1, 2, 4 and 8 robots; then policies trained on generated
+//! maps, on maps they never saw ([`unseen`](crate::studies::unseen)).
 
 use std::time::Instant;
 
@@ -11,6 +12,7 @@ use crate::engine::experiment::{self, RunHooks, RunOutcome, Summary, evaluate_wi
 use crate::engine::optimal;
 use crate::engine::spec::Experiment;
 use crate::studies::reproduce::{self, ThesisRow};
+use crate::studies::unseen::{self, UnseenRow};
 
 /// Label of the best-policy rows.
 pub const RECOMMENDED_LABEL: &str = "sweep recommended";
@@ -95,21 +97,28 @@ pub struct BeyondReport {
     pub rows: Vec<BeyondRow>,
     pub generalisation_map: &'static str,
     pub generalisation: Vec<GeneraliseSet>,
+    /// Policies trained on generated maps, on maps they never saw.
+    pub unseen: Vec<UnseenRow>,
 }
 
 fn recommended(map: &str, agents: usize, text: &str, quick: bool) -> Experiment {
     let mut e = Experiment::from_json(text).unwrap_or_else(|e| unreachable!("built-in spec {map} x{agents}: {e}"));
     if quick {
-        e.runs = reproduce::QUICK_RUNS;
-        e.evaluation_episodes = reproduce::QUICK_EVALUATION_EPISODES;
-        let full = e.optimizer.max_updates;
-        e.optimizer.max_updates = full.min(reproduce::QUICK_MAX_UPDATES);
-        // The entropy bonus anneals over the same share of the shorter run.
-        if let Some(bonus) = e.optimizer.entropy.as_mut() {
-            bonus.anneal_updates = bonus.anneal_updates.map(|n| (n * e.optimizer.max_updates / full).max(1));
-        }
+        shorten(&mut e);
     }
     e
+}
+
+/// Quick mode: fewer runs, updates and evaluation episodes.
+pub fn shorten(e: &mut Experiment) {
+    e.runs = reproduce::QUICK_RUNS;
+    e.evaluation_episodes = reproduce::QUICK_EVALUATION_EPISODES;
+    let full = e.optimizer.max_updates;
+    e.optimizer.max_updates = full.min(reproduce::QUICK_MAX_UPDATES);
+    // The entropy bonus anneals over the same share of the shorter run.
+    if let Some(bonus) = e.optimizer.entropy.as_mut() {
+        bonus.anneal_updates = bonus.anneal_updates.map(|n| (n * e.optimizer.max_updates / full).max(1));
+    }
 }
 
 pub fn plan(quick: bool) -> Vec<BeyondPlan> {
@@ -190,7 +199,8 @@ pub fn run(plan: &[BeyondPlan], threads: usize, hooks: &dyn RunHooks) -> BeyondR
         wall_seconds,
         rows: generalise(&mixed, &runs, threads),
     });
-    BeyondReport { quick, threads, rows, generalisation_map: "thesis-8x8", generalisation }
+    let unseen = unseen::run(&unseen::plan(quick), threads, hooks);
+    BeyondReport { quick, threads, rows, generalisation_map: "thesis-8x8", generalisation, unseen }
 }
 
 /// Each good run's policy with 1, 2, 4 and 8 robots, same evaluation seeds.

@@ -1,7 +1,9 @@
 //! Studies run by `sweep reproduce`: [`reproduce`] the thesis's own tables
 //! with its settings, beside its numbers; [`beyond`] the settings sweep
 //! recommends, beside the thesis's best rows, and one policy for several
-//! team sizes.
+//! team sizes; [`unseen`] policies trained on generated maps, on maps they
+//! never saw.
 
 pub mod beyond;
 pub mod reproduce;
+pub mod unseen;

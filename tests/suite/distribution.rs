@@ -68,7 +68,11 @@ fn a_policy_trained_on_generated_maps_does_well_on_held_out_ones() {
         let exact = sweep::engine::optimal::single_agent_average(&map).unwrap().value();
         assert_eq!(m.optimum, Some(exact));
         assert_eq!(m.targets, map.target_count());
+        // The baselines cover the same starts, so neither beats the optimum.
+        assert!(m.greedy_oracle >= exact && m.lawnmower >= exact, "{m:?}");
     }
+    let oracle = h.greedy_oracle_mean_percent_of_optimum.unwrap();
+    assert!(oracle >= 100.0 && h.lawnmower_mean_percent_of_optimum.unwrap() > oracle, "{h:?}");
     // The experiment's own map (3x3, never trained on) is evaluated as usual.
     assert!(report.summary.mean_steps.is_finite() && report.optimal_average_steps.is_some());
 }

@@ -567,6 +567,8 @@ async fn map_distribution_training_is_queued_and_acts_on_unseen_maps() {
     let held_out = &evaluation["summary"]["held_out"];
     assert_eq!(held_out["maps"], 6, "{evaluation}");
     assert_eq!(held_out["evaluation_map_trained_on"], false);
+    let page = reqwest::get(format!("{}/experiments/{id}", server.http)).await.unwrap().text().await.unwrap();
+    assert!(page.contains("id=\"held-out\"") && page.contains("never trained on"), "{page}");
     let first = &evaluation["runs"][0]["held_out"][0];
     let seed = first["seed"].as_u64().unwrap();
     assert!(first["mean_steps"].as_f64().unwrap() > 0.0, "{first}");

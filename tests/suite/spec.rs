@@ -107,7 +107,7 @@ fn every_rule_names_field_value_and_rule() {
             "unknown field",
         ),
         (
-            r##"{"map": "thesis-3x3", "map_distribution": {"width": 4, "height": 4}, "optimizer": {"method": "olpomdp"}}"##,
+            r##"{"map": "thesis-3x3", "map_distribution": {"width": 8, "height": 8}, "optimizer": {"method": "olpomdp"}}"##,
             "map_distribution",
             "not available",
         ),
@@ -266,7 +266,7 @@ fn json_schema_matches_the_spec() {
     let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     // Optional fields that serialise only when set are set here.
     let exp = Experiment::from_json(
-        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "map_distribution": {"width": 4, "height": 4}, "optimizer": {"method": "ppo", "entropy": {"coefficient": 1}}}"#,
+        r#"{"map": "thesis-3x3", "observe_last_move": true, "max_wall_seconds": 60, "map_distribution": {"width": 8, "height": 8}, "optimizer": {"method": "ppo", "entropy": {"coefficient": 1}}}"#,
     )
     .unwrap();
     let spec_fields = sorted_keys(&schema["$defs"]["Submission"]["properties"]);
@@ -319,6 +319,15 @@ fn generated_maps_and_beyond_specs_resolve() {
             want.push("sweep budget");
         }
         assert_eq!(labels, want, "{map} x{agents}");
+    }
+    // The unseen-maps rows train on a distribution and never on the thesis maps.
+    for (full, quick) in sweep::studies::unseen::plan(false).iter().zip(sweep::studies::unseen::plan(true)) {
+        let d = full.map_distribution.expect("a map distribution");
+        assert_eq!((full.runs, d.held_out_maps), (10, 100));
+        assert!(quick.runs < 10 && quick.map_distribution.unwrap().held_out_maps <= 20);
+        for map in sweep::studies::unseen::THESIS_MAPS {
+            assert!(!d.trains_on(&sweep::engine::map::Map::preset(map).unwrap()), "{map}");
+        }
     }
     // Quick mode shortens the entropy schedule with the run.
     for p in sweep::studies::beyond::plan(true) {

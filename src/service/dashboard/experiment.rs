@@ -64,6 +64,9 @@ fn evaluation_tables(eval: &Value, agents: usize) -> Markup {
                 td #greedy { (num(&s["greedy_mean_steps"], 3)) }
             }
         }
+        @if s["held_out"].is_object() {
+            (held_out_table(&s["held_out"]))
+        }
         h3 { "Runs" }
         table #runs {
             tr {
@@ -89,6 +92,33 @@ fn evaluation_tables(eval: &Value, agents: usize) -> Markup {
                     td { (run["steps_during_learning"]) }
                     td.l { (run["stop_reason"].as_str().unwrap_or("")) }
                 }
+            }
+        }
+    }
+}
+
+/// The policies on the maps held out of a map distribution's training.
+fn held_out_table(h: &Value) -> Markup {
+    html! {
+        h3 { "Held-out maps (never trained on)" }
+        p {
+            "s / each map's exact optimum for the team, in percent (100 = optimal), over the "
+            (h["maps_with_optimum"]) " of " (h["maps"]) " maps whose optimum is known; each map's figure is the mean of the counted runs."
+            @if h["evaluation_map_trained_on"] == true { " The experiment's own map is one of the training maps." }
+        }
+        table #held-out {
+            tr { th { "maps" } th { "mean s" } th { "mean %" } th { "p10" } th { "median" } th { "p90" } th { "worst" } th { "capped" } th { "greedy oracle %" } th { "lawnmower %" } }
+            tr {
+                td { (h["maps"]) }
+                td { (num(&h["mean_steps"], 3)) }
+                td #held-out-mean { (num(&h["mean_percent_of_optimum"], 1)) }
+                td { (num(&h["percent_of_optimum_p10"], 1)) }
+                td { (num(&h["percent_of_optimum_p50"], 1)) }
+                td { (num(&h["percent_of_optimum_p90"], 1)) }
+                td { (num(&h["percent_of_optimum_worst"], 1)) }
+                td { (h["capped_episodes"]) }
+                td { (num(&h["greedy_oracle_mean_percent_of_optimum"], 1)) }
+                td { (num(&h["lawnmower_mean_percent_of_optimum"], 1)) }
             }
         }
     }
