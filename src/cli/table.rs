@@ -60,7 +60,7 @@ pub fn report(r: &Report) -> String {
         );
         let _ = writeln!(
             out,
-            "on the same maps: greedy oracle {} % and lawnmower {} % of the optimum; the policy {:.1} % of the greedy oracle",
+            "on the same maps (every start tuple up to 4 096, else 500 sampled): greedy oracle {} % and lawnmower {} % of the optimum; the policy {:.1} % of the greedy oracle",
             pct(h.greedy_oracle_mean_percent_of_optimum),
             pct(h.lawnmower_mean_percent_of_optimum),
             h.mean_percent_of_greedy_oracle
@@ -257,7 +257,7 @@ fn unseen(out: &mut String, rows: &[crate::studies::unseen::UnseenRow]) {
     let _ = writeln!(
         out,
         "held-out: maps with an exact optimum / maps; the quantiles are over those maps, each the mean of the counted runs; \
-         oracle and mower: the greedy oracle and the lawnmower on the same maps and starts."
+         oracle and mower: the greedy oracle and the lawnmower on the same maps, from every start tuple up to 4 096, else 500 sampled ones."
     );
 }
 

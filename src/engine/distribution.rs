@@ -7,15 +7,15 @@
 //! the training ones, skipping any whose map equals a training map (or an
 //! earlier held-out one), so no held-out map was ever trained on.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use serde::{Deserialize, Serialize};
 
 use super::Interrupted;
 use super::baselines;
 use super::eval::{ActionChoice, Evaluator};
-use super::experiment::map_optima;
 use super::generate::Bombarded;
 use super::map::Map;
 use super::optimal;
@@ -38,12 +38,31 @@ pub const HELD_OUT_TWO_AGENT_WORK: u64 = 1 << 28;
 /// the 4 096 they enumerate.
 const BASELINE_SAMPLES: usize = 500;
 /// Seeds tried per held-out map before the distribution is declared too
-/// small to hold that many maps unseen in training.
+/// small to hold that many maps unseen in training...
 const HELD_OUT_TRIES_PER_MAP: usize = 20;
+/// ...or after this many seeds in a row gave maps already seen (a
+/// distribution whose every map is alike gives up at once).
+const HELD_OUT_DUPLICATES_IN_A_ROW: usize = 256;
+/// Entries each per-process cache below keeps before it starts afresh.
+const CACHE_ENTRIES: usize = 4096;
+
+/// Locks a cache, clearing it first once it is full.
+fn cache<K: std::hash::Hash + Eq, V>(
+    cell: &'static OnceLock<Mutex<HashMap<K, V>>>,
+) -> std::sync::MutexGuard<'static, HashMap<K, V>> {
+    let mut guard = match cell.get_or_init(Default::default).lock() {
+        Ok(g) => g,
+        Err(poisoned) => poisoned.into_inner(),
+    };
+    if guard.len() >= CACHE_ENTRIES {
+        guard.clear();
+    }
+    guard
+}
 
 /// Spec field `map_distribution` as resolved: the generator's settings and
 /// how many maps train and how many are held out.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MapDistribution {
     pub width: usize,
@@ -93,22 +112,50 @@ impl MapDistribution {
         let mut seen: HashSet<Map> = self.training_maps().into_iter().map(|m| m.map).collect();
         let mut held_out = Vec::with_capacity(self.held_out_maps);
         let first = self.seed.wrapping_add(self.training_maps as u64);
+        let mut duplicates = 0;
         for j in 0..(self.held_out_maps * HELD_OUT_TRIES_PER_MAP) as u64 {
-            if held_out.len() == self.held_out_maps {
+            if held_out.len() == self.held_out_maps || duplicates >= HELD_OUT_DUPLICATES_IN_A_ROW {
                 break;
             }
             let seed = first.wrapping_add(j);
             let map = self.generator(seed).generate();
             if seen.insert(map.clone()) {
                 held_out.push(SeededMap { seed, map });
+                duplicates = 0;
+            } else {
+                duplicates += 1;
             }
         }
         if held_out.len() < self.held_out_maps { Err(held_out.len()) } else { Ok(held_out) }
     }
 
-    /// Whether `map` is one of the training maps.
+    /// [`MapDistribution::held_out_maps`]'s count check alone, remembered per
+    /// distribution: stored specs are validated again whenever they are
+    /// read, and a large distribution takes a fraction of a second to generate.
+    pub fn check_held_out(&self) -> Result<(), usize> {
+        static CHECKED: OnceLock<Mutex<HashMap<MapDistribution, Result<(), usize>>>> = OnceLock::new();
+        if let Some(&known) = cache(&CHECKED).get(self) {
+            return known;
+        }
+        let result = self.held_out_maps().map(|_| ());
+        cache(&CHECKED).insert(*self, result);
+        result
+    }
+
+    /// Whether `map` is one of the training maps (remembered per
+    /// distribution and map, like [`MapDistribution::check_held_out`]).
     pub fn trains_on(&self, map: &Map) -> bool {
-        (map.width(), map.height()) == (self.width, self.height) && self.training_maps().iter().any(|m| &m.map == map)
+        if (map.width(), map.height()) != (self.width, self.height) {
+            return false;
+        }
+        static KNOWN: OnceLock<Mutex<HashMap<(MapDistribution, Map), bool>>> = OnceLock::new();
+        let key = (*self, map.clone());
+        if let Some(&known) = cache(&KNOWN).get(&key) {
+            return known;
+        }
+        let trained = self.training_maps().iter().any(|m| &m.map == map);
+        cache(&KNOWN).insert(key, trained);
+        trained
     }
 }
 
@@ -156,11 +203,7 @@ pub fn evaluate_held_out(
             &mut rng,
             stop,
         )?;
-        let optimum = match experiment.agents {
-            1 => map_optima(&m.map, false).single,
-            2 if optimal::two_agent_work(&m.map) <= HELD_OUT_TWO_AGENT_WORK => map_optima(&m.map, true).two,
-            _ => None,
-        };
+        let optimum = held_out_optimum(&m.map, experiment.agents);
         let yardsticks = baselines::baselines(&m.map, experiment.agents, BASELINE_SAMPLES, m.seed);
         results.push(HeldOutResult {
             seed: m.seed,
@@ -173,6 +216,24 @@ pub fn evaluate_held_out(
         });
     }
     Ok(results)
+}
+
+/// The exact optimum of `agents` robots on a held-out map (one robot up to
+/// the solver's 20 targets, two up to [`HELD_OUT_TWO_AGENT_WORK`]), solved
+/// once per process: every run of an experiment asks for the same maps.
+/// Kept apart from the experiments' own optima so that a large held-out
+/// set does not push those out.
+fn held_out_optimum(map: &Map, agents: usize) -> Option<f64> {
+    type Slot = Arc<OnceLock<Option<f64>>>;
+    static OPTIMA: OnceLock<Mutex<HashMap<(Map, usize), Slot>>> = OnceLock::new();
+    let slot: Slot = cache(&OPTIMA).entry((map.clone(), agents)).or_default().clone();
+    *slot.get_or_init(|| match agents {
+        1 => optimal::single_agent_average(map).ok().map(|a| a.value()),
+        2 if optimal::two_agent_work(map) <= HELD_OUT_TWO_AGENT_WORK => {
+            optimal::two_agent_average(map).ok().map(|a| a.value())
+        }
+        _ => None,
+    })
 }
 
 /// The held-out maps over the runs a summary counts: per map the mean of
@@ -235,7 +296,7 @@ pub fn summarise_held_out(experiment: &Experiment, runs: &[&[HeldOutResult]]) ->
         lawnmower_mean_percent_of_optimum: mean(&of_optimum(&|_, m| m.lawnmower)),
         mean_percent_of_greedy_oracle: per_map.iter().map(|&(s, m)| 100.0 * s / m.greedy_oracle).sum::<f64>()
             / maps as f64,
-        capped_episodes: runs.iter().flat_map(|r| r.iter()).map(|m| m.capped_episodes).sum(),
+        capped_episodes: runs.iter().flat_map(|r| &r[..maps]).map(|m| m.capped_episodes).sum(),
         evaluation_map_trained_on: d.trains_on(&experiment.map()),
     })
 }

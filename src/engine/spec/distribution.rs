@@ -33,7 +33,7 @@ impl MapDistributionSpec {
             held_out_maps: range("held_out_maps", self.held_out_maps.unwrap_or(100), 0, MAX_HELD_OUT_MAPS)?,
             held_out_episodes: range("held_out_episodes", self.held_out_episodes.unwrap_or(100), 1, 10_000)?,
         };
-        if let Err(found) = distribution.held_out_maps() {
+        if let Err(found) = distribution.check_held_out() {
             return Err(err(
                 "map_distribution.held_out_maps",
                 distribution.held_out_maps,
