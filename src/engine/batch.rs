@@ -49,7 +49,7 @@ impl TrainingSet {
 
     /// Rollouts an estimate needs at least: one per team size.
     pub fn teams(&self) -> usize {
-        if self.problems.is_empty() { 1 } else { self.teams }
+        self.teams
     }
 
     /// Maps trained on (0 when training uses the run's own problem).

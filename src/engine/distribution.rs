@@ -191,11 +191,8 @@ pub fn evaluate_held_out(
     let mut rng = Rng::new(seed, HELD_OUT_STREAM);
     let mut results = Vec::with_capacity(maps.len());
     for m in maps {
-        let mut one = experiment.clone();
-        one.map = MapSource::Generated { generate: d.generator(m.seed) };
-        one.map_distribution = None;
-        one.train_agents.clear();
-        let problem = one.problem();
+        let generated = MapSource::Generated { generate: d.generator(m.seed) };
+        let problem = experiment.on_map(generated, experiment.agents).problem();
         let stats = Evaluator::new(&problem).evaluate_with_stop(
             theta,
             d.held_out_episodes,

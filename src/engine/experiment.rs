@@ -245,6 +245,17 @@ pub struct Optima {
     pub single_lower_bound: Option<f64>,
 }
 
+impl Optima {
+    /// The exact optimum of a team of `agents` (one or two robots), if known.
+    pub fn for_team(&self, agents: usize) -> Option<f64> {
+        match agents {
+            1 => self.single,
+            2 => self.two,
+            _ => None,
+        }
+    }
+}
+
 /// Maps whose optima one process keeps; past it the cache starts afresh,
 /// so generated maps submitted one after another cannot grow it.
 pub const OPTIMA_CACHE_MAPS: usize = 256;

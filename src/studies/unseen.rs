@@ -90,9 +90,7 @@ pub fn run(plan: &[Experiment], threads: usize, hooks: &dyn RunHooks) -> Vec<Uns
 }
 
 fn on_thesis_map(e: &Experiment, map: &'static str, runs: &[&RunOutcome], threads: usize) -> ThesisMapRow {
-    let mut on_map = e.clone();
-    on_map.map = MapSource::Preset(map.to_string());
-    on_map.map_distribution = None;
+    let on_map = e.on_map(MapSource::Preset(map.to_string()), e.agents);
     let problem = on_map.problem();
     let stats = parallel_map(runs.to_vec(), threads, |_, r| {
         match evaluate_policy(&problem, &on_map, e.run_seed(r.index), &r.theta, None) {
@@ -101,12 +99,7 @@ fn on_thesis_map(e: &Experiment, map: &'static str, runs: &[&RunOutcome], thread
         }
     });
     let mean_steps = stats.iter().map(|s| s.0).sum::<f64>() / stats.len().max(1) as f64;
-    let optima = experiment::optima(&on_map);
-    let optimum = match e.agents {
-        1 => optima.single,
-        2 => optima.two,
-        _ => None,
-    };
+    let optimum = experiment::optima(&on_map).for_team(e.agents);
     ThesisMapRow {
         map,
         mean_steps,

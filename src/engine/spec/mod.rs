@@ -327,9 +327,6 @@ impl Experiment {
     pub fn training_set(&self) -> TrainingSet {
         let teams: Vec<usize> =
             if self.train_agents.is_empty() { vec![self.agents] } else { self.train_agents.clone() };
-        let mut single = self.clone();
-        single.train_agents.clear();
-        single.map_distribution = None;
         let maps: Vec<MapSource> = match &self.map_distribution {
             Some(d) => {
                 d.training_maps().iter().map(|m| MapSource::Generated { generate: d.generator(m.seed) }).collect()
@@ -340,13 +337,22 @@ impl Experiment {
         let mut problems = Vec::with_capacity(maps.len() * teams.len());
         for map in maps {
             for &n in &teams {
-                let mut one = single.clone();
-                one.map = map.clone();
-                one.agents = n;
-                problems.push(one.problem());
+                problems.push(self.on_map(map.clone(), n).problem());
             }
         }
         TrainingSet::new(problems, teams.len())
+    }
+
+    /// These settings on one map with one team: no map distribution, no
+    /// other team sizes (what each training problem and each extra
+    /// evaluation is).
+    pub fn on_map(&self, map: MapSource, agents: usize) -> Experiment {
+        let mut one = self.clone();
+        one.map = map;
+        one.agents = agents;
+        one.map_distribution = None;
+        one.train_agents.clear();
+        one
     }
 
     /// Builds the immutable problem (sensor tables etc.).
