@@ -48,6 +48,7 @@ fn fields(p: &pb::Policy) -> PolicyFields {
         actions: p.actions.clone(),
         weights: p.weights.clone(),
         spec_json: p.spec_json.clone(),
+        observe_nearest_targets: p.observe_nearest_targets,
     }
 }
 

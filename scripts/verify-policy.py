@@ -43,6 +43,8 @@ def canonical_bytes(p):
     for w in p["weights"]:
         out += struct.pack("<d", float(w))
     put_str(out, p["spec_json"])
+    if p.get("observe_nearest_targets"):
+        out += bytes([1])
     return bytes(out)
 
 

@@ -14,6 +14,7 @@ use crate::engine::map::{Map, PRESETS};
 use crate::engine::optimal;
 use crate::engine::spec::Experiment;
 use crate::engine::train::CurvePoint;
+use crate::studies::beyond::{Table, experiments};
 use crate::studies::reproduce;
 
 pub(super) fn maps(json: bool) -> Result<()> {
@@ -199,13 +200,11 @@ pub(super) fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) ->
     Ok(())
 }
 
-pub(super) fn beyond_cmd(quick: bool, json: bool, threads: usize) -> Result<()> {
-    let plan = crate::studies::beyond::plan(quick);
-    let unseen = crate::studies::unseen::plan(quick);
-    let total: u64 =
-        plan.iter().map(|r| &r.experiment).chain(&unseen).map(|e| e.runs as u64 * e.optimizer.max_updates).sum();
+pub(super) fn beyond_cmd(quick: bool, json: bool, tables: &[Table], threads: usize) -> Result<()> {
+    let tables = if tables.is_empty() { &Table::ALL[..] } else { tables };
+    let total: u64 = experiments(quick, tables).iter().map(|e| e.runs as u64 * e.optimizer.max_updates).sum();
     let progress = Progress::new(total, "beyond");
-    let report = crate::studies::beyond::run(&plan, threads, &progress);
+    let report = crate::studies::beyond::run(quick, tables, threads, &progress);
     progress.meter.finish();
     if json {
         return print_json(&serde_json::to_value(&report)?);
@@ -227,8 +226,8 @@ pub(super) fn reproduce_cmd(quick: bool, json: bool, threads: usize) -> Result<(
     Ok(())
 }
 
-/// `sweep baselines`: the lawnmower sweep and the greedy oracle on the same
-/// starts, beside the exact optimum and the MST lower bound where known.
+/// `sweep baselines`: the lawnmower sweep, the greedy oracle and the team's
+/// lower bound on the same starts, beside the exact optimum where known.
 pub(super) fn baselines_cmd(map_arg: &str, agents: usize, samples: usize, seed: u64, json: bool) -> Result<()> {
     if !(1..=crate::engine::spec::MAX_AGENTS).contains(&agents) {
         bail!("--agents {agents}: must be between 1 and {}", crate::engine::spec::MAX_AGENTS);
@@ -244,11 +243,10 @@ pub(super) fn baselines_cmd(map_arg: &str, agents: usize, samples: usize, seed: 
         2 => optimal::two_agent_average(&map).ok().map(|a| a.value()),
         _ => None,
     };
-    let lower_bound = (agents == 1).then(|| crate::engine::generate::single_agent_lower_bound_average(&map));
     let doc = json!({
         "map": map_arg, "agents": agents, "starts": b.lawnmower.starts,
         "lawnmower": b.lawnmower, "greedy_oracle": b.greedy_oracle,
-        "optimal_average_steps": exact, "lower_bound_average_steps": lower_bound,
+        "optimal_average_steps": exact, "lower_bound_average_steps": b.lower_bound.mean_steps,
     });
     if json {
         return print_json(&doc);
@@ -259,8 +257,6 @@ pub(super) fn baselines_cmd(map_arg: &str, agents: usize, samples: usize, seed: 
     if let Some(v) = exact {
         println!("  exact optimum  {v:9.3} steps");
     }
-    if let Some(v) = lower_bound {
-        println!("  MST lower bound{v:9.3} steps");
-    }
+    println!("  lower bound    {:9.3} steps (minimum spanning tree / robots)", b.lower_bound.mean_steps);
     Ok(())
 }

@@ -175,7 +175,8 @@ enum Command {
     },
     /// Two baselines on the same starts: a lawnmower sweep (a band of
     /// columns per robot) and the greedy nearest-target oracle (full map
-    /// knowledge), with the exact optimum and the MST lower bound where known.
+    /// knowledge), with the team's lower bound (minimum spanning tree /
+    /// robots) on the same starts and the exact optimum where known.
     Baselines {
         /// Preset name, path to a map file ('#' target, '.' clear), or a spec's
         /// map value inline, e.g. '{"generate": {"width": 16, "height": 16}}'.
@@ -300,12 +301,41 @@ enum Command {
         /// and team size, and the two-robot policy with 1, 2, 4, 8 robots.
         #[arg(long, env = "SWEEP_BEYOND", value_parser = clap::builder::BoolishValueParser::new())]
         beyond: bool,
+        /// With --beyond, only these tables (repeat the flag or separate by
+        /// commas; default all): recommended, teams, unseen, fields.
+        #[arg(long = "table", env = "SWEEP_BEYOND_TABLES", value_enum, value_delimiter = ',', requires = "beyond")]
+        tables: Vec<BeyondTable>,
         /// Print exactly one JSON document on stdout instead of text.
         #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
         #[command(flatten)]
         compute: Compute,
     },
+}
+
+/// A table of `sweep reproduce --beyond`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum BeyondTable {
+    /// sweep's specs beside the thesis's best rows.
+    Recommended,
+    /// Policies with other team sizes than they trained with.
+    Teams,
+    /// Policies trained on generated 8x8 maps, on maps never trained on.
+    Unseen,
+    /// One policy per 16x16 and 32x32 field with 1, 2, 4 and 8 robots.
+    Fields,
+}
+
+impl BeyondTable {
+    fn table(self) -> crate::studies::beyond::Table {
+        use crate::studies::beyond::Table;
+        match self {
+            Self::Recommended => Table::Recommended,
+            Self::Teams => Table::Teams,
+            Self::Unseen => Table::Unseen,
+            Self::Fields => Table::Fields,
+        }
+    }
 }
 
 /// The command-line definition, for generated completions and man pages.
@@ -397,8 +427,11 @@ fn run(cli: Cli) -> Result<()> {
             local::baselines_cmd(&map, agents, samples, seed, json)
         }
         Command::Train { spec, json, curves, compute } => local::train(&spec, json, curves, compute.threads()),
-        Command::Reproduce { quick, json, beyond: true, compute } => local::beyond_cmd(quick, json, compute.threads()),
-        Command::Reproduce { quick, json, beyond: false, compute } => {
+        Command::Reproduce { quick, json, beyond: true, tables, compute } => {
+            let tables: Vec<_> = tables.into_iter().map(BeyondTable::table).collect();
+            local::beyond_cmd(quick, json, &tables, compute.threads())
+        }
+        Command::Reproduce { quick, json, beyond: false, compute, .. } => {
             local::reproduce_cmd(quick, json, compute.threads())
         }
     }

@@ -60,10 +60,21 @@ pub fn report(r: &Report) -> String {
         );
         let _ = writeln!(
             out,
-            "on the same maps (every start tuple up to 4 096, else 500 sampled): greedy oracle {} % and lawnmower {} % of the optimum; the policy {:.1} % of the greedy oracle",
+            "on the same maps (every start tuple up to 4 096, else 500 sampled): greedy oracle {} % and lawnmower {} % of the optimum; the policy {:.1} % of the greedy oracle (worst map {:.1} %)",
             pct(h.greedy_oracle_mean_percent_of_optimum),
             pct(h.lawnmower_mean_percent_of_optimum),
-            h.mean_percent_of_greedy_oracle
+            h.mean_percent_of_greedy_oracle,
+            h.percent_of_greedy_oracle_worst
+        );
+        let _ = writeln!(
+            out,
+            "mean steps over the maps: policy {:.3}, greedy oracle {:.3}, lawnmower {:.3}, lower bound {}; the policy {:.1} % of the lawnmower, no better on {} map(s)",
+            h.mean_steps,
+            h.greedy_oracle_mean_steps,
+            h.lawnmower_mean_steps,
+            h.lower_bound_mean_steps.map_or("-".to_string(), |b| format!("{b:.3}")),
+            h.mean_percent_of_lawnmower,
+            h.maps_not_better_than_lawnmower
         );
     }
     let _ = writeln!(out, "\nrun  seed        s(theta)  sigma  capped  bad  updates  stop               params sha256");
@@ -133,6 +144,31 @@ pub fn reproduction(rows: &[ReproducedRow]) -> String {
 /// one per map and team size, then the generalisation table.
 pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
     let mut out = String::new();
+    if !report.rows.is_empty() {
+        recommended(&mut out, report);
+    }
+    for set in &report.generalisation {
+        let _ = writeln!(
+            out,
+            "\nThe {} policy trained with {:?} robots ({:.0} s), with other team sizes:",
+            report.generalisation_map, set.trained_with, set.wall_seconds
+        );
+        let _ = writeln!(out, "{:>6} {:>9} {:>15} {:>8}", "robots", "s(theta)", "% of single", "capped");
+        for g in &set.rows {
+            let _ = writeln!(
+                out,
+                "{:>6} {:>9.4} {:>15.1} {:>8}",
+                g.agents, g.mean_steps, g.percent_of_single_agent, g.capped_episodes
+            );
+        }
+    }
+    unseen(&mut out, &report.unseen);
+    fields(&mut out, &report.fields);
+    out
+}
+
+/// The thesis's best rows beside sweep's specs.
+fn recommended(out: &mut String, report: &crate::studies::beyond::BeyondReport) {
     let _ = writeln!(
         out,
         "{:<11} {:>6} {:<26} {:>8} {:>8} {:>9} {:>7} {:>8} {:>10} {:>8}",
@@ -181,23 +217,67 @@ pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
         "\n% is from optimal for one robot and of the optimal single robot's steps for two; \
          % 2-opt is of the exact two-robot optimum."
     );
-    for set in &report.generalisation {
+}
+
+/// One policy per bigger field, with each team size, against the baselines.
+fn fields(out: &mut String, rows: &[crate::studies::fields::FieldRow]) {
+    if rows.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "\nBigger fields: one policy per field size trained with teams of {:?} on generated maps, \
+         on maps never trained on (mean steps over the maps):",
+        rows[0].trained_with
+    );
+    let _ = writeln!(
+        out,
+        "{:>6} {:>6} {:>5} {:>9} {:>8} {:>5} {:>8} {:>8} {:>8} {:>8} {:>9} {:>7} {:>8} {:>7} {:>7}",
+        "field",
+        "robots",
+        "bad",
+        "learn",
+        "wall s",
+        "maps",
+        "policy",
+        "oracle",
+        "mower",
+        "bound",
+        "% oracle",
+        "worst",
+        "% mower",
+        "≥mower",
+        "capped"
+    );
+    for r in rows {
+        let Some(h) = &r.held_out else { continue };
         let _ = writeln!(
             out,
-            "\nThe {} policy trained with {:?} robots ({:.0} s), with other team sizes:",
-            report.generalisation_map, set.trained_with, set.wall_seconds
+            "{:>6} {:>6} {:>5} {:>9} {:>8.0} {:>5} {:>8.2} {:>8.2} {:>8.2} {:>8} {:>9.1} {:>7.1} {:>8.1} {:>7} {:>7}",
+            format!("{}x{}", r.width, r.height),
+            r.agents,
+            format!("{}/{}", r.bad_runs, r.runs),
+            format!("{:.2}M", r.mean_steps_during_learning / 1e6),
+            r.training_wall_seconds + r.evaluation_wall_seconds,
+            h.maps,
+            h.mean_steps,
+            h.greedy_oracle_mean_steps,
+            h.lawnmower_mean_steps,
+            h.lower_bound_mean_steps.map_or("-".into(), |b| format!("{b:.2}")),
+            h.mean_percent_of_greedy_oracle,
+            h.percent_of_greedy_oracle_worst,
+            h.mean_percent_of_lawnmower,
+            h.maps_not_better_than_lawnmower,
+            h.capped_episodes
         );
-        let _ = writeln!(out, "{:>6} {:>9} {:>15} {:>8}", "robots", "s(theta)", "% of single", "capped");
-        for g in &set.rows {
-            let _ = writeln!(
-                out,
-                "{:>6} {:>9.4} {:>15.1} {:>8}",
-                g.agents, g.mean_steps, g.percent_of_single_agent, g.capped_episodes
-            );
-        }
     }
-    unseen(&mut out, &report.unseen);
-    out
+    let _ = writeln!(
+        out,
+        "oracle: the greedy oracle (knows the map); mower: the lawnmower sweep; bound: the team's lower bound \
+         (minimum spanning tree / robots); all on the same maps, from every start tuple up to 4 096, else 500 sampled ones. \
+         % oracle and % mower: mean over maps of the policy's steps / the baseline's; worst: the worst map's % oracle; \
+         ≥mower: maps where the policy is no better than the lawnmower; wall s: training plus this row's evaluation."
+    );
 }
 
 /// The policies trained on generated maps, on maps they never saw.

@@ -17,6 +17,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::eval::EXHAUSTIVE_STARTS;
+use super::generate;
 use super::map::Map;
 use super::rng::Rng;
 
@@ -30,11 +31,14 @@ pub struct BaselineStats {
     pub starts: usize,
 }
 
-/// Both baselines for one map and team size, on the same starts.
+/// Both baselines for one map and team size, and a lower bound on the
+/// optimum, on the same starts.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Baselines {
     pub lawnmower: BaselineStats,
     pub greedy_oracle: BaselineStats,
+    /// [`generate::team_lower_bound`]: no policy can do better.
+    pub lower_bound: BaselineStats,
 }
 
 /// Steps of the lawnmower sweep from `starts` (one cell per robot).
@@ -126,7 +130,8 @@ pub fn greedy_oracle_steps(map: &Map, starts: &[usize]) -> usize {
     steps
 }
 
-/// Both baselines averaged over the same start tuples of `agents` robots.
+/// Both baselines and the lower bound averaged over the same start tuples
+/// of `agents` robots.
 pub fn baselines(map: &Map, agents: usize, samples: usize, seed: u64) -> Baselines {
     let cells = map.cells();
     let agents = agents.max(1);
@@ -153,7 +158,11 @@ pub fn baselines(map: &Map, agents: usize, samples: usize, seed: u64) -> Baselin
         let var = all.iter().map(|s| (s - mean) * (s - mean)).sum::<f64>() / all.len() as f64;
         BaselineStats { mean_steps: mean, std_steps: var.sqrt(), starts: all.len() }
     };
-    Baselines { lawnmower: stats(&|s| lawnmower_steps(map, s)), greedy_oracle: stats(&|s| greedy_oracle_steps(map, s)) }
+    Baselines {
+        lawnmower: stats(&|s| lawnmower_steps(map, s)),
+        greedy_oracle: stats(&|s| greedy_oracle_steps(map, s)),
+        lower_bound: stats(&|s| generate::team_lower_bound(map, s) as usize),
+    }
 }
 
 #[cfg(test)]
@@ -205,7 +214,8 @@ mod tests {
         assert_eq!(lawnmower_steps(&row, &[0, 0]), 3);
     }
 
-    /// Neither baseline beats the exact optimum on the thesis maps.
+    /// Neither baseline beats the exact optimum on the thesis maps, and the
+    /// lower bound does not exceed it.
     #[test]
     fn baselines_bound_the_thesis_maps_from_above() {
         for name in ["thesis-3x3", "thesis-6x6", "thesis-8x8"] {
@@ -214,6 +224,7 @@ mod tests {
             let b = baselines(&m, 1, 0, 0);
             assert!(b.greedy_oracle.mean_steps >= optimum - 1e-9, "{name}: {b:?} vs {optimum}");
             assert!(b.lawnmower.mean_steps >= optimum - 1e-9, "{name}: {b:?} vs {optimum}");
+            assert!(b.lower_bound.mean_steps <= optimum + 1e-9, "{name}: {b:?} vs {optimum}");
             assert_eq!(b.lawnmower.starts, m.cells());
         }
     }

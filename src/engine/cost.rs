@@ -49,13 +49,7 @@ pub fn record_bytes(
 impl Experiment {
     /// Inputs of the network (the observation's length).
     fn inputs(&self) -> usize {
-        observation_len(
-            self.sensor_layers.len(),
-            self.observe_others,
-            self.agents,
-            self.sensor_window,
-            self.observe_last_move,
-        )
+        observation_len(self.sensor_layers.len(), self.observe_others, self.agents, self.extras())
     }
 
     /// The largest team any rollout simulates.

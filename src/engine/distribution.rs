@@ -172,6 +172,11 @@ pub struct HeldOutResult {
     /// ([`baselines::baselines`], every start tuple up to 4 096, else 500).
     pub greedy_oracle: f64,
     pub lawnmower: f64,
+    /// The team's lower bound on the same starts
+    /// ([`generate::team_lower_bound`](super::generate::team_lower_bound));
+    /// absent from results stored before it was measured.
+    #[serde(default)]
+    pub lower_bound: Option<f64>,
     /// The exact optimum for the run's team: one robot up to the solver's
     /// 20 targets, two up to [`HELD_OUT_TWO_AGENT_WORK`]; none otherwise.
     pub optimum: Option<f64>,
@@ -200,36 +205,48 @@ pub fn evaluate_held_out(
             &mut rng,
             stop,
         )?;
-        let optimum = held_out_optimum(&m.map, experiment.agents);
-        let yardsticks = baselines::baselines(&m.map, experiment.agents, BASELINE_SAMPLES, m.seed);
+        let yardsticks = yardsticks(&m, experiment.agents);
         results.push(HeldOutResult {
             seed: m.seed,
             targets: m.map.target_count(),
             mean_steps: stats.mean_steps,
             capped_episodes: stats.capped_episodes,
-            greedy_oracle: yardsticks.greedy_oracle.mean_steps,
-            lawnmower: yardsticks.lawnmower.mean_steps,
-            optimum,
+            greedy_oracle: yardsticks.baselines.greedy_oracle.mean_steps,
+            lawnmower: yardsticks.baselines.lawnmower.mean_steps,
+            lower_bound: Some(yardsticks.baselines.lower_bound.mean_steps),
+            optimum: yardsticks.optimum,
         });
     }
     Ok(results)
 }
 
-/// The exact optimum of `agents` robots on a held-out map (one robot up to
-/// the solver's 20 targets, two up to [`HELD_OUT_TWO_AGENT_WORK`]), solved
-/// once per process: every run of an experiment asks for the same maps.
-/// Kept apart from the experiments' own optima so that a large held-out
-/// set does not push those out.
-fn held_out_optimum(map: &Map, agents: usize) -> Option<f64> {
-    type Slot = Arc<OnceLock<Option<f64>>>;
-    static OPTIMA: OnceLock<Mutex<HashMap<(Map, usize), Slot>>> = OnceLock::new();
-    let slot: Slot = cache(&OPTIMA).entry((map.clone(), agents)).or_default().clone();
-    *slot.get_or_init(|| match agents {
-        1 => optimal::single_agent_average(map).ok().map(|a| a.value()),
-        2 if optimal::two_agent_work(map) <= HELD_OUT_TWO_AGENT_WORK => {
-            optimal::two_agent_average(map).ok().map(|a| a.value())
-        }
-        _ => None,
+/// What a held-out map's steps are measured against.
+#[derive(Clone, Copy, Debug)]
+struct Yardsticks {
+    /// The exact optimum of the team: one robot up to the solver's 20
+    /// targets, two up to [`HELD_OUT_TWO_AGENT_WORK`].
+    optimum: Option<f64>,
+    baselines: baselines::Baselines,
+}
+
+/// The yardsticks of `agents` robots on a held-out map, computed once per
+/// process: every run of an experiment asks for the same maps. Kept apart
+/// from the experiments' own optima so that a large held-out set does not
+/// push those out.
+fn yardsticks(m: &SeededMap, agents: usize) -> Yardsticks {
+    type Slot = Arc<OnceLock<Yardsticks>>;
+    type Key = (Map, usize, u64);
+    static KNOWN: OnceLock<Mutex<HashMap<Key, Slot>>> = OnceLock::new();
+    let slot: Slot = cache(&KNOWN).entry((m.map.clone(), agents, m.seed)).or_default().clone();
+    *slot.get_or_init(|| {
+        let optimum = match agents {
+            1 => optimal::single_agent_average(&m.map).ok().map(|a| a.value()),
+            2 if optimal::two_agent_work(&m.map) <= HELD_OUT_TWO_AGENT_WORK => {
+                optimal::two_agent_average(&m.map).ok().map(|a| a.value())
+            }
+            _ => None,
+        };
+        Yardsticks { optimum, baselines: baselines::baselines(&m.map, agents, BASELINE_SAMPLES, m.seed) }
     })
 }
 
@@ -254,6 +271,23 @@ pub struct HeldOutSummary {
     /// Mean over every map of the policy's s / the greedy oracle's, in
     /// percent (known where the exact optimum is not).
     pub mean_percent_of_greedy_oracle: f64,
+    /// The worst map's s / the greedy oracle's, in percent.
+    #[serde(default)]
+    pub percent_of_greedy_oracle_worst: f64,
+    /// Mean over every map of the policy's s / the lawnmower's, in percent.
+    #[serde(default)]
+    pub mean_percent_of_lawnmower: f64,
+    /// Maps on which the policy needs at least the lawnmower's steps.
+    #[serde(default)]
+    pub maps_not_better_than_lawnmower: usize,
+    /// Means over maps of the baselines' and the lower bound's steps (the
+    /// bound absent for results stored before it was measured).
+    #[serde(default)]
+    pub greedy_oracle_mean_steps: f64,
+    #[serde(default)]
+    pub lawnmower_mean_steps: f64,
+    #[serde(default)]
+    pub lower_bound_mean_steps: Option<f64>,
     pub capped_episodes: usize,
     /// Whether the experiment's own `map` is one of the training maps (if
     /// so, its figures are not of an unseen map).
@@ -280,9 +314,11 @@ pub fn summarise_held_out(experiment: &Experiment, runs: &[&[HeldOutResult]]) ->
         percents.get(rank - 1).copied()
     };
     let mean_percent = mean(&percents);
+    let mean_over_maps =
+        |f: &dyn Fn(f64, &HeldOutResult) -> f64| per_map.iter().map(|&(s, m)| f(s, m)).sum::<f64>() / maps as f64;
     Some(HeldOutSummary {
         maps,
-        mean_steps: per_map.iter().map(|p| p.0).sum::<f64>() / maps as f64,
+        mean_steps: mean_over_maps(&|s, _| s),
         maps_with_optimum: percents.len(),
         mean_percent_of_optimum: mean_percent,
         percent_of_optimum_p10: quantile(0.1),
@@ -291,8 +327,13 @@ pub fn summarise_held_out(experiment: &Experiment, runs: &[&[HeldOutResult]]) ->
         percent_of_optimum_worst: percents.last().copied(),
         greedy_oracle_mean_percent_of_optimum: mean(&of_optimum(&|_, m| m.greedy_oracle)),
         lawnmower_mean_percent_of_optimum: mean(&of_optimum(&|_, m| m.lawnmower)),
-        mean_percent_of_greedy_oracle: per_map.iter().map(|&(s, m)| 100.0 * s / m.greedy_oracle).sum::<f64>()
-            / maps as f64,
+        mean_percent_of_greedy_oracle: mean_over_maps(&|s, m| 100.0 * s / m.greedy_oracle),
+        percent_of_greedy_oracle_worst: per_map.iter().map(|&(s, m)| 100.0 * s / m.greedy_oracle).fold(0.0, f64::max),
+        mean_percent_of_lawnmower: mean_over_maps(&|s, m| 100.0 * s / m.lawnmower),
+        maps_not_better_than_lawnmower: per_map.iter().filter(|&&(s, m)| s >= m.lawnmower).count(),
+        greedy_oracle_mean_steps: mean_over_maps(&|_, m| m.greedy_oracle),
+        lawnmower_mean_steps: mean_over_maps(&|_, m| m.lawnmower),
+        lower_bound_mean_steps: per_map.iter().map(|p| p.1.lower_bound).sum::<Option<f64>>().map(|t| t / maps as f64),
         capped_episodes: runs.iter().flat_map(|r| &r[..maps]).map(|m| m.capped_episodes).sum(),
         evaluation_map_trained_on: d.trains_on(&experiment.map()),
     })

@@ -80,9 +80,7 @@ impl Bombarded {
 /// at least as long as their minimum spanning tree under grid (Manhattan)
 /// distance, which is the exact distance on an open grid.
 pub fn single_agent_lower_bound(map: &Map, start: usize) -> u32 {
-    let mut points: Vec<(i64, i64)> = vec![xy(map, start)];
-    points.extend(map.target_cells().into_iter().filter(|&c| c != start).map(|c| xy(map, c)));
-    mst_weight(&points)
+    team_lower_bound(map, &[start])
 }
 
 /// The average of [`single_agent_lower_bound`] over every start cell.
@@ -91,29 +89,48 @@ pub fn single_agent_lower_bound_average(map: &Map) -> f64 {
     total as f64 / map.cells() as f64
 }
 
+/// A lower bound on the steps of a team of `starts.len()` robots from
+/// `starts`. Within T steps each robot walks at most T cells, so the k walks
+/// together, each joined to its start, span the targets and the starts
+/// merged into one node with at most kT edges: T >= MST / k, the tree taken
+/// with a target's distance to the team as its nearest start's. Each target
+/// also lies within T of some start. For one robot this is the spanning-path
+/// bound above.
+pub fn team_lower_bound(map: &Map, starts: &[usize]) -> u32 {
+    let team: Vec<(i64, i64)> = starts.iter().map(|&s| xy(map, s)).collect();
+    let targets: Vec<(i64, i64)> =
+        map.target_cells().into_iter().filter(|c| !starts.contains(c)).map(|c| xy(map, c)).collect();
+    let to_team = |p: (i64, i64)| team.iter().map(|&s| manhattan(s, p)).min().unwrap_or(0);
+    let farthest = targets.iter().map(|&p| to_team(p)).max().unwrap_or(0);
+    let robots = starts.len().max(1) as u32;
+    mst_weight(&targets, to_team).div_ceil(robots).max(farthest)
+}
+
 fn xy(map: &Map, cell: usize) -> (i64, i64) {
     let (x, y) = map.coords(cell);
     (x as i64, y as i64)
 }
 
-/// Prim's algorithm on the complete graph, O(n^2).
-fn mst_weight(points: &[(i64, i64)]) -> u32 {
+fn manhattan(a: (i64, i64), b: (i64, i64)) -> u32 {
+    ((a.0 - b.0).abs() + (a.1 - b.1).abs()) as u32
+}
+
+/// Prim's algorithm on the complete graph of `points` plus a root whose
+/// distance to each point is `to_root`, O(n^2).
+fn mst_weight(points: &[(i64, i64)], to_root: impl Fn((i64, i64)) -> u32) -> u32 {
     let n = points.len();
-    if n < 2 {
-        return 0;
-    }
-    let dist = |a: (i64, i64), b: (i64, i64)| ((a.0 - b.0).abs() + (a.1 - b.1).abs()) as u32;
-    let mut best: Vec<u32> = points.iter().map(|&p| dist(points[0], p)).collect();
+    let mut best: Vec<u32> = points.iter().map(|&p| to_root(p)).collect();
     let mut in_tree = vec![false; n];
-    in_tree[0] = true;
     let mut total = 0;
-    for _ in 1..n {
-        let (next, d) = (0..n).filter(|&i| !in_tree[i]).map(|i| (i, best[i])).min_by_key(|&(_, d)| d).unwrap_or((0, 0));
+    for _ in 0..n {
+        let Some((next, d)) = (0..n).filter(|&i| !in_tree[i]).map(|i| (i, best[i])).min_by_key(|&(_, d)| d) else {
+            break;
+        };
         in_tree[next] = true;
         total += d;
         for i in 0..n {
             if !in_tree[i] {
-                best[i] = best[i].min(dist(points[next], points[i]));
+                best[i] = best[i].min(manhattan(points[next], points[i]));
             }
         }
     }
@@ -149,5 +166,32 @@ mod tests {
                 single_agent_lower_bound_average(&map) / optimal::single_agent_average(&map).expect("ok").value();
             assert!(ratio > 0.7 && ratio <= 1.0, "{name}: bound / optimum = {ratio}");
         }
+    }
+
+    /// The team bound never exceeds the exhaustive two-robot optimum, start
+    /// pair by start pair.
+    #[test]
+    fn team_bound_is_below_the_two_robot_optimum() {
+        let small = Bombarded::with_defaults(4, 3, Some(2), Some(1), Some(3)).generate();
+        for map in [Map::preset("thesis-3x3").expect("preset"), small] {
+            let cells = map.cells();
+            let exact = optimal::exhaustive_min_steps(&map, 2);
+            for (p, &opt) in exact.iter().enumerate() {
+                let starts = [p % cells, p / cells];
+                assert!(team_lower_bound(&map, &starts) <= opt, "{map:?} starts {starts:?}");
+            }
+        }
+    }
+
+    /// By hand: targets at both ends of a row of seven. Two robots in the
+    /// middle each walk 3 (the tree 3 + 3 shared by two, and the farthest
+    /// target 3 away); one robot's tree is 6 (it needs 9).
+    #[test]
+    fn team_bound_by_hand() {
+        let row = Map::from_rows(&["#.....#"]).expect("a row");
+        assert_eq!(team_lower_bound(&row, &[3, 3]), 3);
+        assert_eq!(team_lower_bound(&row, &[3]), 6);
+        assert_eq!(team_lower_bound(&row, &[0, 6]), 0);
+        assert_eq!(team_lower_bound(&row, &[0, 1]), 5);
     }
 }

@@ -76,7 +76,16 @@ pub struct Sensor {
     /// all 0 at an episode's start), the last features. A one-step memory:
     /// the sensor alone cannot tell a sweep's direction from its reverse.
     last_move: bool,
+    /// Beyond the thesis: per direction area (up, left, down, right, cut by
+    /// the diagonals as the rings are, over the whole grid) 1/d for the
+    /// nearest unsearched target at Manhattan distance d, 0 if none; 4
+    /// features before the previous move. A ring's mean dilutes one far
+    /// target among its many cells; this does not.
+    nearest: bool,
 }
+
+/// Features of the nearest-target proximities.
+pub const NEAREST_FEATURES: usize = 4;
 
 /// Features of the previous-move memory.
 pub const LAST_MOVE_FEATURES: usize = 4;
@@ -86,15 +95,27 @@ pub fn window_features(radius: usize) -> usize {
     (2 * radius + 1).pow(2) - 1
 }
 
+/// Which features a sensor appends beyond the rings and the other agents.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub struct Extras {
+    /// Radius of the raw-cell window (0 = none).
+    pub window: usize,
+    pub nearest_targets: bool,
+    pub last_move: bool,
+}
+
 /// Length of the observation of a sensor with `layers` rings (what
 /// [`Sensor::input_len`] gives, without building the tables).
-pub fn observation_len(layers: usize, mode: ObserveOthers, agents: usize, window: usize, last_move: bool) -> usize {
+pub fn observation_len(layers: usize, mode: ObserveOthers, agents: usize, extras: Extras) -> usize {
     let rings = match mode {
         ObserveOthers::None => 4 * layers,
         ObserveOthers::Relative => 4 * layers + 2 * (agents - 1),
         ObserveOthers::Density => 8 * layers,
     };
-    rings + window_features(window) + if last_move { LAST_MOVE_FEATURES } else { 0 }
+    rings
+        + window_features(extras.window)
+        + if extras.nearest_targets { NEAREST_FEATURES } else { 0 }
+        + if extras.last_move { LAST_MOVE_FEATURES } else { 0 }
 }
 
 impl Sensor {
@@ -169,7 +190,28 @@ impl Sensor {
             window_cell: Vec::new(),
             window_feature: Vec::new(),
             last_move: false,
+            nearest: false,
         }
+    }
+
+    /// Adds (or removes) the nearest-target proximities.
+    pub fn with_nearest_targets(mut self, on: bool) -> Sensor {
+        self.nearest = on;
+        self
+    }
+
+    pub fn observes_nearest_targets(&self) -> bool {
+        self.nearest
+    }
+
+    /// Adds the window, the nearest-target proximities and the previous
+    /// move as `extras` says.
+    pub fn with_extras(self, extras: Extras) -> Sensor {
+        self.with_window(extras.window).with_nearest_targets(extras.nearest_targets).with_last_move(extras.last_move)
+    }
+
+    fn extras(&self) -> Extras {
+        Extras { window: self.window, nearest_targets: self.nearest, last_move: self.last_move }
     }
 
     /// Adds (or removes) the previous-move features.
@@ -230,11 +272,11 @@ impl Sensor {
 
     /// Length of the whole observation vector.
     pub fn input_len(&self) -> usize {
-        observation_len(self.layers, self.mode, self.agents, self.window, self.last_move)
+        observation_len(self.layers, self.mode, self.agents, self.extras())
     }
 
     fn ring_input_len(&self) -> usize {
-        observation_len(self.layers, self.mode, self.agents, 0, false)
+        observation_len(self.layers, self.mode, self.agents, Extras::default())
     }
 
     pub fn mode(&self) -> ObserveOthers {
@@ -267,7 +309,7 @@ impl Sensor {
             ObserveOthers::Relative => self.relative(positions, me, others),
             ObserveOthers::Density => self.density(positions, me, others),
         }
-        let (window, memory) = window.split_at_mut(window_features(self.window));
+        let (window, rest) = window.split_at_mut(window_features(self.window));
         if self.window > 0 {
             window.fill(0.0);
             let (lo, hi) = (self.window_offsets[pos] as usize, self.window_offsets[pos + 1] as usize);
@@ -275,11 +317,38 @@ impl Sensor {
                 window[self.window_feature[k] as usize] = values[self.window_cell[k] as usize];
             }
         }
+        let (nearest, memory) = rest.split_at_mut(if self.nearest { NEAREST_FEATURES } else { 0 });
+        if self.nearest {
+            self.nearest_targets(values, pos, nearest);
+        }
         if self.last_move {
             memory.fill(0.0);
             if let Some(slot) = last_move.and_then(|u| memory.get_mut(u)) {
                 *slot = 1.0;
             }
+        }
+    }
+
+    fn nearest_targets(&self, values: &[f64], pos: usize, out: &mut [f64]) {
+        let mut closest = [u32::MAX; NEAREST_FEATURES];
+        let (px, py) = self.xy(pos);
+        let mut cell = 0;
+        for y in 0..self.height as i64 {
+            for x in 0..self.width as i64 {
+                if values[cell] == TARGET_VALUE && cell != pos {
+                    let (dx, dy) = (x - px, y - py);
+                    let d = (dx.abs() + dy.abs()) as u32;
+                    for (area, weight) in areas_of(dx, dy) {
+                        if weight > 0.0 {
+                            closest[area] = closest[area].min(d);
+                        }
+                    }
+                }
+                cell += 1;
+            }
+        }
+        for (slot, d) in out.iter_mut().zip(closest) {
+            *slot = if d == u32::MAX { 0.0 } else { 1.0 / f64::from(d) };
         }
     }
 
@@ -347,6 +416,39 @@ mod window_tests {
             sensor.observe(&values, &[3], 0, last, &mut x);
             assert_eq!(&x[..n], &base[..], "{last:?}");
             assert_eq!(&x[n..], &hot, "{last:?}");
+        }
+    }
+
+    /// By hand on the 3x3 diagonal: per area (up, left, down, right) 1/d of
+    /// the nearest target left, a diagonal cell in both of its areas, 0 with
+    /// none; between the window and the previous move, the rest unchanged.
+    #[test]
+    fn nearest_targets_by_hand() {
+        let map = Map::parse("#..\n.#.\n..#").expect("map");
+        let plain = Sensor::new(&map, &[1, 1], ObserveOthers::None, 1).with_window(1).with_last_move(true);
+        let sensor = plain.clone().with_nearest_targets(true);
+        assert_eq!(sensor.input_len(), plain.input_len() + NEAREST_FEATURES);
+        let values = |targets: &[usize]| -> Vec<f64> {
+            (0..9).map(|c| if targets.contains(&c) { TARGET_VALUE } else { CLEAR_VALUE }).collect()
+        };
+        let cases: [(&[usize], usize, [f64; 4]); 4] = [
+            // From (0,1): (0,0) is 1 up, (1,1) 1 right, (2,2) 3 right.
+            (&[0, 4, 8], 3, [1.0, 0.0, 0.0, 1.0]),
+            // From (1,0): (0,0) 1 left, (2,2) 3 down.
+            (&[0, 8], 1, [0.0, 1.0, 1.0 / 3.0, 0.0]),
+            // From the centre, two diagonal targets 2 away: all four areas.
+            (&[0, 8], 4, [0.5, 0.5, 0.5, 0.5]),
+            (&[], 4, [0.0; 4]),
+        ];
+        for (targets, pos, want) in cases {
+            let v = values(targets);
+            let (mut x, mut base) = (vec![9.0; sensor.input_len()], vec![9.0; plain.input_len()]);
+            sensor.observe(&v, &[pos], 0, Some(2), &mut x);
+            plain.observe(&v, &[pos], 0, Some(2), &mut base);
+            let n = plain.input_len() - LAST_MOVE_FEATURES;
+            assert_eq!(&x[n..n + NEAREST_FEATURES], &want, "targets {targets:?} from {pos}");
+            assert_eq!(&x[..n], &base[..n]);
+            assert_eq!(&x[n + NEAREST_FEATURES..], &base[n..]);
         }
     }
 

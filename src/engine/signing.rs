@@ -22,7 +22,11 @@
 //! u32 count, str x count          actions, in output order
 //! u32 count, f64 x count          weights, IEEE 754 binary64
 //! str spec_json                   the resolved spec exactly as served
+//! u8  1                           only if observe_nearest_targets
 //! ```
+//!
+//! The last byte is present only for policies that observe the nearest
+//! targets, so every other policy keeps the byte string it was signed over.
 //!
 //! The signature is pure Ed25519 (RFC 8032, no pre-hash) over those bytes.
 //! A key's id is the first 16 hex digits of sha256 of its 32-byte public key.
@@ -51,6 +55,7 @@ pub struct PolicyFields {
     pub actions: Vec<String>,
     pub weights: Vec<f64>,
     pub spec_json: String,
+    pub observe_nearest_targets: bool,
 }
 
 fn put_str(out: &mut Vec<u8>, s: &str) {
@@ -90,6 +95,10 @@ pub fn canonical_bytes(p: &PolicyFields) -> Vec<u8> {
         out.extend_from_slice(&w.to_le_bytes());
     }
     put_str(&mut out, &p.spec_json);
+    // Last, after a length-prefixed field, so its presence is unambiguous.
+    if p.observe_nearest_targets {
+        out.push(1);
+    }
     out
 }
 
@@ -213,6 +222,11 @@ impl SignedPolicy {
                 .map(|v| v.as_f64().ok_or_else(|| bad("weights")))
                 .collect::<Result<_, _>>()?,
             spec_json: s("spec_json")?,
+            // Absent from documents of policies that do not observe them.
+            observe_nearest_targets: match doc.get("observe_nearest_targets") {
+                None => false,
+                Some(v) => v.as_bool().ok_or_else(|| bad("observe_nearest_targets"))?,
+            },
         };
         let opt = |k: &str| doc.get(k).and_then(|v| v.as_str()).unwrap_or_default().to_string();
         Ok(SignedPolicy { fields, signature: opt("signature"), key_id: opt("key_id") })
@@ -245,6 +259,7 @@ mod tests {
             actions: actions.to_vec(),
             weights: weights.to_vec(),
             spec_json: "{}".into(),
+            observe_nearest_targets: false,
         }
     }
 
@@ -268,6 +283,9 @@ mod tests {
         want.extend(1.5f64.to_le_bytes());
         want.extend([2, 0, 0, 0, b'{', b'}']);
         assert_eq!(b, want);
+        let nearest = PolicyFields { observe_nearest_targets: true, ..sample(&actions, &[1.5]) };
+        want.push(1);
+        assert_eq!(canonical_bytes(&nearest), want);
     }
 
     #[test]
@@ -285,6 +303,8 @@ mod tests {
         let swapped = vec!["left".to_string(), "up".to_string()];
         assert_eq!(verify(&sample(&swapped, &weights), &sig, &id, &[key]), Err(VerifyError::BadSignature));
         let other = PolicyFields { sensor_window: 1, ..fields.clone() };
+        assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
+        let other = PolicyFields { observe_nearest_targets: true, ..fields.clone() };
         assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
         assert_eq!(verify(&fields, &sig, "0000", &[key]), Err(VerifyError::UnknownKey("0000".into())));
         assert_eq!(verify(&fields, "", &id, &[key]), Err(VerifyError::Unsigned));

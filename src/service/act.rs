@@ -14,7 +14,7 @@ use super::store::PolicyRow;
 use crate::engine::env::ACTIONS;
 use crate::engine::policy::{self, OUTPUTS, Policy};
 use crate::engine::rng::Rng;
-use crate::engine::sensor::{ObserveOthers, Sensor};
+use crate::engine::sensor::{Extras, ObserveOthers, Sensor};
 use crate::engine::situation::Situation;
 
 /// A policy ready to act: its row and its network with parameters loaded.
@@ -53,8 +53,7 @@ struct SensorKey {
     layers: Vec<usize>,
     mode: ObserveOthers,
     agents: usize,
-    window: usize,
-    last_move: bool,
+    extras: Extras,
     width: usize,
     height: usize,
 }
@@ -103,11 +102,7 @@ impl SensorCache {
                 let _permit = self.builds.acquire().await.map_err(|_| poisoned())?;
                 let k = key.clone();
                 tokio::task::spawn_blocking(move || {
-                    Arc::new(
-                        Sensor::for_grid(k.width, k.height, &k.layers, k.mode, k.agents)
-                            .with_window(k.window)
-                            .with_last_move(k.last_move),
-                    )
+                    Arc::new(Sensor::for_grid(k.width, k.height, &k.layers, k.mode, k.agents).with_extras(k.extras))
                 })
                 .await
                 .map_err(|e| ServiceError::Internal(anyhow::anyhow!("building a sensor table: {e}")))
@@ -165,8 +160,7 @@ pub async fn act(policy: &LoadedPolicy, input: &ActInput, cache: &SensorCache, m
         layers: exp.sensor_layers.clone(),
         mode: exp.observe_others,
         agents: situation.cells.len(),
-        window: exp.sensor_window,
-        last_move: exp.observe_last_move,
+        extras: exp.extras(),
         width: situation.width,
         height: situation.height,
     };

@@ -70,6 +70,10 @@ pub struct PolicyDocument {
     pub sensor_layers: Vec<u32>,
     pub sensor_window: u32,
     pub observe_last_move: bool,
+    /// Absent (false) unless the policy observes the nearest targets; then
+    /// part of the signed byte string.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub observe_nearest_targets: bool,
     pub observe_others: String,
     pub agents: u32,
     pub max_width: u32,
@@ -99,6 +103,7 @@ impl From<&pb::Policy> for PolicyDocument {
             sensor_layers: p.sensor_layers.clone(),
             sensor_window: p.sensor_window,
             observe_last_move: p.observe_last_move,
+            observe_nearest_targets: p.observe_nearest_targets,
             observe_others: p.observe_others.clone(),
             agents: p.agents,
             max_width: p.max_width,

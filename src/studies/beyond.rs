@@ -11,6 +11,7 @@ use serde::Serialize;
 use crate::engine::experiment::{self, RunHooks, RunOutcome, Summary, evaluate_with_agents, parallel_map, train_run};
 use crate::engine::optimal;
 use crate::engine::spec::Experiment;
+use crate::studies::fields::{self, FieldRow};
 use crate::studies::reproduce::{self, ThesisRow};
 use crate::studies::unseen::{self, UnseenRow};
 
@@ -99,6 +100,8 @@ pub struct BeyondReport {
     pub generalisation: Vec<GeneraliseSet>,
     /// Policies trained on generated maps, on maps they never saw.
     pub unseen: Vec<UnseenRow>,
+    /// One policy per bigger field with each team size.
+    pub fields: Vec<FieldRow>,
 }
 
 fn recommended(map: &str, agents: usize, text: &str, quick: bool) -> Experiment {
@@ -144,12 +147,49 @@ pub fn plan(quick: bool) -> Vec<BeyondPlan> {
         .collect()
 }
 
-/// Runs the rows one after the other (so each row's wall time is its own),
-/// each row's runs over all threads; then the generalisation table.
-pub fn run(plan: &[BeyondPlan], threads: usize, hooks: &dyn RunHooks) -> BeyondReport {
+/// The tables of `sweep reproduce --beyond`, each of which can run alone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Table {
+    /// sweep's specs beside the thesis's best rows.
+    Recommended,
+    /// Policies with other team sizes than they trained with (the
+    /// trained-with-two set needs `Recommended` too, whose row it reuses).
+    Teams,
+    /// Policies trained on generated 8x8 maps, on maps they never saw.
+    Unseen,
+    /// One policy per bigger field, with 1, 2, 4 and 8 robots.
+    Fields,
+}
+
+impl Table {
+    pub const ALL: [Table; 4] = [Table::Recommended, Table::Teams, Table::Unseen, Table::Fields];
+}
+
+/// Every spec `tables` will train, for a progress meter's total.
+pub fn experiments(quick: bool, tables: &[Table]) -> Vec<Experiment> {
+    let mut all = Vec::new();
+    if tables.contains(&Table::Recommended) {
+        all.extend(plan(quick).into_iter().map(|p| p.experiment));
+    }
+    if tables.contains(&Table::Teams) {
+        all.push(recommended("thesis-8x8", 2, MIXED, quick));
+    }
+    if tables.contains(&Table::Unseen) {
+        all.extend(unseen::plan(quick));
+    }
+    if tables.contains(&Table::Fields) {
+        all.extend(fields::plan(quick));
+    }
+    all
+}
+
+/// Runs the selected tables in order. Rows run one after the other (so each
+/// row's wall time is its own), each row's runs over all threads.
+pub fn run(quick: bool, tables: &[Table], threads: usize, hooks: &dyn RunHooks) -> BeyondReport {
     let mut rows = Vec::new();
     let mut two_robot_8x8: Option<(Experiment, Vec<RunOutcome>)> = None;
-    for p in plan {
+    let plan = if tables.contains(&Table::Recommended) { plan(quick) } else { Vec::new() };
+    for p in &plan {
         let started = Instant::now();
         let problem = p.experiment.problem();
         let mut runs: Vec<RunOutcome> = parallel_map((0..p.experiment.runs).collect(), threads, |_, i| {
@@ -173,34 +213,38 @@ pub fn run(plan: &[BeyondPlan], threads: usize, hooks: &dyn RunHooks) -> BeyondR
             two_robot_8x8 = Some((p.experiment.clone(), runs));
         }
     }
-    let quick = plan.first().is_some_and(|p| p.experiment.runs < 10);
     let mut generalisation = Vec::new();
-    if let Some((e, runs)) = two_robot_8x8 {
-        let wall = rows
-            .iter()
-            .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
-            .map_or(0.0, |r| r.wall_seconds);
+    if tables.contains(&Table::Teams) {
+        if let Some((e, runs)) = two_robot_8x8 {
+            let wall = rows
+                .iter()
+                .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
+                .map_or(0.0, |r| r.wall_seconds);
+            generalisation.push(GeneraliseSet {
+                trained_with: vec![2],
+                wall_seconds: wall,
+                rows: generalise(&e, &runs, threads),
+            });
+        }
+        // The same task trained with teams of 1, 2 and 4, one per rollout.
+        let started = Instant::now();
+        let mixed = recommended("thesis-8x8", 2, MIXED, quick);
+        let problem = mixed.problem();
+        let mut runs: Vec<RunOutcome> =
+            parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, &mixed, i, hooks));
+        experiment::summarise(&mut runs, &mixed, &experiment::optima(&mixed));
+        let wall_seconds = started.elapsed().as_secs_f64();
         generalisation.push(GeneraliseSet {
-            trained_with: vec![2],
-            wall_seconds: wall,
-            rows: generalise(&e, &runs, threads),
+            trained_with: mixed.train_agents.clone(),
+            wall_seconds,
+            rows: generalise(&mixed, &runs, threads),
         });
     }
-    // The same task trained with teams of 1, 2 and 4, one per rollout.
-    let started = Instant::now();
-    let mixed = recommended("thesis-8x8", 2, MIXED, quick);
-    let problem = mixed.problem();
-    let mut runs: Vec<RunOutcome> =
-        parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, &mixed, i, hooks));
-    experiment::summarise(&mut runs, &mixed, &experiment::optima(&mixed));
-    let wall_seconds = started.elapsed().as_secs_f64();
-    generalisation.push(GeneraliseSet {
-        trained_with: mixed.train_agents.clone(),
-        wall_seconds,
-        rows: generalise(&mixed, &runs, threads),
-    });
-    let unseen = unseen::run(&unseen::plan(quick), threads, hooks);
-    BeyondReport { quick, threads, rows, generalisation_map: "thesis-8x8", generalisation, unseen }
+    let unseen =
+        if tables.contains(&Table::Unseen) { unseen::run(&unseen::plan(quick), threads, hooks) } else { Vec::new() };
+    let fields =
+        if tables.contains(&Table::Fields) { fields::run(&fields::plan(quick), threads, hooks) } else { Vec::new() };
+    BeyondReport { quick, threads, rows, generalisation_map: "thesis-8x8", generalisation, unseen, fields }
 }
 
 /// Each good run's policy with 1, 2, 4 and 8 robots, same evaluation seeds.

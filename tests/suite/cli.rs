@@ -181,6 +181,10 @@ fn exit_statuses_separate_usage_invalid_missing_and_unavailable() {
     assert_eq!(status(&["--help"], &[]).0, Some(0));
     assert_eq!(status(&["maps", "--no-such-flag"], &[]).0, Some(2));
     assert_eq!(status(&["optimal"], &[]).0, Some(2), "a missing required flag is usage");
+    // `--table` names one of the tables, and only with --beyond.
+    assert_eq!(status(&["reproduce", "--table", "fields"], &[]).0, Some(2));
+    let (code, _, stderr) = status(&["reproduce", "--beyond", "--table", "nonsense"], &[]);
+    assert!(code == Some(2) && stderr.contains("recommended"), "{stderr}");
     let dir = std::env::temp_dir().join(format!("sweep-cli-exit-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp dir");
     let spec = dir.join("bad.json");
@@ -360,6 +364,8 @@ fn baselines_sit_above_the_optimum_and_name_bad_flags() {
         assert_eq!(doc[baseline]["starts"], 1296, "{doc}");
         assert!(doc[baseline]["mean_steps"].as_f64().unwrap() >= optimum, "{doc}");
     }
+    // The two-robot lower bound holds on the same starts.
+    assert!(doc["lower_bound_average_steps"].as_f64().unwrap() <= optimum, "{doc}");
     let one = json(&["baselines", "--map", "thesis-8x8", "--json"]);
     assert!(one["lower_bound_average_steps"].as_f64().unwrap() <= one["optimal_average_steps"].as_f64().unwrap());
     let (ok, _, stderr) = sweep(&["baselines", "--map", "thesis-8x8", "--agents", "9"]);

@@ -70,7 +70,16 @@ fn a_policy_trained_on_generated_maps_does_well_on_held_out_ones() {
         assert_eq!(m.targets, map.target_count());
         // The baselines cover the same starts, so neither beats the optimum.
         assert!(m.greedy_oracle >= exact && m.lawnmower >= exact, "{m:?}");
+        // ...and the lower bound, on those starts, does not exceed it.
+        assert!(m.lower_bound.is_some_and(|b| b <= exact && b > 0.0), "{m:?}");
     }
+    // The summary's means are over the maps the list holds.
+    let over = |f: &dyn Fn(&sweep::engine::distribution::HeldOutResult) -> f64| after.iter().map(f).sum::<f64>() / 30.0;
+    assert!((h.lawnmower_mean_steps - over(&|m| m.lawnmower)).abs() < 1e-9, "{h:?}");
+    assert!((h.lower_bound_mean_steps.unwrap() - over(&|m| m.lower_bound.unwrap())).abs() < 1e-9, "{h:?}");
+    let not_better = after.iter().filter(|m| m.mean_steps >= m.lawnmower).count();
+    assert_eq!(h.maps_not_better_than_lawnmower, not_better);
+    assert!(h.percent_of_greedy_oracle_worst >= h.mean_percent_of_greedy_oracle, "{h:?}");
     let oracle = h.greedy_oracle_mean_percent_of_optimum.unwrap();
     assert!(oracle >= 100.0 && h.lawnmower_mean_percent_of_optimum.unwrap() > oracle, "{h:?}");
     // The experiment's own map (3x3, never trained on) is evaluated as usual.

@@ -487,7 +487,7 @@ async fn python_client_runs_policies_on_board_like_act() {
         let http = http.clone();
         tokio::task::spawn_blocking(move || run(vec![format!("{dir}/train_tiny_policies.py"), http])).await.unwrap()
     };
-    for channel in ["py-a", "py-b", "py-c", "py-d", "py-e"] {
+    for channel in ["py-a", "py-b", "py-c", "py-d", "py-e", "py-f"] {
         assert!(trained.contains(&format!("{channel} ")) && !trained.contains("failed"), "{trained}");
         let http = http.clone();
         let args =
@@ -569,6 +569,7 @@ async fn map_distribution_training_is_queued_and_acts_on_unseen_maps() {
     assert_eq!(held_out["evaluation_map_trained_on"], false);
     let page = reqwest::get(format!("{}/experiments/{id}", server.http)).await.unwrap().text().await.unwrap();
     assert!(page.contains("id=\"held-out\"") && page.contains("never trained on"), "{page}");
+    assert!(page.contains("id=\"held-out-baselines\"") && page.contains("lower bound"), "{page}");
     let first = &evaluation["runs"][0]["held_out"][0];
     let seed = first["seed"].as_u64().unwrap();
     assert!(first["mean_steps"].as_f64().unwrap() > 0.0, "{first}");

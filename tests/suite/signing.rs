@@ -23,8 +23,16 @@ async fn get(url: &str) -> (u16, Value) {
 }
 
 async fn publish(server: &common::TestServer, channel: &str) {
+    publish_spec(server, channel, json!({})).await;
+}
+
+/// Publishes SMALL_SPEC with the fields of `extra` set.
+async fn publish_spec(server: &common::TestServer, channel: &str, extra: Value) {
     let mut spec: Value = serde_json::from_str(SMALL_SPEC).unwrap();
     spec["policy_channel"] = json!(channel);
+    for (k, v) in extra.as_object().unwrap() {
+        spec[k] = v.clone();
+    }
     let r = reqwest::Client::new()
         .post(format!("{}/v1/experiments", server.http))
         .header("content-type", "application/json")
@@ -110,6 +118,7 @@ async fn published_policies_verify_and_any_change_fails() {
         ("sensor_layers", Box::new(|d| d["sensor_layers"][0] = json!(2))),
         ("sensor_window", Box::new(|d| d["sensor_window"] = json!(1))),
         ("observe_last_move", Box::new(|d| d["observe_last_move"] = json!(true))),
+        ("observe_nearest_targets", Box::new(|d| d["observe_nearest_targets"] = json!(true))),
         ("actions", Box::new(|d| d["actions"] = json!(["left", "up", "down", "right"]))),
         ("spec_json", Box::new(|d| d["spec_json"] = json!(d["spec_json"].as_str().unwrap().replace("0.95", "0.9")))),
     ];
@@ -158,6 +167,25 @@ async fn published_policies_verify_and_any_change_fails() {
             let (ok, out) = python_verify(&bad, &key_hex).unwrap();
             assert!(!ok && out.contains("does not verify"), "{out}");
         }
+    }
+
+    // A policy observing the nearest targets signs that flag too, and the
+    // independent implementation agrees; without it, it fails.
+    publish_spec(&server, "nearest", json!({"observe_nearest_targets": true})).await;
+    let (_, near) = get(&format!("{}/v1/policies/nearest", server.http)).await;
+    assert_eq!(near["observe_nearest_targets"], true, "{near}");
+    verify(&near, &trusted).unwrap();
+    let mut flipped = near.clone();
+    flipped["observe_nearest_targets"] = json!(false);
+    assert_eq!(verify(&flipped, &trusted), Err(VerifyError::BadSignature));
+    let near_file = dir.join("nearest.json");
+    std::fs::write(&near_file, near.to_string()).unwrap();
+    let flipped_file = dir.join("nearest-flipped.json");
+    std::fs::write(&flipped_file, flipped.to_string()).unwrap();
+    if let Some((ok, out)) = python_verify(&near_file, &key_hex) {
+        assert!(ok && out.contains("verifies"), "{out}");
+        let (ok, out) = python_verify(&flipped_file, &key_hex).unwrap();
+        assert!(!ok && out.contains("does not verify"), "{out}");
     }
     server.stop().await;
 }

@@ -31,6 +31,14 @@ fn minimal_spec_takes_thesis_defaults() {
     assert_eq!(memory.problem().sensor.input_len(), memory.shape().inputs);
     let text = serde_json::to_string(&memory).expect("serialise");
     assert_eq!(Experiment::from_json(&text).expect("round trip"), memory);
+    assert!(!text.contains("observe_nearest_targets"), "{text}");
+    let nearest =
+        Experiment::from_json(r##"{"map": "thesis-6x6", "observe_nearest_targets": true, "observe_last_move": true}"##)
+            .expect("valid");
+    assert_eq!(nearest.shape().inputs, memory.shape().inputs + 4);
+    assert_eq!(nearest.problem().sensor.input_len(), nearest.shape().inputs);
+    let text = serde_json::to_string(&nearest).expect("serialise");
+    assert_eq!(Experiment::from_json(&text).expect("round trip"), nearest);
 }
 
 #[test]
@@ -328,6 +336,20 @@ fn generated_maps_and_beyond_specs_resolve() {
         for map in sweep::studies::unseen::THESIS_MAPS {
             assert!(!d.trains_on(&sweep::engine::map::Map::preset(map).unwrap()), "{map}");
         }
+    }
+    // The bigger-field rows: one policy per field, trained with every team
+    // size it is measured with, on maps of its own size.
+    let fields = sweep::studies::fields::plan(false);
+    let quick_fields = sweep::studies::fields::plan(true);
+    assert_eq!(fields.len(), sweep::studies::fields::FIELDS.len());
+    for ((side, _), (full, quick)) in sweep::studies::fields::FIELDS.iter().zip(fields.iter().zip(&quick_fields)) {
+        let d = full.map_distribution.expect("a map distribution");
+        assert_eq!((d.width, d.height, d.held_out_maps), (*side, *side, 100));
+        assert_eq!(full.train_agents, sweep::studies::fields::TEAMS.to_vec());
+        assert!(full.observe_nearest_targets && full.observe_others == sweep::engine::sensor::ObserveOthers::Density);
+        assert_eq!(full.sensor_layers.iter().sum::<usize>(), side - 1, "the rings reach across the field");
+        assert!(quick.optimizer.max_updates < full.optimizer.max_updates);
+        assert!(quick.runs <= full.runs && quick.map_distribution.unwrap().held_out_maps <= 10);
     }
     // Quick mode shortens the entropy schedule with the run.
     for p in sweep::studies::beyond::plan(true) {

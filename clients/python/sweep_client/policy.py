@@ -84,6 +84,7 @@ class Policy:
         self.sensor_layers = [int(l) for l in doc["sensor_layers"]]
         self.sensor_window = int(doc["sensor_window"])
         self.observe_last_move = bool(doc["observe_last_move"])
+        self.observe_nearest_targets = bool(doc.get("observe_nearest_targets", False))
         self.actions = tuple(doc.get("actions", ACTIONS))
         self.max_side = int(max_side or min(doc.get("max_width", 64), doc.get("max_height", 64)))
         self.weights = np.array([float(w) for w in doc["weights"]], dtype=np.float64)
@@ -115,7 +116,7 @@ class Policy:
         s = self._sensors.get(key)
         if s is None:
             s = Sensor(width, height, self.sensor_layers, self.observe_others, self.sensor_window,
-                       self.observe_last_move)
+                       self.observe_last_move, self.observe_nearest_targets)
             self._sensors[key] = s
         return s
 

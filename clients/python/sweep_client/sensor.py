@@ -11,7 +11,10 @@ Observation layout, in order:
      or 4 per ring, the share of the other agents in each area ("density");
   3. the egocentric window of radius r, row by row, the agent's own cell left
      out ((2r+1)^2 - 1 raw values, 0.0 off the grid);
-  4. one-hot of the previous move (4 features, all 0 when None).
+  4. with observe_nearest_targets, per area (up, left, down, right, over the
+     whole grid, a diagonal cell in both of its areas) 1/d for the nearest
+     target at Manhattan distance d from the agent, 0.0 if none;
+  5. one-hot of the previous move (4 features, all 0 when None).
 """
 
 import math
@@ -21,6 +24,7 @@ import numpy as np
 TARGET_VALUE = 1.0
 CLEAR_VALUE = 0.2
 LAST_MOVE_FEATURES = 4
+NEAREST_FEATURES = 4
 OUTPUTS = 4
 
 
@@ -36,7 +40,7 @@ def window_features(radius):
     return (2 * radius + 1) ** 2 - 1
 
 
-def observation_len(layers, mode, agents, window, last_move):
+def observation_len(layers, mode, agents, window, last_move, nearest_targets=False):
     n = len(layers)
     if mode == "none":
         rings = 4 * n
@@ -46,7 +50,8 @@ def observation_len(layers, mode, agents, window, last_move):
         rings = 8 * n
     else:
         raise ValueError(f"unknown observe_others {mode!r}")
-    return rings + window_features(window) + (LAST_MOVE_FEATURES if last_move else 0)
+    return (rings + window_features(window) + (NEAREST_FEATURES if nearest_targets else 0)
+            + (LAST_MOVE_FEATURES if last_move else 0))
 
 
 def grid_values(rows, max_side=64):
@@ -87,8 +92,9 @@ class Sensor:
     """Tables for one grid size and one sensor layout (they do not depend on
     the cells). Per-position tables are built on first use."""
 
-    def __init__(self, width, height, layers, mode, window=0, last_move=False):
+    def __init__(self, width, height, layers, mode, window=0, last_move=False, nearest_targets=False):
         self.width, self.height = width, height
+        self.nearest_targets = bool(nearest_targets)
         self.layers = [int(l) for l in layers]
         self.mode = mode
         self.window = int(window)
@@ -116,7 +122,7 @@ class Sensor:
         return 4 * len(self.layers)
 
     def input_len(self, agents):
-        return observation_len(self.layers, self.mode, agents, self.window, self.last_move)
+        return observation_len(self.layers, self.mode, agents, self.window, self.last_move, self.nearest_targets)
 
     def _entries_of(self, pos):
         got = self._entries.get(pos)
@@ -184,12 +190,28 @@ class Sensor:
             wcell, wslot = self._window_of(pos)
             win[wslot] = values[wcell]
             parts.append(win)
+        if self.nearest_targets:
+            parts.append(self._nearest(values, pos))
         if self.last_move:
             memory = np.zeros(LAST_MOVE_FEATURES)
             if last_move is not None and 0 <= last_move < LAST_MOVE_FEATURES:
                 memory[last_move] = 1.0
             parts.append(memory)
         return np.concatenate(parts)
+
+    def _nearest(self, values, pos):
+        px, py = self._xy(pos)
+        closest = [None] * NEAREST_FEATURES
+        for cell in range(self.width * self.height):
+            if cell == pos or values[cell] != TARGET_VALUE:
+                continue
+            x, y = self._xy(cell)
+            dx, dy = x - px, y - py
+            d = abs(dx) + abs(dy)
+            for area, weight in _areas(dx, dy):
+                if weight > 0.0 and (closest[area] is None or d < closest[area]):
+                    closest[area] = d
+        return np.array([0.0 if d is None else 1.0 / d for d in closest])
 
     def _xy(self, cell):
         return cell % self.width, cell // self.width

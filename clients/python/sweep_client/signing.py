@@ -34,6 +34,9 @@ def canonical_bytes(doc):
     w = [float(x) for x in doc["weights"]]
     out += struct.pack("<I", len(w)) + struct.pack(f"<{len(w)}d", *w)
     _str(out, doc["spec_json"])
+    # Present only for policies that observe the nearest targets.
+    if doc.get("observe_nearest_targets"):
+        out += bytes([1])
     return bytes(out)
 
 

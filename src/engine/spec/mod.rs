@@ -19,7 +19,7 @@ use crate::engine::generate::Bombarded;
 use crate::engine::map::Map;
 use crate::engine::policy::Shape;
 use crate::engine::problem::{Baseline, EpisodeMode, Problem};
-use crate::engine::sensor::{ObserveOthers, Sensor, default_layers, observation_len};
+use crate::engine::sensor::{Extras, ObserveOthers, Sensor, default_layers, observation_len};
 use crate::engine::train::{EntropyBonus, Method, OptimizerSettings, PpoSettings, RewardConvergence};
 
 mod distribution;
@@ -69,6 +69,8 @@ pub struct ExperimentSpec {
     pub sensor_window: Option<usize>,
     /// Append a one-hot of the agent's previous move (default false).
     pub observe_last_move: Option<bool>,
+    /// Append, per direction, 1/d of the nearest unsearched target (default false).
+    pub observe_nearest_targets: Option<bool>,
     /// Team sizes to train on, one per rollout in turn (default: `agents`).
     pub train_agents: Option<Vec<usize>>,
     /// Train on generated maps instead of `map` (which is then evaluated
@@ -202,6 +204,12 @@ pub struct Experiment {
     /// keep their exact JSON.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub observe_last_move: bool,
+    /// Beyond the thesis: 4 more inputs, per direction the proximity 1/d of
+    /// the nearest unsearched target (Manhattan d; 0 if none), before the
+    /// previous move; false (the default) = none. Absent from the serialised
+    /// form when false, so older experiments keep their exact JSON.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub observe_nearest_targets: bool,
     /// Beyond the thesis: team sizes trained on, rollout r on entry
     /// r % len; empty = `agents` only. Evaluation uses `agents`.
     #[serde(default)]
@@ -276,13 +284,7 @@ impl Experiment {
     /// The network's shape (cheap: no sensor tables are built).
     pub fn shape(&self) -> Shape {
         Shape {
-            inputs: observation_len(
-                self.sensor_layers.len(),
-                self.observe_others,
-                self.agents,
-                self.sensor_window,
-                self.observe_last_move,
-            ),
+            inputs: observation_len(self.sensor_layers.len(), self.observe_others, self.agents, self.extras()),
             hidden: self.hidden,
         }
     }
@@ -291,9 +293,16 @@ impl Experiment {
     /// with `agents` agents (training uses its own map and count; Act and
     /// robots may ask for others).
     pub fn sensor_for_grid(&self, w: usize, h: usize, agents: usize) -> Sensor {
-        Sensor::for_grid(w, h, &self.sensor_layers, self.observe_others, agents)
-            .with_window(self.sensor_window)
-            .with_last_move(self.observe_last_move)
+        Sensor::for_grid(w, h, &self.sensor_layers, self.observe_others, agents).with_extras(self.extras())
+    }
+
+    /// The inputs beyond the rings and the other agents.
+    pub fn extras(&self) -> Extras {
+        Extras {
+            window: self.sensor_window,
+            nearest_targets: self.observe_nearest_targets,
+            last_move: self.observe_last_move,
+        }
     }
 
     /// [`Experiment::sensor_for_grid`], shared with every live problem of the
@@ -302,10 +311,9 @@ impl Experiment {
     /// tables go when the last problem using them does, so the cache keeps
     /// nothing no run needs.
     pub fn shared_sensor(&self, w: usize, h: usize, agents: usize) -> Arc<Sensor> {
-        type Key = (usize, usize, Vec<usize>, ObserveOthers, usize, usize, bool);
+        type Key = (usize, usize, Vec<usize>, ObserveOthers, usize, Extras);
         static SHARED: OnceLock<Mutex<HashMap<Key, Weak<Sensor>>>> = OnceLock::new();
-        let key: Key =
-            (w, h, self.sensor_layers.clone(), self.observe_others, agents, self.sensor_window, self.observe_last_move);
+        let key: Key = (w, h, self.sensor_layers.clone(), self.observe_others, agents, self.extras());
         let mut shared = match SHARED.get_or_init(Default::default).lock() {
             Ok(m) => m,
             Err(poisoned) => poisoned.into_inner(),

@@ -168,6 +168,9 @@ impl ExperimentSpec {
         };
         let sensor_window = check_range("sensor_window", self.sensor_window.unwrap_or(0), 0, 15)?;
         let observe_last_move = self.observe_last_move.unwrap_or(false);
+        let observe_nearest_targets = self.observe_nearest_targets.unwrap_or(false);
+        let extras =
+            Extras { window: sensor_window, nearest_targets: observe_nearest_targets, last_move: observe_last_move };
         let default_t = if multi { [100, 200, 400][class] } else { 100 };
         let steps_per_estimate =
             check_range("steps_per_estimate", self.steps_per_estimate.unwrap_or(default_t), 1, 1_000_000)?;
@@ -350,7 +353,7 @@ impl ExperimentSpec {
         let record_bytes = crate::engine::cost::record_bytes(
             steps_per_estimate,
             largest_team,
-            observation_len(sensor_layers.len(), observe_others, agents, sensor_window, observe_last_move),
+            observation_len(sensor_layers.len(), observe_others, agents, extras),
             hidden,
             rollouts,
             method == Method::Ppo,
@@ -407,6 +410,7 @@ impl ExperimentSpec {
             sensor_layers,
             sensor_window,
             observe_last_move,
+            observe_nearest_targets,
             train_agents,
             map_distribution,
             steps_per_estimate,

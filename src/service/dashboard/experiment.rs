@@ -121,6 +121,20 @@ fn held_out_table(h: &Value) -> Markup {
                 td { (num(&h["lawnmower_mean_percent_of_optimum"], 1)) }
             }
         }
+        p { "Mean steps over the same maps, where no optimum is needed; % is the mean over maps of the policy's steps / the baseline's." }
+        table #held-out-baselines {
+            tr { th { "policy" } th { "greedy oracle" } th { "lawnmower" } th { "lower bound" } th { "% of oracle" } th { "worst % of oracle" } th { "% of lawnmower" } th { "maps no better than lawnmower" } }
+            tr {
+                td { (num(&h["mean_steps"], 3)) }
+                td { (num(&h["greedy_oracle_mean_steps"], 3)) }
+                td { (num(&h["lawnmower_mean_steps"], 3)) }
+                td { (num(&h["lower_bound_mean_steps"], 3)) }
+                td #held-out-of-oracle { (num(&h["mean_percent_of_greedy_oracle"], 1)) }
+                td { (num(&h["percent_of_greedy_oracle_worst"], 1)) }
+                td { (num(&h["mean_percent_of_lawnmower"], 1)) }
+                td { (h["maps_not_better_than_lawnmower"]) }
+            }
+        }
     }
 }
 

@@ -47,6 +47,7 @@ pub fn policy_fields(row: &PolicyRow) -> PolicyFields {
         actions: ACTIONS.iter().map(|a| a.to_string()).collect(),
         weights: row.theta.clone(),
         spec_json: row.spec_json.clone(),
+        observe_nearest_targets: exp.observe_nearest_targets,
     }
 }
 
