@@ -14,7 +14,7 @@ use crate::engine::map::{Map, PRESETS};
 use crate::engine::optimal;
 use crate::engine::spec::Experiment;
 use crate::engine::train::CurvePoint;
-use crate::studies::beyond::{Table, experiments};
+use crate::studies::beyond::{Options, experiments};
 use crate::studies::reproduce;
 
 pub(super) fn maps(json: bool) -> Result<()> {
@@ -200,11 +200,10 @@ pub(super) fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) ->
     Ok(())
 }
 
-pub(super) fn beyond_cmd(quick: bool, json: bool, tables: &[Table], threads: usize) -> Result<()> {
-    let tables = if tables.is_empty() { &Table::ALL[..] } else { tables };
-    let total: u64 = experiments(quick, tables).iter().map(|e| e.runs as u64 * e.optimizer.max_updates).sum();
+pub(super) fn beyond_cmd(options: &Options, json: bool, threads: usize) -> Result<()> {
+    let total: u64 = experiments(options).iter().map(|e| e.runs as u64 * e.optimizer.max_updates).sum();
     let progress = Progress::new(total, "beyond");
-    let report = crate::studies::beyond::run(quick, tables, threads, &progress);
+    let report = crate::studies::beyond::run(options, threads, &progress);
     progress.meter.finish();
     if json {
         return print_json(&serde_json::to_value(&report)?);

@@ -305,6 +305,10 @@ enum Command {
         /// commas; default all): recommended, teams, unseen, fields.
         #[arg(long = "table", env = "SWEEP_BEYOND_TABLES", value_enum, value_delimiter = ',', requires = "beyond")]
         tables: Vec<BeyondTable>,
+        /// With --beyond, every spec's base seed instead of its own (runs
+        /// use seed, seed + 1, ...; 11 repeats 10-run rows on seeds 11-20).
+        #[arg(long, env = "SWEEP_BEYOND_SEED", requires = "beyond")]
+        seed: Option<u64>,
         /// Print exactly one JSON document on stdout instead of text.
         #[arg(long, env = "SWEEP_JSON", value_parser = clap::builder::BoolishValueParser::new())]
         json: bool,
@@ -427,9 +431,13 @@ fn run(cli: Cli) -> Result<()> {
             local::baselines_cmd(&map, agents, samples, seed, json)
         }
         Command::Train { spec, json, curves, compute } => local::train(&spec, json, curves, compute.threads()),
-        Command::Reproduce { quick, json, beyond: true, tables, compute } => {
-            let tables: Vec<_> = tables.into_iter().map(BeyondTable::table).collect();
-            local::beyond_cmd(quick, json, &tables, compute.threads())
+        Command::Reproduce { quick, json, beyond: true, tables, seed, compute } => {
+            let mut tables: Vec<_> = tables.into_iter().map(BeyondTable::table).collect();
+            if tables.is_empty() {
+                tables = crate::studies::beyond::Table::ALL.to_vec();
+            }
+            let options = crate::studies::beyond::Options { quick, tables: &tables, seed };
+            local::beyond_cmd(&options, json, compute.threads())
         }
         Command::Reproduce { quick, json, beyond: false, compute, .. } => {
             local::reproduce_cmd(quick, json, compute.threads())

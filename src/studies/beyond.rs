@@ -94,6 +94,8 @@ pub struct GeneraliseSet {
 #[derive(Clone, Debug, Serialize)]
 pub struct BeyondReport {
     pub quick: bool,
+    /// The base seed every spec ran with, when not its own.
+    pub seed: Option<u64>,
     pub threads: usize,
     pub rows: Vec<BeyondRow>,
     pub generalisation_map: &'static str,
@@ -165,31 +167,71 @@ impl Table {
     pub const ALL: [Table; 4] = [Table::Recommended, Table::Teams, Table::Unseen, Table::Fields];
 }
 
-/// Every spec `tables` will train, for a progress meter's total.
-pub fn experiments(quick: bool, tables: &[Table]) -> Vec<Experiment> {
-    let mut all = Vec::new();
-    if tables.contains(&Table::Recommended) {
-        all.extend(plan(quick).into_iter().map(|p| p.experiment));
+/// What `sweep reproduce --beyond` runs.
+#[derive(Clone, Copy, Debug)]
+pub struct Options<'a> {
+    pub quick: bool,
+    pub tables: &'a [Table],
+    /// Every spec's base seed instead of its own (runs use seed, seed + 1,
+    /// ...): 11 gives the seeds-11–20 check of 10-run rows.
+    pub seed: Option<u64>,
+}
+
+impl Options<'_> {
+    fn reseeded(&self, mut e: Experiment) -> Experiment {
+        if let Some(seed) = self.seed {
+            e.seed = seed;
+        }
+        e
     }
-    if tables.contains(&Table::Teams) {
-        all.push(recommended("thesis-8x8", 2, MIXED, quick));
+
+    fn plan(&self) -> Vec<BeyondPlan> {
+        if !self.tables.contains(&Table::Recommended) {
+            return Vec::new();
+        }
+        plan(self.quick)
+            .into_iter()
+            .map(|mut p| {
+                p.experiment = self.reseeded(p.experiment);
+                p
+            })
+            .collect()
     }
-    if tables.contains(&Table::Unseen) {
-        all.extend(unseen::plan(quick));
+
+    fn mixed(&self) -> Option<Experiment> {
+        self.tables.contains(&Table::Teams).then(|| self.reseeded(recommended("thesis-8x8", 2, MIXED, self.quick)))
     }
-    if tables.contains(&Table::Fields) {
-        all.extend(fields::plan(quick));
+
+    fn unseen(&self) -> Vec<Experiment> {
+        if !self.tables.contains(&Table::Unseen) {
+            return Vec::new();
+        }
+        unseen::plan(self.quick).into_iter().map(|e| self.reseeded(e)).collect()
     }
+
+    fn fields(&self) -> Vec<Experiment> {
+        if !self.tables.contains(&Table::Fields) {
+            return Vec::new();
+        }
+        fields::plan(self.quick).into_iter().map(|e| self.reseeded(e)).collect()
+    }
+}
+
+/// Every spec `options` will train, for a progress meter's total.
+pub fn experiments(options: &Options) -> Vec<Experiment> {
+    let mut all: Vec<Experiment> = options.plan().into_iter().map(|p| p.experiment).collect();
+    all.extend(options.mixed());
+    all.extend(options.unseen());
+    all.extend(options.fields());
     all
 }
 
 /// Runs the selected tables in order. Rows run one after the other (so each
 /// row's wall time is its own), each row's runs over all threads.
-pub fn run(quick: bool, tables: &[Table], threads: usize, hooks: &dyn RunHooks) -> BeyondReport {
+pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondReport {
     let mut rows = Vec::new();
     let mut two_robot_8x8: Option<(Experiment, Vec<RunOutcome>)> = None;
-    let plan = if tables.contains(&Table::Recommended) { plan(quick) } else { Vec::new() };
-    for p in &plan {
+    for p in &options.plan() {
         let started = Instant::now();
         let problem = p.experiment.problem();
         let mut runs: Vec<RunOutcome> = parallel_map((0..p.experiment.runs).collect(), threads, |_, i| {
@@ -214,7 +256,7 @@ pub fn run(quick: bool, tables: &[Table], threads: usize, hooks: &dyn RunHooks) 
         }
     }
     let mut generalisation = Vec::new();
-    if tables.contains(&Table::Teams) {
+    if let Some(mixed) = options.mixed() {
         if let Some((e, runs)) = two_robot_8x8 {
             let wall = rows
                 .iter()
@@ -228,7 +270,6 @@ pub fn run(quick: bool, tables: &[Table], threads: usize, hooks: &dyn RunHooks) 
         }
         // The same task trained with teams of 1, 2 and 4, one per rollout.
         let started = Instant::now();
-        let mixed = recommended("thesis-8x8", 2, MIXED, quick);
         let problem = mixed.problem();
         let mut runs: Vec<RunOutcome> =
             parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, &mixed, i, hooks));
@@ -240,11 +281,18 @@ pub fn run(quick: bool, tables: &[Table], threads: usize, hooks: &dyn RunHooks) 
             rows: generalise(&mixed, &runs, threads),
         });
     }
-    let unseen =
-        if tables.contains(&Table::Unseen) { unseen::run(&unseen::plan(quick), threads, hooks) } else { Vec::new() };
-    let fields =
-        if tables.contains(&Table::Fields) { fields::run(&fields::plan(quick), threads, hooks) } else { Vec::new() };
-    BeyondReport { quick, threads, rows, generalisation_map: "thesis-8x8", generalisation, unseen, fields }
+    let unseen = unseen::run(&options.unseen(), threads, hooks);
+    let fields = fields::run(&options.fields(), threads, hooks);
+    BeyondReport {
+        quick: options.quick,
+        seed: options.seed,
+        threads,
+        rows,
+        generalisation_map: "thesis-8x8",
+        generalisation,
+        unseen,
+        fields,
+    }
 }
 
 /// Each good run's policy with 1, 2, 4 and 8 robots, same evaluation seeds.

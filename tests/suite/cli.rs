@@ -183,6 +183,7 @@ fn exit_statuses_separate_usage_invalid_missing_and_unavailable() {
     assert_eq!(status(&["optimal"], &[]).0, Some(2), "a missing required flag is usage");
     // `--table` names one of the tables, and only with --beyond.
     assert_eq!(status(&["reproduce", "--table", "fields"], &[]).0, Some(2));
+    assert_eq!(status(&["reproduce", "--seed", "11"], &[]).0, Some(2));
     let (code, _, stderr) = status(&["reproduce", "--beyond", "--table", "nonsense"], &[]);
     assert!(code == Some(2) && stderr.contains("recommended"), "{stderr}");
     let dir = std::env::temp_dir().join(format!("sweep-cli-exit-{}", std::process::id()));
