@@ -48,6 +48,12 @@ pub struct ServeArgs {
     /// every core; 0 on a `worker` node, which serves nothing.
     #[arg(long, env = "SWEEP_TRAINING_NICE")]
     pub training_nice: Option<i32>,
+    /// Run training threads under Linux's SCHED_IDLE policy: they get a
+    /// core only when no serving thread wants it, which keeps Act's tail
+    /// latency near idle while every worker trains (--training-nice then
+    /// has no effect).
+    #[arg(long, env = "SWEEP_TRAINING_IDLE", value_parser = clap::builder::BoolishValueParser::new())]
+    pub training_idle: bool,
     /// Checkpoints kept per run besides the final one.
     #[arg(long, env = "SWEEP_CHECKPOINTS_KEPT", default_value_t = 3)]
     pub checkpoints_kept: i64,
@@ -158,6 +164,7 @@ impl ServeArgs {
             checkpoint_every: self.checkpoint_every,
             checkpoints_kept: self.checkpoints_kept,
             training_nice,
+            training_idle: self.training_idle,
             max_attempts: self.max_attempts,
             run_wall_budget: Duration::from_secs_f64(self.run_wall_seconds),
             max_queued_runs: self.max_queued_runs,

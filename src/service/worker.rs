@@ -66,9 +66,23 @@ pub async fn worker_loop(app: Arc<App>, worker: String, mut shutdown: watch::Rec
     }
 }
 
-/// Gives the calling thread nice value `nice` (Linux: nice is per thread).
-/// Best effort: a sandbox that forbids it leaves training at normal priority.
-fn lower_priority(nice: i32) {
+/// Lowers the calling thread's CPU priority: SCHED_IDLE when `idle`, else
+/// nice value `nice` (Linux: both are per thread). Best effort: a sandbox
+/// that forbids it leaves training at normal priority.
+fn lower_priority(nice: i32, idle: bool) {
+    if idle {
+        use thread_priority::{NormalThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy};
+        let policy = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle);
+        // SCHED_IDLE takes static priority 0, which `Min` is for it.
+        match thread_priority::set_thread_priority_and_policy(
+            thread_priority::thread_native_id(),
+            ThreadPriority::Min,
+            policy,
+        ) {
+            Ok(()) => return,
+            Err(e) => warn!(error = ?e, "cannot put the training thread under SCHED_IDLE; using its nice value"),
+        }
+    }
     if nice == 0 {
         return;
     }
@@ -186,13 +200,13 @@ async fn run_claim(app: &Arc<App>, claim: Claim) {
     let (tx, mut rx) = mpsc::channel(1024);
     let thread = {
         let (run_claim, stop) = (claim.clone(), stop.clone());
-        let (nice, every) = (settings.training_nice, settings.checkpoint_every);
+        let (nice, idle, every) = (settings.training_nice, settings.training_idle, settings.checkpoint_every);
         let checkpoint = checkpoint.map(|(_, b)| b);
         let (done, finished) = tokio::sync::oneshot::channel::<()>();
         // Its own thread, not the blocking pool: its lowered priority must
         // not outlive the run and slow later blocking work (Act's tables).
         let spawned = std::thread::Builder::new().name("sweep-train".into()).spawn(move || {
-            lower_priority(nice);
+            lower_priority(nice, idle);
             train_blocking(run_claim, checkpoint, stop, every, tx);
             let _ = done.send(());
         });

@@ -282,7 +282,13 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
         });
     }
     let unseen = unseen::run(&options.unseen(), threads, hooks);
-    let fields = fields::run(&options.fields(), threads, hooks);
+    // Logged as it goes: the 32x32 rows alone take the better part of an hour.
+    let log_row = |row: &FieldRow| {
+        if let Ok(line) = serde_json::to_string(row) {
+            eprintln!("fields row {line}");
+        }
+    };
+    let fields = fields::run(&options.fields(), threads, hooks, &log_row);
     BeyondReport {
         quick: options.quick,
         seed: options.seed,

@@ -59,8 +59,9 @@ pub fn plan(quick: bool) -> Vec<Experiment> {
 }
 
 /// Trains each field's runs over all threads, then measures every counted
-/// run's policy with each team size on the held-out maps.
-pub fn run(plan: &[Experiment], threads: usize, hooks: &dyn RunHooks) -> Vec<FieldRow> {
+/// run's policy with each team size on the held-out maps; `on_row` sees
+/// each row as soon as it is measured (a long table reports as it goes).
+pub fn run(plan: &[Experiment], threads: usize, hooks: &dyn RunHooks, on_row: &dyn Fn(&FieldRow)) -> Vec<FieldRow> {
     let mut rows = Vec::new();
     for e in plan {
         let started = Instant::now();
@@ -84,7 +85,7 @@ pub fn run(plan: &[Experiment], threads: usize, hooks: &dyn RunHooks) -> Vec<Fie
                     .unwrap_or_else(|_| unreachable!("no stop flag to raise"))
             });
             let lists: Vec<&[HeldOutResult]> = results.iter().map(Vec::as_slice).collect();
-            rows.push(FieldRow {
+            let row = FieldRow {
                 width,
                 height,
                 agents,
@@ -95,7 +96,9 @@ pub fn run(plan: &[Experiment], threads: usize, hooks: &dyn RunHooks) -> Vec<Fie
                 training_wall_seconds,
                 evaluation_wall_seconds: started.elapsed().as_secs_f64(),
                 held_out: summarise_held_out(&team, &lists),
-            });
+            };
+            on_row(&row);
+            rows.push(row);
         }
     }
     rows

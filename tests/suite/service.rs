@@ -414,49 +414,79 @@ async fn python_grpc_discovers_everything_by_reflection_and_acts() {
     server.stop().await;
 }
 
+/// (thread name, nice, scheduling policy) of every thread of this process
+/// (nextest runs each test in a process of its own).
+fn thread_priorities() -> Vec<(String, i64, i64)> {
+    let mut out = Vec::new();
+    for task in std::fs::read_dir("/proc/self/task").into_iter().flatten().flatten() {
+        let Ok(stat) = std::fs::read_to_string(task.path().join("stat")) else { continue };
+        // Fields after the parenthesised name start at field 3 of stat(5):
+        // nice is field 19, policy field 41.
+        let Some((head, rest)) = stat.rsplit_once(") ") else { continue };
+        let name = head.split_once(" (").map(|(_, n)| n.to_string()).unwrap_or_default();
+        let fields: Vec<&str> = rest.split(' ').collect();
+        let field = |n: usize| fields.get(n - 3).and_then(|f| f.parse().ok());
+        if let (Some(nice), Some(policy)) = (field(19), field(41)) {
+            out.push((name, nice, policy));
+        }
+    }
+    out
+}
+
+/// Starts a long training job on a server with `settings` and returns the
+/// (nice, policy) of its training threads and of the async runtime's.
+async fn priorities_while_training(settings: sweep::service::JobSettings) -> (Vec<(i64, i64)>, Vec<(i64, i64)>) {
+    let server = common::start_with("priority", settings).await;
+    let spec = r#"{"map": "thesis-6x6", "runs": 1, "optimizer": {"max_updates": 100000}}"#;
+    let (status, created) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    assert_eq!(status, 201, "{created}");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let pick = |prefix: &str| -> Vec<(i64, i64)> {
+        thread_priorities().into_iter().filter(|(n, ..)| n.starts_with(prefix)).map(|(_, nice, p)| (nice, p)).collect()
+    };
+    let training = loop {
+        let found = pick("sweep-train");
+        if !found.is_empty() {
+            break found;
+        }
+        assert!(std::time::Instant::now() < deadline, "no training thread started: {:?}", thread_priorities());
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    };
+    let runtime = pick("tokio");
+    let id = created["id"].as_str().unwrap_or_default();
+    let _ = post(&format!("{}/v1/experiments/{id}/cancel", server.http), "{}").await;
+    server.stop().await;
+    (training, runtime)
+}
+
+const SCHED_OTHER: i64 = 0;
+const SCHED_IDLE: i64 = 5;
+
 /// Training threads run at the configured nice value and serving threads
 /// at the default, so Act answers first when training fills the cores.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn training_threads_run_at_low_priority() {
-    // (thread name, nice) of every thread of this process.
-    fn threads() -> Vec<(String, i64)> {
-        let mut out = Vec::new();
-        for task in std::fs::read_dir("/proc/self/task").into_iter().flatten().flatten() {
-            let Ok(stat) = std::fs::read_to_string(task.path().join("stat")) else { continue };
-            // Fields after the parenthesised name; nice is field 19 of stat(5).
-            let Some((head, rest)) = stat.rsplit_once(") ") else { continue };
-            let name = head.split_once(" (").map(|(_, n)| n.to_string()).unwrap_or_default();
-            if let Some(nice) = rest.split(' ').nth(16).and_then(|f| f.parse().ok()) {
-                out.push((name, nice));
-            }
-        }
-        out
-    }
     // The default of an `all` node (the tests' own settings train at 0).
     let settings = sweep::service::JobSettings {
         training_nice: sweep::service::JobSettings::default().training_nice,
         ..common::test_settings(1)
     };
-    let server = common::start_with("nice", settings).await;
-    let spec = r#"{"map": "thesis-6x6", "runs": 1, "optimizer": {"max_updates": 100000}}"#;
-    let (status, created) = post(&format!("{}/v1/experiments", server.http), spec).await;
-    assert_eq!(status, 201, "{created}");
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-    let training = loop {
-        let found: Vec<i64> = threads().into_iter().filter(|(n, _)| n == "sweep-train").map(|(_, nice)| nice).collect();
-        if !found.is_empty() {
-            break found;
-        }
-        assert!(std::time::Instant::now() < deadline, "no training thread started: {:?}", threads());
-        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-    };
-    assert_eq!(training, [19], "training threads at nice 19");
-    let runtime: Vec<i64> =
-        threads().into_iter().filter(|(n, _)| n.starts_with("tokio")).map(|(_, nice)| nice).collect();
-    assert!(!runtime.is_empty() && runtime.iter().all(|&n| n == 0), "serving threads at nice 0: {runtime:?}");
-    let id = created["id"].as_str().unwrap_or_default();
-    let _ = post(&format!("{}/v1/experiments/{id}/cancel", server.http), "{}").await;
-    server.stop().await;
+    let (training, runtime) = priorities_while_training(settings).await;
+    assert_eq!(training, [(19, SCHED_OTHER)], "training threads at nice 19");
+    assert!(!runtime.is_empty() && runtime.iter().all(|&t| t == (0, SCHED_OTHER)), "serving at nice 0: {runtime:?}");
+}
+
+/// `--training-idle` puts training threads, and only them, under SCHED_IDLE.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn training_threads_can_run_under_sched_idle() {
+    let settings = sweep::service::JobSettings { training_idle: true, ..common::test_settings(1) };
+    let (training, runtime) = priorities_while_training(settings).await;
+    assert_eq!(
+        training.iter().map(|t| t.1).collect::<Vec<_>>(),
+        [SCHED_IDLE],
+        "training under SCHED_IDLE: {training:?}"
+    );
+    assert!(!runtime.is_empty() && runtime.iter().all(|&t| t == (0, SCHED_OTHER)), "serving untouched: {runtime:?}");
 }
 
 /// The Python client (clients/python) runs a fetched policy on board and

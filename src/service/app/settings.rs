@@ -20,6 +20,9 @@ pub struct JobSettings {
     /// Nice value of training threads (0 to 19): serving threads keep the
     /// default 0, so Act answers first when training saturates the cores.
     pub training_nice: i32,
+    /// Training threads under SCHED_IDLE (Linux): a core goes to them only
+    /// when no serving thread wants it; `training_nice` has no effect then.
+    pub training_idle: bool,
     /// Attempts without progress before a run fails (crashes that made
     /// progress do not count).
     pub max_attempts: i64,
@@ -45,6 +48,7 @@ impl Default for JobSettings {
             checkpoint_every: 100,
             checkpoints_kept: 3,
             training_nice: 19,
+            training_idle: false,
             max_attempts: 3,
             run_wall_budget: Duration::from_secs(24 * 3600),
             max_queued_runs: 10_000,
