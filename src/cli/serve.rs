@@ -49,9 +49,9 @@ pub struct ServeArgs {
     #[arg(long, env = "SWEEP_TRAINING_NICE")]
     pub training_nice: Option<i32>,
     /// Run training threads under Linux's SCHED_IDLE policy: they get a
-    /// core only when no serving thread wants it, which keeps Act's tail
-    /// latency near idle while every worker trains (--training-nice then
-    /// has no effect).
+    /// core only when no other thread wants it (--training-nice then has
+    /// no effect). An alternative to nice 19 for serving while every
+    /// worker trains; compare both on your machine with scripts/bench-act.
     #[arg(long, env = "SWEEP_TRAINING_IDLE", value_parser = clap::builder::BoolishValueParser::new())]
     pub training_idle: bool,
     /// Checkpoints kept per run besides the final one.
