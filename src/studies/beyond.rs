@@ -42,8 +42,11 @@ pub const RECOMMENDED: [(&str, usize, &str, &str); 13] = [
     ("thesis-8x8", 2, ONLINE_LABEL, include_str!("../../examples/beyond/8x8-2-online.json")),
 ];
 
-/// A policy trained with mixed team sizes, for the generalisation table.
+/// Policies trained with mixed team sizes, for the generalisation table:
+/// Adam with teams of 1, 2 and 4, and the bigger fields' recipe (PPO,
+/// nearest targets) with teams of 1, 2, 4 and 8.
 pub const MIXED: &str = include_str!("../../examples/beyond/8x8-mixed.json");
+pub const ANY_TEAM: &str = include_str!("../../examples/beyond/8x8-any-team.json");
 
 /// Team sizes the two-robot 8x8 policy is evaluated with.
 pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
@@ -198,8 +201,11 @@ impl Options<'_> {
             .collect()
     }
 
-    fn mixed(&self) -> Option<Experiment> {
-        self.tables.contains(&Table::Teams).then(|| self.reseeded(recommended("thesis-8x8", 2, MIXED, self.quick)))
+    fn mixed(&self) -> Vec<Experiment> {
+        if !self.tables.contains(&Table::Teams) {
+            return Vec::new();
+        }
+        [MIXED, ANY_TEAM].iter().map(|text| self.reseeded(recommended("thesis-8x8", 2, text, self.quick))).collect()
     }
 
     fn unseen(&self) -> Vec<Experiment> {
@@ -256,7 +262,8 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
         }
     }
     let mut generalisation = Vec::new();
-    if let Some(mixed) = options.mixed() {
+    let mixed_sets = options.mixed();
+    if !mixed_sets.is_empty() {
         if let Some((e, runs)) = two_robot_8x8 {
             let wall = rows
                 .iter()
@@ -268,17 +275,19 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
                 rows: generalise(&e, &runs, threads),
             });
         }
-        // The same task trained with teams of 1, 2 and 4, one per rollout.
+    }
+    // The same task trained with mixed teams, one team size per rollout.
+    for mixed in &mixed_sets {
         let started = Instant::now();
         let problem = mixed.problem();
         let mut runs: Vec<RunOutcome> =
-            parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, &mixed, i, hooks));
-        experiment::summarise(&mut runs, &mixed, &experiment::optima(&mixed));
+            parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, mixed, i, hooks));
+        experiment::summarise(&mut runs, mixed, &experiment::optima(mixed));
         let wall_seconds = started.elapsed().as_secs_f64();
         generalisation.push(GeneraliseSet {
             trained_with: mixed.train_agents.clone(),
             wall_seconds,
-            rows: generalise(&mixed, &runs, threads),
+            rows: generalise(mixed, &runs, threads),
         });
     }
     let unseen = unseen::run(&options.unseen(), threads, hooks);

@@ -328,6 +328,15 @@ fn generated_maps_and_beyond_specs_resolve() {
         }
         assert_eq!(labels, want, "{map} x{agents}");
     }
+    // The teams table's mixed-team policies: Adam with 1, 2 and 4 robots,
+    // and the bigger fields' recipe with 1, 2, 4 and 8 (nearest targets).
+    for (text, teams, nearest) in [
+        (sweep::studies::beyond::MIXED, vec![1, 2, 4], false),
+        (sweep::studies::beyond::ANY_TEAM, vec![1, 2, 4, 8], true),
+    ] {
+        let e = Experiment::from_json(text).unwrap();
+        assert_eq!((e.train_agents.clone(), e.observe_nearest_targets), (teams, nearest), "{:?}", e.name);
+    }
     // The unseen-maps rows train on a distribution and never on the thesis maps.
     for (full, quick) in sweep::studies::unseen::plan(false).iter().zip(sweep::studies::unseen::plan(true)) {
         let d = full.map_distribution.expect("a map distribution");
