@@ -263,18 +263,16 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
     }
     let mut generalisation = Vec::new();
     let mixed_sets = options.mixed();
-    if !mixed_sets.is_empty() {
-        if let Some((e, runs)) = two_robot_8x8 {
-            let wall = rows
-                .iter()
-                .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
-                .map_or(0.0, |r| r.wall_seconds);
-            generalisation.push(GeneraliseSet {
-                trained_with: vec![2],
-                wall_seconds: wall,
-                rows: generalise(&e, &runs, threads),
-            });
-        }
+    if let Some((e, runs)) = two_robot_8x8.filter(|_| !mixed_sets.is_empty()) {
+        let wall = rows
+            .iter()
+            .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
+            .map_or(0.0, |r| r.wall_seconds);
+        generalisation.push(GeneraliseSet {
+            trained_with: vec![2],
+            wall_seconds: wall,
+            rows: generalise(&e, &runs, threads),
+        });
     }
     // The same task trained with mixed teams, one team size per rollout.
     for mixed in &mixed_sets {
