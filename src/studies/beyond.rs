@@ -117,6 +117,21 @@ fn recommended(map: &str, agents: usize, text: &str, quick: bool) -> Experiment 
     e
 }
 
+/// A built-in map-distribution spec (`what` names it in the impossible
+/// error); in quick mode shortened like the other rows, with at most
+/// `held_out` held-out maps and episodes per map.
+pub fn distribution_spec(what: &str, text: &str, quick: bool, held_out: usize) -> Experiment {
+    let mut e = Experiment::from_json(text).unwrap_or_else(|e| unreachable!("built-in spec {what}: {e}"));
+    if quick {
+        shorten(&mut e);
+        if let Some(d) = e.map_distribution.as_mut() {
+            d.held_out_maps = d.held_out_maps.min(held_out);
+            d.held_out_episodes = d.held_out_episodes.min(held_out);
+        }
+    }
+    e
+}
+
 /// Quick mode: fewer runs, updates and evaluation episodes.
 pub fn shorten(e: &mut Experiment) {
     e.runs = reproduce::QUICK_RUNS;

@@ -42,20 +42,7 @@ pub struct FieldRow {
 
 /// The specs, shortened like the other rows in quick mode.
 pub fn plan(quick: bool) -> Vec<Experiment> {
-    FIELDS
-        .iter()
-        .map(|&(side, text)| {
-            let mut e = Experiment::from_json(text).unwrap_or_else(|e| unreachable!("built-in spec {side}: {e}"));
-            if quick {
-                beyond::shorten(&mut e);
-                if let Some(d) = e.map_distribution.as_mut() {
-                    d.held_out_maps = d.held_out_maps.min(10);
-                    d.held_out_episodes = d.held_out_episodes.min(10);
-                }
-            }
-            e
-        })
-        .collect()
+    FIELDS.iter().map(|&(side, text)| beyond::distribution_spec(&format!("{side}"), text, quick, 10)).collect()
 }
 
 /// Trains each field's runs over all threads, then measures every counted

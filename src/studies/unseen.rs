@@ -46,20 +46,7 @@ pub struct UnseenRow {
 
 /// The specs, shortened like the other rows in quick mode.
 pub fn plan(quick: bool) -> Vec<Experiment> {
-    UNSEEN
-        .iter()
-        .map(|&(agents, text)| {
-            let mut e = Experiment::from_json(text).unwrap_or_else(|e| unreachable!("built-in spec x{agents}: {e}"));
-            if quick {
-                beyond::shorten(&mut e);
-                if let Some(d) = e.map_distribution.as_mut() {
-                    d.held_out_maps = d.held_out_maps.min(20);
-                    d.held_out_episodes = d.held_out_episodes.min(20);
-                }
-            }
-            e
-        })
-        .collect()
+    UNSEEN.iter().map(|&(agents, text)| beyond::distribution_spec(&format!("x{agents}"), text, quick, 20)).collect()
 }
 
 /// Trains each spec's runs over all threads, then evaluates every counted
