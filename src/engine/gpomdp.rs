@@ -12,6 +12,7 @@
 use std::sync::atomic::AtomicBool;
 
 use super::env::EnvState;
+use super::outer::outer_sum;
 use super::policy::{self, OUTPUTS, Policy};
 use super::problem::{Baseline, EpisodeMode, Problem};
 use super::rng::Rng;
@@ -449,71 +450,6 @@ pub(crate) fn add_entropy_logit_gradient(probs: &[f64; OUTPUTS], c: f64, dl: &mu
         let ln_p = if p > 0.0 { p.ln() } else { 0.0 };
         *d -= c * p * (ln_p + h);
     }
-}
-
-/// out[r][c] = sum_k a[k][r] b[k][c] for a (n x rows), b (n x cols), each
-/// sum taken in k order. A block of 4 rows x 8 columns keeps 32
-/// accumulators (eight AVX2 vectors, eight independent add chains) in
-/// registers over k; edges take the same path with fewer rows or columns.
-fn outer_sum(
-    out: &mut [f64],
-    a: &[f64],
-    b: &[f64],
-    (n, rows, cols): (usize, usize, usize),
-    stop: Option<&AtomicBool>,
-) -> Result<(), Interrupted> {
-    for r0 in (0..rows).step_by(4) {
-        let height = (rows - r0).min(4);
-        for c0 in (0..cols).step_by(8) {
-            check_stop(stop)?;
-            let width = (cols - c0).min(8);
-            let block = if (height, width) == (4, 8) {
-                outer_block::<4, 8>(a, b, (n, rows, cols), (r0, c0))
-            } else {
-                let mut acc = [[0.0f64; 8]; 4];
-                for (dr, row) in acc.iter_mut().enumerate().take(height) {
-                    for k in 0..n {
-                        let ar = a[k * rows + r0 + dr];
-                        let bk = &b[k * cols + c0..k * cols + c0 + width];
-                        for (q, bq) in bk.iter().enumerate() {
-                            row[q] += ar * bq;
-                        }
-                    }
-                }
-                acc
-            };
-            for (dr, row) in block.iter().enumerate().take(height) {
-                let at = (r0 + dr) * cols + c0;
-                out[at..at + width].copy_from_slice(&row[..width]);
-            }
-        }
-    }
-    Ok(())
-}
-
-/// One full R x C block of [`outer_sum`].
-#[inline(always)]
-fn outer_block<const R: usize, const C: usize>(
-    a: &[f64],
-    b: &[f64],
-    (n, rows, cols): (usize, usize, usize),
-    (r0, c0): (usize, usize),
-) -> [[f64; 8]; 4] {
-    let mut acc = [[0.0f64; C]; R];
-    for k in 0..n {
-        let ak = &a[k * rows + r0..][..R];
-        let bk = &b[k * cols + c0..][..C];
-        for dr in 0..R {
-            for q in 0..C {
-                acc[dr][q] += ak[dr] * bk[q];
-            }
-        }
-    }
-    let mut block = [[0.0f64; 8]; 4];
-    for dr in 0..R.min(4) {
-        block[dr][..C.min(8)].copy_from_slice(&acc[dr][..C.min(8)]);
-    }
-    block
 }
 
 /// Reference form: Algorithm 1 with one trace per agent and eq. 4.12; the

@@ -11,7 +11,8 @@
 //! - [`policy`]: the tanh/softmax network and its score ([`fastmath`]: its
 //!   deterministic kernels);
 //! - [`problem`]: a compiled experiment, what never changes while it trains;
-//! - [`gpomdp`]: gradient estimates (trace reference and fast form);
+//! - [`gpomdp`]: gradient estimates (trace reference and fast form; `outer`:
+//!   their weight-gradient products);
 //!   [`batch`]: several rollouts averaged into one estimate;
 //! - [`train`]: one run as a resumable state machine: CONJPOMDP + GSEARCH,
 //!   Adam, OLPOMDP (the online form), the checkpoint format;
@@ -37,6 +38,7 @@ pub mod generate;
 pub mod gpomdp;
 pub mod map;
 pub mod optimal;
+mod outer;
 pub mod policy;
 pub mod problem;
 pub mod rng;

@@ -192,10 +192,13 @@ impl Policy {
 #[inline]
 pub fn softmax(logits: &[f64; OUTPUTS], probs: &mut [f64; OUTPUTS]) {
     let max = logits.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let mut sum = 0.0;
+    // The exponentials in a pass of their own, so that they vectorise.
     for k in 0..OUTPUTS {
         probs[k] = fastmath::exp(logits[k] - max);
-        sum += probs[k];
+    }
+    let mut sum = 0.0;
+    for p in probs.iter() {
+        sum += p;
     }
     let inv = 1.0 / sum;
     probs.iter_mut().for_each(|p| *p *= inv);

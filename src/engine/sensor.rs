@@ -54,10 +54,12 @@ pub struct Sensor {
     /// Ring index (0-based) of each Chebyshev distance, or `usize::MAX` when
     /// the distance lies beyond the outermost ring.
     ring_of_distance: Vec<usize>,
-    /// Per agent cell: range into `entry_*` of the in-grid contributions.
-    offsets: Vec<u32>,
+    /// Per (agent cell, map feature), at `cell * map_features + feature`: the
+    /// range into `entry_*` of the in-grid cells that feature sums. Grouped
+    /// by feature so that each sum runs in a register: scattered `+=` into
+    /// the output made every step wait on the previous store.
+    feature_offsets: Vec<u32>,
     entry_cell: Vec<u16>,
-    entry_feature: Vec<u8>,
     /// Weight already divided by the area's total weight (outside included),
     /// so a feature is a plain dot product with the cell values.
     entry_weight: Vec<f64>,
@@ -151,11 +153,15 @@ impl Sensor {
             }
             inner += len;
         }
-        let mut offsets = Vec::with_capacity(w * h + 1);
-        let (mut entry_cell, mut entry_feature, mut entry_weight) = (vec![], vec![], vec![]);
-        offsets.push(0);
+        let nf = 4 * layers.len();
+        let mut feature_offsets = Vec::with_capacity(w * h * nf + 1);
+        let (mut entry_cell, mut entry_weight) = (vec![], vec![]);
+        feature_offsets.push(0);
+        // Per feature, its cells in cell order (the order each sum is taken in).
+        let mut by_feature: Vec<Vec<(u16, f64)>> = vec![Vec::new(); nf];
         for pos in 0..w * h {
             let (px, py) = ((pos % w) as i64, (pos / w) as i64);
+            by_feature.iter_mut().for_each(Vec::clear);
             for cell in 0..w * h {
                 let (dx, dy) = ((cell % w) as i64 - px, (cell / w) as i64 - py);
                 let d = dx.abs().max(dy.abs()) as usize;
@@ -166,22 +172,25 @@ impl Sensor {
                 for (area, weight) in areas_of(dx, dy) {
                     if weight > 0.0 {
                         let feature = 4 * ring + area;
-                        entry_cell.push(cell as u16);
-                        entry_feature.push(feature as u8);
-                        entry_weight.push(weight / area_total[feature]);
+                        by_feature[feature].push((cell as u16, weight / area_total[feature]));
                     }
                 }
             }
-            offsets.push(entry_cell.len() as u32);
+            for entries in &by_feature {
+                for &(cell, weight) in entries {
+                    entry_cell.push(cell);
+                    entry_weight.push(weight);
+                }
+                feature_offsets.push(entry_cell.len() as u32);
+            }
         }
         Sensor {
             width: w,
             height: h,
             layers: layers.len(),
             ring_of_distance,
-            offsets,
+            feature_offsets,
             entry_cell,
-            entry_feature,
             entry_weight,
             mode,
             agents,
@@ -224,9 +233,8 @@ impl Sensor {
     pub fn heap_bytes(&self) -> usize {
         use std::mem::size_of;
         self.ring_of_distance.len() * size_of::<usize>()
-            + (self.offsets.len() + self.window_offsets.len()) * size_of::<u32>()
+            + (self.feature_offsets.len() + self.window_offsets.len()) * size_of::<u32>()
             + (self.entry_cell.len() + self.window_cell.len() + self.window_feature.len()) * size_of::<u16>()
-            + self.entry_feature.len()
             + self.entry_weight.len() * size_of::<f64>()
     }
 
@@ -292,11 +300,14 @@ impl Sensor {
         let pos = positions[me];
         let nf = self.map_features();
         let (map_part, rest) = out.split_at_mut(nf);
-        map_part.fill(0.0);
-        let (lo, hi) = (self.offsets[pos] as usize, self.offsets[pos + 1] as usize);
-        for k in lo..hi {
-            let cell = self.entry_cell[k] as usize;
-            map_part[self.entry_feature[k] as usize] += self.entry_weight[k] * values[cell];
+        let bounds = &self.feature_offsets[pos * nf..=(pos + 1) * nf];
+        for (f, slot) in map_part.iter_mut().enumerate() {
+            let (lo, hi) = (bounds[f] as usize, bounds[f + 1] as usize);
+            let mut sum = 0.0;
+            for (&cell, &weight) in self.entry_cell[lo..hi].iter().zip(&self.entry_weight[lo..hi]) {
+                sum += weight * values[usize::from(cell)];
+            }
+            *slot = sum;
         }
         let norm = map_part.iter().map(|x| x * x).sum::<f64>().sqrt();
         if norm > 0.0 {
