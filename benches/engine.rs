@@ -32,7 +32,7 @@ fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("thesis-8x8, 48 hidden");
     g.throughput(Throughput::Elements(1));
     g.bench_function("sensor", |b| {
-        b.iter(|| problem.sensor.observe(black_box(&env.values), &env.positions, 0, None, &mut x))
+        b.iter(|| problem.sensor.observe_cells(black_box(env.cells()), &env.positions, 0, None, &mut x))
     });
     g.bench_function("forward", |b| b.iter(|| net.forward(black_box(&x), &mut hidden, &mut probs)));
     g.bench_function("score", |b| b.iter(|| net.add_score(black_box(&x), &hidden, &probs, 2, 0.5, &mut grad)));

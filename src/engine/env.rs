@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::map::Map;
 use super::rng::Rng;
-use super::sensor::{CLEAR_VALUE, TARGET_VALUE};
+use super::sensor::{CLEAR_VALUE, Cells, TARGET_VALUE};
 
 /// Actions in the one order used everywhere (outputs, protos, JSON).
 pub const ACTIONS: [&str; 4] = ["up", "left", "down", "right"];
@@ -94,6 +94,8 @@ impl World {
 pub struct EnvState {
     /// 1.0 for a target still to search, 0.2 for clear (what the sensor reads).
     pub values: Vec<f64>,
+    /// The cells whose value is a target's, ascending (what the sensor sums).
+    targets: Vec<u16>,
     pub positions: Vec<usize>,
     pub remaining: usize,
     /// Time steps taken in this episode.
@@ -111,6 +113,7 @@ impl EnvState {
     pub fn new(world: &World) -> EnvState {
         EnvState {
             values: vec![CLEAR_VALUE; world.map.cells()],
+            targets: Vec::new(),
             positions: vec![0; world.agents],
             remaining: 0,
             steps: 0,
@@ -148,8 +151,16 @@ impl EnvState {
             }
         }
         self.remaining = remaining;
+        self.targets.clear();
+        self.targets.extend((0..self.values.len()).filter(|&c| self.values[c] == TARGET_VALUE).map(|c| c as u16));
         self.steps = 0;
         self.last_moves.fill(NO_MOVE);
+    }
+
+    /// The grid as the sensor reads it.
+    #[inline]
+    pub fn cells(&self) -> Cells<'_> {
+        Cells { values: &self.values, targets: &self.targets }
     }
 
     pub fn done(&self) -> bool {
@@ -196,6 +207,9 @@ impl EnvState {
                 let cell = self.positions[i];
                 if self.values[cell] == TARGET_VALUE {
                     self.values[cell] = CLEAR_VALUE;
+                    if let Ok(at) = self.targets.binary_search(&(cell as u16)) {
+                        self.targets.remove(at);
+                    }
                     self.remaining -= 1;
                 }
             }
@@ -263,6 +277,26 @@ mod tests {
         World::new(map, agents, Rewards::default(), scheme)
     }
 
+    /// The target list the sensor sums over follows the values through
+    /// random episodes of several agents.
+    #[test]
+    fn the_target_list_follows_the_values() {
+        let map = Map::preset("thesis-8x8").expect("preset");
+        let w = World::new(map, 3, Rewards::default(), RewardScheme::Global);
+        let mut env = EnvState::new(&w);
+        let mut rng = Rng::new(9, 0);
+        let mut rewards = vec![0.0; 3];
+        for _ in 0..20 {
+            env.reset_random(&w, &mut rng);
+            while !env.done() {
+                assert_eq!(env.cells().targets, crate::engine::sensor::targets_of(&env.values).as_slice());
+                let actions: Vec<usize> = (0..3).map(|_| rng.below(4) as usize).collect();
+                env.step(&w, &actions, &mut rewards);
+            }
+            assert!(env.cells().targets.is_empty());
+        }
+    }
+
     #[test]
     fn single_agent_rewards() {
         let w = world(1, RewardScheme::Local);
@@ -315,6 +349,7 @@ mod tests {
             let mut s = EnvState::new(&w);
             s.reset_at(&w, &keep.iter().map(|&i| starts[i]).collect::<Vec<_>>());
             s.values.clone_from(&before.values);
+            s.targets.clone_from(&before.targets);
             s.remaining = before.remaining;
             let mut r = vec![0.0; keep.len()];
             s.step(&w, &keep.iter().map(|&i| actions[i]).collect::<Vec<_>>(), &mut r);

@@ -99,7 +99,7 @@ impl<'p> Evaluator<'p> {
         let p = self.problem;
         let mut probs = [0.0; OUTPUTS];
         for a in 0..p.world.agents {
-            p.sensor.observe(&self.env.values, &self.env.positions, a, self.env.last_move(a), &mut self.x);
+            p.sensor.observe_cells(self.env.cells(), &self.env.positions, a, self.env.last_move(a), &mut self.x);
             net.forward(&self.x, &mut self.hidden, &mut probs);
             self.actions[a] = match choice {
                 ActionChoice::Sampled => policy::sample(&probs, rng),

@@ -2,9 +2,11 @@
 //!
 //! `tanh` from libm costs ~16 ns here and blocks vectorisation; these are
 //! plain arithmetic (exp by range reduction and a degree-13 Taylor
-//! polynomial), within 1e-15 of libm's, and give the same bits on every
-//! machine: only IEEE basic operations, no fused multiply-add (Rust never
-//! contracts) and no library call whose code path depends on the CPU.
+//! polynomial in Estrin's form), within 1e-15 of libm's, and give the same
+//! bits on every machine: only IEEE basic operations and fused multiply-adds
+//! (`mul_add`, correctly rounded by definition: one instruction on CPUs that
+//! have it, libm's exact `fma` on those that do not), and no library call
+//! whose code path depends on the CPU.
 
 /// 4-accumulator dot product: independent partial sums let the CPU overlap
 /// the additions (a single running sum is latency-bound). Fixed order, so
@@ -18,12 +20,12 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     for c in 0..chunks {
         let (x, y) = (&a[4 * c..4 * c + 4], &b[4 * c..4 * c + 4]);
         for k in 0..4 {
-            acc[k] += x[k] * y[k];
+            acc[k] = x[k].mul_add(y[k], acc[k]);
         }
     }
     let mut tail = 0.0;
     for k in 4 * chunks..n {
-        tail += a[k] * b[k];
+        tail = a[k].mul_add(b[k], tail);
     }
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
@@ -41,25 +43,27 @@ pub fn exp(y: f64) -> f64 {
     // Round-to-nearest through the 1.5 * 2^52 trick: plain adds and integer
     // bit operations, which vectorise (a float-to-int cast does not, on SSE2).
     const MAGIC: f64 = 6_755_399_441_055_744.0;
-    let t = y * INV_LN2 + MAGIC;
+    let t = y.mul_add(INV_LN2, MAGIC);
     let kf = t - MAGIC;
     let k = t.to_bits().wrapping_sub(MAGIC.to_bits());
-    let r = (y - kf * LN2_HI) - kf * LN2_LO; // |r| <= ln2/2
+    let r = kf.mul_add(-LN2_LO, kf.mul_add(-LN2_HI, y)); // |r| <= ln2/2
     // Taylor series to r^13/13!: truncation < 2e-16 relative on |r| <= 0.347.
-    let mut p = 1.0 / 6_227_020_800.0;
-    p = p * r + 1.0 / 479_001_600.0;
-    p = p * r + 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
+    // Estrin's scheme: pairs of terms combined by r^2, r^4, r^8, a tree a few
+    // operations deep instead of Horner's chain of thirteen (the kernel was
+    // bound by that chain's latency). The leading 1 + r is added last, to
+    // the small rest, so that the big terms are rounded once.
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let c23 = r.mul_add(1.0 / 6.0, 0.5);
+    let c45 = r.mul_add(1.0 / 120.0, 1.0 / 24.0);
+    let c67 = r.mul_add(1.0 / 5_040.0, 1.0 / 720.0);
+    let c89 = r.mul_add(1.0 / 362_880.0, 1.0 / 40_320.0);
+    let c1011 = r.mul_add(1.0 / 39_916_800.0, 1.0 / 3_628_800.0);
+    let c1213 = r.mul_add(1.0 / 6_227_020_800.0, 1.0 / 479_001_600.0);
+    let near = r4.mul_add(r2.mul_add(c67, c45), r2 * c23);
+    let far = r8 * r4.mul_add(c1213, r2.mul_add(c1011, c89));
+    let p = 1.0 + (r + (near + far));
     p * f64::from_bits(k.wrapping_add(1023) << 52)
 }
 
@@ -67,9 +71,13 @@ pub fn exp(y: f64) -> f64 {
 /// as in f64 arithmetic tanh rounds to +-1 there.
 #[inline]
 pub fn tanh(v: f64) -> f64 {
-    let a = v.abs().min(20.0);
+    // Not `min`, which would turn a NaN into 20: the comparison lets a NaN
+    // through the arithmetic, so no branch is needed (a branch here became
+    // a masked store, slow on some CPUs).
+    let a = v.abs();
+    let a = if a > 20.0 { 20.0 } else { a };
     let t = 1.0 - 2.0 / (exp(2.0 * a) + 1.0);
-    if v.is_nan() { v } else { t.copysign(v) }
+    t.copysign(v)
 }
 
 #[cfg(test)]

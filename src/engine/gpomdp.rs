@@ -165,7 +165,7 @@ impl Record {
             for a in 0..n {
                 let k = t * n + a;
                 let x = &mut self.xs[k * ni..(k + 1) * ni];
-                problem.sensor.observe(&env.values, &env.positions, a, env.last_move(a), x);
+                problem.sensor.observe_cells(env.cells(), &env.positions, a, env.last_move(a), x);
                 let h = &mut self.hs[k * nh..(k + 1) * nh];
                 net.forward(x, h, &mut self.ps[k]);
                 let u = policy::sample(&self.ps[k], rng);
@@ -417,7 +417,7 @@ pub(crate) fn weighted_score_sum(
         dh.fill(0.0);
         for o in 0..OUTPUTS {
             for (d, w) in dh.iter_mut().zip(&w2[o * nh..(o + 1) * nh]) {
-                *d += dl[o] * w;
+                *d = dl[o].mul_add(*w, *d);
             }
         }
         let h = &taken.hs[k * nh..(k + 1) * nh];

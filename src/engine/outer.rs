@@ -2,6 +2,8 @@
 //! out[r][c] = sum_k a[k][r] b[k][c], for a (n x rows) and b (n x cols) in
 //! row-major order. Every sum is taken in k order whatever the blocking, so
 //! the result does not depend on the shapes, the block sizes or the CPU.
+//! (Plain multiplies and adds: with `mul_add` the compiler left these
+//! blocks scalar.)
 //!
 //! A block keeps its accumulators in registers over k and vectorises along
 //! whichever side is contiguous and wide: along b's columns when `rows` is

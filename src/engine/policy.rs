@@ -157,7 +157,7 @@ impl Policy {
             }
             let col = &self.w1t[i * s.hidden..(i + 1) * s.hidden];
             for (hj, w) in hidden.iter_mut().zip(col) {
-                *hj += xi * w;
+                *hj = xi.mul_add(*w, *hj);
             }
         }
         // A separate pass so that the tanh kernel vectorises across nodes.

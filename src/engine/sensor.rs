@@ -5,7 +5,8 @@
 //! features are scaled to unit length. Other agents are appended per
 //! [`ObserveOthers`].
 //!
-//! Per-map tables are built once so that an observation allocates nothing.
+//! Per-grid tables are built once so that an observation
+//! ([`Sensor::observe_cells`]) allocates nothing.
 
 use serde::{Deserialize, Serialize};
 
@@ -54,15 +55,20 @@ pub struct Sensor {
     /// Ring index (0-based) of each Chebyshev distance, or `usize::MAX` when
     /// the distance lies beyond the outermost ring.
     ring_of_distance: Vec<usize>,
-    /// Per (agent cell, map feature), at `cell * map_features + feature`: the
-    /// range into `entry_*` of the in-grid cells that feature sums. Grouped
-    /// by feature so that each sum runs in a register: scattered `+=` into
-    /// the output made every step wait on the previous store.
-    feature_offsets: Vec<u32>,
-    entry_cell: Vec<u16>,
-    /// Weight already divided by the area's total weight (outside included),
-    /// so a feature is a plain dot product with the cell values.
-    entry_weight: Vec<f64>,
+    /// Per agent cell, the map features of a grid with no target left:
+    /// [`CLEAR_VALUE`] times each area's in-grid weight (`cell * 4L + feature`).
+    clear_sums: Vec<f64>,
+    /// Per offset (dx, dy) of a cell from the agent, what a target there adds
+    /// to each map feature: (TARGET - CLEAR) times its weight in that area,
+    /// already divided by the area's total weight (outside cells included).
+    /// Row `(dy + H - 1) * (2W - 1) + dx + W - 1`; beyond the rings all 0.
+    /// An observation is then a copy plus one vector add per target left,
+    /// and the tables grow with the grid, not with its square.
+    target_rows: Vec<f64>,
+    /// Per cell, `y * (2W - 1) + x`: a target's row is this minus the agent's
+    /// plus `centre_row`.
+    wide_index: Vec<u32>,
+    centre_row: usize,
     mode: ObserveOthers,
     agents: usize,
     /// Beyond the thesis: the radius r of an egocentric window of raw cell
@@ -84,6 +90,20 @@ pub struct Sensor {
     /// features before the previous move. A ring's mean dilutes one far
     /// target among its many cells; this does not.
     nearest: bool,
+}
+
+/// What the sensor reads of the grid: each cell's value and, in ascending
+/// order, the cells holding a target (those whose value is [`TARGET_VALUE`];
+/// every other cell is [`CLEAR_VALUE`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Cells<'a> {
+    pub values: &'a [f64],
+    pub targets: &'a [u16],
+}
+
+/// The cells of `values` holding a target, ascending.
+pub fn targets_of(values: &[f64]) -> Vec<u16> {
+    (0..values.len()).filter(|&c| values[c] == TARGET_VALUE).map(|c| c as u16).collect()
 }
 
 /// Features of the nearest-target proximities.
@@ -154,44 +174,55 @@ impl Sensor {
             inner += len;
         }
         let nf = 4 * layers.len();
-        let mut feature_offsets = Vec::with_capacity(w * h * nf + 1);
-        let (mut entry_cell, mut entry_weight) = (vec![], vec![]);
-        feature_offsets.push(0);
-        // Per feature, its cells in cell order (the order each sum is taken in).
-        let mut by_feature: Vec<Vec<(u16, f64)>> = vec![Vec::new(); nf];
-        for pos in 0..w * h {
-            let (px, py) = ((pos % w) as i64, (pos / w) as i64);
-            by_feature.iter_mut().for_each(Vec::clear);
-            for cell in 0..w * h {
-                let (dx, dy) = ((cell % w) as i64 - px, (cell / w) as i64 - py);
-                let d = dx.abs().max(dy.abs()) as usize;
-                if d == 0 || ring_of_distance[d] == usize::MAX {
-                    continue;
+        // The share of the area `feature` that the cell at (dx, dy) holds.
+        let shares = |dx: i64, dy: i64| {
+            let d = dx.abs().max(dy.abs()) as usize;
+            let ring = ring_of_distance.get(d).copied().unwrap_or(usize::MAX);
+            let mut out = [(0usize, 0.0f64); 2];
+            if d > 0 && ring != usize::MAX {
+                for (slot, (area, weight)) in out.iter_mut().zip(areas_of(dx, dy)) {
+                    let feature = 4 * ring + area;
+                    *slot = (feature, weight / area_total[feature]);
                 }
-                let ring = ring_of_distance[d];
-                for (area, weight) in areas_of(dx, dy) {
-                    if weight > 0.0 {
-                        let feature = 4 * ring + area;
-                        by_feature[feature].push((cell as u16, weight / area_total[feature]));
+            }
+            out
+        };
+        let (wi, hi) = (w as i64, h as i64);
+        let row_len = 2 * w - 1;
+        let mut target_rows = vec![0.0; row_len * (2 * h - 1) * nf];
+        for dy in -(hi - 1)..hi {
+            for dx in -(wi - 1)..wi {
+                let row = ((dy + hi - 1) * (2 * wi - 1) + dx + wi - 1) as usize;
+                for (feature, share) in shares(dx, dy) {
+                    if share > 0.0 {
+                        target_rows[row * nf + feature] += (TARGET_VALUE - CLEAR_VALUE) * share;
                     }
                 }
             }
-            for entries in &by_feature {
-                for &(cell, weight) in entries {
-                    entry_cell.push(cell);
-                    entry_weight.push(weight);
+        }
+        let mut clear_sums = vec![0.0; w * h * nf];
+        for pos in 0..w * h {
+            let (px, py) = ((pos % w) as i64, (pos / w) as i64);
+            let sums = &mut clear_sums[pos * nf..(pos + 1) * nf];
+            for cell in 0..w * h {
+                for (feature, share) in shares((cell % w) as i64 - px, (cell / w) as i64 - py) {
+                    if share > 0.0 {
+                        sums[feature] += CLEAR_VALUE * share;
+                    }
                 }
-                feature_offsets.push(entry_cell.len() as u32);
             }
         }
+        let wide_index = (0..w * h).map(|c| ((c / w) * row_len + c % w) as u32).collect();
+        let centre_row = (h - 1) * row_len + (w - 1);
         Sensor {
             width: w,
             height: h,
             layers: layers.len(),
             ring_of_distance,
-            feature_offsets,
-            entry_cell,
-            entry_weight,
+            clear_sums,
+            target_rows,
+            wide_index,
+            centre_row,
             mode,
             agents,
             window: 0,
@@ -233,9 +264,9 @@ impl Sensor {
     pub fn heap_bytes(&self) -> usize {
         use std::mem::size_of;
         self.ring_of_distance.len() * size_of::<usize>()
-            + (self.feature_offsets.len() + self.window_offsets.len()) * size_of::<u32>()
-            + (self.entry_cell.len() + self.window_cell.len() + self.window_feature.len()) * size_of::<u16>()
-            + self.entry_weight.len() * size_of::<f64>()
+            + (self.wide_index.len() + self.window_offsets.len()) * size_of::<u32>()
+            + (self.window_cell.len() + self.window_feature.len()) * size_of::<u16>()
+            + (self.clear_sums.len() + self.target_rows.len()) * size_of::<f64>()
     }
 
     pub fn observes_last_move(&self) -> bool {
@@ -293,21 +324,54 @@ impl Sensor {
 
     /// Writes the observation of the agent `me` into `out` (length
     /// [`input_len`](Self::input_len)). `values` holds each cell's current
-    /// value (1.0 target, 0.2 clear); `positions` every agent's cell;
-    /// `last_move` the agent's previous action this episode (read only when
-    /// the sensor observes it).
+    /// value ([`TARGET_VALUE`] or [`CLEAR_VALUE`]); `positions` every
+    /// agent's cell; `last_move` the agent's previous action this episode
+    /// (read only when the sensor observes it). Lists the targets first;
+    /// [`Sensor::observe_cells`] takes a list kept up to date instead.
     pub fn observe(&self, values: &[f64], positions: &[usize], me: usize, last_move: Option<usize>, out: &mut [f64]) {
+        let targets = targets_of(values);
+        self.observe_cells(Cells { values, targets: &targets }, positions, me, last_move, out);
+    }
+
+    /// [`Sensor::observe`] given the cells' values and the targets among them.
+    pub fn observe_cells(
+        &self,
+        cells: Cells,
+        positions: &[usize],
+        me: usize,
+        last_move: Option<usize>,
+        out: &mut [f64],
+    ) {
+        let Cells { values, targets } = cells;
+        debug_assert!(targets.windows(2).all(|p| p[0] < p[1]), "targets ascending");
         let pos = positions[me];
         let nf = self.map_features();
         let (map_part, rest) = out.split_at_mut(nf);
-        let bounds = &self.feature_offsets[pos * nf..=(pos + 1) * nf];
-        for (f, slot) in map_part.iter_mut().enumerate() {
-            let (lo, hi) = (bounds[f] as usize, bounds[f + 1] as usize);
-            let mut sum = 0.0;
-            for (&cell, &weight) in self.entry_cell[lo..hi].iter().zip(&self.entry_weight[lo..hi]) {
-                sum += weight * values[usize::from(cell)];
+        // Every feature is the weighted mean of 0.2s and 1.0s: the all-clear
+        // sum, then each target's extra, in ascending cell order.
+        map_part.copy_from_slice(&self.clear_sums[pos * nf..(pos + 1) * nf]);
+        let origin = self.centre_row - self.wide_index[pos] as usize;
+        let row_of = |t: u16| (origin + self.wide_index[usize::from(t)] as usize) * nf;
+        // Eight features at a time in registers (a sum kept in `map_part`
+        // would wait on its own store at every target), the rest one by one.
+        let mut chunks = map_part.chunks_exact_mut(8);
+        let mut f0 = 0;
+        for chunk in &mut chunks {
+            let mut acc = [0.0f64; 8];
+            acc.copy_from_slice(chunk);
+            for &t in targets {
+                let add = &self.target_rows[row_of(t) + f0..][..8];
+                for (a, x) in acc.iter_mut().zip(add) {
+                    *a += x;
+                }
             }
-            *slot = sum;
+            chunk.copy_from_slice(&acc);
+            f0 += 8;
+        }
+        for (f, x) in chunks.into_remainder().iter_mut().enumerate() {
+            for &t in targets {
+                *x += self.target_rows[row_of(t) + f0 + f];
+            }
         }
         let norm = map_part.iter().map(|x| x * x).sum::<f64>().sqrt();
         if norm > 0.0 {
@@ -330,7 +394,7 @@ impl Sensor {
         }
         let (nearest, memory) = rest.split_at_mut(if self.nearest { NEAREST_FEATURES } else { 0 });
         if self.nearest {
-            self.nearest_targets(values, pos, nearest);
+            self.nearest_targets(targets, pos, nearest);
         }
         if self.last_move {
             memory.fill(0.0);
@@ -340,22 +404,21 @@ impl Sensor {
         }
     }
 
-    fn nearest_targets(&self, values: &[f64], pos: usize, out: &mut [f64]) {
+    fn nearest_targets(&self, targets: &[u16], pos: usize, out: &mut [f64]) {
         let mut closest = [u32::MAX; NEAREST_FEATURES];
         let (px, py) = self.xy(pos);
-        let mut cell = 0;
-        for y in 0..self.height as i64 {
-            for x in 0..self.width as i64 {
-                if values[cell] == TARGET_VALUE && cell != pos {
-                    let (dx, dy) = (x - px, y - py);
-                    let d = (dx.abs() + dy.abs()) as u32;
-                    for (area, weight) in areas_of(dx, dy) {
-                        if weight > 0.0 {
-                            closest[area] = closest[area].min(d);
-                        }
-                    }
+        for &t in targets {
+            let cell = usize::from(t);
+            if cell == pos {
+                continue;
+            }
+            let (x, y) = self.xy(cell);
+            let (dx, dy) = (x - px, y - py);
+            let d = (dx.abs() + dy.abs()) as u32;
+            for (area, weight) in areas_of(dx, dy) {
+                if weight > 0.0 {
+                    closest[area] = closest[area].min(d);
                 }
-                cell += 1;
             }
         }
         for (slot, d) in out.iter_mut().zip(closest) {
@@ -561,6 +624,86 @@ mod tests {
         // Agent 1 at (1,1) is on ring 1's down/right diagonal: half each.
         let den = observe(&map, &[1, 1], &[0, 4], ObserveOthers::Density);
         assert_eq!(&den[8..], &[0.0, 0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]);
+    }
+
+    /// The ring features straight from their definition (SPEC's weighted
+    /// means: a diagonal cell counts half in each area, an area's total
+    /// counts its outside cells too), for the sum-of-targets tables to match.
+    fn rings_by_definition(w: usize, layers: &[usize], values: &[f64], pos: usize) -> Vec<f64> {
+        let (px, py) = ((pos % w) as i64, (pos / w) as i64);
+        let mut sums = vec![0.0; 4 * layers.len()];
+        let mut totals = vec![0.0; 4 * layers.len()];
+        let (mut inner, mut ring) = (0usize, 0usize);
+        for &len in layers {
+            for d in inner + 1..=inner + len {
+                for area in 0..4 {
+                    totals[4 * ring + area] += 2.0 * d as f64;
+                }
+            }
+            for (cell, &v) in values.iter().enumerate() {
+                let (dx, dy) = ((cell % w) as i64 - px, (cell / w) as i64 - py);
+                let d = dx.abs().max(dy.abs()) as usize;
+                if d <= inner || d > inner + len {
+                    continue;
+                }
+                let up_or_down = if dy < 0 { 0 } else { 2 };
+                let left_or_right = if dx < 0 { 1 } else { 3 };
+                let weight = if dx.abs() == dy.abs() { 0.5 } else { 1.0 };
+                if dy.abs() >= dx.abs() {
+                    sums[4 * ring + up_or_down] += weight * v;
+                }
+                if dx.abs() >= dy.abs() {
+                    sums[4 * ring + left_or_right] += weight * v;
+                }
+            }
+            inner += len;
+            ring += 1;
+        }
+        let raw: Vec<f64> = sums.iter().zip(&totals).map(|(s, t)| s / t).collect();
+        let norm = raw.iter().map(|x| x * x).sum::<f64>().sqrt();
+        raw.iter().map(|x| if norm > 0.0 { x / norm } else { 0.0 }).collect()
+    }
+
+    /// On random grids, layouts, targets and cells the tables give the
+    /// definition's features to rounding, and exactly 0 for areas wholly off
+    /// the grid.
+    #[test]
+    fn tables_equal_the_definition_on_random_grids() {
+        let mut rng = crate::engine::rng::Rng::new(17, 0);
+        for trial in 0..200 {
+            let (w, h) = (1 + rng.below(12) as usize, 1 + rng.below(12) as usize);
+            let layers: Vec<usize> = (0..1 + rng.below(4)).map(|_| 1 + rng.below(4) as usize).collect();
+            let values: Vec<f64> =
+                (0..w * h).map(|_| if rng.below(3) == 0 { TARGET_VALUE } else { CLEAR_VALUE }).collect();
+            let pos = rng.below((w * h) as u32) as usize;
+            let sensor = Sensor::for_grid(w, h, &layers, ObserveOthers::None, 1);
+            let mut got = vec![f64::NAN; sensor.input_len()];
+            sensor.observe(&values, &[pos], 0, None, &mut got);
+            let want = rings_by_definition(w, &layers, &values, pos);
+            for (f, (g, e)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    (g - e).abs() < 1e-12,
+                    "trial {trial} ({w}x{h}, {layers:?}, cell {pos}) feature {f}: {g} vs {e}"
+                );
+                if *e == 0.0 {
+                    assert_eq!(*g, 0.0, "trial {trial}: feature {f} is off the grid");
+                }
+            }
+        }
+    }
+
+    /// The tables grow with the grid's cells, not with their square: the
+    /// largest grid allowed, with its default rings, stays under 16 MiB.
+    #[test]
+    fn the_largest_grid_has_small_tables() {
+        let side = crate::engine::map::MAX_SIDE;
+        let mut rows = vec![".".repeat(side); side];
+        rows[0].replace_range(0..1, "#");
+        let map = Map::parse(&rows.join("\n")).expect("map");
+        let layers = default_layers(&map);
+        let bytes = Sensor::new(&map, &layers, ObserveOthers::Density, 8).heap_bytes();
+        eprintln!("{side}x{side}, rings {layers:?}: {bytes} bytes of tables");
+        assert!(bytes < 16 << 20, "{side}x{side}, rings {layers:?}: {bytes} bytes");
     }
 
     #[test]

@@ -624,8 +624,8 @@ fn a_small_training_result_is_pinned() {
     );
     let report = run_experiment(&exp, 2, &Quiet);
     let pinned = [
-        (1, "383b63b77559762ead347f9fadbfce0bf03aa1ea5179c29348c463b0da116c2b", 4.775),
-        (2, "6919468c968e3922a3ce317b643d756467d8ed3de26f802f2b90a469ad9f4802", 3.615),
+        (1, "fe604f7469dd411dfd3f802bc52d8e26394336c76c3514a78daf44480143eab1", 4.775),
+        (2, "83951ad48ee391a85697df15fe208bb75b6f7bd5202d2676e1a551e003fe9b16", 3.615),
     ];
     for (run, (seed, sha, steps)) in report.runs.iter().zip(pinned) {
         assert_eq!(run.seed, seed);

@@ -306,8 +306,8 @@ impl Experiment {
     }
 
     /// [`Experiment::sensor_for_grid`], shared with every live problem of the
-    /// same sensor in this process (the tables of a 64x64 grid take about
-    /// 190 MB: workers training one map hold them once). Held weakly: the
+    /// same sensor in this process (workers training one map hold its
+    /// tables once; a 64x64 grid's take 2.6 MB with its default rings). Held weakly: the
     /// tables go when the last problem using them does, so the cache keeps
     /// nothing no run needs.
     pub fn shared_sensor(&self, w: usize, h: usize, agents: usize) -> Arc<Sensor> {

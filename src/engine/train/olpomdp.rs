@@ -106,7 +106,7 @@ impl Online {
             }
             for a in 0..n {
                 let x = &mut self.xs[a * ni..(a + 1) * ni];
-                problem.sensor.observe(&env.values, &env.positions, a, env.last_move(a), x);
+                problem.sensor.observe_cells(env.cells(), &env.positions, a, env.last_move(a), x);
                 let h = &mut self.hs[a * nh..(a + 1) * nh];
                 net.forward(x, h, &mut self.ps[a]);
                 self.actions[a] = policy::sample(&self.ps[a], rng);
