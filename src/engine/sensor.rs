@@ -188,8 +188,9 @@ impl Sensor {
             out
         };
         let (wi, hi) = (w as i64, h as i64);
-        let row_len = 2 * w - 1;
-        let mut target_rows = vec![0.0; row_len * (2 * h - 1) * nf];
+        // saturating: an empty grid has no cells and no rows.
+        let row_len = (2 * w).saturating_sub(1);
+        let mut target_rows = vec![0.0; row_len * (2 * h).saturating_sub(1) * nf];
         for dy in -(hi - 1)..hi {
             for dx in -(wi - 1)..wi {
                 let row = ((dy + hi - 1) * (2 * wi - 1) + dx + wi - 1) as usize;
@@ -213,7 +214,7 @@ impl Sensor {
             }
         }
         let wide_index = (0..w * h).map(|c| ((c / w) * row_len + c % w) as u32).collect();
-        let centre_row = (h - 1) * row_len + (w - 1);
+        let centre_row = h.saturating_sub(1) * row_len + w.saturating_sub(1);
         Sensor {
             width: w,
             height: h,
@@ -690,6 +691,8 @@ mod tests {
                 }
             }
         }
+        // No cells, no rows: building must not underflow.
+        assert_eq!(Sensor::for_grid(0, 3, &[2], ObserveOthers::None, 1).input_len(), 4);
     }
 
     /// The tables grow with the grid's cells, not with their square: the
