@@ -47,7 +47,9 @@ fn along_rows(out: &mut [f64], a: &[f64], b: &[f64], dims: Dims, stop: Option<&A
 }
 
 /// One block of 8 rows x C columns of [`along_rows`].
-#[inline(always)]
+// Never inlined: compiled on its own, the block is vectorised the same way in
+// every binary (inlined, the `sweep` binary got it scalar).
+#[inline(never)]
 fn rows_block<const C: usize>(out: &mut [f64], a: &[f64], b: &[f64], (n, rows, cols): Dims, (r0, c0): (usize, usize)) {
     let mut acc = [[0.0f64; 8]; C];
     for k in 0..n {
@@ -100,7 +102,7 @@ fn along_cols(out: &mut [f64], a: &[f64], b: &[f64], dims: Dims, stop: Option<&A
 }
 
 /// One full 4 x 8 block of [`along_cols`].
-#[inline(always)]
+#[inline(never)]
 fn cols_block(a: &[f64], b: &[f64], (n, rows, cols): Dims, (r0, c0): (usize, usize)) -> [[f64; 8]; 4] {
     let mut acc = [[0.0f64; 8]; 4];
     for k in 0..n {
