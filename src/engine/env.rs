@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::map::Map;
 use super::rng::Rng;
-use super::sensor::{CLEAR_VALUE, Cells, TARGET_VALUE};
+use super::sensor::{CLEAR_VALUE, Cells, TARGET_VALUE, list_targets};
 
 /// Actions in the one order used everywhere (outputs, protos, JSON).
 pub const ACTIONS: [&str; 4] = ["up", "left", "down", "right"];
@@ -151,8 +151,7 @@ impl EnvState {
             }
         }
         self.remaining = remaining;
-        self.targets.clear();
-        self.targets.extend((0..self.values.len()).filter(|&c| self.values[c] == TARGET_VALUE).map(|c| c as u16));
+        list_targets(&self.values, &mut self.targets);
         self.steps = 0;
         self.last_moves.fill(NO_MOVE);
     }

@@ -103,7 +103,15 @@ pub struct Cells<'a> {
 
 /// The cells of `values` holding a target, ascending.
 pub fn targets_of(values: &[f64]) -> Vec<u16> {
-    (0..values.len()).filter(|&c| values[c] == TARGET_VALUE).map(|c| c as u16).collect()
+    let mut targets = Vec::new();
+    list_targets(values, &mut targets);
+    targets
+}
+
+/// [`targets_of`] into a list kept between calls (no allocation once grown).
+pub fn list_targets(values: &[f64], targets: &mut Vec<u16>) {
+    targets.clear();
+    targets.extend((0..values.len()).filter(|&c| values[c] == TARGET_VALUE).map(|c| c as u16));
 }
 
 /// Features of the nearest-target proximities.
