@@ -414,16 +414,14 @@ pub(crate) fn weighted_score_sum(
             *g += d;
         }
         let dh = &mut dhs[row * nh..(row + 1) * nh];
-        dh.fill(0.0);
-        for o in 0..OUTPUTS {
-            for (d, w) in dh.iter_mut().zip(&w2[o * nh..(o + 1) * nh]) {
-                *d = dl[o].mul_add(*w, *d);
-            }
-        }
         let h = &taken.hs[k * nh..(k + 1) * nh];
-        for ((d, hj), g) in dh.iter_mut().zip(h).zip(g_b1.iter_mut()) {
-            *d *= 1.0 - hj * hj;
-            *g += *d;
+        let mut j0 = 0;
+        while j0 < nh {
+            j0 += match nh - j0 {
+                rest if rest >= 16 => delta_block::<16>(dl, w2, h, j0, dh, g_b1),
+                rest if rest >= 4 => delta_block::<4>(dl, w2, h, j0, dh, g_b1),
+                _ => delta_block::<1>(dl, w2, h, j0, dh, g_b1),
+            };
         }
     }
     let hs = &taken.hs[range.start * nh..range.end * nh];
@@ -431,6 +429,34 @@ pub(crate) fn weighted_score_sum(
     outer_sum(g_w2, &dlogits[..rows * OUTPUTS], hs, (rows, OUTPUTS, nh), stop)?;
     outer_sum(g_w1, &dhs[..rows * nh], xs, (rows, nh, ni), stop)?;
     Ok(())
+}
+
+/// Hidden deltas of nodes `j0..j0 + L` (returns L): dh_j = (sum_o dl_o
+/// W2[o, j]) (1 - h_j^2), summed in output order in registers, and added
+/// into the b1 gradient.
+// Never inlined, as the product blocks (see `outer`): the same code in every binary.
+#[inline(never)]
+fn delta_block<const L: usize>(
+    dl: &[f64],
+    w2: &[f64],
+    h: &[f64],
+    j0: usize,
+    dh: &mut [f64],
+    g_b1: &mut [f64],
+) -> usize {
+    let nh = h.len();
+    let mut acc = [0.0f64; L];
+    for (o, &d) in dl.iter().enumerate().take(OUTPUTS) {
+        for (s, w) in acc.iter_mut().zip(&w2[o * nh + j0..][..L]) {
+            *s = d.mul_add(*w, *s);
+        }
+    }
+    for ((s, hj), g) in acc.iter_mut().zip(&h[j0..j0 + L]).zip(&mut g_b1[j0..j0 + L]) {
+        *s *= 1.0 - hj * hj;
+        *g += *s;
+    }
+    dh[j0..j0 + L].copy_from_slice(&acc);
+    L
 }
 
 /// p ln p, taken as 0 at p = 0 (its limit).

@@ -149,16 +149,20 @@ impl Policy {
         let s = &self.shape;
         debug_assert_eq!(x.len(), s.inputs);
         let hidden = &mut hidden[..s.hidden];
-        hidden.copy_from_slice(&self.theta[s.b1()]);
-        for (i, &xi) in x.iter().enumerate() {
-            // Features outside the grid are exactly 0: nothing to add.
-            if xi == 0.0 {
-                continue;
-            }
-            let col = &self.w1t[i * s.hidden..(i + 1) * s.hidden];
-            for (hj, w) in hidden.iter_mut().zip(col) {
-                *hj = xi.mul_add(*w, *hj);
-            }
+        let b1 = &self.theta[s.b1()];
+        // The hidden layer in register blocks of lanes: each block's sums stay
+        // in registers over all inputs (one pass of loads, no stores between
+        // inputs). Every sum is b1 then the inputs in order, as one axpy pass
+        // per input would give, so the blocking does not change a bit.
+        let mut j0 = 0;
+        while j0 < s.hidden {
+            j0 += match s.hidden - j0 {
+                rest if rest >= 32 => hidden_block::<32>(&self.w1t, b1, x, j0, hidden),
+                rest if rest >= 16 => hidden_block::<16>(&self.w1t, b1, x, j0, hidden),
+                rest if rest >= 8 => hidden_block::<8>(&self.w1t, b1, x, j0, hidden),
+                rest if rest >= 4 => hidden_block::<4>(&self.w1t, b1, x, j0, hidden),
+                _ => hidden_block::<1>(&self.w1t, b1, x, j0, hidden),
+            };
         }
         // A separate pass so that the tanh kernel vectorises across nodes.
         for hj in hidden.iter_mut() {
@@ -186,6 +190,29 @@ impl Policy {
     ) {
         self.shape.add_score(&self.theta, x, hidden, probs, action, weight, grad);
     }
+}
+
+/// Hidden sums of nodes `j0..j0 + L` (returns L): b1 plus each nonzero
+/// input times its column of W1 (`w1t` column-major, H rows per input).
+// Never inlined: compiled on its own, the block gets the same registers and
+// vector code in every binary.
+#[inline(never)]
+fn hidden_block<const L: usize>(w1t: &[f64], b1: &[f64], x: &[f64], j0: usize, hidden: &mut [f64]) -> usize {
+    let h = b1.len();
+    let mut acc = [0.0f64; L];
+    acc.copy_from_slice(&b1[j0..j0 + L]);
+    for (i, &xi) in x.iter().enumerate() {
+        // Features outside the grid are exactly 0: nothing to add.
+        if xi == 0.0 {
+            continue;
+        }
+        let col = &w1t[i * h + j0..][..L];
+        for (s, w) in acc.iter_mut().zip(col) {
+            *s = xi.mul_add(*w, *s);
+        }
+    }
+    hidden[j0..j0 + L].copy_from_slice(&acc);
+    L
 }
 
 /// Numerically stable softmax.
