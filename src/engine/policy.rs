@@ -113,11 +113,15 @@ pub struct Policy {
     theta: Vec<f64>,
     /// W1 transposed: `w1t[i * H + j] = W1[j, i]`.
     w1t: Vec<f64>,
+    /// W2 transposed: `w2t[j][k] = W2[k, j]`, so the four logits are one
+    /// vector updated node by node.
+    w2t: Vec<[f64; OUTPUTS]>,
 }
 
 impl Policy {
     pub fn new(shape: Shape, theta: &[f64]) -> Policy {
-        let mut p = Policy { shape, theta: Vec::new(), w1t: vec![0.0; shape.hidden * shape.inputs] };
+        let w2t = vec![[0.0; OUTPUTS]; shape.hidden];
+        let mut p = Policy { shape, theta: Vec::new(), w1t: vec![0.0; shape.hidden * shape.inputs], w2t };
         p.set_theta(theta);
         p
     }
@@ -131,6 +135,12 @@ impl Policy {
         for j in 0..h {
             for k in 0..i {
                 self.w1t[k * h + j] = w1[j * i + k];
+            }
+        }
+        let w2 = &theta[self.shape.w2()];
+        for (j, col) in self.w2t.iter_mut().enumerate() {
+            for (k, w) in col.iter_mut().enumerate() {
+                *w = w2[k * h + j];
             }
         }
     }
@@ -168,12 +178,7 @@ impl Policy {
         for hj in hidden.iter_mut() {
             *hj = fastmath::tanh(*hj);
         }
-        let w2 = &self.theta[s.w2()];
-        let b2 = &self.theta[s.b2()];
-        let mut logits = [0.0; OUTPUTS];
-        for (k, lk) in logits.iter_mut().enumerate() {
-            *lk = fastmath::dot(&w2[k * s.hidden..(k + 1) * s.hidden], hidden) + b2[k];
-        }
+        let logits = logits(&self.w2t, hidden, &self.theta[s.b2()]);
         softmax(&logits, probs);
     }
 
@@ -213,6 +218,38 @@ fn hidden_block<const L: usize>(w1t: &[f64], b1: &[f64], x: &[f64], j0: usize, h
     }
     hidden[j0..j0 + L].copy_from_slice(&acc);
     L
+}
+
+/// logit_k = W2[k, :] . hidden + b2[k], each dot product summed as
+/// [`fastmath::dot`] sums it (four partial sums over the nodes j = m mod 4,
+/// combined as (s0 + s1) + (s2 + s3), then the tail beyond the last full
+/// four), so the result equals `dot(W2[k, :], hidden) + b2[k]` bit for bit;
+/// the four outputs share each node's load and broadcast.
+#[inline(never)]
+fn logits(w2t: &[[f64; OUTPUTS]], hidden: &[f64], b2: &[f64]) -> [f64; OUTPUTS] {
+    let n = hidden.len().min(w2t.len());
+    let chunks = n / 4;
+    let mut acc = [[0.0f64; OUTPUTS]; 4];
+    for c in 0..chunks {
+        for (m, acc_m) in acc.iter_mut().enumerate() {
+            let j = 4 * c + m;
+            let hj = hidden[j];
+            for (s, w) in acc_m.iter_mut().zip(&w2t[j]) {
+                *s = hj.mul_add(*w, *s);
+            }
+        }
+    }
+    let mut tail = [0.0f64; OUTPUTS];
+    for j in 4 * chunks..n {
+        for (s, w) in tail.iter_mut().zip(&w2t[j]) {
+            *s = hidden[j].mul_add(*w, *s);
+        }
+    }
+    let mut out = [0.0; OUTPUTS];
+    for k in 0..OUTPUTS {
+        out[k] = (acc[0][k] + acc[1][k]) + (acc[2][k] + acc[3][k]) + tail[k] + b2[k];
+    }
+    out
 }
 
 /// Numerically stable softmax.
@@ -298,6 +335,24 @@ mod tests {
                 } else {
                     assert!(err < 1e-8, "trial {trial} param {k}: {} vs {fd}", grad[k]);
                 }
+            }
+        }
+    }
+
+    /// The logit kernel sums as `fastmath::dot` does, for every tail length.
+    #[test]
+    fn logits_equal_dot_products_bit_for_bit() {
+        let mut rng = Rng::new(9, 0);
+        for hidden in [1, 3, 4, 5, 8, 11, 48, 64, 67] {
+            let shape = Shape { inputs: 2, hidden };
+            let theta = shape.init(1.0, &mut rng);
+            let net = Policy::new(shape, &theta);
+            let h: Vec<f64> = (0..hidden).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+            let (w2, b2) = (&theta[shape.w2()], &theta[shape.b2()]);
+            let got = logits(&net.w2t, &h, b2);
+            for k in 0..OUTPUTS {
+                let want = fastmath::dot(&w2[k * hidden..(k + 1) * hidden], &h) + b2[k];
+                assert_eq!(got[k].to_bits(), want.to_bits(), "hidden {hidden}, output {k}");
             }
         }
     }

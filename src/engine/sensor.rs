@@ -361,26 +361,17 @@ impl Sensor {
         map_part.copy_from_slice(&self.clear_sums[pos * nf..(pos + 1) * nf]);
         let origin = self.centre_row - self.wide_index[pos] as usize;
         let row_of = |t: u16| (origin + self.wide_index[usize::from(t)] as usize) * nf;
-        // Eight features at a time in registers (a sum kept in `map_part`
-        // would wait on its own store at every target), the rest one by one.
-        let mut chunks = map_part.chunks_exact_mut(8);
+        // Features in register blocks (a sum kept in `map_part` would wait on
+        // its own store at every target); a block of 16 keeps four vectors'
+        // chains of additions in flight at once. Each feature still adds its
+        // targets in ascending order, whatever the blocking.
         let mut f0 = 0;
-        for chunk in &mut chunks {
-            let mut acc = [0.0f64; 8];
-            acc.copy_from_slice(chunk);
-            for &t in targets {
-                let add = &self.target_rows[row_of(t) + f0..][..8];
-                for (a, x) in acc.iter_mut().zip(add) {
-                    *a += x;
-                }
-            }
-            chunk.copy_from_slice(&acc);
-            f0 += 8;
-        }
-        for (f, x) in chunks.into_remainder().iter_mut().enumerate() {
-            for &t in targets {
-                *x += self.target_rows[row_of(t) + f0 + f];
-            }
+        while f0 < nf {
+            f0 += match nf - f0 {
+                rest if rest >= 16 => self.add_targets::<16>(targets, &row_of, f0, map_part),
+                rest if rest >= 8 => self.add_targets::<8>(targets, &row_of, f0, map_part),
+                _ => self.add_targets::<1>(targets, &row_of, f0, map_part),
+            };
         }
         let norm = map_part.iter().map(|x| x * x).sum::<f64>().sqrt();
         if norm > 0.0 {
@@ -411,6 +402,27 @@ impl Sensor {
                 *slot = 1.0;
             }
         }
+    }
+
+    /// Adds every target's extra to features `f0..f0 + L` (returns L).
+    #[inline(always)]
+    fn add_targets<const L: usize>(
+        &self,
+        targets: &[u16],
+        row_of: &impl Fn(u16) -> usize,
+        f0: usize,
+        map_part: &mut [f64],
+    ) -> usize {
+        let mut acc = [0.0f64; L];
+        acc.copy_from_slice(&map_part[f0..f0 + L]);
+        for &t in targets {
+            let add = &self.target_rows[row_of(t) + f0..][..L];
+            for (a, x) in acc.iter_mut().zip(add) {
+                *a += x;
+            }
+        }
+        map_part[f0..f0 + L].copy_from_slice(&acc);
+        L
     }
 
     fn nearest_targets(&self, targets: &[u16], pos: usize, out: &mut [f64]) {
