@@ -162,12 +162,18 @@ impl Record {
             if t % STOP_CHECK_STEPS == 0 {
                 check_stop(stop)?;
             }
+            // Every agent's forward pass before any draw: the passes are
+            // independent, so the CPU overlaps one with the next (the draws
+            // keep their agent order, so the random stream is unchanged).
             for a in 0..n {
                 let k = t * n + a;
                 let x = &mut self.xs[k * ni..(k + 1) * ni];
                 problem.sensor.observe_cells(env.cells(), &env.positions, a, env.last_move(a), x);
                 let h = &mut self.hs[k * nh..(k + 1) * nh];
                 net.forward(x, h, &mut self.ps[k]);
+            }
+            for a in 0..n {
+                let k = t * n + a;
                 let u = policy::sample(&self.ps[k], rng);
                 self.actions[k] = u as u8;
                 self.actions_now[a] = u;
