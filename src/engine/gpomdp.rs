@@ -453,8 +453,10 @@ fn delta_block<const L: usize>(
     let nh = h.len();
     let mut acc = [0.0f64; L];
     for (o, &d) in dl.iter().enumerate().take(OUTPUTS) {
-        for (s, w) in acc.iter_mut().zip(&w2[o * nh + j0..][..L]) {
-            *s = d.mul_add(*w, *s);
+        // A fixed-size array, so the block vectorises whatever the caller.
+        let Some(w) = w2[o * nh + j0..].first_chunk::<L>() else { unreachable!("the block lies inside W2") };
+        for l in 0..L {
+            acc[l] = d.mul_add(w[l], acc[l]);
         }
     }
     for ((s, hj), g) in acc.iter_mut().zip(&h[j0..j0 + L]).zip(&mut g_b1[j0..j0 + L]) {

@@ -47,17 +47,24 @@ fn along_rows(out: &mut [f64], a: &[f64], b: &[f64], dims: Dims, stop: Option<&A
 }
 
 /// One block of 8 rows x C columns of [`along_rows`].
-// Never inlined: compiled on its own, the block is vectorised the same way in
-// every binary (inlined, the `sweep` binary got it scalar).
+// Never inlined, and on fixed-size arrays: inlined, or on slices whose
+// length the optimiser had to prove, the block was vectorised in the bench
+// binary and left scalar in `sweep`, depending on unrelated code.
 #[inline(never)]
 fn rows_block<const C: usize>(out: &mut [f64], a: &[f64], b: &[f64], (n, rows, cols): Dims, (r0, c0): (usize, usize)) {
     let mut acc = [[0.0f64; 8]; C];
     for k in 0..n {
-        let ak = &a[k * rows + r0..][..8];
-        let bk = &b[k * cols + c0..][..C];
-        for (acc_c, &bc) in acc.iter_mut().zip(bk) {
-            for (s, &ar) in acc_c.iter_mut().zip(ak) {
-                *s += ar * bc;
+        // Fixed-size arrays, so that no length is left for the optimiser to
+        // prove: with slices the same code was vectorised in one binary and
+        // left scalar in another.
+        let (Some(ak), Some(bk)) = (a[k * rows + r0..].first_chunk::<8>(), b[k * cols + c0..].first_chunk::<C>())
+        else {
+            unreachable!("blocks lie inside the matrices")
+        };
+        for c in 0..C {
+            let bc = bk[c];
+            for r in 0..8 {
+                acc[c][r] += ak[r] * bc;
             }
         }
     }
@@ -106,11 +113,15 @@ fn along_cols(out: &mut [f64], a: &[f64], b: &[f64], dims: Dims, stop: Option<&A
 fn cols_block(a: &[f64], b: &[f64], (n, rows, cols): Dims, (r0, c0): (usize, usize)) -> [[f64; 8]; 4] {
     let mut acc = [[0.0f64; 8]; 4];
     for k in 0..n {
-        let ak = &a[k * rows + r0..][..4];
-        let bk = &b[k * cols + c0..][..8];
-        for (row, &ar) in acc.iter_mut().zip(ak) {
-            for (s, &bq) in row.iter_mut().zip(bk) {
-                *s += ar * bq;
+        // Fixed-size arrays, as in `rows_block`.
+        let (Some(ak), Some(bk)) = (a[k * rows + r0..].first_chunk::<4>(), b[k * cols + c0..].first_chunk::<8>())
+        else {
+            unreachable!("blocks lie inside the matrices")
+        };
+        for r in 0..4 {
+            let ar = ak[r];
+            for c in 0..8 {
+                acc[r][c] += ar * bk[c];
             }
         }
     }

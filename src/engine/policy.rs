@@ -211,9 +211,10 @@ fn hidden_block<const L: usize>(w1t: &[f64], b1: &[f64], x: &[f64], j0: usize, h
         if xi == 0.0 {
             continue;
         }
-        let col = &w1t[i * h + j0..][..L];
-        for (s, w) in acc.iter_mut().zip(col) {
-            *s = xi.mul_add(*w, *s);
+        // A fixed-size array, so the block vectorises whatever the caller.
+        let Some(col) = w1t[i * h + j0..].first_chunk::<L>() else { unreachable!("the block lies inside W1") };
+        for l in 0..L {
+            acc[l] = xi.mul_add(col[l], acc[l]);
         }
     }
     hidden[j0..j0 + L].copy_from_slice(&acc);
