@@ -11,10 +11,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
-use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use futures_util::StreamExt;
+use futures_util::stream::FuturesUnordered;
+use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{Semaphore, watch};
+use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_rustls::TlsAcceptor;
 use tower::ServiceExt;
 use tracing::debug;
@@ -153,7 +155,9 @@ async fn serve_connection(
             )
         }
     });
-    let mut builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new());
+    let (streams_tx, mut new_streams) = mpsc::unbounded_channel();
+    let exec = StreamExec { streams: streams_tx, inline: Arc::new(AtomicU64::new(0)) };
+    let mut builder = hyper_util::server::conn::auto::Builder::new(exec);
     if protocol == Protocol::Grpc {
         builder = builder.http2_only();
     }
@@ -169,8 +173,15 @@ async fn serve_connection(
     let conn = builder.serve_connection_with_upgrades(io, service);
     tokio::pin!(conn);
     let mut closing = false;
+    let mut streams = FuturesUnordered::new();
     loop {
         tokio::select! {
+            // The streams first, then the connection: every response that is
+            // ready by now is queued before the connection writes, so they
+            // leave in one write.
+            biased;
+            Some(()) = streams.next(), if !streams.is_empty() => {}
+            Some(stream) = new_streams.recv() => streams.push(stream),
             result = conn.as_mut() => {
                 if let Err(e) = result {
                     debug!(%addr, error = %e, "connection ended with an error");
@@ -187,6 +198,54 @@ async fn serve_connection(
                 conn.as_mut().graceful_shutdown();
             }
         }
+    }
+}
+
+/// A connection's HTTP/2 streams, run inside the connection's own task
+/// rather than one task each (hyper's default) while few are in flight:
+/// responses that become ready together then go out in one `writev` (one
+/// per response cost a quarter of the server's time under load), and no
+/// response waits for a wake-up from another thread. Beyond
+/// [`INLINE_STREAMS`] in flight, further streams get tasks of their own, so
+/// that one busy connection still uses every core. The queue holds at most
+/// that many streams.
+#[derive(Clone)]
+struct StreamExec {
+    streams: mpsc::UnboundedSender<Pin<Box<dyn Future<Output = ()> + Send>>>,
+    inline: Arc<AtomicU64>,
+}
+
+/// Streams of one connection run in its own task at most (measured with
+/// h2load on Act: 8 connections x 8 streams gained 75 % inline, 1 x 64 lost
+/// 18 % without spawning beyond this).
+const INLINE_STREAMS: u64 = 16;
+
+impl<F> hyper::rt::Executor<F> for StreamExec
+where
+    F: Future<Output = ()> + Send + 'static,
+{
+    fn execute(&self, stream: F) {
+        if self.inline.fetch_add(1, Ordering::AcqRel) >= INLINE_STREAMS {
+            self.inline.fetch_sub(1, Ordering::AcqRel);
+            tokio::spawn(stream);
+            return;
+        }
+        let done = InlineStream(self.inline.clone());
+        // Fails only once the connection's loop has ended: no one is left to
+        // answer.
+        let _ = self.streams.send(Box::pin(async move {
+            stream.await;
+            drop(done);
+        }));
+    }
+}
+
+/// Counts an inline stream out when it ends or is dropped.
+struct InlineStream(Arc<AtomicU64>);
+
+impl Drop for InlineStream {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
     }
 }
 
