@@ -199,6 +199,9 @@ async fn serve_connection(
             }
         }
     }
+    // Inline streams still running end with their connection (its peer is
+    // gone, no answer could reach it); a draining connection ends only once
+    // its streams have finished, as they are driven by this loop.
 }
 
 /// A connection's HTTP/2 streams, run inside the connection's own task
