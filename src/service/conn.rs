@@ -5,14 +5,15 @@
 
 use std::io;
 use std::net::SocketAddr;
+use std::panic::AssertUnwindSafe;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
-use futures_util::StreamExt;
 use futures_util::stream::FuturesUnordered;
+use futures_util::{FutureExt, StreamExt};
 use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
@@ -233,14 +234,25 @@ where
             tokio::spawn(stream);
             return;
         }
-        let done = InlineStream(self.inline.clone());
         // Fails only once the connection's loop has ended: no one is left to
         // answer.
-        let _ = self.streams.send(Box::pin(async move {
-            stream.await;
-            drop(done);
-        }));
+        let _ = self.streams.send(inline_stream(stream, InlineStream(self.inline.clone())));
     }
+}
+
+/// One inline stream, counted out when it ends. A panic in its handler ends
+/// this stream alone, as it would in a task of its own, instead of the
+/// connection's task and every stream on it.
+fn inline_stream<F>(stream: F, done: InlineStream) -> Pin<Box<dyn Future<Output = ()> + Send>>
+where
+    F: Future<Output = ()> + Send + 'static,
+{
+    Box::pin(async move {
+        if AssertUnwindSafe(stream).catch_unwind().await.is_err() {
+            debug!("a request's handler panicked; its stream was dropped");
+        }
+        drop(done);
+    })
 }
 
 /// Counts an inline stream out when it ends or is dropped.
@@ -452,7 +464,20 @@ fn tlv(input: &[u8]) -> Option<(u8, &[u8], &[u8])> {
 
 #[cfg(test)]
 mod tests {
-    use super::tlv;
+    use super::*;
+
+    /// An inline stream whose handler panics ends by itself and is counted
+    /// out; the task that polls it goes on.
+    #[tokio::test]
+    async fn a_panicking_inline_stream_ends_alone() {
+        let count = Arc::new(AtomicU64::new(2));
+        let panicking = inline_stream(async { panic!("handler bug") }, InlineStream(count.clone()));
+        let fine = inline_stream(async {}, InlineStream(count.clone()));
+        panicking.await;
+        assert_eq!(count.load(Ordering::Acquire), 1);
+        fine.await;
+        assert_eq!(count.load(Ordering::Acquire), 0);
+    }
 
     #[test]
     fn der_lengths_short_and_long() {
