@@ -416,9 +416,12 @@ impl Sensor {
         let mut acc = [0.0f64; L];
         acc.copy_from_slice(&map_part[f0..f0 + L]);
         for &t in targets {
-            let add = &self.target_rows[row_of(t) + f0..][..L];
-            for (a, x) in acc.iter_mut().zip(add) {
-                *a += x;
+            // A fixed-size array, as in the network's blocks.
+            let Some(add) = self.target_rows[row_of(t) + f0..].first_chunk::<L>() else {
+                unreachable!("a target's row lies inside the table")
+            };
+            for l in 0..L {
+                acc[l] += add[l];
             }
         }
         map_part[f0..f0 + L].copy_from_slice(&acc);

@@ -219,9 +219,9 @@ struct StreamExec {
     inline: Arc<AtomicU64>,
 }
 
-/// Streams of one connection run in its own task at most (measured with
-/// h2load on Act: 8 connections x 8 streams gained 75 % inline, 1 x 64 lost
-/// 18 % without spawning beyond this).
+/// At most this many of a connection's streams run inside its task at once
+/// (h2load on Act: 8 connections x 8 streams gained 75 % inline; 1 x 64
+/// lost 18 % with every stream inline, so beyond this they are spawned).
 const INLINE_STREAMS: u64 = 16;
 
 impl<F> hyper::rt::Executor<F> for StreamExec
