@@ -49,6 +49,7 @@ fn fields(p: &pb::Policy) -> PolicyFields {
         weights: p.weights.clone(),
         spec_json: p.spec_json.clone(),
         observe_nearest_targets: p.observe_nearest_targets,
+        observe_teammate_distances: p.observe_teammate_distances,
     }
 }
 

@@ -43,8 +43,9 @@ def canonical_bytes(p):
     for w in p["weights"]:
         out += struct.pack("<d", float(w))
     put_str(out, p["spec_json"])
-    if p.get("observe_nearest_targets"):
-        out += bytes([1])
+    flags = (1 if p.get("observe_nearest_targets") else 0) | (2 if p.get("observe_teammate_distances") else 0)
+    if flags:
+        out += bytes([flags])
     return bytes(out)
 
 

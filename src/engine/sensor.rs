@@ -90,6 +90,12 @@ pub struct Sensor {
     /// features before the previous move. A ring's mean dilutes one far
     /// target among its many cells; this does not.
     nearest: bool,
+    /// Beyond the thesis, with `nearest`: per direction area 1/d' for the
+    /// Manhattan distance d' from the closest other agent to that area's
+    /// nearest target, 0 with no target there or no other agent; 4 features
+    /// after the nearest-target ones. With it a robot can tell a target its
+    /// teammate is about to take from one that is its own to take.
+    teammates: bool,
 }
 
 /// What the sensor reads of the grid: each cell's value and, in ascending
@@ -131,6 +137,8 @@ pub struct Extras {
     /// Radius of the raw-cell window (0 = none).
     pub window: usize,
     pub nearest_targets: bool,
+    /// Only with `nearest_targets` (the spec refuses it alone).
+    pub teammate_distances: bool,
     pub last_move: bool,
 }
 
@@ -145,6 +153,7 @@ pub fn observation_len(layers: usize, mode: ObserveOthers, agents: usize, extras
     rings
         + window_features(extras.window)
         + if extras.nearest_targets { NEAREST_FEATURES } else { 0 }
+        + if extras.nearest_targets && extras.teammate_distances { NEAREST_FEATURES } else { 0 }
         + if extras.last_move { LAST_MOVE_FEATURES } else { 0 }
 }
 
@@ -240,6 +249,7 @@ impl Sensor {
             window_feature: Vec::new(),
             last_move: false,
             nearest: false,
+            teammates: false,
         }
     }
 
@@ -253,14 +263,33 @@ impl Sensor {
         self.nearest
     }
 
+    /// Adds (or removes) the teammates' distances to the nearest targets;
+    /// they are observed only together with the nearest targets.
+    pub fn with_teammate_distances(mut self, on: bool) -> Sensor {
+        self.teammates = on;
+        self
+    }
+
+    pub fn observes_teammate_distances(&self) -> bool {
+        self.nearest && self.teammates
+    }
+
     /// Adds the window, the nearest-target proximities and the previous
     /// move as `extras` says.
     pub fn with_extras(self, extras: Extras) -> Sensor {
-        self.with_window(extras.window).with_nearest_targets(extras.nearest_targets).with_last_move(extras.last_move)
+        self.with_window(extras.window)
+            .with_nearest_targets(extras.nearest_targets)
+            .with_teammate_distances(extras.teammate_distances)
+            .with_last_move(extras.last_move)
     }
 
     fn extras(&self) -> Extras {
-        Extras { window: self.window, nearest_targets: self.nearest, last_move: self.last_move }
+        Extras {
+            window: self.window,
+            nearest_targets: self.nearest,
+            teammate_distances: self.teammates,
+            last_move: self.last_move,
+        }
     }
 
     /// Adds (or removes) the previous-move features.
@@ -392,9 +421,15 @@ impl Sensor {
                 window[self.window_feature[k] as usize] = values[self.window_cell[k] as usize];
             }
         }
-        let (nearest, memory) = rest.split_at_mut(if self.nearest { NEAREST_FEATURES } else { 0 });
+        let nearest_len = if self.nearest { NEAREST_FEATURES } else { 0 };
+        let teammates_len = if self.observes_teammate_distances() { NEAREST_FEATURES } else { 0 };
+        let (nearest, rest) = rest.split_at_mut(nearest_len);
+        let (teammates, memory) = rest.split_at_mut(teammates_len);
         if self.nearest {
-            self.nearest_targets(targets, pos, nearest);
+            let closest = self.nearest_targets(targets, pos, nearest);
+            if teammates_len > 0 {
+                self.teammate_distances(&closest, positions, me, teammates);
+            }
         }
         if self.last_move {
             memory.fill(0.0);
@@ -428,8 +463,10 @@ impl Sensor {
         L
     }
 
-    fn nearest_targets(&self, targets: &[u16], pos: usize, out: &mut [f64]) {
-        let mut closest = [u32::MAX; NEAREST_FEATURES];
+    /// Writes each area's 1/d and returns each area's nearest target and
+    /// its distance (the first in ascending cell order among equals).
+    fn nearest_targets(&self, targets: &[u16], pos: usize, out: &mut [f64]) -> [(u32, usize); NEAREST_FEATURES] {
+        let mut closest = [(u32::MAX, usize::MAX); NEAREST_FEATURES];
         let (px, py) = self.xy(pos);
         for &t in targets {
             let cell = usize::from(t);
@@ -440,13 +477,42 @@ impl Sensor {
             let (dx, dy) = (x - px, y - py);
             let d = (dx.abs() + dy.abs()) as u32;
             for (area, weight) in areas_of(dx, dy) {
-                if weight > 0.0 {
-                    closest[area] = closest[area].min(d);
+                if weight > 0.0 && d < closest[area].0 {
+                    closest[area] = (d, cell);
                 }
             }
         }
-        for (slot, d) in out.iter_mut().zip(closest) {
+        for (slot, (d, _)) in out.iter_mut().zip(closest) {
             *slot = if d == u32::MAX { 0.0 } else { 1.0 / f64::from(d) };
+        }
+        closest
+    }
+
+    /// Per area, 1/d' of the closest other agent to that area's nearest
+    /// target (d' at least 1), 0 with no target there or no other agent.
+    fn teammate_distances(
+        &self,
+        closest: &[(u32, usize); NEAREST_FEATURES],
+        positions: &[usize],
+        me: usize,
+        out: &mut [f64],
+    ) {
+        for (slot, &(d, target)) in out.iter_mut().zip(closest) {
+            *slot = 0.0;
+            if d == u32::MAX {
+                continue;
+            }
+            let (tx, ty) = self.xy(target);
+            let others = positions.iter().enumerate().filter(|&(i, _)| i != me);
+            let nearest_other = others
+                .map(|(_, &p)| {
+                    let (x, y) = self.xy(p);
+                    ((x - tx).abs() + (y - ty).abs()) as u32
+                })
+                .min();
+            if let Some(d_other) = nearest_other {
+                *slot = 1.0 / f64::from(d_other.max(1));
+            }
         }
     }
 
@@ -545,6 +611,44 @@ mod window_tests {
             plain.observe(&v, &[pos], 0, Some(2), &mut base);
             let n = plain.input_len() - LAST_MOVE_FEATURES;
             assert_eq!(&x[n..n + NEAREST_FEATURES], &want, "targets {targets:?} from {pos}");
+            assert_eq!(&x[..n], &base[..n]);
+            assert_eq!(&x[n + NEAREST_FEATURES..], &base[n..]);
+        }
+    }
+
+    /// Worked by hand on the same 3x3 map: per area, 1/d' of the closest
+    /// teammate to that area's nearest target, after the nearest targets.
+    #[test]
+    fn teammate_distances_by_hand() {
+        let map = Map::parse("#..\n.#.\n..#").expect("map");
+        let nearest =
+            Sensor::new(&map, &[1, 1], ObserveOthers::None, 2).with_nearest_targets(true).with_last_move(true);
+        let sensor = nearest.clone().with_teammate_distances(true);
+        assert_eq!(sensor.input_len(), nearest.input_len() + NEAREST_FEATURES);
+        // Alone, the flag is ignored: nothing to measure against.
+        let alone = Sensor::new(&map, &[1, 1], ObserveOthers::None, 2).with_teammate_distances(true);
+        assert!(!alone.observes_teammate_distances());
+        let values: Vec<f64> =
+            (0..9).map(|c| if [0, 4, 8].contains(&c) { TARGET_VALUE } else { CLEAR_VALUE }).collect();
+        let cases: [(&[usize], [f64; 4]); 4] = [
+            // Me at (0,1): up's nearest is (0,0), right's (1,1); the teammate
+            // at (2,1) is 3 from (0,0) and 1 from (1,1).
+            (&[3, 5], [1.0 / 3.0, 0.0, 0.0, 1.0]),
+            // No teammate: zeros.
+            (&[3], [0.0; 4]),
+            // Me at the centre (its own target is not counted): (0,0) is up
+            // and left, (2,2) down and right; the teammate at (1,0) is 1 and 3
+            // away from them.
+            (&[4, 1], [1.0, 1.0, 1.0 / 3.0, 1.0 / 3.0]),
+            // The closest of two teammates counts: (1,2) is 1 from (2,2).
+            (&[4, 1, 7], [1.0, 1.0, 1.0, 1.0]),
+        ];
+        for (positions, want) in cases {
+            let (mut x, mut base) = (vec![9.0; sensor.input_len()], vec![9.0; nearest.input_len()]);
+            sensor.observe(&values, positions, 0, Some(1), &mut x);
+            nearest.observe(&values, positions, 0, Some(1), &mut base);
+            let n = nearest.input_len() - LAST_MOVE_FEATURES;
+            assert_eq!(&x[n..n + NEAREST_FEATURES], &want, "positions {positions:?}");
             assert_eq!(&x[..n], &base[..n]);
             assert_eq!(&x[n + NEAREST_FEATURES..], &base[n..]);
         }

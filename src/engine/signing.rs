@@ -22,11 +22,13 @@
 //! u32 count, str x count          actions, in output order
 //! u32 count, f64 x count          weights, IEEE 754 binary64
 //! str spec_json                   the resolved spec exactly as served
-//! u8  1                           only if observe_nearest_targets
+//! u8  flags                       only if not 0: 1 observe_nearest_targets,
+//!                                 | 2 observe_teammate_distances
 //! ```
 //!
 //! The last byte is present only for policies that observe the nearest
-//! targets, so every other policy keeps the byte string it was signed over.
+//! targets, so every other policy keeps the byte string it was signed over
+//! (and one observing the nearest targets alone keeps its byte 1).
 //!
 //! The signature is pure Ed25519 (RFC 8032, no pre-hash) over those bytes.
 //! A key's id is the first 16 hex digits of sha256 of its 32-byte public key.
@@ -56,6 +58,7 @@ pub struct PolicyFields {
     pub weights: Vec<f64>,
     pub spec_json: String,
     pub observe_nearest_targets: bool,
+    pub observe_teammate_distances: bool,
 }
 
 fn put_str(out: &mut Vec<u8>, s: &str) {
@@ -96,8 +99,9 @@ pub fn canonical_bytes(p: &PolicyFields) -> Vec<u8> {
     }
     put_str(&mut out, &p.spec_json);
     // Last, after a length-prefixed field, so its presence is unambiguous.
-    if p.observe_nearest_targets {
-        out.push(1);
+    let flags = u8::from(p.observe_nearest_targets) | u8::from(p.observe_teammate_distances) << 1;
+    if flags != 0 {
+        out.push(flags);
     }
     out
 }
@@ -227,6 +231,10 @@ impl SignedPolicy {
                 None => false,
                 Some(v) => v.as_bool().ok_or_else(|| bad("observe_nearest_targets"))?,
             },
+            observe_teammate_distances: match doc.get("observe_teammate_distances") {
+                None => false,
+                Some(v) => v.as_bool().ok_or_else(|| bad("observe_teammate_distances"))?,
+            },
         };
         let opt = |k: &str| doc.get(k).and_then(|v| v.as_str()).unwrap_or_default().to_string();
         Ok(SignedPolicy { fields, signature: opt("signature"), key_id: opt("key_id") })
@@ -260,6 +268,7 @@ mod tests {
             weights: weights.to_vec(),
             spec_json: "{}".into(),
             observe_nearest_targets: false,
+            observe_teammate_distances: false,
         }
     }
 
@@ -286,6 +295,9 @@ mod tests {
         let nearest = PolicyFields { observe_nearest_targets: true, ..sample(&actions, &[1.5]) };
         want.push(1);
         assert_eq!(canonical_bytes(&nearest), want);
+        let teammates = PolicyFields { observe_teammate_distances: true, ..nearest };
+        *want.last_mut().unwrap() = 3;
+        assert_eq!(canonical_bytes(&teammates), want);
     }
 
     #[test]
@@ -305,6 +317,8 @@ mod tests {
         let other = PolicyFields { sensor_window: 1, ..fields.clone() };
         assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
         let other = PolicyFields { observe_nearest_targets: true, ..fields.clone() };
+        assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
+        let other = PolicyFields { observe_teammate_distances: true, ..fields.clone() };
         assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
         assert_eq!(verify(&fields, &sig, "0000", &[key]), Err(VerifyError::UnknownKey("0000".into())));
         assert_eq!(verify(&fields, "", &id, &[key]), Err(VerifyError::Unsigned));

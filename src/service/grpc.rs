@@ -101,6 +101,7 @@ pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
         sensor_window: f.sensor_window,
         observe_last_move: f.observe_last_move,
         observe_nearest_targets: f.observe_nearest_targets,
+        observe_teammate_distances: f.observe_teammate_distances,
         observe_others: f.observe_others,
         agents: f.agents,
         max_width: crate::engine::map::MAX_SIDE as u32,

@@ -74,6 +74,10 @@ pub struct PolicyDocument {
     /// part of the signed byte string.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub observe_nearest_targets: bool,
+    /// Absent (false) unless the policy also observes its teammates'
+    /// distances to those targets; then part of the signed byte string.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub observe_teammate_distances: bool,
     pub observe_others: String,
     pub agents: u32,
     pub max_width: u32,
@@ -104,6 +108,7 @@ impl From<&pb::Policy> for PolicyDocument {
             sensor_window: p.sensor_window,
             observe_last_move: p.observe_last_move,
             observe_nearest_targets: p.observe_nearest_targets,
+            observe_teammate_distances: p.observe_teammate_distances,
             observe_others: p.observe_others.clone(),
             agents: p.agents,
             max_width: p.max_width,

@@ -169,23 +169,34 @@ async fn published_policies_verify_and_any_change_fails() {
         }
     }
 
-    // A policy observing the nearest targets signs that flag too, and the
-    // independent implementation agrees; without it, it fails.
-    publish_spec(&server, "nearest", json!({"observe_nearest_targets": true})).await;
-    let (_, near) = get(&format!("{}/v1/policies/nearest", server.http)).await;
-    assert_eq!(near["observe_nearest_targets"], true, "{near}");
-    verify(&near, &trusted).unwrap();
-    let mut flipped = near.clone();
-    flipped["observe_nearest_targets"] = json!(false);
-    assert_eq!(verify(&flipped, &trusted), Err(VerifyError::BadSignature));
-    let near_file = dir.join("nearest.json");
-    std::fs::write(&near_file, near.to_string()).unwrap();
-    let flipped_file = dir.join("nearest-flipped.json");
-    std::fs::write(&flipped_file, flipped.to_string()).unwrap();
-    if let Some((ok, out)) = python_verify(&near_file, &key_hex) {
-        assert!(ok && out.contains("verifies"), "{out}");
-        let (ok, out) = python_verify(&flipped_file, &key_hex).unwrap();
-        assert!(!ok && out.contains("does not verify"), "{out}");
+    // Policies observing the nearest targets (and their teammates' distances
+    // to them) sign those flags too, and the independent implementation
+    // agrees; with a flag flipped, both refuse.
+    let cases = [
+        ("nearest", json!({"observe_nearest_targets": true}), "observe_nearest_targets"),
+        (
+            "teammates",
+            json!({"agents": 2, "observe_nearest_targets": true, "observe_teammate_distances": true}),
+            "observe_teammate_distances",
+        ),
+    ];
+    for (channel, spec, flag) in cases {
+        publish_spec(&server, channel, spec).await;
+        let (_, near) = get(&format!("{}/v1/policies/{channel}", server.http)).await;
+        assert_eq!(near[flag], true, "{near}");
+        verify(&near, &trusted).unwrap();
+        let mut flipped = near.clone();
+        flipped[flag] = json!(false);
+        assert_eq!(verify(&flipped, &trusted), Err(VerifyError::BadSignature), "{flag}");
+        let near_file = dir.join(format!("{channel}.json"));
+        std::fs::write(&near_file, near.to_string()).unwrap();
+        let flipped_file = dir.join(format!("{channel}-flipped.json"));
+        std::fs::write(&flipped_file, flipped.to_string()).unwrap();
+        if let Some((ok, out)) = python_verify(&near_file, &key_hex) {
+            assert!(ok && out.contains("verifies"), "{out}");
+            let (ok, out) = python_verify(&flipped_file, &key_hex).unwrap();
+            assert!(!ok && out.contains("does not verify"), "{out}");
+        }
     }
     server.stop().await;
 }

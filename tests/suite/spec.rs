@@ -39,6 +39,17 @@ fn minimal_spec_takes_thesis_defaults() {
     assert_eq!(nearest.problem().sensor.input_len(), nearest.shape().inputs);
     let text = serde_json::to_string(&nearest).expect("serialise");
     assert_eq!(Experiment::from_json(&text).expect("round trip"), nearest);
+    assert!(!text.contains("observe_teammate_distances"), "{text}");
+    let teammates = Experiment::from_json(
+        r##"{"map": "thesis-6x6", "agents": 2, "observe_nearest_targets": true, "observe_teammate_distances": true}"##,
+    )
+    .expect("valid");
+    let plain = Experiment::from_json(r##"{"map": "thesis-6x6", "agents": 2, "observe_nearest_targets": true}"##)
+        .expect("valid");
+    assert_eq!(teammates.shape().inputs, plain.shape().inputs + 4);
+    assert_eq!(teammates.problem().sensor.input_len(), teammates.shape().inputs);
+    let text = serde_json::to_string(&teammates).expect("serialise");
+    assert_eq!(Experiment::from_json(&text).expect("round trip"), teammates);
 }
 
 #[test]
@@ -59,6 +70,11 @@ fn every_rule_names_field_value_and_rule() {
         (r##"{"map": {"generate": {"width": 8, "height": 8, "seed": -1}}}"##, "map.generate.seed", "non-negative"),
         (r##"{"map": {"generate": 3}}"##, "map.generate", "must be an object"),
         (r##"{"map": "thesis-3x3", "sensor_window": 16}"##, "sensor_window", "between 0 and 15"),
+        (
+            r##"{"map": "thesis-3x3", "agents": 2, "observe_teammate_distances": true}"##,
+            "observe_teammate_distances",
+            "needs observe_nearest_targets",
+        ),
         (r##"{"map": "thesis-3x3", "agents": 2, "train_agents": [1, 2]}"##, "train_agents", "needs observe_others"),
         (
             r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [1, 2]}"##,

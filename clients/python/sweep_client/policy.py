@@ -85,6 +85,7 @@ class Policy:
         self.sensor_window = int(doc["sensor_window"])
         self.observe_last_move = bool(doc["observe_last_move"])
         self.observe_nearest_targets = bool(doc.get("observe_nearest_targets", False))
+        self.observe_teammate_distances = bool(doc.get("observe_teammate_distances", False))
         self.actions = tuple(doc.get("actions", ACTIONS))
         self.max_side = int(max_side or min(doc.get("max_width", 64), doc.get("max_height", 64)))
         self.weights = np.array([float(w) for w in doc["weights"]], dtype=np.float64)
@@ -116,7 +117,7 @@ class Policy:
         s = self._sensors.get(key)
         if s is None:
             s = Sensor(width, height, self.sensor_layers, self.observe_others, self.sensor_window,
-                       self.observe_last_move, self.observe_nearest_targets)
+                       self.observe_last_move, self.observe_nearest_targets, self.observe_teammate_distances)
             self._sensors[key] = s
         return s
 

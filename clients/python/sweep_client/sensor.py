@@ -14,6 +14,10 @@ Observation layout, in order:
   4. with observe_nearest_targets, per area (up, left, down, right, over the
      whole grid, a diagonal cell in both of its areas) 1/d for the nearest
      target at Manhattan distance d from the agent, 0.0 if none;
+  4b. with observe_teammate_distances as well, per area 1/d' for the
+     distance d' (at least 1) from the closest other agent to that area's
+     nearest target (the first in cell order among equals), 0.0 with no
+     target there or no other agent;
   5. one-hot of the previous move (4 features, all 0 when None).
 """
 
@@ -40,7 +44,7 @@ def window_features(radius):
     return (2 * radius + 1) ** 2 - 1
 
 
-def observation_len(layers, mode, agents, window, last_move, nearest_targets=False):
+def observation_len(layers, mode, agents, window, last_move, nearest_targets=False, teammate_distances=False):
     n = len(layers)
     if mode == "none":
         rings = 4 * n
@@ -51,6 +55,7 @@ def observation_len(layers, mode, agents, window, last_move, nearest_targets=Fal
     else:
         raise ValueError(f"unknown observe_others {mode!r}")
     return (rings + window_features(window) + (NEAREST_FEATURES if nearest_targets else 0)
+            + (NEAREST_FEATURES if nearest_targets and teammate_distances else 0)
             + (LAST_MOVE_FEATURES if last_move else 0))
 
 
@@ -92,9 +97,11 @@ class Sensor:
     """Tables for one grid size and one sensor layout (they do not depend on
     the cells). Per-position tables are built on first use."""
 
-    def __init__(self, width, height, layers, mode, window=0, last_move=False, nearest_targets=False):
+    def __init__(self, width, height, layers, mode, window=0, last_move=False, nearest_targets=False,
+                 teammate_distances=False):
         self.width, self.height = width, height
         self.nearest_targets = bool(nearest_targets)
+        self.teammate_distances = self.nearest_targets and bool(teammate_distances)
         self.layers = [int(l) for l in layers]
         self.mode = mode
         self.window = int(window)
@@ -122,7 +129,8 @@ class Sensor:
         return 4 * len(self.layers)
 
     def input_len(self, agents):
-        return observation_len(self.layers, self.mode, agents, self.window, self.last_move, self.nearest_targets)
+        return observation_len(self.layers, self.mode, agents, self.window, self.last_move, self.nearest_targets,
+                               self.teammate_distances)
 
     def _entries_of(self, pos):
         got = self._entries.get(pos)
@@ -191,7 +199,10 @@ class Sensor:
             win[wslot] = values[wcell]
             parts.append(win)
         if self.nearest_targets:
-            parts.append(self._nearest(values, pos))
+            proximity, closest = self._nearest(values, pos)
+            parts.append(proximity)
+            if self.teammate_distances:
+                parts.append(self._teammates(closest, cells, me))
         if self.last_move:
             memory = np.zeros(LAST_MOVE_FEATURES)
             if last_move is not None and 0 <= last_move < LAST_MOVE_FEATURES:
@@ -201,7 +212,7 @@ class Sensor:
 
     def _nearest(self, values, pos):
         px, py = self._xy(pos)
-        closest = [None] * NEAREST_FEATURES
+        closest = [None] * NEAREST_FEATURES  # (distance, cell) per area
         for cell in range(self.width * self.height):
             if cell == pos or values[cell] != TARGET_VALUE:
                 continue
@@ -209,9 +220,21 @@ class Sensor:
             dx, dy = x - px, y - py
             d = abs(dx) + abs(dy)
             for area, weight in _areas(dx, dy):
-                if weight > 0.0 and (closest[area] is None or d < closest[area]):
-                    closest[area] = d
-        return np.array([0.0 if d is None else 1.0 / d for d in closest])
+                if weight > 0.0 and (closest[area] is None or d < closest[area][0]):
+                    closest[area] = (d, cell)
+        return np.array([0.0 if c is None else 1.0 / c[0] for c in closest]), closest
+
+    def _teammates(self, closest, cells, me):
+        out = []
+        for c in closest:
+            others = [p for i, p in enumerate(cells) if i != me]
+            if c is None or not others:
+                out.append(0.0)
+                continue
+            tx, ty = self._xy(c[1])
+            d = min(abs(x - tx) + abs(y - ty) for x, y in map(self._xy, others))
+            out.append(1.0 / max(d, 1))
+        return np.array(out)
 
     def _xy(self, cell):
         return cell % self.width, cell // self.width

@@ -71,6 +71,9 @@ pub struct ExperimentSpec {
     pub observe_last_move: Option<bool>,
     /// Append, per direction, 1/d of the nearest unsearched target (default false).
     pub observe_nearest_targets: Option<bool>,
+    /// With `observe_nearest_targets`: append, per direction, 1/d' of the
+    /// closest other robot to that nearest target (default false).
+    pub observe_teammate_distances: Option<bool>,
     /// Team sizes to train on, one per rollout in turn (default: `agents`).
     pub train_agents: Option<Vec<usize>>,
     /// Train on generated maps instead of `map` (which is then evaluated
@@ -210,6 +213,12 @@ pub struct Experiment {
     /// form when false, so older experiments keep their exact JSON.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub observe_nearest_targets: bool,
+    /// Beyond the thesis, only with `observe_nearest_targets`: 4 more
+    /// inputs after those, per direction 1/d' for the Manhattan distance d'
+    /// from the closest other agent to that direction's nearest target (0
+    /// with no target there or no other agent). Absent when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub observe_teammate_distances: bool,
     /// Beyond the thesis: team sizes trained on, rollout r on entry
     /// r % len; empty = `agents` only. Evaluation uses `agents`.
     #[serde(default)]
@@ -301,6 +310,7 @@ impl Experiment {
         Extras {
             window: self.sensor_window,
             nearest_targets: self.observe_nearest_targets,
+            teammate_distances: self.observe_teammate_distances,
             last_move: self.observe_last_move,
         }
     }

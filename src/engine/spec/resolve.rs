@@ -169,8 +169,20 @@ impl ExperimentSpec {
         let sensor_window = check_range("sensor_window", self.sensor_window.unwrap_or(0), 0, 15)?;
         let observe_last_move = self.observe_last_move.unwrap_or(false);
         let observe_nearest_targets = self.observe_nearest_targets.unwrap_or(false);
-        let extras =
-            Extras { window: sensor_window, nearest_targets: observe_nearest_targets, last_move: observe_last_move };
+        let observe_teammate_distances = self.observe_teammate_distances.unwrap_or(false);
+        if observe_teammate_distances && !observe_nearest_targets {
+            return Err(err(
+                "observe_teammate_distances",
+                true,
+                "needs observe_nearest_targets: the distances are to those targets",
+            ));
+        }
+        let extras = Extras {
+            window: sensor_window,
+            nearest_targets: observe_nearest_targets,
+            teammate_distances: observe_teammate_distances,
+            last_move: observe_last_move,
+        };
         let default_t = if multi { [100, 200, 400][class] } else { 100 };
         let steps_per_estimate =
             check_range("steps_per_estimate", self.steps_per_estimate.unwrap_or(default_t), 1, 1_000_000)?;
@@ -411,6 +423,7 @@ impl ExperimentSpec {
             sensor_window,
             observe_last_move,
             observe_nearest_targets,
+            observe_teammate_distances,
             train_agents,
             map_distribution,
             steps_per_estimate,

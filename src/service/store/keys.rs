@@ -48,6 +48,7 @@ pub fn policy_fields(row: &PolicyRow) -> PolicyFields {
         weights: row.theta.clone(),
         spec_json: row.spec_json.clone(),
         observe_nearest_targets: exp.observe_nearest_targets,
+        observe_teammate_distances: exp.observe_teammate_distances,
     }
 }
 
