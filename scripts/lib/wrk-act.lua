@@ -1,11 +1,15 @@
 -- wrk script for POST /v1/policies/{channel}/act: the body comes from the
 -- file named by WRK_BODY (written by `sweep bench act --request-body json`);
 -- prints one JSON line with throughput and latency percentiles at the end.
-local f = assert(io.open(os.getenv("WRK_BODY"), "rb"))
-wrk.method = "POST"
-wrk.body = f:read("*a")
-f:close()
-wrk.headers["content-type"] = "application/json"
+-- Without WRK_BODY it sends plain GETs (the ceiling rows on /healthz).
+local path = os.getenv("WRK_BODY")
+if path then
+  local f = assert(io.open(path, "rb"))
+  wrk.method = "POST"
+  wrk.body = f:read("*a")
+  f:close()
+  wrk.headers["content-type"] = "application/json"
+end
 
 function done(summary, latency, requests)
   local errors = summary.errors.connect + summary.errors.read + summary.errors.write
