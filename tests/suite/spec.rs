@@ -356,8 +356,11 @@ fn generated_maps_and_beyond_specs_resolve() {
     // The unseen-maps rows train on a distribution and never on the thesis maps.
     for (full, quick) in sweep::studies::unseen::plan(false).iter().zip(sweep::studies::unseen::plan(true)) {
         let d = full.map_distribution.expect("a map distribution");
-        assert_eq!((full.runs, d.held_out_maps), (10, 100));
-        assert!(quick.runs < 10 && quick.map_distribution.unwrap().held_out_maps <= 20);
+        // Two robots train twice as long, so that row keeps to 4 runs.
+        let runs = if full.agents == 1 { 10 } else { 4 };
+        assert_eq!((full.runs, d.held_out_maps), (runs, 100));
+        assert!(quick.runs < runs && quick.map_distribution.unwrap().held_out_maps <= 20);
+        assert_eq!(full.observe_teammate_distances, full.agents > 1, "teams see their teammates' distances");
         for map in sweep::studies::unseen::THESIS_MAPS {
             assert!(!d.trains_on(&sweep::engine::map::Map::preset(map).unwrap()), "{map}");
         }
