@@ -198,6 +198,8 @@ impl SignedPolicy {
         let s = |k: &'static str| doc.get(k).and_then(|v| v.as_str()).map(String::from).ok_or_else(|| bad(k));
         let u64_of = |k: &'static str| doc.get(k).and_then(|v| v.as_u64()).ok_or_else(|| bad(k));
         let u32_of = |k: &'static str| u64_of(k).and_then(|n| u32::try_from(n).map_err(|_| bad(k)));
+        // Flags absent from documents of policies that do not set them.
+        let optional_flag = |k: &'static str| doc.get(k).map_or(Ok(false), |v| v.as_bool().ok_or_else(|| bad(k)));
         let list = |k: &'static str| doc.get(k).and_then(|v| v.as_array()).ok_or_else(|| bad(k));
         let fields = PolicyFields {
             channel: s("channel")?,
@@ -226,15 +228,8 @@ impl SignedPolicy {
                 .map(|v| v.as_f64().ok_or_else(|| bad("weights")))
                 .collect::<Result<_, _>>()?,
             spec_json: s("spec_json")?,
-            // Absent from documents of policies that do not observe them.
-            observe_nearest_targets: match doc.get("observe_nearest_targets") {
-                None => false,
-                Some(v) => v.as_bool().ok_or_else(|| bad("observe_nearest_targets"))?,
-            },
-            observe_teammate_distances: match doc.get("observe_teammate_distances") {
-                None => false,
-                Some(v) => v.as_bool().ok_or_else(|| bad("observe_teammate_distances"))?,
-            },
+            observe_nearest_targets: optional_flag("observe_nearest_targets")?,
+            observe_teammate_distances: optional_flag("observe_teammate_distances")?,
         };
         let opt = |k: &str| doc.get(k).and_then(|v| v.as_str()).unwrap_or_default().to_string();
         Ok(SignedPolicy { fields, signature: opt("signature"), key_id: opt("key_id") })

@@ -225,14 +225,14 @@ class Sensor:
         return np.array([0.0 if c is None else 1.0 / c[0] for c in closest]), closest
 
     def _teammates(self, closest, cells, me):
+        others = [self._xy(p) for i, p in enumerate(cells) if i != me]
         out = []
         for c in closest:
-            others = [p for i, p in enumerate(cells) if i != me]
             if c is None or not others:
                 out.append(0.0)
                 continue
             tx, ty = self._xy(c[1])
-            d = min(abs(x - tx) + abs(y - ty) for x, y in map(self._xy, others))
+            d = min(abs(x - tx) + abs(y - ty) for x, y in others)
             out.append(1.0 / max(d, 1))
         return np.array(out)
 
