@@ -82,13 +82,13 @@ fn main() {
         &six_targets,
     );
     time_to(
-        "thesis-8x8, one robot, recommended (Adam)",
+        "thesis-8x8, one robot, recommended (OLPOMDP, 38 000 updates)",
         include_str!("../examples/beyond/8x8-1.json"),
         &[pct(10.0, eight), pct(5.0, eight), pct(3.0, eight), pct(1.0, eight)],
     );
     let share = |p: f64| (format!("{p} % of the single optimum"), eight * p / 100.0);
     time_to(
-        "thesis-8x8, two robots",
+        "thesis-8x8, two robots, recommended (OLPOMDP, 80 000 updates)",
         include_str!("../examples/beyond/8x8-2.json"),
         &[share(70.0), share(65.0), share(62.0), share(60.0)],
     );

@@ -150,8 +150,8 @@ pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
     for set in &report.generalisation {
         let _ = writeln!(
             out,
-            "\nThe {} policy trained with {:?} robots ({:.0} s), with other team sizes:",
-            report.generalisation_map, set.trained_with, set.wall_seconds
+            "\n{}: the {} policy trained with {:?} robots ({:.0} s), with other team sizes:",
+            set.name, report.generalisation_map, set.trained_with, set.wall_seconds
         );
         let _ = writeln!(out, "{:>6} {:>9} {:>15} {:>8}", "robots", "s(theta)", "% of single", "capped");
         for g in &set.rows {

@@ -19,21 +19,17 @@ use crate::studies::unseen::{self, UnseenRow};
 pub const RECOMMENDED_LABEL: &str = "sweep recommended";
 /// Label of the rows that spend the fewest steps during learning.
 pub const ONLINE_LABEL: &str = "sweep online";
-/// Label of the rows held to the thesis's steps during learning (PPO).
-pub const BUDGET_LABEL: &str = "sweep budget";
 
 /// sweep's rows, grouped by (map, robots) in thesis order: the recommended
-/// spec (best policy), where it beats the thesis the online spec (fewest
-/// steps during learning), and on 8x8 the budget spec (PPO, held to the
-/// thesis's steps during learning). Also in `examples/beyond/`.
-pub const RECOMMENDED: [(&str, usize, &str, &str); 13] = [
+/// spec (best policy) and the online spec (fewest steps during learning;
+/// for one robot within the thesis's steps). Also in `examples/beyond/`.
+pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
     ("thesis-3x3", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/3x3-1.json")),
     ("thesis-3x3", 1, ONLINE_LABEL, include_str!("../../examples/beyond/3x3-1-online.json")),
     ("thesis-6x6", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/6x6-1.json")),
     ("thesis-6x6", 1, ONLINE_LABEL, include_str!("../../examples/beyond/6x6-1-online.json")),
     ("thesis-8x8", 1, RECOMMENDED_LABEL, include_str!("../../examples/beyond/8x8-1.json")),
     ("thesis-8x8", 1, ONLINE_LABEL, include_str!("../../examples/beyond/8x8-1-online.json")),
-    ("thesis-8x8", 1, BUDGET_LABEL, include_str!("../../examples/beyond/8x8-1-budget.json")),
     ("thesis-3x3", 2, RECOMMENDED_LABEL, include_str!("../../examples/beyond/3x3-2.json")),
     ("thesis-3x3", 2, ONLINE_LABEL, include_str!("../../examples/beyond/3x3-2-online.json")),
     ("thesis-6x6", 2, RECOMMENDED_LABEL, include_str!("../../examples/beyond/6x6-2.json")),
@@ -43,10 +39,12 @@ pub const RECOMMENDED: [(&str, usize, &str, &str); 13] = [
 ];
 
 /// Policies trained with mixed team sizes, for the generalisation table:
-/// Adam with teams of 1, 2 and 4, and the bigger fields' recipe (PPO,
-/// nearest targets) with teams of 1, 2, 4 and 8.
+/// Adam with teams of 1, 2 and 4, the bigger fields' recipe (PPO, nearest
+/// targets) with teams of 1, 2, 4 and 8, and OLPOMDP with those teams
+/// taking turns, the teammates' distances added.
 pub const MIXED: &str = include_str!("../../examples/beyond/8x8-mixed.json");
 pub const ANY_TEAM: &str = include_str!("../../examples/beyond/8x8-any-team.json");
+pub const ANY_TEAM_ONLINE: &str = include_str!("../../examples/beyond/8x8-any-team-online.json");
 
 /// Team sizes the two-robot 8x8 policy is evaluated with.
 pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
@@ -89,6 +87,8 @@ pub struct GeneraliseRow {
 /// One trained policy evaluated with several team sizes.
 #[derive(Clone, Debug, Serialize)]
 pub struct GeneraliseSet {
+    /// The spec's name.
+    pub name: String,
     pub trained_with: Vec<usize>,
     pub wall_seconds: f64,
     pub rows: Vec<GeneraliseRow>,
@@ -220,7 +220,10 @@ impl Options<'_> {
         if !self.tables.contains(&Table::Teams) {
             return Vec::new();
         }
-        [MIXED, ANY_TEAM].iter().map(|text| self.reseeded(recommended("thesis-8x8", 2, text, self.quick))).collect()
+        [MIXED, ANY_TEAM, ANY_TEAM_ONLINE]
+            .iter()
+            .map(|text| self.reseeded(recommended("thesis-8x8", 2, text, self.quick)))
+            .collect()
     }
 
     fn unseen(&self) -> Vec<Experiment> {
@@ -284,6 +287,7 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
             .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
             .map_or(0.0, |r| r.wall_seconds);
         generalisation.push(GeneraliseSet {
+            name: e.label(),
             trained_with: vec![2],
             wall_seconds: wall,
             rows: generalise(&e, &runs, threads),
@@ -298,6 +302,7 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
         experiment::summarise(&mut runs, mixed, &experiment::optima(mixed));
         let wall_seconds = started.elapsed().as_secs_f64();
         generalisation.push(GeneraliseSet {
+            name: mixed.label(),
             trained_with: mixed.train_agents.clone(),
             wall_seconds,
             rows: generalise(mixed, &runs, threads),

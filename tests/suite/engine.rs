@@ -149,6 +149,31 @@ fn mixed_teams_train_deterministically() {
     assert_ne!(plain.state().theta, one.state().theta);
 }
 
+/// OLPOMDP with mixed teams: update t is one segment on team size
+/// t mod (sizes), in the listed order, from the run's one generator, the
+/// same as calling the segments by hand.
+#[test]
+fn olpomdp_segments_take_the_team_sizes_in_turn() {
+    let exp = experiment(
+        r#"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [2, 1], "baseline": "none", "optimizer": {"method": "olpomdp", "learning_rate": 0.01, "max_updates": 5, "gradient_tolerance": 0}}"#,
+    );
+    let problem = exp.problem();
+    let training = exp.training_set();
+    assert_eq!(training.problems().iter().map(|p| p.world.agents).collect::<Vec<_>>(), vec![2, 1]);
+    let mut trainer = Trainer::new(&problem, exp.optimizer, 4).with_training(&training);
+    run_to_end(&mut trainer);
+    let mut rng = Rng::new(4, 0);
+    let mut theta = problem.shape.init(problem.init_scale, &mut rng);
+    let mut online = sweep::engine::train::olpomdp::Online::default();
+    for t in 0..5 {
+        online.segment(&training.problems()[t % 2], &mut theta, 0.01, 0.0, 0.0, &mut rng);
+    }
+    assert_eq!(trainer.state().theta, theta);
+    let mut alone = Trainer::new(&problem, exp.optimizer, 4);
+    run_to_end(&mut alone);
+    assert_ne!(alone.state().theta, theta);
+}
+
 /// The per-episode-step baseline removes variance the constant one leaves:
 /// the spread of 40 estimates at one theta, same seeds for both.
 #[test]

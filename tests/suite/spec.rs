@@ -104,11 +104,6 @@ fn every_rule_names_field_value_and_rule() {
             "episodes",
             "must be repeating",
         ),
-        (
-            r##"{"map": "thesis-3x3", "observe_others": "density", "train_agents": [1], "optimizer": {"method": "olpomdp"}}"##,
-            "train_agents",
-            "not available",
-        ),
         (r##"{"map": "thesis-3x3", "map_distribution": {"width": 8}}"##, "map_distribution.height", "is required"),
         (
             r##"{"map": "thesis-3x3", "map_distribution": {"width": 40, "height": 8}}"##,
@@ -338,17 +333,24 @@ fn generated_maps_and_beyond_specs_resolve() {
         ("thesis-3x3", 2),
     ] {
         let labels: Vec<&str> = full.iter().filter(|p| p.map == map && p.agents == agents).map(|p| p.label).collect();
-        let mut want = vec!["sweep recommended", "sweep online"];
-        if (map, agents) == ("thesis-8x8", 1) {
-            want.push("sweep budget");
-        }
-        assert_eq!(labels, want, "{map} x{agents}");
+        assert_eq!(labels, ["sweep recommended", "sweep online"], "{map} x{agents}");
+    }
+    // The one-robot online rows keep to the thesis's steps during learning
+    // (its policy updates times the steps one update takes here).
+    for (map, thesis_steps) in [("thesis-3x3", 260_000), ("thesis-6x6", 1_200_000), ("thesis-8x8", 3_900_000)] {
+        let online = full.iter().find(|p| p.map == map && p.agents == 1 && p.label == "sweep online").unwrap();
+        let e = &online.experiment;
+        assert_eq!(e.estimates_per_update(), 1, "{map}: one estimate per update");
+        let steps = e.optimizer.max_updates * (e.steps_per_estimate * e.optimizer.rollouts) as u64;
+        assert!(steps <= thesis_steps, "{map}: {steps} steps during learning");
     }
     // The teams table's mixed-team policies: Adam with 1, 2 and 4 robots,
-    // and the bigger fields' recipe with 1, 2, 4 and 8 (nearest targets).
+    // then the bigger fields' recipe and OLPOMDP with 1, 2, 4 and 8
+    // (nearest targets).
     for (text, teams, nearest) in [
         (sweep::studies::beyond::MIXED, vec![1, 2, 4], false),
         (sweep::studies::beyond::ANY_TEAM, vec![1, 2, 4, 8], true),
+        (sweep::studies::beyond::ANY_TEAM_ONLINE, vec![1, 2, 4, 8], true),
     ] {
         let e = Experiment::from_json(text).unwrap();
         assert_eq!((e.train_agents.clone(), e.observe_nearest_targets), (teams, nearest), "{:?}", e.name);

@@ -74,7 +74,8 @@ pub struct ExperimentSpec {
     /// With `observe_nearest_targets`: append, per direction, 1/d' of the
     /// closest other robot to that nearest target (default false).
     pub observe_teammate_distances: Option<bool>,
-    /// Team sizes to train on, one per rollout in turn (default: `agents`).
+    /// Team sizes to train on, one per rollout in turn (with OLPOMDP, one
+    /// per policy update in turn; default: `agents`).
     pub train_agents: Option<Vec<usize>>,
     /// Train on generated maps instead of `map` (which is then evaluated
     /// on without being trained on), and measure on held-out ones.

@@ -227,13 +227,6 @@ impl ExperimentSpec {
             if rollouts > 1 {
                 return Err(err("optimizer.rollouts", rollouts, "must be 1 with optimizer.method \"olpomdp\""));
             }
-            if !train_agents.is_empty() {
-                return Err(err(
-                    "train_agents",
-                    format!("{train_agents:?}"),
-                    "is not available with optimizer.method \"olpomdp\"",
-                ));
-            }
             if let Some(b @ (Baseline::Current | Baseline::PerStep)) = self.baseline {
                 return Err(err(
                     "baseline",
@@ -268,7 +261,8 @@ impl ExperimentSpec {
                     ),
                 ));
             }
-            if rollouts < train_agents.len() {
+            // OLPOMDP's segments take the team sizes in turn instead.
+            if rollouts < train_agents.len() && method != Method::Olpomdp {
                 return Err(err(
                     "optimizer.rollouts",
                     rollouts,

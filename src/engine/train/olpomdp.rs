@@ -186,8 +186,11 @@ impl Trainer<'_> {
         };
         let lr = self.settings.learning_rate;
         let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
+        // With mixed teams, segment t trains team size t mod (team sizes):
+        // one simulation per update, so the sizes take turns.
+        let problem = self.training.pick(self.problem, self.state.updates as usize, 0);
         let (stats, norm_sq) = self.online.segment_with_stop(
-            self.problem,
+            problem,
             &mut self.state.theta,
             lr,
             b,
