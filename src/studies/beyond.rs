@@ -39,12 +39,10 @@ pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
 ];
 
 /// Policies trained with mixed team sizes, for the generalisation table:
-/// Adam with teams of 1, 2 and 4, the bigger fields' recipe (PPO, nearest
-/// targets) with teams of 1, 2, 4 and 8, and OLPOMDP with those teams
-/// taking turns, the teammates' distances added.
+/// Adam with teams of 1, 2 and 4, and the bigger fields' recipe (PPO,
+/// nearest targets) with teams of 1, 2, 4 and 8.
 pub const MIXED: &str = include_str!("../../examples/beyond/8x8-mixed.json");
 pub const ANY_TEAM: &str = include_str!("../../examples/beyond/8x8-any-team.json");
-pub const ANY_TEAM_ONLINE: &str = include_str!("../../examples/beyond/8x8-any-team-online.json");
 
 /// Team sizes the two-robot 8x8 policy is evaluated with.
 pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
@@ -220,10 +218,7 @@ impl Options<'_> {
         if !self.tables.contains(&Table::Teams) {
             return Vec::new();
         }
-        [MIXED, ANY_TEAM, ANY_TEAM_ONLINE]
-            .iter()
-            .map(|text| self.reseeded(recommended("thesis-8x8", 2, text, self.quick)))
-            .collect()
+        [MIXED, ANY_TEAM].iter().map(|text| self.reseeded(recommended("thesis-8x8", 2, text, self.quick))).collect()
     }
 
     fn unseen(&self) -> Vec<Experiment> {

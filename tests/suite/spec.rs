@@ -345,12 +345,10 @@ fn generated_maps_and_beyond_specs_resolve() {
         assert!(steps <= thesis_steps, "{map}: {steps} steps during learning");
     }
     // The teams table's mixed-team policies: Adam with 1, 2 and 4 robots,
-    // then the bigger fields' recipe and OLPOMDP with 1, 2, 4 and 8
-    // (nearest targets).
+    // and the bigger fields' recipe with 1, 2, 4 and 8 (nearest targets).
     for (text, teams, nearest) in [
         (sweep::studies::beyond::MIXED, vec![1, 2, 4], false),
         (sweep::studies::beyond::ANY_TEAM, vec![1, 2, 4, 8], true),
-        (sweep::studies::beyond::ANY_TEAM_ONLINE, vec![1, 2, 4, 8], true),
     ] {
         let e = Experiment::from_json(text).unwrap();
         assert_eq!((e.train_agents.clone(), e.observe_nearest_targets), (teams, nearest), "{:?}", e.name);
