@@ -137,7 +137,8 @@ pub struct Trainer<'p> {
     record: Record,
     batch: Batch,
     online: Online,
-    /// Team sizes trained on, one per rollout in turn (empty: `problem`'s).
+    /// Team sizes trained on, one per rollout in turn (OLPOMDP: one per
+    /// update in turn; empty: `problem`'s).
     training: &'p TrainingSet,
     /// Threads for a batch's rollouts (results do not depend on it).
     threads: usize,

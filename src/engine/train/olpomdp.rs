@@ -187,7 +187,9 @@ impl Trainer<'_> {
         let lr = self.settings.learning_rate;
         let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
         // With mixed teams, segment t trains team size t mod (team sizes):
-        // one simulation per update, so the sizes take turns.
+        // one simulation per update, so the sizes take turns. The seed only
+        // draws a map, and OLPOMDP trains on one map (the spec refuses a
+        // distribution).
         let problem = self.training.pick(self.problem, self.state.updates as usize, 0);
         let (stats, norm_sq) = self.online.segment_with_stop(
             problem,
