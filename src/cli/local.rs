@@ -175,28 +175,53 @@ pub(super) fn train_sweep(
     Ok(())
 }
 
-pub(super) fn train(path: &PathBuf, json: bool, curves: bool, threads: usize) -> Result<()> {
+pub(super) fn train(path: &PathBuf, json: bool, curves: bool, team_sizes: &[usize], threads: usize) -> Result<()> {
     let text = read_text(path)?;
     if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&text) {
         let children = crate::engine::variants::expand(&doc)
             .map_err(|e| anyhow::anyhow!("invalid sweep {}: {e}", path.display()))?;
         if let Some(children) = children {
+            if !team_sizes.is_empty() {
+                return Err(exit::fail(exit::Exit::Invalid, "--team-sizes: takes one spec, not a sweep"));
+            }
             return train_sweep(path, children, json, threads);
         }
     }
     let experiment = Experiment::from_json(&text)
         .map_err(|e| exit::fail(exit::Exit::Invalid, format!("invalid spec {}: {e}", path.display())))?;
+    check_team_sizes(&experiment, team_sizes)?;
     let progress = Progress::new(experiment.runs as u64 * experiment.optimizer.max_updates, &experiment.label());
     let report = run_experiment(&experiment, threads, &progress);
     progress.meter.finish();
+    let teams = (!team_sizes.is_empty())
+        .then(|| crate::studies::beyond::generalise(&experiment, &report.runs, team_sizes, threads));
     if json {
         let mut doc = serde_json::to_value(&report)?;
         if curves {
             doc["curves"] = serde_json::to_value(report.runs.iter().map(|r| &r.curve).collect::<Vec<_>>())?;
         }
+        if let Some(rows) = &teams {
+            doc["team_sizes"] = serde_json::to_value(rows)?;
+        }
         return print_json(&doc);
     }
     println!("{}", table::report(&report));
+    if let Some(rows) = &teams {
+        println!("\nEach good run's policy with other team sizes on the same map:\n{}", table::team_sizes(rows));
+    }
+    Ok(())
+}
+
+/// Refuses, before any training, team sizes the policy cannot be run with.
+fn check_team_sizes(experiment: &Experiment, team_sizes: &[usize]) -> Result<()> {
+    let max = crate::engine::spec::MAX_AGENTS;
+    for &n in team_sizes {
+        if !(1..=max).contains(&n) {
+            return Err(exit::fail(exit::Exit::Invalid, format!("--team-sizes {n}: must be between 1 and {max}")));
+        }
+        crate::engine::experiment::with_agents(experiment, n)
+            .map_err(|e| exit::fail(exit::Exit::Invalid, format!("--team-sizes {n}: {e}")))?;
+    }
     Ok(())
 }
 

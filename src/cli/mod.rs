@@ -205,6 +205,11 @@ enum Command {
         /// Include every run's learning curve in the JSON.
         #[arg(long, env = "SWEEP_CURVES", value_parser = clap::builder::BoolishValueParser::new())]
         curves: bool,
+        /// Then evaluate each good run's policy with each of these team sizes
+        /// on the spec's map, e.g. 1,2,4,8 (the policy must observe the
+        /// others by density or not at all).
+        #[arg(long, env = "SWEEP_TEAM_SIZES", value_delimiter = ',')]
+        team_sizes: Vec<usize>,
         #[command(flatten)]
         compute: Compute,
     },
@@ -430,7 +435,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Baselines { map, agents, samples, seed, json } => {
             local::baselines_cmd(&map, agents, samples, seed, json)
         }
-        Command::Train { spec, json, curves, compute } => local::train(&spec, json, curves, compute.threads()),
+        Command::Train { spec, json, curves, team_sizes, compute } => {
+            local::train(&spec, json, curves, &team_sizes, compute.threads())
+        }
         Command::Reproduce { quick, json, beyond: true, tables, seed, compute } => {
             let mut tables: Vec<_> = tables.into_iter().map(BeyondTable::table).collect();
             if tables.is_empty() {

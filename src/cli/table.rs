@@ -153,17 +153,23 @@ pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
             "\n{}: the {} policy trained with {:?} robots ({:.0} s), with other team sizes:",
             set.name, report.generalisation_map, set.trained_with, set.wall_seconds
         );
-        let _ = writeln!(out, "{:>6} {:>9} {:>15} {:>8}", "robots", "s(theta)", "% of single", "capped");
-        for g in &set.rows {
-            let _ = writeln!(
-                out,
-                "{:>6} {:>9.4} {:>15.1} {:>8}",
-                g.agents, g.mean_steps, g.percent_of_single_agent, g.capped_episodes
-            );
-        }
+        out.push_str(&team_sizes(&set.rows));
     }
     unseen(&mut out, &report.unseen);
     fields(&mut out, &report.fields);
+    out
+}
+
+/// One policy's mean steps per team size, against the exact one-robot optimum.
+pub fn team_sizes(rows: &[crate::studies::beyond::GeneraliseRow]) -> String {
+    let mut out = format!("{:>6} {:>9} {:>15} {:>8}\n", "robots", "s(theta)", "% of single", "capped");
+    for g in rows {
+        let _ = writeln!(
+            out,
+            "{:>6} {:>9.4} {:>15.1} {:>8}",
+            g.agents, g.mean_steps, g.percent_of_single_agent, g.capped_episodes
+        );
+    }
     out
 }
 

@@ -336,9 +336,22 @@ pub fn evaluate_with_agents(
     agents: usize,
     seed: u64,
 ) -> Result<(EvalStats, EvalStats), crate::engine::EngineError> {
+    let other = with_agents(experiment, agents)?;
+    if theta.len() != experiment.shape().params() {
+        return Err(crate::engine::EngineError::Spec(crate::engine::spec::SpecError {
+            field: "theta".into(),
+            value: theta.len().to_string(),
+            rule: format!("must hold the spec's {} parameters", experiment.shape().params()),
+        }));
+    }
+    Ok(evaluate_policy(&other.problem(), &other, seed, theta, None)?)
+}
+
+/// `experiment` with `agents` robots, when its policy's inputs stay the same.
+pub fn with_agents(experiment: &Experiment, agents: usize) -> Result<Experiment, crate::engine::EngineError> {
     let mut other = experiment.clone();
     other.agents = agents;
-    if other.shape() != experiment.shape() || theta.len() != experiment.shape().params() {
+    if other.shape() != experiment.shape() {
         return Err(crate::engine::EngineError::Spec(crate::engine::spec::SpecError {
             field: "observe_others".into(),
             value: format!("{:?}", experiment.observe_others).to_lowercase(),
@@ -347,7 +360,7 @@ pub fn evaluate_with_agents(
             ),
         }));
     }
-    Ok(evaluate_policy(&other.problem(), &other, seed, theta, None)?)
+    Ok(other)
 }
 
 /// Runs a whole experiment on `threads` threads.

@@ -44,7 +44,7 @@ pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
 pub const MIXED: &str = include_str!("../../examples/beyond/8x8-mixed.json");
 pub const ANY_TEAM: &str = include_str!("../../examples/beyond/8x8-any-team.json");
 
-/// Team sizes the two-robot 8x8 policy is evaluated with.
+/// Team sizes the teams table evaluates each policy with.
 pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
 
 pub struct BeyondPlan {
@@ -73,7 +73,7 @@ pub struct BeyondRow {
     pub spec: Experiment,
 }
 
-/// One team size for the trained-with-two policy: means over its good runs.
+/// One team size for a policy trained with others: means over its good runs.
 #[derive(Clone, Debug, Serialize)]
 pub struct GeneraliseRow {
     pub agents: usize,
@@ -285,7 +285,7 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
             name: e.label(),
             trained_with: vec![2],
             wall_seconds: wall,
-            rows: generalise(&e, &runs, threads),
+            rows: generalise(&e, &runs, &GENERALISE_TO, threads),
         });
     }
     // The same task trained with mixed teams, one team size per rollout.
@@ -300,7 +300,7 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
             name: mixed.label(),
             trained_with: mixed.train_agents.clone(),
             wall_seconds,
-            rows: generalise(mixed, &runs, threads),
+            rows: generalise(mixed, &runs, &GENERALISE_TO, threads),
         });
     }
     let unseen = unseen::run(&options.unseen(), threads, hooks);
@@ -323,12 +323,13 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
     }
 }
 
-/// Each good run's policy with 1, 2, 4 and 8 robots, same evaluation seeds.
-fn generalise(e: &Experiment, runs: &[RunOutcome], threads: usize) -> Vec<GeneraliseRow> {
+/// Each good run's policy with each of `sizes` robots on the spec's map, the
+/// runs' own evaluation seeds (all runs when every run is bad).
+pub fn generalise(e: &Experiment, runs: &[RunOutcome], sizes: &[usize], threads: usize) -> Vec<GeneraliseRow> {
     let single = optimal::single_agent_average(&e.map()).map(|a| a.value()).unwrap_or(f64::NAN);
     let good: Vec<&RunOutcome> = runs.iter().filter(|r| !r.bad).collect();
     let good = if good.is_empty() { runs.iter().collect() } else { good };
-    GENERALISE_TO
+    sizes
         .iter()
         .map(|&n| {
             let stats: Vec<(f64, usize)> = parallel_map(good.clone(), threads, |_, r| {

@@ -105,6 +105,32 @@ fn train_json_has_the_documented_fields() {
     assert!(!ok && stderr.contains("beta: must be at least 0 and below 1 (got 2"), "{stderr}");
 }
 
+/// `--team-sizes` evaluates each good run's policy with other team sizes,
+/// and is refused before any training for a size out of range or a policy
+/// whose inputs depend on the team.
+#[test]
+fn train_evaluates_the_policy_with_other_team_sizes() {
+    let dir = std::env::temp_dir().join(format!("sweep-teams-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    let spec = dir.join("spec.json");
+    let path = spec.to_str().unwrap_or_default();
+    std::fs::write(
+        &spec,
+        r#"{"map": "thesis-3x3", "observe_others": "density", "runs": 1, "evaluation_episodes": 50, "optimizer": {"max_updates": 30}}"#,
+    )
+    .expect("write");
+    let doc = json(&["train", path, "--json", "--team-sizes", "1,3"]);
+    let rows = doc["team_sizes"].as_array().expect("team_sizes rows");
+    assert_eq!(rows.iter().map(|r| r["agents"].as_u64()).collect::<Vec<_>>(), vec![Some(1), Some(3)]);
+    assert_eq!(rows[0]["mean_steps"], doc["summary"]["mean_steps"], "one robot is the run's own evaluation");
+    assert!(rows[1]["mean_steps"].as_f64().unwrap_or(f64::NAN) < rows[0]["mean_steps"].as_f64().unwrap_or(0.0));
+    let (ok, _, stderr) = sweep(&["train", path, "--team-sizes", "0"]);
+    assert!(!ok && stderr.contains("--team-sizes 0: must be between 1 and"), "{stderr}");
+    std::fs::write(&spec, r#"{"map": "thesis-3x3", "agents": 2, "observe_others": "relative"}"#).expect("write");
+    let (ok, _, stderr) = sweep(&["train", path, "--team-sizes", "4"]);
+    assert!(!ok && stderr.contains("--team-sizes 4") && stderr.contains("observe_others"), "{stderr}");
+}
+
 /// `examples/` holds one spec per thesis experiment, identical to what
 /// `sweep reproduce` runs.
 #[test]

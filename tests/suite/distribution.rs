@@ -85,3 +85,30 @@ fn a_policy_trained_on_generated_maps_does_well_on_held_out_ones() {
     // The experiment's own map (3x3, never trained on) is evaluated as usual.
     assert!(report.summary.mean_steps.is_finite() && report.optimal_average_steps.is_some());
 }
+
+/// OLPOMDP on a distribution: each segment draws its map with a seed from
+/// the run's generator, so hand-called segments on the drawn maps give the
+/// trainer's parameters bit for bit, and the segments cover several maps.
+#[test]
+fn olpomdp_segments_draw_their_maps_from_the_run_generator() {
+    let exp = experiment(
+        r#"{"map": "thesis-3x3", "hidden": 8, "baseline": "none",
+        "map_distribution": {"width": 4, "height": 4, "training_maps": 16, "held_out_maps": 4, "held_out_episodes": 4},
+        "optimizer": {"method": "olpomdp", "learning_rate": 0.01, "max_updates": 12, "gradient_tolerance": 0}}"#,
+    );
+    let (problem, training) = (exp.problem(), exp.training_set());
+    let mut trainer = Trainer::new(&problem, exp.optimizer, 4).with_training(&training);
+    while trainer.update().is_some() {}
+    let mut rng = sweep::engine::rng::Rng::new(4, 0);
+    let mut theta = problem.shape.init(problem.init_scale, &mut rng);
+    let mut online = sweep::engine::train::olpomdp::Online::default();
+    let mut drawn = HashSet::new();
+    for t in 0..12 {
+        let seed = rng.next_u64();
+        let p = training.pick(&problem, t, seed);
+        drawn.insert(p.world.map.rows().join("/"));
+        online.segment(p, &mut theta, 0.01, 0.0, 0.0, &mut rng);
+    }
+    assert_eq!(trainer.state().theta, theta);
+    assert!(drawn.len() >= 5, "12 segments drew only {} maps", drawn.len());
+}

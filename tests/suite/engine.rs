@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use sweep::engine::Interrupted;
 use sweep::engine::experiment::{Quiet, finish_run, run_experiment, train_run};
 use sweep::engine::gpomdp::{Offset, Record, fast_estimate, trace_estimate};
+use sweep::engine::problem::BASELINE_FILTER_ALPHA;
 use sweep::engine::rng::Rng;
 use sweep::engine::spec::Experiment;
 use sweep::engine::train::{CurvePoint, StopReason, Trainer, TrainingState};
@@ -658,4 +659,30 @@ fn a_small_training_result_is_pinned() {
         assert_eq!(run.mean_steps, steps, "run with seed {seed}: its evaluation changed");
         assert_eq!(run.policy_updates, 300);
     }
+}
+
+/// Under mixed teams each team size keeps its own filtered baseline (a
+/// team's global reward per step grows with its size): hand-called segments
+/// with per-size baselines give the trainer's parameters bit for bit.
+#[test]
+fn olpomdp_keeps_one_baseline_per_team_size() {
+    let exp = experiment(
+        r#"{"map": "thesis-3x3", "observe_others": "density", "reward": "global", "train_agents": [1, 2], "baseline": "filtered", "optimizer": {"method": "olpomdp", "learning_rate": 0.01, "max_updates": 6, "gradient_tolerance": 0}}"#,
+    );
+    let problem = exp.problem();
+    let training = exp.training_set();
+    let mut trainer = Trainer::new(&problem, exp.optimizer, 4).with_training(&training);
+    run_to_end(&mut trainer);
+    let mut rng = Rng::new(4, 0);
+    let mut theta = problem.shape.init(problem.init_scale, &mut rng);
+    let mut online = sweep::engine::train::olpomdp::Online::default();
+    let mut filtered: [Option<f64>; 2] = [None, None];
+    for t in 0..6 {
+        let b = filtered[t % 2].unwrap_or(0.0);
+        let (stats, _) = online.segment(&training.problems()[t % 2], &mut theta, 0.01, b, 0.0, &mut rng);
+        let r = stats.mean_reward;
+        filtered[t % 2] = Some(filtered[t % 2].map_or(r, |f| f + BASELINE_FILTER_ALPHA * (r - f)));
+    }
+    assert_eq!(trainer.state().theta, theta);
+    assert_eq!(trainer.state().team_baselines.iter().map(|p| p.1).collect::<Vec<_>>(), filtered.to_vec());
 }

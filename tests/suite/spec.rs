@@ -126,11 +126,6 @@ fn every_rule_names_field_value_and_rule() {
             "unknown field",
         ),
         (
-            r##"{"map": "thesis-3x3", "map_distribution": {"width": 8, "height": 8}, "optimizer": {"method": "olpomdp"}}"##,
-            "map_distribution",
-            "not available",
-        ),
-        (
             r##"{"map": "thesis-3x3", "optimizer": {"ppo": {"epochs": 2}}}"##,
             "optimizer.ppo",
             "only read with optimizer.method \"ppo\"",

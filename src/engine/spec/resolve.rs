@@ -215,13 +215,6 @@ impl ExperimentSpec {
         let map_distribution = self.map_distribution.map(|d| d.resolve()).transpose()?;
         let method = opt.method.unwrap_or_default();
         if method == Method::Olpomdp {
-            if map_distribution.is_some() {
-                return Err(err(
-                    "map_distribution",
-                    "{…}",
-                    "is not available with optimizer.method \"olpomdp\" (its one simulation never changes map)",
-                ));
-            }
             // The online form has no batch to pool and no estimate to subtract
             // an after-the-fact baseline from.
             if rollouts > 1 {

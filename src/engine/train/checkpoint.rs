@@ -31,6 +31,9 @@ pub struct TrainingState {
     pub stopped: Option<StopReason>,
     /// Adam's first then second moment estimates (empty for CONJPOMDP).
     pub moments: Vec<f64>,
+    /// OLPOMDP with mixed teams: (previous, filtered) baseline of each team
+    /// size, whose rewards differ in scale (empty otherwise).
+    pub team_baselines: Vec<(f64, Option<f64>)>,
 }
 
 /// Version 1 states (before `moments`), still read so that checkpoints
@@ -51,7 +54,7 @@ struct TrainingStateV1 {
 }
 
 /// Version tag in front of serialised states; bump on any layout change.
-const STATE_VERSION: u8 = 2;
+const STATE_VERSION: u8 = 3;
 
 impl TrainingState {
     /// The update that produced a non-finite number when the run stopped
@@ -71,6 +74,9 @@ impl TrainingState {
         let bad = |e: postcard::Error| EngineError::BadCheckpoint(format!("cannot decode training state: {e}"));
         match bytes.split_first() {
             Some((&STATE_VERSION, body)) => postcard::from_bytes(body).map_err(bad),
+            // Version 2 lacks only the trailing `team_baselines`, which an
+            // empty vector (one zero byte) supplies.
+            Some((2, body)) => postcard::from_bytes(&[body, &[0]].concat()).map_err(bad),
             Some((1, body)) => {
                 let v1: TrainingStateV1 = postcard::from_bytes(body).map_err(bad)?;
                 Ok(TrainingState {
@@ -86,6 +92,7 @@ impl TrainingState {
                     reward_history: v1.reward_history,
                     stopped: v1.stopped,
                     moments: Vec::new(),
+                    team_baselines: Vec::new(),
                 })
             }
             Some((v, _)) => Err(EngineError::BadCheckpoint(format!("unknown training state version {v}"))),
@@ -98,8 +105,9 @@ impl TrainingState {
 mod tests {
     use super::*;
 
-    /// A version-1 checkpoint (written before Adam's moments existed) still
-    /// resumes: its bytes are version 2's without the trailing empty vector.
+    /// Version-1 and version-2 checkpoints (written before Adam's moments
+    /// and the per-team baselines existed) still resume: their bytes are the
+    /// next version's without its trailing empty vector.
     #[test]
     fn version_1_states_are_read() {
         let mut rng = Rng::new(4, 0);
@@ -116,8 +124,13 @@ mod tests {
             reward_history: VecDeque::from(vec![0.1, 0.2]),
             stopped: None,
             moments: Vec::new(),
+            team_baselines: Vec::new(),
         };
-        let mut v1 = state.to_bytes();
+        let mut v2 = state.to_bytes();
+        assert_eq!(v2.pop(), Some(0), "an empty team_baselines vector is one zero byte");
+        v2[0] = 2;
+        assert_eq!(TrainingState::from_bytes(&v2).ok(), Some(state.clone()));
+        let mut v1 = v2.clone();
         assert_eq!(v1.pop(), Some(0), "an empty moments vector is one zero byte");
         v1[0] = 1;
         assert_eq!(TrainingState::from_bytes(&v1).ok(), Some(state.clone()));

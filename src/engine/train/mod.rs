@@ -46,6 +46,7 @@ struct Snapshot {
     previous_baseline: f64,
     filtered_baseline: Option<f64>,
     moments: Vec<f64>,
+    team_baselines: Vec<(f64, Option<f64>)>,
 }
 
 impl Snapshot {
@@ -60,6 +61,7 @@ impl Snapshot {
             previous_baseline: 0.0,
             filtered_baseline: None,
             moments: Vec::new(),
+            team_baselines: Vec::new(),
         };
         s.save(state);
         s
@@ -81,6 +83,7 @@ impl Snapshot {
             reward_history: _,
             stopped: _,
             moments,
+            team_baselines,
         } = state;
         self.theta.clone_from(theta);
         self.gradient.clone_from(gradient);
@@ -91,6 +94,7 @@ impl Snapshot {
         self.previous_baseline = *previous_baseline;
         self.filtered_baseline = *filtered_baseline;
         self.moments.clone_from(moments);
+        self.team_baselines.clone_from(team_baselines);
     }
 
     fn restore(&self, state: &mut TrainingState) {
@@ -103,6 +107,7 @@ impl Snapshot {
         state.previous_baseline = self.previous_baseline;
         state.filtered_baseline = self.filtered_baseline;
         state.moments.clone_from(&self.moments);
+        state.team_baselines.clone_from(&self.team_baselines);
     }
 }
 
@@ -170,6 +175,7 @@ impl<'p> Trainer<'p> {
             reward_history: VecDeque::new(),
             stopped: None,
             moments: Vec::new(),
+            team_baselines: Vec::new(),
         };
         Trainer::resume(problem, settings, state)
     }

@@ -8,7 +8,8 @@
 //! One *policy update* here is one segment of T online steps, so that curves,
 //! `max_updates` and checkpoints keep their meaning: a segment starts a fresh
 //! episode with zero traces, and the state between segments is theta and the
-//! run's generator only.
+//! run's generator only. On a map distribution each segment draws its map,
+//! as each rollout of the batch methods does.
 
 use std::sync::atomic::AtomicBool;
 
@@ -20,7 +21,7 @@ use crate::engine::rng::Rng;
 use crate::engine::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
 use super::{Abandon, Trainer, all_finite, finite};
-use crate::engine::problem::Baseline;
+use crate::engine::problem::{BASELINE_FILTER_ALPHA, Baseline};
 use crate::engine::train::{CurvePoint, StopReason};
 
 /// Scratch space of online segments, reused between updates.
@@ -179,18 +180,28 @@ impl Trainer<'_> {
             self.state.stopped = Some(StopReason::MaxUpdates);
             return Ok(None);
         }
+        // With mixed teams, segment t trains team size t mod (team sizes):
+        // one simulation per update, so the sizes take turns. Each size has
+        // its own baseline: with global rewards a team's reward per step
+        // grows with its size, and one baseline shared by all would be far
+        // off for each of them.
+        let teams = self.training.teams();
+        let team = (teams > 1).then(|| self.state.updates as usize % teams);
+        let (previous, filtered) = match team {
+            Some(i) => self.state.team_baselines.get(i).copied().unwrap_or((0.0, None)),
+            None => (self.state.previous_baseline, self.state.filtered_baseline),
+        };
         let b = match self.problem.baseline {
-            Baseline::Previous => self.state.previous_baseline,
-            Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
+            Baseline::Previous => previous,
+            Baseline::Filtered => filtered.unwrap_or(0.0),
             Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
         };
         let lr = self.settings.learning_rate;
         let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
-        // With mixed teams, segment t trains team size t mod (team sizes):
-        // one simulation per update, so the sizes take turns. The seed only
-        // draws a map, and OLPOMDP trains on one map (the spec refuses a
-        // distribution).
-        let problem = self.training.pick(self.problem, self.state.updates as usize, 0);
+        // With a map distribution each segment draws its map; the draw comes
+        // from the run's generator only then, so one-map runs keep their stream.
+        let map_seed = if self.training.maps() > 1 { self.state.rng.next_u64() } else { 0 };
+        let problem = self.training.pick(self.problem, self.state.updates as usize, map_seed);
         let (stats, norm_sq) = self.online.segment_with_stop(
             problem,
             &mut self.state.theta,
@@ -205,6 +216,11 @@ impl Trainer<'_> {
         finite(stats.mean_reward)?;
         all_finite(&self.state.theta)?;
         self.note_estimate(stats.mean_reward, stats.steps);
+        if let Some(i) = team {
+            self.state.team_baselines.resize(teams, (0.0, None));
+            let r = stats.mean_reward;
+            self.state.team_baselines[i] = (r, Some(filtered.map_or(r, |f| f + BASELINE_FILTER_ALPHA * (r - f))));
+        }
         let point = self.finish_update(&stats, norm_sq, lr);
         if norm_sq < self.settings.gradient_tolerance {
             self.state.stopped = Some(StopReason::GradientTolerance);
