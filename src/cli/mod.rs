@@ -303,7 +303,8 @@ enum Command {
         #[arg(long, env = "SWEEP_QUICK", value_parser = clap::builder::BoolishValueParser::new())]
         quick: bool,
         /// sweep's recommended settings beside the thesis's best row per map
-        /// and team size, and the two-robot policy with 1, 2, 4, 8 robots.
+        /// and team size, then policies with 1, 2, 4 and 8 robots, on maps
+        /// never seen and on bigger fields.
         #[arg(long, env = "SWEEP_BEYOND", value_parser = clap::builder::BoolishValueParser::new())]
         beyond: bool,
         /// With --beyond, only these tables (repeat the flag or separate by

@@ -147,6 +147,27 @@ pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
     if !report.rows.is_empty() {
         recommended(&mut out, report);
     }
+    if !report.team_specialists.is_empty() {
+        let _ = writeln!(out, "\nThe {} policy trained for each team size alone:", report.generalisation_map);
+        let _ = writeln!(
+            out,
+            "{:>6} {:>9} {:>6} {:>5} {:>10} {:>8}  spec",
+            "robots", "s(theta)", "runs", "bad", "steps", "wall s"
+        );
+        for s in &report.team_specialists {
+            let _ = writeln!(
+                out,
+                "{:>6} {:>9.4} {:>6} {:>5} {:>9.2}M {:>8.0}  {}",
+                s.agents,
+                s.mean_steps,
+                s.runs,
+                s.bad_runs,
+                s.mean_steps_during_learning / 1e6,
+                s.wall_seconds,
+                s.name
+            );
+        }
+    }
     for set in &report.generalisation {
         let _ = writeln!(
             out,
@@ -162,12 +183,14 @@ pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
 
 /// One policy's mean steps per team size, against the exact one-robot optimum.
 pub fn team_sizes(rows: &[crate::studies::beyond::GeneraliseRow]) -> String {
-    let mut out = format!("{:>6} {:>9} {:>15} {:>8}\n", "robots", "s(theta)", "% of single", "capped");
+    let mut out =
+        format!("{:>6} {:>9} {:>15} {:>8} {:>15}\n", "robots", "s(theta)", "% of single", "capped", "% of specialist");
     for g in rows {
+        let specialist = g.percent_of_specialist.map_or_else(|| "-".to_string(), |p| format!("{p:.1}"));
         let _ = writeln!(
             out,
-            "{:>6} {:>9.4} {:>15.1} {:>8}",
-            g.agents, g.mean_steps, g.percent_of_single_agent, g.capped_episodes
+            "{:>6} {:>9.4} {:>15.1} {:>8} {:>15}",
+            g.agents, g.mean_steps, g.percent_of_single_agent, g.capped_episodes, specialist
         );
     }
     out

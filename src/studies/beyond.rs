@@ -1,8 +1,10 @@
 //! `sweep reproduce --beyond`: for each map and team size, the thesis's best
 //! published row beside sweep's recommended settings (`examples/beyond/`),
-//! same maps, same evaluation, 10 runs each; then the two-robot 8x8 policy
-//! evaluated with 1, 2, 4 and 8 robots; then policies trained on generated
-//! maps, on maps they never saw ([`unseen`](crate::studies::unseen)).
+//! same maps, same evaluation, 10 runs each; then the teams table (8x8
+//! policies trained with two robots or with mixed teams, evaluated with 1,
+//! 2, 4 and 8 robots beside the policy trained for each size alone); then
+//! policies trained on generated maps, on maps they never saw
+//! ([`unseen`](crate::studies::unseen)).
 
 use std::time::Instant;
 
@@ -42,7 +44,13 @@ pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
 /// Adam with teams of 1, 2 and 4, and the bigger fields' recipe (PPO,
 /// nearest targets) with teams of 1, 2, 4 and 8.
 pub const MIXED: &str = include_str!("../../examples/beyond/8x8-mixed.json");
+pub const ANY_TEAM_PPO: &str = include_str!("../../examples/beyond/8x8-any-team-ppo.json");
 pub const ANY_TEAM: &str = include_str!("../../examples/beyond/8x8-any-team.json");
+
+/// The teams table's yardsticks for 4 and 8 robots: the two-robot recipe
+/// trained with that team alone (for 1 and 2 robots, the 8x8 rows above).
+pub const SPECIALISTS: [(usize, &str); 2] =
+    [(4, include_str!("../../examples/beyond/8x8-4.json")), (8, include_str!("../../examples/beyond/8x8-8.json"))];
 
 /// Team sizes the teams table evaluates each policy with.
 pub const GENERALISE_TO: [usize; 4] = [1, 2, 4, 8];
@@ -80,6 +88,22 @@ pub struct GeneraliseRow {
     pub mean_steps: f64,
     pub percent_of_single_agent: f64,
     pub capped_episodes: usize,
+    /// Against the policy trained for this team size alone (teams table).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub percent_of_specialist: Option<f64>,
+}
+
+/// The policy trained for one team size alone, on the teams table's map.
+#[derive(Clone, Debug, Serialize)]
+pub struct Specialist {
+    pub agents: usize,
+    /// The spec's name.
+    pub name: String,
+    pub runs: usize,
+    pub bad_runs: usize,
+    pub mean_steps: f64,
+    pub mean_steps_during_learning: f64,
+    pub wall_seconds: f64,
 }
 
 /// One trained policy evaluated with several team sizes.
@@ -101,6 +125,8 @@ pub struct BeyondReport {
     pub rows: Vec<BeyondRow>,
     pub generalisation_map: &'static str,
     pub generalisation: Vec<GeneraliseSet>,
+    /// One policy per team size, each trained with that team alone.
+    pub team_specialists: Vec<Specialist>,
     /// Policies trained on generated maps, on maps they never saw.
     pub unseen: Vec<UnseenRow>,
     /// One policy per bigger field with each team size.
@@ -170,8 +196,9 @@ pub fn plan(quick: bool) -> Vec<BeyondPlan> {
 pub enum Table {
     /// sweep's specs beside the thesis's best rows.
     Recommended,
-    /// Policies with other team sizes than they trained with (the
-    /// trained-with-two set needs `Recommended` too, whose row it reuses).
+    /// Policies with other team sizes than they trained with, beside the
+    /// policy trained for each size alone (alone, it runs the two 8x8 rows
+    /// of `Recommended` it needs: one robot online, two recommended).
     Teams,
     /// Policies trained on generated 8x8 maps, on maps they never saw.
     Unseen,
@@ -202,11 +229,17 @@ impl Options<'_> {
     }
 
     fn plan(&self) -> Vec<BeyondPlan> {
-        if !self.tables.contains(&Table::Recommended) {
+        let all = self.tables.contains(&Table::Recommended);
+        if !all && !self.tables.contains(&Table::Teams) {
             return Vec::new();
         }
+        let teams_needs = |p: &BeyondPlan| {
+            p.map == "thesis-8x8"
+                && ((p.agents == 1 && p.label == ONLINE_LABEL) || (p.agents == 2 && p.label == RECOMMENDED_LABEL))
+        };
         plan(self.quick)
             .into_iter()
+            .filter(|p| all || teams_needs(p))
             .map(|mut p| {
                 p.experiment = self.reseeded(p.experiment);
                 p
@@ -218,7 +251,17 @@ impl Options<'_> {
         if !self.tables.contains(&Table::Teams) {
             return Vec::new();
         }
-        [MIXED, ANY_TEAM].iter().map(|text| self.reseeded(recommended("thesis-8x8", 2, text, self.quick))).collect()
+        [MIXED, ANY_TEAM_PPO, ANY_TEAM]
+            .iter()
+            .map(|text| self.reseeded(recommended("thesis-8x8", 2, text, self.quick)))
+            .collect()
+    }
+
+    fn specialists(&self) -> Vec<Experiment> {
+        if !self.tables.contains(&Table::Teams) {
+            return Vec::new();
+        }
+        SPECIALISTS.iter().map(|&(n, text)| self.reseeded(recommended("thesis-8x8", n, text, self.quick))).collect()
     }
 
     fn unseen(&self) -> Vec<Experiment> {
@@ -239,6 +282,7 @@ impl Options<'_> {
 /// Every spec `options` will train, for a progress meter's total.
 pub fn experiments(options: &Options) -> Vec<Experiment> {
     let mut all: Vec<Experiment> = options.plan().into_iter().map(|p| p.experiment).collect();
+    all.extend(options.specialists());
     all.extend(options.mixed());
     all.extend(options.unseen());
     all.extend(options.fields());
@@ -274,6 +318,7 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
             two_robot_8x8 = Some((p.experiment.clone(), runs));
         }
     }
+    let team_specialists = specialists(options, &rows, threads, hooks);
     let mut generalisation = Vec::new();
     let mixed_sets = options.mixed();
     if let Some((e, runs)) = two_robot_8x8.filter(|_| !mixed_sets.is_empty()) {
@@ -303,6 +348,10 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
             rows: generalise(mixed, &runs, &GENERALISE_TO, threads),
         });
     }
+    for row in generalisation.iter_mut().flat_map(|set| set.rows.iter_mut()) {
+        row.percent_of_specialist =
+            team_specialists.iter().find(|s| s.agents == row.agents).map(|s| 100.0 * row.mean_steps / s.mean_steps);
+    }
     let unseen = unseen::run(&options.unseen(), threads, hooks);
     // Logged as it goes: the 32x32 rows alone take the better part of an hour.
     let log_row = |row: &FieldRow| {
@@ -318,9 +367,53 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
         rows,
         generalisation_map: "thesis-8x8",
         generalisation,
+        team_specialists,
         unseen,
         fields,
     }
+}
+
+/// The policy for each team size trained alone: for 1 and 2 robots the best
+/// 8x8 row of the table above, for 4 and 8 the [`SPECIALISTS`] specs.
+fn specialists(options: &Options, rows: &[BeyondRow], threads: usize, hooks: &dyn RunHooks) -> Vec<Specialist> {
+    let specs = options.specialists();
+    if specs.is_empty() {
+        return Vec::new();
+    }
+    let mut out: Vec<Specialist> = [1, 2]
+        .iter()
+        .filter_map(|&n| {
+            rows.iter()
+                .filter(|r| r.map == "thesis-8x8" && r.agents == n)
+                .min_by(|a, b| a.ours.mean_steps.total_cmp(&b.ours.mean_steps))
+        })
+        .map(|r| Specialist {
+            agents: r.agents,
+            name: r.spec.label(),
+            runs: r.ours.runs,
+            bad_runs: r.ours.bad_runs,
+            mean_steps: r.ours.mean_steps,
+            mean_steps_during_learning: r.ours.mean_steps_during_learning,
+            wall_seconds: r.wall_seconds,
+        })
+        .collect();
+    for e in &specs {
+        let started = Instant::now();
+        let problem = e.problem();
+        let mut runs: Vec<RunOutcome> =
+            parallel_map((0..e.runs).collect(), threads, |_, i| train_run(&problem, e, i, hooks));
+        let summary = experiment::summarise(&mut runs, e, &experiment::optima(e));
+        out.push(Specialist {
+            agents: e.agents,
+            name: e.label(),
+            runs: summary.runs,
+            bad_runs: summary.bad_runs,
+            mean_steps: summary.mean_steps,
+            mean_steps_during_learning: summary.mean_steps_during_learning,
+            wall_seconds: started.elapsed().as_secs_f64(),
+        });
+    }
+    out
 }
 
 /// Each good run's policy with each of `sizes` robots on the spec's map, the
@@ -344,6 +437,7 @@ pub fn generalise(e: &Experiment, runs: &[RunOutcome], sizes: &[usize], threads:
                 mean_steps: mean,
                 percent_of_single_agent: 100.0 * mean / single,
                 capped_episodes: stats.iter().map(|s| s.1).sum(),
+                percent_of_specialist: None,
             }
         })
         .collect()

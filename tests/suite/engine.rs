@@ -686,3 +686,26 @@ fn olpomdp_keeps_one_baseline_per_team_size() {
     assert_eq!(trainer.state().theta, theta);
     assert_eq!(trainer.state().team_baselines.iter().map(|p| p.1).collect::<Vec<_>>(), filtered.to_vec());
 }
+
+/// The teams table alone trains the two 8x8 rows it needs and a specialist
+/// for 4 and 8 robots, and sets every policy's mean beside the specialist's.
+#[test]
+fn the_teams_table_compares_each_policy_with_the_specialists() {
+    use sweep::studies::beyond::{Options, Table, run};
+    let report = run(&Options { quick: true, tables: &[Table::Teams], seed: None }, 2, &Quiet);
+    let rows: Vec<(usize, &str)> = report.rows.iter().map(|r| (r.agents, r.label)).collect();
+    assert_eq!(rows, [(1, "sweep online"), (2, "sweep recommended")]);
+    let specialists: Vec<usize> = report.team_specialists.iter().map(|s| s.agents).collect();
+    assert_eq!(specialists, [1, 2, 4, 8]);
+    assert_eq!(report.team_specialists[1].mean_steps, report.rows[1].ours.mean_steps);
+    assert_eq!(
+        report.generalisation.iter().map(|s| s.trained_with.clone()).collect::<Vec<_>>(),
+        [vec![2], vec![1, 2, 4], vec![1, 2, 4, 8], vec![1, 2, 4, 8]]
+    );
+    for set in &report.generalisation {
+        for (row, s) in set.rows.iter().zip(&report.team_specialists) {
+            assert_eq!(row.agents, s.agents);
+            assert_eq!(row.percent_of_specialist, Some(100.0 * row.mean_steps / s.mean_steps));
+        }
+    }
+}

@@ -340,14 +340,34 @@ fn generated_maps_and_beyond_specs_resolve() {
         assert!(steps <= thesis_steps, "{map}: {steps} steps during learning");
     }
     // The teams table's mixed-team policies: Adam with 1, 2 and 4 robots,
-    // and the bigger fields' recipe with 1, 2, 4 and 8 (nearest targets).
+    // the bigger fields' recipe (PPO) and the two-robot one (OLPOMDP) with
+    // 1, 2, 4 and 8 (nearest targets).
     for (text, teams, nearest) in [
         (sweep::studies::beyond::MIXED, vec![1, 2, 4], false),
+        (sweep::studies::beyond::ANY_TEAM_PPO, vec![1, 2, 4, 8], true),
         (sweep::studies::beyond::ANY_TEAM, vec![1, 2, 4, 8], true),
     ] {
         let e = Experiment::from_json(text).unwrap();
         assert_eq!((e.train_agents.clone(), e.observe_nearest_targets), (teams, nearest), "{:?}", e.name);
     }
+    // Its specialists for 4 and 8 robots are the two-robot recipe with that
+    // team alone, and the any-team OLPOMDP policy differs from it only in
+    // the teams it trains with, the previous move it sees and its hidden
+    // layer (a one-robot spec's default, 48 nodes against 64).
+    let (map, agents, label, text) = sweep::studies::beyond::RECOMMENDED[10];
+    assert_eq!((map, agents, label), ("thesis-8x8", 2, "sweep recommended"));
+    let two = Experiment::from_json(text).unwrap();
+    for (n, text) in sweep::studies::beyond::SPECIALISTS {
+        let mut e = Experiment::from_json(text).unwrap();
+        assert_eq!((e.agents, e.runs), (n, 2));
+        (e.agents, e.runs, e.name) = (two.agents, two.runs, two.name.clone());
+        assert_eq!(e, two, "{n} robots");
+    }
+    let mut any = Experiment::from_json(sweep::studies::beyond::ANY_TEAM).unwrap();
+    assert_eq!((any.hidden, two.hidden), (48, 64));
+    (any.agents, any.runs, any.name, any.train_agents, any.observe_last_move, any.hidden) =
+        (two.agents, two.runs, two.name.clone(), Vec::new(), false, two.hidden);
+    assert_eq!(any, two);
     // The unseen-maps rows train on a distribution and never on the thesis maps.
     for (full, quick) in sweep::studies::unseen::plan(false).iter().zip(sweep::studies::unseen::plan(true)) {
         let d = full.map_distribution.expect("a map distribution");
