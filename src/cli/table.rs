@@ -171,8 +171,14 @@ pub fn beyond(report: &crate::studies::beyond::BeyondReport) -> String {
     for set in &report.generalisation {
         let _ = writeln!(
             out,
-            "\n{}: the {} policy trained with {:?} robots ({:.0} s), with other team sizes:",
-            set.name, report.generalisation_map, set.trained_with, set.wall_seconds
+            "\n{}: the {} policy trained with {:?} robots ({} runs, {} bad, {:.2}M steps during learning, {:.0} s), with other team sizes:",
+            set.name,
+            report.generalisation_map,
+            set.trained_with,
+            set.runs,
+            set.bad_runs,
+            set.mean_steps_during_learning / 1e6,
+            set.wall_seconds
         );
         out.push_str(&team_sizes(&set.rows));
     }

@@ -41,8 +41,9 @@ pub const RECOMMENDED: [(&str, usize, &str, &str); 12] = [
 ];
 
 /// Policies trained with mixed team sizes, for the generalisation table:
-/// Adam with teams of 1, 2 and 4, and the bigger fields' recipe (PPO,
-/// nearest targets) with teams of 1, 2, 4 and 8.
+/// Adam with teams of 1, 2 and 4; the bigger fields' recipe (PPO, nearest
+/// targets) and the two-robot one (OLPOMDP, global rewards) with teams of 1,
+/// 2, 4 and 8.
 pub const MIXED: &str = include_str!("../../examples/beyond/8x8-mixed.json");
 pub const ANY_TEAM_PPO: &str = include_str!("../../examples/beyond/8x8-any-team-ppo.json");
 pub const ANY_TEAM: &str = include_str!("../../examples/beyond/8x8-any-team.json");
@@ -112,6 +113,9 @@ pub struct GeneraliseSet {
     /// The spec's name.
     pub name: String,
     pub trained_with: Vec<usize>,
+    pub runs: usize,
+    pub bad_runs: usize,
+    pub mean_steps_during_learning: f64,
     pub wall_seconds: f64,
     pub rows: Vec<GeneraliseRow>,
 }
@@ -322,14 +326,14 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
     let mut generalisation = Vec::new();
     let mixed_sets = options.mixed();
     if let Some((e, runs)) = two_robot_8x8.filter(|_| !mixed_sets.is_empty()) {
-        let wall = rows
-            .iter()
-            .find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL)
-            .map_or(0.0, |r| r.wall_seconds);
+        let row = rows.iter().find(|r| r.map == "thesis-8x8" && r.agents == 2 && r.label == RECOMMENDED_LABEL);
         generalisation.push(GeneraliseSet {
             name: e.label(),
             trained_with: vec![2],
-            wall_seconds: wall,
+            runs: runs.len(),
+            bad_runs: runs.iter().filter(|r| r.bad).count(),
+            mean_steps_during_learning: row.map_or(f64::NAN, |r| r.ours.mean_steps_during_learning),
+            wall_seconds: row.map_or(0.0, |r| r.wall_seconds),
             rows: generalise(&e, &runs, &GENERALISE_TO, threads),
         });
     }
@@ -339,11 +343,14 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
         let problem = mixed.problem();
         let mut runs: Vec<RunOutcome> =
             parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, mixed, i, hooks));
-        experiment::summarise(&mut runs, mixed, &experiment::optima(mixed));
+        let summary = experiment::summarise(&mut runs, mixed, &experiment::optima(mixed));
         let wall_seconds = started.elapsed().as_secs_f64();
         generalisation.push(GeneraliseSet {
             name: mixed.label(),
             trained_with: mixed.train_agents.clone(),
+            runs: summary.runs,
+            bad_runs: summary.bad_runs,
+            mean_steps_during_learning: summary.mean_steps_during_learning,
             wall_seconds,
             rows: generalise(mixed, &runs, &GENERALISE_TO, threads),
         });
