@@ -109,7 +109,7 @@ mod tests {
     /// and the per-team baselines existed) still resume: their bytes are the
     /// next version's without its trailing empty vector.
     #[test]
-    fn version_1_states_are_read() {
+    fn older_state_versions_are_read() {
         let mut rng = Rng::new(4, 0);
         let state = TrainingState {
             theta: vec![0.5, -1.0],
