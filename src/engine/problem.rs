@@ -50,6 +50,11 @@ pub enum Baseline {
 /// Low-pass constant of the `filtered` baseline (thesis 5.1.3).
 pub const BASELINE_FILTER_ALPHA: f64 = 0.1;
 
+/// The `filtered` baseline after measuring `b`: `b` itself at first.
+pub fn filter_baseline(filtered: Option<f64>, b: f64) -> f64 {
+    filtered.map_or(b, |f| f + BASELINE_FILTER_ALPHA * (b - f))
+}
+
 #[derive(Clone, Debug)]
 pub struct Problem {
     pub world: World,

@@ -10,7 +10,9 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::engine::experiment::{self, RunHooks, RunOutcome, Summary, evaluate_with_agents, parallel_map, train_run};
+use crate::engine::experiment::{
+    self, RunHooks, RunOutcome, Summary, evaluate_with_agents, parallel_map, run_experiment, train_run,
+};
 use crate::engine::optimal;
 use crate::engine::spec::Experiment;
 use crate::studies::fields::{self, FieldRow};
@@ -339,20 +341,15 @@ pub fn run(options: &Options, threads: usize, hooks: &dyn RunHooks) -> BeyondRep
     }
     // The same task trained with mixed teams, one team size per rollout.
     for mixed in &mixed_sets {
-        let started = Instant::now();
-        let problem = mixed.problem();
-        let mut runs: Vec<RunOutcome> =
-            parallel_map((0..mixed.runs).collect(), threads, |_, i| train_run(&problem, mixed, i, hooks));
-        let summary = experiment::summarise(&mut runs, mixed, &experiment::optima(mixed));
-        let wall_seconds = started.elapsed().as_secs_f64();
+        let report = run_experiment(mixed, threads, hooks);
         generalisation.push(GeneraliseSet {
             name: mixed.label(),
             trained_with: mixed.train_agents.clone(),
-            runs: summary.runs,
-            bad_runs: summary.bad_runs,
-            mean_steps_during_learning: summary.mean_steps_during_learning,
-            wall_seconds,
-            rows: generalise(mixed, &runs, &GENERALISE_TO, threads),
+            runs: report.summary.runs,
+            bad_runs: report.summary.bad_runs,
+            mean_steps_during_learning: report.summary.mean_steps_during_learning,
+            wall_seconds: report.wall_seconds,
+            rows: generalise(mixed, &report.runs, &GENERALISE_TO, threads),
         });
     }
     for row in generalisation.iter_mut().flat_map(|set| set.rows.iter_mut()) {
@@ -405,19 +402,15 @@ fn specialists(options: &Options, rows: &[BeyondRow], threads: usize, hooks: &dy
         })
         .collect();
     for e in &specs {
-        let started = Instant::now();
-        let problem = e.problem();
-        let mut runs: Vec<RunOutcome> =
-            parallel_map((0..e.runs).collect(), threads, |_, i| train_run(&problem, e, i, hooks));
-        let summary = experiment::summarise(&mut runs, e, &experiment::optima(e));
+        let report = run_experiment(e, threads, hooks);
         out.push(Specialist {
             agents: e.agents,
             name: e.label(),
-            runs: summary.runs,
-            bad_runs: summary.bad_runs,
-            mean_steps: summary.mean_steps,
-            mean_steps_during_learning: summary.mean_steps_during_learning,
-            wall_seconds: started.elapsed().as_secs_f64(),
+            runs: report.summary.runs,
+            bad_runs: report.summary.bad_runs,
+            mean_steps: report.summary.mean_steps,
+            mean_steps_during_learning: report.summary.mean_steps_during_learning,
+            wall_seconds: report.wall_seconds,
         });
     }
     out

@@ -26,7 +26,7 @@ pub use settings::{CurvePoint, EntropyBonus, Method, OptimizerSettings, PpoSetti
 
 use super::batch::{Batch, EstimateWeights, OWN_PROBLEM, TrainingSet};
 use super::gpomdp::{EstimateStats, Record, baseline_offsets, fast_estimate_with_stop};
-use super::problem::{BASELINE_FILTER_ALPHA, Baseline, Problem};
+use super::problem::{Baseline, Problem, filter_baseline};
 use super::rng::Rng;
 use super::{EngineError, Interrupted, check_stop};
 use olpomdp::Online;
@@ -305,10 +305,7 @@ impl<'p> Trainer<'p> {
     /// `filtered` baselines, and its steps.
     fn note_estimate(&mut self, b: f64, steps: usize) {
         self.state.previous_baseline = b;
-        self.state.filtered_baseline = Some(match self.state.filtered_baseline {
-            None => b,
-            Some(f) => f + BASELINE_FILTER_ALPHA * (b - f),
-        });
+        self.state.filtered_baseline = Some(filter_baseline(self.state.filtered_baseline, b));
         self.state.steps_during_learning += steps as u64;
         self.state.gradient_evaluations += 1;
     }

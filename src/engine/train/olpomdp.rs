@@ -21,7 +21,7 @@ use crate::engine::rng::Rng;
 use crate::engine::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
 use super::{Abandon, Trainer, all_finite, finite};
-use crate::engine::problem::{BASELINE_FILTER_ALPHA, Baseline};
+use crate::engine::problem::{Baseline, filter_baseline};
 use crate::engine::train::{CurvePoint, StopReason};
 
 /// Scratch space of online segments, reused between updates.
@@ -197,7 +197,7 @@ impl Trainer<'_> {
             Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
         };
         let lr = self.settings.learning_rate;
-        let entropy = self.settings.entropy.map_or(0.0, |e| e.at(self.state.updates));
+        let entropy = self.entropy_now();
         // With a map distribution each segment draws its map; the draw comes
         // from the run's generator only then, so one-map runs keep their stream.
         let map_seed = if self.training.maps() > 1 { self.state.rng.next_u64() } else { 0 };
@@ -219,7 +219,7 @@ impl Trainer<'_> {
         if let Some(i) = team {
             self.state.team_baselines.resize(teams, (0.0, None));
             let r = stats.mean_reward;
-            self.state.team_baselines[i] = (r, Some(filtered.map_or(r, |f| f + BASELINE_FILTER_ALPHA * (r - f))));
+            self.state.team_baselines[i] = (r, Some(filter_baseline(filtered, r)));
         }
         let point = self.finish_update(&stats, norm_sq, lr);
         if norm_sq < self.settings.gradient_tolerance {
