@@ -50,6 +50,7 @@ fn fields(p: &pb::Policy) -> PolicyFields {
         spec_json: p.spec_json.clone(),
         observe_nearest_targets: p.observe_nearest_targets,
         observe_teammate_distances: p.observe_teammate_distances,
+        nearest_targets_relative: p.nearest_targets_proximity == sweep::engine::signing::PROXIMITY_RELATIVE,
     }
 }
 

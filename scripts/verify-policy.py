@@ -43,7 +43,9 @@ def canonical_bytes(p):
     for w in p["weights"]:
         out += struct.pack("<d", float(w))
     put_str(out, p["spec_json"])
-    flags = (1 if p.get("observe_nearest_targets") else 0) | (2 if p.get("observe_teammate_distances") else 0)
+    relative = p.get("nearest_targets_proximity") == "relative_to_nearest"
+    flags = ((1 if p.get("observe_nearest_targets") else 0) | (2 if p.get("observe_teammate_distances") else 0)
+             | (4 if relative else 0))
     if flags:
         out += bytes([flags])
     return bytes(out)

@@ -30,6 +30,25 @@ pub enum ObserveOthers {
     Density,
 }
 
+/// How the nearest-target features scale with distance.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum NearestProximity {
+    /// 1/d per direction: absolute, but far targets all read near 0.
+    #[default]
+    InverseDistance,
+    /// d_min/d per direction, d_min the nearest target's distance over all
+    /// directions: the nearest direction reads 1 however far it lies, so
+    /// the direction to go stays as plain on a 32x32 field as on 8x8.
+    RelativeToNearest,
+}
+
+impl NearestProximity {
+    pub fn is_inverse_distance(&self) -> bool {
+        *self == NearestProximity::InverseDistance
+    }
+}
+
 /// One (area, weight) contribution of a cell to a feature. At most two per
 /// cell (a diagonal cell belongs to two areas).
 fn areas_of(dx: i64, dy: i64) -> [(usize, f64); 2] {
@@ -96,6 +115,8 @@ pub struct Sensor {
     /// after the nearest-target ones. With it a robot can tell a target its
     /// teammate is about to take from one that is its own to take.
     teammates: bool,
+    /// How `nearest` scales with distance.
+    proximity: NearestProximity,
 }
 
 /// What the sensor reads of the grid: each cell's value and, in ascending
@@ -137,6 +158,8 @@ pub struct Extras {
     /// Radius of the raw-cell window (0 = none).
     pub window: usize,
     pub nearest_targets: bool,
+    /// Only with `nearest_targets` (the spec refuses it alone).
+    pub nearest_proximity: NearestProximity,
     /// Only with `nearest_targets` (the spec refuses it alone).
     pub teammate_distances: bool,
     pub last_move: bool,
@@ -250,6 +273,7 @@ impl Sensor {
             last_move: false,
             nearest: false,
             teammates: false,
+            proximity: NearestProximity::InverseDistance,
         }
     }
 
@@ -261,6 +285,12 @@ impl Sensor {
 
     pub fn observes_nearest_targets(&self) -> bool {
         self.nearest
+    }
+
+    /// Sets how the nearest-target features scale with distance.
+    pub fn with_nearest_proximity(mut self, proximity: NearestProximity) -> Sensor {
+        self.proximity = proximity;
+        self
     }
 
     /// Adds (or removes) the teammates' distances to the nearest targets;
@@ -279,6 +309,7 @@ impl Sensor {
     pub fn with_extras(self, extras: Extras) -> Sensor {
         self.with_window(extras.window)
             .with_nearest_targets(extras.nearest_targets)
+            .with_nearest_proximity(extras.nearest_proximity)
             .with_teammate_distances(extras.teammate_distances)
             .with_last_move(extras.last_move)
     }
@@ -287,6 +318,7 @@ impl Sensor {
         Extras {
             window: self.window,
             nearest_targets: self.nearest,
+            nearest_proximity: self.proximity,
             teammate_distances: self.teammates,
             last_move: self.last_move,
         }
@@ -463,7 +495,7 @@ impl Sensor {
         L
     }
 
-    /// Writes each area's 1/d and returns each area's nearest target and
+    /// Writes each area's proximity (1/d, or d_min/d) and returns each area's nearest target and
     /// its distance (the first in ascending cell order among equals).
     fn nearest_targets(&self, targets: &[u16], pos: usize, out: &mut [f64]) -> [(u32, usize); NEAREST_FEATURES] {
         let mut closest = [(u32::MAX, usize::MAX); NEAREST_FEATURES];
@@ -482,8 +514,13 @@ impl Sensor {
                 }
             }
         }
+        // The numerator: 1, or the nearest distance over all areas.
+        let scale = match self.proximity {
+            NearestProximity::InverseDistance => 1.0,
+            NearestProximity::RelativeToNearest => closest.iter().map(|&(d, _)| d).min().map_or(1.0, f64::from),
+        };
         for (slot, (d, _)) in out.iter_mut().zip(closest) {
-            *slot = if d == u32::MAX { 0.0 } else { 1.0 / f64::from(d) };
+            *slot = if d == u32::MAX { 0.0 } else { scale / f64::from(d) };
         }
         closest
     }
@@ -613,6 +650,40 @@ mod window_tests {
             assert_eq!(&x[n..n + NEAREST_FEATURES], &want, "targets {targets:?} from {pos}");
             assert_eq!(&x[..n], &base[..n]);
             assert_eq!(&x[n + NEAREST_FEATURES..], &base[n..]);
+        }
+    }
+
+    /// By hand on a 5x1 row: relative to the nearest, the nearest area
+    /// reads 1 and a farther one d_min/d, as far as the targets lie.
+    #[test]
+    fn relative_nearest_targets_by_hand() {
+        let map = Map::parse("#...#").expect("map");
+        let sensor = Sensor::new(&map, &[1], ObserveOthers::None, 1)
+            .with_nearest_targets(true)
+            .with_nearest_proximity(NearestProximity::RelativeToNearest);
+        let inverse = Sensor::new(&map, &[1], ObserveOthers::None, 1).with_nearest_targets(true);
+        let values = |targets: &[usize]| -> Vec<f64> {
+            (0..5).map(|c| if targets.contains(&c) { TARGET_VALUE } else { CLEAR_VALUE }).collect()
+        };
+        let n = sensor.input_len() - NEAREST_FEATURES;
+        // (targets, agent cell, relative [up, left, down, right], inverse).
+        type Case<'a> = (&'a [usize], usize, [f64; 4], [f64; 4]);
+        let cases: [Case; 3] = [
+            // From cell 1: cell 0 is 1 left, cell 4 is 3 right.
+            (&[0, 4], 1, [0.0, 1.0, 0.0, 1.0 / 3.0], [0.0, 1.0, 0.0, 1.0 / 3.0]),
+            // From cell 3 with only cell 0 left: 3 left reads 1, not 1/3.
+            (&[0], 3, [0.0, 1.0, 0.0, 0.0], [0.0, 1.0 / 3.0, 0.0, 0.0]),
+            // From cell 2: both 2 away read 1.
+            (&[0, 4], 2, [0.0, 1.0, 0.0, 1.0], [0.0, 0.5, 0.0, 0.5]),
+        ];
+        for (targets, pos, relative, plain) in cases {
+            let v = values(targets);
+            let (mut x, mut y) = (vec![9.0; sensor.input_len()], vec![9.0; inverse.input_len()]);
+            sensor.observe(&v, &[pos], 0, None, &mut x);
+            inverse.observe(&v, &[pos], 0, None, &mut y);
+            assert_eq!(&x[n..], &relative, "targets {targets:?} from {pos}");
+            assert_eq!(&y[n..], &plain, "targets {targets:?} from {pos}");
+            assert_eq!(&x[..n], &y[..n]);
         }
     }
 

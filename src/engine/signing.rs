@@ -24,6 +24,8 @@
 //! str spec_json                   the resolved spec exactly as served
 //! u8  flags                       only if not 0: 1 observe_nearest_targets,
 //!                                 | 2 observe_teammate_distances
+//!                                 | 4 nearest_targets_proximity is
+//!                                     "relative_to_nearest"
 //! ```
 //!
 //! The last byte is present only for policies that observe the nearest
@@ -36,6 +38,15 @@
 pub use ed25519_dalek::VerifyingKey;
 use ed25519_dalek::{Signature, Signer, SigningKey, Verifier};
 use sha2::{Digest, Sha256};
+
+/// The served names of the nearest-target scalings (as in the spec).
+pub const PROXIMITY_INVERSE: &str = "inverse_distance";
+pub const PROXIMITY_RELATIVE: &str = "relative_to_nearest";
+
+/// The served name of a policy's nearest-target scaling.
+pub fn proximity_name(relative: bool) -> &'static str {
+    if relative { PROXIMITY_RELATIVE } else { PROXIMITY_INVERSE }
+}
 
 /// Domain separation: a signature over this byte string means nothing else.
 pub const DOMAIN: &[u8; 16] = b"sweep.policy.v1\0";
@@ -59,6 +70,8 @@ pub struct PolicyFields {
     pub spec_json: String,
     pub observe_nearest_targets: bool,
     pub observe_teammate_distances: bool,
+    /// `nearest_targets_proximity` is `relative_to_nearest` (d_min/d, not 1/d).
+    pub nearest_targets_relative: bool,
 }
 
 fn put_str(out: &mut Vec<u8>, s: &str) {
@@ -99,7 +112,9 @@ pub fn canonical_bytes(p: &PolicyFields) -> Vec<u8> {
     }
     put_str(&mut out, &p.spec_json);
     // Last, after a length-prefixed field, so its presence is unambiguous.
-    let flags = u8::from(p.observe_nearest_targets) | u8::from(p.observe_teammate_distances) << 1;
+    let flags = u8::from(p.observe_nearest_targets)
+        | u8::from(p.observe_teammate_distances) << 1
+        | u8::from(p.nearest_targets_relative) << 2;
     if flags != 0 {
         out.push(flags);
     }
@@ -230,6 +245,11 @@ impl SignedPolicy {
             spec_json: s("spec_json")?,
             observe_nearest_targets: optional_flag("observe_nearest_targets")?,
             observe_teammate_distances: optional_flag("observe_teammate_distances")?,
+            nearest_targets_relative: match doc.get("nearest_targets_proximity").map(|v| v.as_str()) {
+                None | Some(Some(PROXIMITY_INVERSE)) => false,
+                Some(Some(PROXIMITY_RELATIVE)) => true,
+                Some(_) => return Err(bad("nearest_targets_proximity")),
+            },
         };
         let opt = |k: &str| doc.get(k).and_then(|v| v.as_str()).unwrap_or_default().to_string();
         Ok(SignedPolicy { fields, signature: opt("signature"), key_id: opt("key_id") })
@@ -264,6 +284,7 @@ mod tests {
             spec_json: "{}".into(),
             observe_nearest_targets: false,
             observe_teammate_distances: false,
+            nearest_targets_relative: false,
         }
     }
 
@@ -290,9 +311,12 @@ mod tests {
         let nearest = PolicyFields { observe_nearest_targets: true, ..sample(&actions, &[1.5]) };
         want.push(1);
         assert_eq!(canonical_bytes(&nearest), want);
-        let teammates = PolicyFields { observe_teammate_distances: true, ..nearest };
+        let teammates = PolicyFields { observe_teammate_distances: true, ..nearest.clone() };
         *want.last_mut().unwrap() = 3;
         assert_eq!(canonical_bytes(&teammates), want);
+        let relative = PolicyFields { nearest_targets_relative: true, ..nearest };
+        *want.last_mut().unwrap() = 5;
+        assert_eq!(canonical_bytes(&relative), want);
     }
 
     #[test]
@@ -314,6 +338,8 @@ mod tests {
         let other = PolicyFields { observe_nearest_targets: true, ..fields.clone() };
         assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
         let other = PolicyFields { observe_teammate_distances: true, ..fields.clone() };
+        assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
+        let other = PolicyFields { nearest_targets_relative: true, ..fields.clone() };
         assert_eq!(verify(&other, &sig, &id, &[key]), Err(VerifyError::BadSignature));
         assert_eq!(verify(&fields, &sig, "0000", &[key]), Err(VerifyError::UnknownKey("0000".into())));
         assert_eq!(verify(&fields, "", &id, &[key]), Err(VerifyError::Unsigned));

@@ -12,6 +12,7 @@ use super::auth::Identity;
 use super::error::ServiceError;
 use super::store::{ExperimentRow, State, policy_fields};
 use super::watch::Watch;
+use crate::engine::signing::proximity_name;
 use crate::engine::train::CurvePoint;
 
 mod admin;
@@ -102,6 +103,7 @@ pub fn policy_pb(p: &LoadedPolicy) -> pb::Policy {
         observe_last_move: f.observe_last_move,
         observe_nearest_targets: f.observe_nearest_targets,
         observe_teammate_distances: f.observe_teammate_distances,
+        nearest_targets_proximity: proximity_name(f.nearest_targets_relative).into(),
         observe_others: f.observe_others,
         agents: f.agents,
         max_width: crate::engine::map::MAX_SIDE as u32,

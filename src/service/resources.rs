@@ -78,6 +78,9 @@ pub struct PolicyDocument {
     /// distances to those targets; then part of the signed byte string.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub observe_teammate_distances: bool,
+    /// With `observe_nearest_targets`: `inverse_distance` (1/d) or
+    /// `relative_to_nearest` (d_min/d); part of the signed byte string.
+    pub nearest_targets_proximity: String,
     pub observe_others: String,
     pub agents: u32,
     pub max_width: u32,
@@ -109,6 +112,7 @@ impl From<&pb::Policy> for PolicyDocument {
             observe_last_move: p.observe_last_move,
             observe_nearest_targets: p.observe_nearest_targets,
             observe_teammate_distances: p.observe_teammate_distances,
+            nearest_targets_proximity: p.nearest_targets_proximity.clone(),
             observe_others: p.observe_others.clone(),
             agents: p.agents,
             max_width: p.max_width,

@@ -6,9 +6,10 @@
 Publishes py-a (1 agent), py-b (2 agents, relative, window 1, last move),
 py-c (2 agents, density, window 2, 6x6), py-d (rows map, custom layers, last
 move, adam), py-e (3 agents, relative, 8x8, weights U(-5, 5), 3 updates) and
-py-f (2 agents, density, nearest targets, window 1, last move, weights U(-5, 5))
-and py-g (3 agents, density, nearest targets and teammate distances, last move,
-weights U(-5, 5)), waits for each, and prints the checker's command line for each channel.
+py-f (2 agents, density, nearest targets, window 1, last move, weights U(-5, 5)),
+py-g (3 agents, density, nearest targets and teammate distances, last move,
+weights U(-5, 5)) and py-h (2 agents, 8x8, density, nearest targets relative to
+the nearest, window 1, last move, weights U(-5, 5)), waits for each, and prints the checker's command line for each channel.
 """
 
 import os
@@ -33,6 +34,9 @@ SPECS = {
     "py-g": {"map": "thesis-6x6", "agents": 3, "observe_others": "density", "observe_nearest_targets": True,
              "observe_teammate_distances": True, "observe_last_move": True, "initial_weight_range": 5.0,
              "optimizer": {"max_updates": 3}},
+    "py-h": {"map": "thesis-8x8", "agents": 2, "observe_others": "density", "observe_nearest_targets": True,
+             "nearest_targets_proximity": "relative_to_nearest", "sensor_window": 1, "observe_last_move": True,
+             "initial_weight_range": 5.0, "optimizer": {"max_updates": 3}},
 }
 
 

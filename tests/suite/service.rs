@@ -517,7 +517,7 @@ async fn python_client_runs_policies_on_board_like_act() {
         let http = http.clone();
         tokio::task::spawn_blocking(move || run(vec![format!("{dir}/train_tiny_policies.py"), http])).await.unwrap()
     };
-    for channel in ["py-a", "py-b", "py-c", "py-d", "py-e", "py-f", "py-g"] {
+    for channel in ["py-a", "py-b", "py-c", "py-d", "py-e", "py-f", "py-g", "py-h"] {
         assert!(trained.contains(&format!("{channel} ")) && !trained.contains("failed"), "{trained}");
         let http = http.clone();
         let args =

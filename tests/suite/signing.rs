@@ -179,14 +179,23 @@ async fn published_policies_verify_and_any_change_fails() {
             json!({"agents": 2, "observe_nearest_targets": true, "observe_teammate_distances": true}),
             "observe_teammate_distances",
         ),
+        (
+            "relative",
+            json!({"observe_nearest_targets": true, "nearest_targets_proximity": "relative_to_nearest"}),
+            "nearest_targets_proximity",
+        ),
     ];
     for (channel, spec, flag) in cases {
         publish_spec(&server, channel, spec).await;
         let (_, near) = get(&format!("{}/v1/policies/{channel}", server.http)).await;
-        assert_eq!(near[flag], true, "{near}");
+        let (on, off) = match flag {
+            "nearest_targets_proximity" => (json!("relative_to_nearest"), json!("inverse_distance")),
+            _ => (json!(true), json!(false)),
+        };
+        assert_eq!(near[flag], on, "{near}");
         verify(&near, &trusted).unwrap();
         let mut flipped = near.clone();
-        flipped[flag] = json!(false);
+        flipped[flag] = off;
         assert_eq!(verify(&flipped, &trusted), Err(VerifyError::BadSignature), "{flag}");
         let near_file = dir.join(format!("{channel}.json"));
         std::fs::write(&near_file, near.to_string()).unwrap();

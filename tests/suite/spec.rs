@@ -50,6 +50,17 @@ fn minimal_spec_takes_thesis_defaults() {
     assert_eq!(teammates.problem().sensor.input_len(), teammates.shape().inputs);
     let text = serde_json::to_string(&teammates).expect("serialise");
     assert_eq!(Experiment::from_json(&text).expect("round trip"), teammates);
+    // The default scaling stays out of the JSON; the other one round-trips
+    // and keeps the input count.
+    assert!(!text.contains("nearest_targets_proximity"), "{text}");
+    let relative = Experiment::from_json(
+        r##"{"map": "thesis-6x6", "agents": 2, "observe_nearest_targets": true, "nearest_targets_proximity": "relative_to_nearest"}"##,
+    )
+    .expect("valid");
+    assert_eq!(relative.shape().inputs, plain.shape().inputs);
+    let text = serde_json::to_string(&relative).expect("serialise");
+    assert!(text.contains(r#""nearest_targets_proximity":"relative_to_nearest""#), "{text}");
+    assert_eq!(Experiment::from_json(&text).expect("round trip"), relative);
 }
 
 #[test]
@@ -74,6 +85,16 @@ fn every_rule_names_field_value_and_rule() {
             r##"{"map": "thesis-3x3", "agents": 2, "observe_teammate_distances": true}"##,
             "observe_teammate_distances",
             "needs observe_nearest_targets",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "nearest_targets_proximity": "relative_to_nearest"}"##,
+            "nearest_targets_proximity",
+            "needs observe_nearest_targets",
+        ),
+        (
+            r##"{"map": "thesis-3x3", "agents": 2, "observe_nearest_targets": true, "observe_teammate_distances": true, "nearest_targets_proximity": "relative_to_nearest"}"##,
+            "nearest_targets_proximity",
+            "not defined with observe_teammate_distances",
         ),
         (r##"{"map": "thesis-3x3", "agents": 2, "train_agents": [1, 2]}"##, "train_agents", "needs observe_others"),
         (

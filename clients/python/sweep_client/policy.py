@@ -86,6 +86,11 @@ class Policy:
         self.observe_last_move = bool(doc["observe_last_move"])
         self.observe_nearest_targets = bool(doc.get("observe_nearest_targets", False))
         self.observe_teammate_distances = bool(doc.get("observe_teammate_distances", False))
+        proximity = doc.get("nearest_targets_proximity") or "inverse_distance"
+        if proximity not in ("inverse_distance", "relative_to_nearest"):
+            raise IntegrityError(f"nearest_targets_proximity {proximity!r}: expected inverse_distance or "
+                                 "relative_to_nearest")
+        self.nearest_targets_relative = proximity == "relative_to_nearest"
         self.actions = tuple(doc.get("actions", ACTIONS))
         self.max_side = int(max_side or min(doc.get("max_width", 64), doc.get("max_height", 64)))
         self.weights = np.array([float(w) for w in doc["weights"]], dtype=np.float64)
@@ -117,7 +122,8 @@ class Policy:
         s = self._sensors.get(key)
         if s is None:
             s = Sensor(width, height, self.sensor_layers, self.observe_others, self.sensor_window,
-                       self.observe_last_move, self.observe_nearest_targets, self.observe_teammate_distances)
+                       self.observe_last_move, self.observe_nearest_targets, self.observe_teammate_distances,
+                       self.nearest_targets_relative)
             self._sensors[key] = s
         return s
 

@@ -13,7 +13,9 @@ Observation layout, in order:
      out ((2r+1)^2 - 1 raw values, 0.0 off the grid);
   4. with observe_nearest_targets, per area (up, left, down, right, over the
      whole grid, a diagonal cell in both of its areas) 1/d for the nearest
-     target at Manhattan distance d from the agent, 0.0 if none;
+     target at Manhattan distance d from the agent, 0.0 if none; with
+     nearest_targets_proximity "relative_to_nearest", d_min/d instead, d_min
+     the least d over the four areas;
   4b. with observe_teammate_distances as well, per area 1/d' for the
      distance d' (at least 1) from the closest other agent to that area's
      nearest target (the first in cell order among equals), 0.0 with no
@@ -98,10 +100,11 @@ class Sensor:
     the cells). Per-position tables are built on first use."""
 
     def __init__(self, width, height, layers, mode, window=0, last_move=False, nearest_targets=False,
-                 teammate_distances=False):
+                 teammate_distances=False, nearest_relative=False):
         self.width, self.height = width, height
         self.nearest_targets = bool(nearest_targets)
         self.teammate_distances = self.nearest_targets and bool(teammate_distances)
+        self.nearest_relative = self.nearest_targets and bool(nearest_relative)
         self.layers = [int(l) for l in layers]
         self.mode = mode
         self.window = int(window)
@@ -222,7 +225,9 @@ class Sensor:
             for area, weight in _areas(dx, dy):
                 if weight > 0.0 and (closest[area] is None or d < closest[area][0]):
                     closest[area] = (d, cell)
-        return np.array([0.0 if c is None else 1.0 / c[0] for c in closest]), closest
+        found = [c[0] for c in closest if c is not None]
+        scale = min(found) if self.nearest_relative and found else 1.0
+        return np.array([0.0 if c is None else scale / c[0] for c in closest]), closest
 
     def _teammates(self, closest, cells, me):
         others = [self._xy(p) for i, p in enumerate(cells) if i != me]

@@ -35,8 +35,11 @@ def canonical_bytes(doc):
     out += struct.pack("<I", len(w)) + struct.pack(f"<{len(w)}d", *w)
     _str(out, doc["spec_json"])
     # Present only for policies that observe the nearest targets: 1, plus 2
-    # with the teammates' distances to them.
-    flags = (1 if doc.get("observe_nearest_targets") else 0) | (2 if doc.get("observe_teammate_distances") else 0)
+    # with the teammates' distances to them, plus 4 when scaled relative to
+    # the nearest.
+    relative = doc.get("nearest_targets_proximity") == "relative_to_nearest"
+    flags = ((1 if doc.get("observe_nearest_targets") else 0) | (2 if doc.get("observe_teammate_distances") else 0)
+             | (4 if relative else 0))
     if flags:
         out += bytes([flags])
     return bytes(out)

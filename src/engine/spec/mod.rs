@@ -19,7 +19,7 @@ use crate::engine::generate::Bombarded;
 use crate::engine::map::Map;
 use crate::engine::policy::Shape;
 use crate::engine::problem::{Baseline, EpisodeMode, Problem};
-use crate::engine::sensor::{Extras, ObserveOthers, Sensor, default_layers, observation_len};
+use crate::engine::sensor::{Extras, NearestProximity, ObserveOthers, Sensor, default_layers, observation_len};
 use crate::engine::train::{EntropyBonus, Method, OptimizerSettings, PpoSettings, RewardConvergence};
 
 mod distribution;
@@ -71,6 +71,10 @@ pub struct ExperimentSpec {
     pub observe_last_move: Option<bool>,
     /// Append, per direction, 1/d of the nearest unsearched target (default false).
     pub observe_nearest_targets: Option<bool>,
+    /// With `observe_nearest_targets`: `inverse_distance` (1/d, the
+    /// default) or `relative_to_nearest` (d_min/d, the nearest direction
+    /// reading 1 however far it lies).
+    pub nearest_targets_proximity: Option<NearestProximity>,
     /// With `observe_nearest_targets`: append, per direction, 1/d' of the
     /// closest other robot to that nearest target (default false).
     pub observe_teammate_distances: Option<bool>,
@@ -214,6 +218,11 @@ pub struct Experiment {
     /// form when false, so older experiments keep their exact JSON.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub observe_nearest_targets: bool,
+    /// Beyond the thesis, only with `observe_nearest_targets`: how those 4
+    /// inputs scale, 1/d (the default) or d_min/d for d_min the nearest
+    /// target's distance over the 4 directions. Absent when the default.
+    #[serde(default, skip_serializing_if = "NearestProximity::is_inverse_distance")]
+    pub nearest_targets_proximity: NearestProximity,
     /// Beyond the thesis, only with `observe_nearest_targets`: 4 more
     /// inputs after those, per direction 1/d' for the Manhattan distance d'
     /// from the closest other agent to that direction's nearest target (0
@@ -311,6 +320,7 @@ impl Experiment {
         Extras {
             window: self.sensor_window,
             nearest_targets: self.observe_nearest_targets,
+            nearest_proximity: self.nearest_targets_proximity,
             teammate_distances: self.observe_teammate_distances,
             last_move: self.observe_last_move,
         }

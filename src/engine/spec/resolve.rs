@@ -177,9 +177,25 @@ impl ExperimentSpec {
                 "needs observe_nearest_targets: the distances are to those targets",
             ));
         }
+        let nearest_targets_proximity = self.nearest_targets_proximity.unwrap_or_default();
+        if !nearest_targets_proximity.is_inverse_distance() && !observe_nearest_targets {
+            return Err(err(
+                "nearest_targets_proximity",
+                "relative_to_nearest",
+                "needs observe_nearest_targets: it scales those inputs",
+            ));
+        }
+        if !nearest_targets_proximity.is_inverse_distance() && observe_teammate_distances {
+            return Err(err(
+                "nearest_targets_proximity",
+                "relative_to_nearest",
+                "is not defined with observe_teammate_distances, whose inputs stay 1/d'",
+            ));
+        }
         let extras = Extras {
             window: sensor_window,
             nearest_targets: observe_nearest_targets,
+            nearest_proximity: nearest_targets_proximity,
             teammate_distances: observe_teammate_distances,
             last_move: observe_last_move,
         };
@@ -410,6 +426,7 @@ impl ExperimentSpec {
             sensor_window,
             observe_last_move,
             observe_nearest_targets,
+            nearest_targets_proximity,
             observe_teammate_distances,
             train_agents,
             map_distribution,

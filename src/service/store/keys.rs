@@ -49,6 +49,7 @@ pub fn policy_fields(row: &PolicyRow) -> PolicyFields {
         spec_json: row.spec_json.clone(),
         observe_nearest_targets: exp.observe_nearest_targets,
         observe_teammate_distances: exp.observe_teammate_distances,
+        nearest_targets_relative: !exp.nearest_targets_proximity.is_inverse_distance(),
     }
 }
 
