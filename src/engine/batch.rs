@@ -6,7 +6,7 @@
 use std::sync::atomic::AtomicBool;
 
 use super::Interrupted;
-use super::gpomdp::{EstimateStats, Record, baseline_offsets, fast_estimate_with_stop};
+use super::gpomdp::{EstimateStats, Offset, Offsets, Record, baseline_offsets, fast_estimate_with_stop};
 use super::policy::Shape;
 use super::problem::{Baseline, Problem};
 use super::rng::Rng;
@@ -131,22 +131,21 @@ impl Batch {
         stop: Option<&AtomicBool>,
     ) -> Result<EstimateStats, Interrupted> {
         let pooled = self.simulate(problem, training, theta, seeds, threads, stop)?;
-        let offsets =
-            baseline_offsets(problem.baseline, pooled.mean_return_to_go, weights.constant_baseline, self.records());
-        let offset = offsets.as_offset();
+        let (offsets, team_of) =
+            self.rollout_offsets(problem.baseline, pooled.mean_return_to_go, weights.constant_baseline);
         let rows: usize = self.rollouts.iter().map(|r| r.record.rows()).sum();
         let k = out.len();
-        let mut work: Vec<(&mut Rollout, &Problem)> = self
+        let mut work: Vec<(&mut Rollout, &Problem, Offset)> = self
             .rollouts
             .iter_mut()
             .zip(seeds)
             .enumerate()
-            .map(|(i, (r, &seed))| (r, training.pick(problem, i, seed)))
+            .map(|(i, (r, &seed))| (r, training.pick(problem, i, seed), offsets[team_of[i]].as_offset()))
             .collect();
-        for_each(&mut work, threads, |(r, p)| {
+        for_each(&mut work, threads, |(r, p, offset)| {
             r.grad.resize(k, 0.0);
             r.interrupted =
-                fast_estimate_with_stop(p, theta, &mut r.record, offset, weights.entropy, &mut r.grad, stop).is_err();
+                fast_estimate_with_stop(p, theta, &mut r.record, *offset, weights.entropy, &mut r.grad, stop).is_err();
         });
         if self.rollouts.iter().any(|r| r.interrupted) {
             return Err(Interrupted);
@@ -211,15 +210,40 @@ impl Batch {
         self.rollouts.iter().map(|r| &r.record)
     }
 
+    /// The baseline's offsets and, per rollout, which of them it takes:
+    /// one set for every rollout, or with `per_step_per_team` one per team
+    /// size (in order of first appearance), over that size's rollouts.
+    fn rollout_offsets(&self, baseline: Baseline, measured: f64, tracked: f64) -> (Vec<Offsets>, Vec<usize>) {
+        if baseline != Baseline::PerStepPerTeam {
+            return (vec![baseline_offsets(baseline, measured, tracked, self.records())], vec![0; self.rollouts.len()]);
+        }
+        let mut teams: Vec<usize> = Vec::new();
+        let team_of = self
+            .rollouts
+            .iter()
+            .map(|r| {
+                let agents = r.record.agents();
+                teams.iter().position(|&t| t == agents).unwrap_or_else(|| {
+                    teams.push(agents);
+                    teams.len() - 1
+                })
+            })
+            .collect();
+        let offsets = teams
+            .iter()
+            .map(|&team| baseline_offsets(baseline, measured, tracked, self.records().filter(|r| r.agents() == team)))
+            .collect();
+        (offsets, team_of)
+    }
+
     /// Sets the advantages of every recorded row to J(t+1) - b, normalised
     /// over the whole batch to mean 0 and standard deviation 1 (so that the
     /// step size does not depend on the reward scale).
     pub fn set_normalised_advantages(&mut self, baseline: Baseline, constant: f64, pooled: &EstimateStats) {
-        let offsets = baseline_offsets(baseline, pooled.mean_return_to_go, constant, self.records());
-        let offset = offsets.as_offset();
+        let (offsets, team_of) = self.rollout_offsets(baseline, pooled.mean_return_to_go, constant);
         let (mut sum, mut squares, mut rows) = (0.0, 0.0, 0usize);
-        for r in &mut self.rollouts {
-            let (s, q) = r.record.set_advantages(offset);
+        for (r, &team) in self.rollouts.iter_mut().zip(&team_of) {
+            let (s, q) = r.record.set_advantages(offsets[team].as_offset());
             sum += s;
             squares += q;
             rows += r.record.rows();

@@ -255,6 +255,11 @@ impl Record {
         total / rows.max(1) as f64
     }
 
+    /// The team size the record was simulated with.
+    pub fn agents(&self) -> usize {
+        self.agents
+    }
+
     /// Rows (agent-steps) in the record.
     pub fn rows(&self) -> usize {
         self.steps * self.agents
@@ -306,7 +311,8 @@ impl Offsets {
 }
 
 /// What `baseline` subtracts from the records' returns: their mean
-/// reward-to-go `measured` (`current`), the per-step means (`per_step`), or
+/// reward-to-go `measured` (`current`), the per-step means (`per_step`;
+/// `per_step_per_team` when the records are one team size's), or
 /// the value the caller tracks between updates (`tracked`; 0 for `none`).
 pub fn baseline_offsets<'r>(
     baseline: Baseline,
@@ -316,7 +322,8 @@ pub fn baseline_offsets<'r>(
 ) -> Offsets {
     match baseline {
         Baseline::Current => Offsets::Constant(measured),
-        Baseline::PerStep => Offsets::ByEpisodeStep(per_step_baseline(records)),
+        // Per team: the caller passes one team's records (see `Batch`).
+        Baseline::PerStep | Baseline::PerStepPerTeam => Offsets::ByEpisodeStep(per_step_baseline(records)),
         Baseline::None | Baseline::Previous | Baseline::Filtered => Offsets::Constant(tracked),
     }
 }

@@ -45,6 +45,19 @@ pub enum Baseline {
     /// one constant. It includes the step's own J, a bias of order 1/(steps
     /// with that index) that vanishes with larger batches.
     PerStep,
+    /// Beyond the thesis: `per_step`, with the means taken separately over
+    /// the rollouts of each team size (`train_agents`). A lone robot's J at
+    /// step i differs from an 8-robot team's by far more than either
+    /// varies, so one pooled mean leaves that gap in every advantage. The
+    /// same as `per_step` with one team size.
+    PerStepPerTeam,
+}
+
+impl Baseline {
+    /// Whether the baseline is taken from the estimate's own steps.
+    pub fn is_after_the_fact(self) -> bool {
+        matches!(self, Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam)
+    }
 }
 
 /// Low-pass constant of the `filtered` baseline (thesis 5.1.3).

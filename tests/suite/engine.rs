@@ -209,6 +209,63 @@ fn per_step_baseline_lowers_the_estimate_variance() {
     assert!(per_step < 0.8 * constant, "per-step variance {per_step:e} vs constant {constant:e}");
 }
 
+/// `per_step_per_team`: with teams of 1 and 2, each rollout subtracts the
+/// per-step means of its own team size's rollouts, so the batch estimate is
+/// the rows-weighted sum of each rollout's fast-form estimate with that
+/// baseline, bit for bit; the pooled `per_step` differs; with one team size
+/// the two baselines train alike.
+#[test]
+fn per_step_per_team_takes_each_team_sizes_own_means() {
+    use sweep::engine::batch::{Batch, EstimateWeights};
+    use sweep::engine::problem::Baseline;
+    let spec = |baseline: &str, teams: &str| {
+        experiment(&format!(
+            r#"{{"map": "thesis-3x3", "observe_others": "density", "train_agents": {teams}, "baseline": "{baseline}",
+            "hidden": 8, "steps_per_estimate": 30, "optimizer": {{"method": "adam", "rollouts": 4, "max_updates": 5}}}}"#
+        ))
+    };
+    let exp = spec("per_step_per_team", "[1, 2]");
+    let (problem, training) = (exp.problem(), exp.training_set());
+    assert_eq!(problem.baseline, Baseline::PerStepPerTeam);
+    let theta = problem.shape.init(1.0, &mut Rng::new(3, 0));
+    let seeds = [11, 12, 13, 14];
+    let weights = EstimateWeights { constant_baseline: 0.0, entropy: 0.0 };
+    let estimate = |problem: &sweep::engine::problem::Problem| {
+        let mut batch = Batch::default();
+        let mut out = vec![0.0; theta.len()];
+        batch.estimate(problem, &training, &theta, &seeds, weights, 2, &mut out, None).unwrap();
+        (batch, out)
+    };
+    let (batch, got) = estimate(&problem);
+    let mut records: Vec<Record> = batch.records().cloned().collect();
+    assert_eq!(records.iter().map(Record::agents).collect::<Vec<_>>(), [1, 2, 1, 2]);
+    let means: Vec<Vec<f64>> = [1, 2]
+        .iter()
+        .map(|&team| sweep::engine::gpomdp::per_step_baseline(records.iter().filter(|r| r.agents() == team)))
+        .collect();
+    assert_ne!(means[0], means[1]);
+    let rows: usize = records.iter().map(Record::rows).sum();
+    let mut want = vec![0.0; theta.len()];
+    let mut g = vec![0.0; theta.len()];
+    for (i, record) in records.iter_mut().enumerate() {
+        let p = training.pick(&problem, i, seeds[i]);
+        fast_estimate(p, &theta, record, Offset::ByEpisodeStep(&means[record.agents() - 1]), 0.0, &mut g);
+        let w = record.rows() as f64 / rows as f64;
+        want.iter_mut().zip(&g).for_each(|(o, x)| *o += w * x);
+    }
+    assert_eq!(got, want);
+    let pooled = spec("per_step", "[1, 2]").problem();
+    assert_ne!(estimate(&pooled).1, got);
+    let train = |baseline: &str| {
+        let e = spec(baseline, "[2]");
+        let (problem, training) = (e.problem(), e.training_set());
+        let mut t = Trainer::new(&problem, e.optimizer, 5).with_training(&training);
+        while t.update().is_some() {}
+        t.into_state().theta
+    };
+    assert_eq!(train("per_step_per_team"), train("per_step"));
+}
+
 #[test]
 fn corrupt_or_mismatched_state_is_refused() {
     let small = experiment(r#"{"map": "thesis-3x3"}"#).problem();

@@ -236,10 +236,10 @@ impl ExperimentSpec {
             if rollouts > 1 {
                 return Err(err("optimizer.rollouts", rollouts, "must be 1 with optimizer.method \"olpomdp\""));
             }
-            if let Some(b @ (Baseline::Current | Baseline::PerStep)) = self.baseline {
+            if let Some(b) = self.baseline.filter(|b| b.is_after_the_fact()) {
                 return Err(err(
                     "baseline",
-                    if b == Baseline::Current { "current" } else { "per_step" },
+                    serde_json::to_value(b).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
                     "must be none, previous or filtered with optimizer.method \"olpomdp\"",
                 ));
             }

@@ -292,7 +292,7 @@ impl<'p> Trainer<'p> {
         match self.problem.baseline {
             Baseline::Previous => self.state.previous_baseline,
             Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
-            Baseline::None | Baseline::Current | Baseline::PerStep => 0.0,
+            Baseline::None | Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam => 0.0,
         }
     }
 
