@@ -6,6 +6,7 @@
 use std::sync::atomic::AtomicBool;
 
 use super::Interrupted;
+use super::critic::CriticShape;
 use super::gpomdp::{EstimateStats, Offset, Offsets, Record, baseline_offsets, fast_estimate_with_stop};
 use super::policy::Shape;
 use super::problem::{Baseline, Problem};
@@ -84,6 +85,10 @@ pub struct EstimateWeights {
 struct Rollout {
     record: Record,
     grad: Vec<f64>,
+    /// The critic's gradient over this rollout's share of a minibatch.
+    critic_grad: Vec<f64>,
+    /// Sum and sum of squares of the advantages last set.
+    advantage_sums: (f64, f64),
     stats: EstimateStats,
     /// The last simulation or estimate was given up on a stop request.
     interrupted: bool,
@@ -241,11 +246,76 @@ impl Batch {
     /// step size does not depend on the reward scale).
     pub fn set_normalised_advantages(&mut self, baseline: Baseline, constant: f64, pooled: &EstimateStats) {
         let (offsets, team_of) = self.rollout_offsets(baseline, pooled.mean_return_to_go, constant);
-        let (mut sum, mut squares, mut rows) = (0.0, 0.0, 0usize);
         for (r, &team) in self.rollouts.iter_mut().zip(&team_of) {
-            let (s, q) = r.record.set_advantages(offsets[team].as_offset());
-            sum += s;
-            squares += q;
+            r.advantage_sums = r.record.set_advantages(offsets[team].as_offset());
+        }
+        self.normalise_advantages();
+    }
+
+    /// [`Batch::set_normalised_advantages`] with b = V(x) under the critic
+    /// `phi` (`"baseline": "critic"`), each rollout on its own thread.
+    pub fn set_normalised_critic_advantages(
+        &mut self,
+        shape: CriticShape,
+        phi: &[f64],
+        threads: usize,
+        stop: Option<&AtomicBool>,
+    ) -> Result<(), Interrupted> {
+        for_each(&mut self.rollouts, threads, |r| match r.record.set_critic_advantages(shape, phi, stop) {
+            Ok(sums) => {
+                r.advantage_sums = sums;
+                r.interrupted = false;
+            }
+            Err(Interrupted) => r.interrupted = true,
+        });
+        if self.rollouts.iter().any(|r| r.interrupted) {
+            return Err(Interrupted);
+        }
+        self.normalise_advantages();
+        Ok(())
+    }
+
+    /// Writes into `out` the critic's squared-error gradient at `phi`,
+    /// averaged over minibatch `part.0` of `part.1` (the shares
+    /// [`Batch::surrogate`] takes). Returns the rows it covered.
+    pub fn critic_gradient(
+        &mut self,
+        shape: CriticShape,
+        phi: &[f64],
+        (part, parts): (usize, usize),
+        threads: usize,
+        out: &mut [f64],
+        stop: Option<&AtomicBool>,
+    ) -> Result<usize, Interrupted> {
+        let k = out.len();
+        let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
+        for_each(&mut self.rollouts, threads, |r| {
+            r.critic_grad.resize(k, 0.0);
+            let range = share(r.record.rows());
+            r.interrupted = r.record.critic_gradient(shape, phi, range, &mut r.critic_grad, stop).is_err();
+        });
+        if self.rollouts.iter().any(|r| r.interrupted) {
+            return Err(Interrupted);
+        }
+        let rows: usize = self.rollouts.iter().map(|r| share(r.record.rows()).len()).sum();
+        out.fill(0.0);
+        for r in &self.rollouts {
+            for (o, g) in out.iter_mut().zip(&r.critic_grad) {
+                *o += g;
+            }
+        }
+        let scale = 1.0 / rows.max(1) as f64;
+        out.iter_mut().for_each(|o| *o *= scale);
+        Ok(rows)
+    }
+
+    /// Normalises the advantages last set to mean 0 and standard deviation
+    /// 1 over the whole batch, the sums taken in rollout order.
+    fn normalise_advantages(&mut self) {
+        let (mut sum, mut squares, mut rows) = (0.0, 0.0, 0usize);
+        for r in &self.rollouts {
+            sum += r.advantage_sums.0;
+            squares += r.advantage_sums.1;
             rows += r.record.rows();
         }
         let n = rows.max(1) as f64;

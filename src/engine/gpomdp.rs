@@ -255,6 +255,21 @@ impl Record {
         total / rows.max(1) as f64
     }
 
+    /// Each row's observation (agent-step order).
+    pub fn observations(&self) -> impl Iterator<Item = &[f64]> {
+        self.xs.chunks_exact(self.inputs.max(1)).take(self.rows())
+    }
+
+    /// Each row's discounted reward-to-go J(t+1).
+    pub fn returns(&self) -> &[f64] {
+        &self.returns[..self.rows()]
+    }
+
+    /// Each row's step index within its episode.
+    pub fn row_episode_steps(&self) -> impl Iterator<Item = u32> + '_ {
+        (0..self.rows()).map(|k| self.episode_step[k / self.agents.max(1)])
+    }
+
     /// The team size the record was simulated with.
     pub fn agents(&self) -> usize {
         self.agents
@@ -324,7 +339,8 @@ pub fn baseline_offsets<'r>(
         Baseline::Current => Offsets::Constant(measured),
         // Per team: the caller passes one team's records (see `Batch`).
         Baseline::PerStep | Baseline::PerStepPerTeam => Offsets::ByEpisodeStep(per_step_baseline(records)),
-        Baseline::None | Baseline::Previous | Baseline::Filtered => Offsets::Constant(tracked),
+        // The critic's b is per row, set by PPO itself (`Batch`).
+        Baseline::None | Baseline::Previous | Baseline::Filtered | Baseline::Critic => Offsets::Constant(tracked),
     }
 }
 

@@ -29,6 +29,7 @@
 pub mod baselines;
 pub mod batch;
 pub mod cost;
+pub mod critic;
 pub mod distribution;
 pub mod env;
 pub mod eval;

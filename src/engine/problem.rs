@@ -51,12 +51,15 @@ pub enum Baseline {
     /// varies, so one pooled mean leaves that gap in every advantage. The
     /// same as `per_step` with one team size.
     PerStepPerTeam,
+    /// Beyond the thesis, PPO only: b = V(x), a value network on the
+    /// policy's observation fitted to the returns-to-go (`critic.rs`).
+    Critic,
 }
 
 impl Baseline {
     /// Whether the baseline is taken from the estimate's own steps.
     pub fn is_after_the_fact(self) -> bool {
-        matches!(self, Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam)
+        matches!(self, Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam | Baseline::Critic)
     }
 }
 

@@ -90,6 +90,7 @@ fn resume_from_bytes_equals_uninterrupted_run() {
         r#"{"map": "thesis-6x6", "baseline": "filtered", "observe_last_move": true, "optimizer": {"method": "olpomdp", "max_updates": 60, "gradient_tolerance": 0, "entropy": {"coefficient": 0.5}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 60, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
         r#"{"map": "thesis-6x6", "agents": 2, "observe_others": "density", "baseline": "per_step", "optimizer": {"method": "ppo", "rollouts": 2, "max_updates": 60, "ppo": {"epochs": 2, "minibatches": 3}, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "critic", "hidden": 8, "optimizer": {"method": "ppo", "rollouts": 2, "max_updates": 50, "ppo": {"epochs": 2, "minibatches": 3}}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();
@@ -119,6 +120,7 @@ fn batched_rollouts_do_not_depend_on_threads() {
     for spec in [
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 5, "max_updates": 30}}"#,
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "current", "optimizer": {"rollouts": 4, "max_updates": 10}}"#,
+        r#"{"map": "thesis-6x6", "baseline": "critic", "hidden": 8, "optimizer": {"method": "ppo", "rollouts": 5, "max_updates": 10}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();
@@ -264,6 +266,57 @@ fn per_step_per_team_takes_each_team_sizes_own_means() {
         t.into_state().theta
     };
     assert_eq!(train("per_step_per_team"), train("per_step"));
+}
+
+/// `"baseline": "critic"`: the value network learns the returns. After
+/// training, its squared error on a fresh batch is below that of the
+/// batch's own per-step means (fitted to it after the fact), which is below
+/// the returns' variance (the best a constant can do); and the run differs
+/// from the per-step baseline's.
+#[test]
+fn the_critic_learns_the_returns() {
+    use sweep::engine::batch::{Batch, OWN_PROBLEM};
+    use sweep::engine::critic::CriticShape;
+    let spec = |baseline: &str| {
+        experiment(&format!(
+            r#"{{"map": "thesis-6x6", "baseline": "{baseline}", "hidden": 16,
+            "optimizer": {{"method": "ppo", "rollouts": 4, "max_updates": 300}}}}"#
+        ))
+    };
+    let exp = spec("critic");
+    let problem = exp.problem();
+    let mut t = Trainer::new(&problem, exp.optimizer, 3);
+    while t.update().is_some() {}
+    let state = t.into_state();
+    let shape = CriticShape { inputs: problem.shape.inputs, hidden: problem.shape.hidden };
+    assert_eq!(state.critic.len(), shape.params());
+    let mut batch = Batch::default();
+    batch.simulate(&problem, &OWN_PROBLEM, &state.theta, &[91, 92, 93, 94], 1, None).unwrap();
+    let (mut n, mut sum, mut squares, mut error) = (0.0, 0.0, 0.0, 0.0);
+    let mut hidden = vec![0.0; shape.hidden];
+    for record in batch.records() {
+        for (x, j) in record.observations().zip(record.returns()) {
+            let v = shape.value(&state.critic, x, &mut hidden);
+            (n, sum, squares, error) = (n + 1.0, sum + j, squares + j * j, error + (v - j).powi(2));
+        }
+    }
+    let variance = squares / n - (sum / n).powi(2);
+    // The per-step means of the same batch, fitted to it after the fact.
+    let means = sweep::engine::gpomdp::per_step_baseline(batch.records());
+    let per_step: f64 = batch
+        .records()
+        .flat_map(|r| r.returns().iter().zip(r.row_episode_steps()).map(|(j, i)| (j - means[i as usize]).powi(2)))
+        .sum();
+    let (error, per_step) = (error / n, per_step / n);
+    assert!(
+        error < per_step && per_step < variance,
+        "squared error: critic {error}, per-step means {per_step}, returns' variance {variance}"
+    );
+    let other = spec("per_step");
+    let problem = other.problem();
+    let mut t = Trainer::new(&problem, other.optimizer, 3);
+    while t.update().is_some() {}
+    assert_ne!(t.into_state().theta, state.theta);
 }
 
 #[test]

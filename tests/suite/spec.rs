@@ -86,6 +86,7 @@ fn every_rule_names_field_value_and_rule() {
             "observe_teammate_distances",
             "needs observe_nearest_targets",
         ),
+        (r##"{"map": "thesis-3x3", "baseline": "critic"}"##, "baseline", "needs optimizer.method \"ppo\""),
         (
             r##"{"map": "thesis-3x3", "nearest_targets_proximity": "relative_to_nearest"}"##,
             "nearest_targets_proximity",

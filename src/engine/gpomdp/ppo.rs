@@ -13,6 +13,7 @@ use std::ops::Range;
 use std::sync::atomic::AtomicBool;
 
 use super::{Offset, Record, Taken, weighted_score_sum};
+use crate::engine::critic::CriticShape;
 use crate::engine::policy::{OUTPUTS, Policy, Shape};
 use crate::engine::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
@@ -38,6 +39,53 @@ impl Record {
         let sum = advantages.iter().sum();
         let squares = advantages.iter().map(|a| a * a).sum();
         (sum, squares)
+    }
+
+    /// Sets every row's advantage to J(t+1) - V(x) under the critic `phi`
+    /// and returns their sum and sum of squares, as [`Record::set_advantages`].
+    pub fn set_critic_advantages(
+        &mut self,
+        shape: CriticShape,
+        phi: &[f64],
+        stop: Option<&AtomicBool>,
+    ) -> Result<(f64, f64), Interrupted> {
+        let (rows, ni) = (self.rows(), self.inputs);
+        let mut hidden = vec![0.0; shape.hidden];
+        let advantages = &mut self.surrogate.advantages;
+        advantages.clear();
+        for k in 0..rows {
+            if k % STOP_CHECK_STEPS == 0 {
+                check_stop(stop)?;
+            }
+            let v = shape.value(phi, &self.xs[k * ni..(k + 1) * ni], &mut hidden);
+            advantages.push(self.returns[k] - v);
+        }
+        let sum = advantages.iter().sum();
+        let squares = advantages.iter().map(|a| a * a).sum();
+        Ok((sum, squares))
+    }
+
+    /// Writes into `grad` the sum over the rows in `range` of the gradient
+    /// of (V(x) - J(t+1))^2 / 2 at the critic `phi`.
+    pub fn critic_gradient(
+        &self,
+        shape: CriticShape,
+        phi: &[f64],
+        range: Range<usize>,
+        grad: &mut [f64],
+        stop: Option<&AtomicBool>,
+    ) -> Result<(), Interrupted> {
+        let ni = self.inputs;
+        let mut hidden = vec![0.0; shape.hidden];
+        grad.fill(0.0);
+        for k in range {
+            if k % STOP_CHECK_STEPS == 0 {
+                check_stop(stop)?;
+            }
+            let x = &self.xs[k * ni..(k + 1) * ni];
+            shape.add_squared_error_gradient(phi, x, self.returns[k], &mut hidden, grad);
+        }
+        Ok(())
     }
 
     /// A <- (A - mean) * scale on every row.

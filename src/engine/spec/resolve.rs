@@ -247,6 +247,9 @@ impl ExperimentSpec {
                 return Err(err("episodes", "non_repeating", "must be repeating with optimizer.method \"olpomdp\""));
             }
         }
+        if self.baseline == Some(Baseline::Critic) && method != Method::Ppo {
+            return Err(err("baseline", "critic", "needs optimizer.method \"ppo\", whose epochs fit the critic"));
+        }
         if !train_agents.is_empty() {
             if train_agents.len() > 8 {
                 return Err(err("train_agents", format!("{train_agents:?}"), "must hold at most 8 team sizes"));

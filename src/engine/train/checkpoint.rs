@@ -34,6 +34,10 @@ pub struct TrainingState {
     /// OLPOMDP with mixed teams: (previous, filtered) baseline of each team
     /// size, whose rewards differ in scale (empty otherwise).
     pub team_baselines: Vec<(f64, Option<f64>)>,
+    /// PPO with `"baseline": "critic"`: the value network's parameters and
+    /// Adam's first then second moments for them (empty otherwise).
+    pub critic: Vec<f64>,
+    pub critic_moments: Vec<f64>,
 }
 
 /// Version 1 states (before `moments`), still read so that checkpoints
@@ -54,7 +58,7 @@ struct TrainingStateV1 {
 }
 
 /// Version tag in front of serialised states; bump on any layout change.
-const STATE_VERSION: u8 = 3;
+const STATE_VERSION: u8 = 4;
 
 impl TrainingState {
     /// The update that produced a non-finite number when the run stopped
@@ -74,9 +78,11 @@ impl TrainingState {
         let bad = |e: postcard::Error| EngineError::BadCheckpoint(format!("cannot decode training state: {e}"));
         match bytes.split_first() {
             Some((&STATE_VERSION, body)) => postcard::from_bytes(body).map_err(bad),
-            // Version 2 lacks only the trailing `team_baselines`, which an
-            // empty vector (one zero byte) supplies.
-            Some((2, body)) => postcard::from_bytes(&[body, &[0]].concat()).map_err(bad),
+            // Versions 3 and 2 lack only trailing vectors (the critic's two;
+            // before them `team_baselines`), which empty ones (one zero byte
+            // each) supply.
+            Some((3, body)) => postcard::from_bytes(&[body, &[0, 0]].concat()).map_err(bad),
+            Some((2, body)) => postcard::from_bytes(&[body, &[0, 0, 0]].concat()).map_err(bad),
             Some((1, body)) => {
                 let v1: TrainingStateV1 = postcard::from_bytes(body).map_err(bad)?;
                 Ok(TrainingState {
@@ -93,6 +99,8 @@ impl TrainingState {
                     stopped: v1.stopped,
                     moments: Vec::new(),
                     team_baselines: Vec::new(),
+                    critic: Vec::new(),
+                    critic_moments: Vec::new(),
                 })
             }
             Some((v, _)) => Err(EngineError::BadCheckpoint(format!("unknown training state version {v}"))),
@@ -105,9 +113,9 @@ impl TrainingState {
 mod tests {
     use super::*;
 
-    /// Version-1 and version-2 checkpoints (written before Adam's moments
-    /// and the per-team baselines existed) still resume: their bytes are the
-    /// next version's without its trailing empty vector.
+    /// Version-1, 2 and 3 checkpoints (written before Adam's moments, the
+    /// per-team baselines and the critic existed) still resume: their bytes
+    /// are the next version's without its trailing empty vectors.
     #[test]
     fn older_state_versions_are_read() {
         let mut rng = Rng::new(4, 0);
@@ -125,8 +133,14 @@ mod tests {
             stopped: None,
             moments: Vec::new(),
             team_baselines: Vec::new(),
+            critic: Vec::new(),
+            critic_moments: Vec::new(),
         };
-        let mut v2 = state.to_bytes();
+        let mut v3 = state.to_bytes();
+        assert_eq!((v3.pop(), v3.pop()), (Some(0), Some(0)), "two empty critic vectors are two zero bytes");
+        v3[0] = 3;
+        assert_eq!(TrainingState::from_bytes(&v3).ok(), Some(state.clone()));
+        let mut v2 = v3.clone();
         assert_eq!(v2.pop(), Some(0), "an empty team_baselines vector is one zero byte");
         v2[0] = 2;
         assert_eq!(TrainingState::from_bytes(&v2).ok(), Some(state.clone()));

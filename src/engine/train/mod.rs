@@ -47,6 +47,8 @@ struct Snapshot {
     filtered_baseline: Option<f64>,
     moments: Vec<f64>,
     team_baselines: Vec<(f64, Option<f64>)>,
+    critic: Vec<f64>,
+    critic_moments: Vec<f64>,
 }
 
 impl Snapshot {
@@ -62,6 +64,8 @@ impl Snapshot {
             filtered_baseline: None,
             moments: Vec::new(),
             team_baselines: Vec::new(),
+            critic: Vec::new(),
+            critic_moments: Vec::new(),
         };
         s.save(state);
         s
@@ -84,6 +88,8 @@ impl Snapshot {
             stopped: _,
             moments,
             team_baselines,
+            critic,
+            critic_moments,
         } = state;
         self.theta.clone_from(theta);
         self.gradient.clone_from(gradient);
@@ -95,6 +101,8 @@ impl Snapshot {
         self.filtered_baseline = *filtered_baseline;
         self.moments.clone_from(moments);
         self.team_baselines.clone_from(team_baselines);
+        self.critic.clone_from(critic);
+        self.critic_moments.clone_from(critic_moments);
     }
 
     fn restore(&self, state: &mut TrainingState) {
@@ -108,6 +116,8 @@ impl Snapshot {
         state.filtered_baseline = self.filtered_baseline;
         state.moments.clone_from(&self.moments);
         state.team_baselines.clone_from(&self.team_baselines);
+        state.critic.clone_from(&self.critic);
+        state.critic_moments.clone_from(&self.critic_moments);
     }
 }
 
@@ -176,6 +186,8 @@ impl<'p> Trainer<'p> {
             stopped: None,
             moments: Vec::new(),
             team_baselines: Vec::new(),
+            critic: Vec::new(),
+            critic_moments: Vec::new(),
         };
         Trainer::resume(problem, settings, state)
     }
@@ -292,7 +304,7 @@ impl<'p> Trainer<'p> {
         match self.problem.baseline {
             Baseline::Previous => self.state.previous_baseline,
             Baseline::Filtered => self.state.filtered_baseline.unwrap_or(0.0),
-            Baseline::None | Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam => 0.0,
+            Baseline::None | Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam | Baseline::Critic => 0.0,
         }
     }
 

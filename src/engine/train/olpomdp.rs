@@ -194,7 +194,7 @@ impl Trainer<'_> {
         let b = match self.problem.baseline {
             Baseline::Previous => previous,
             Baseline::Filtered => filtered.unwrap_or(0.0),
-            Baseline::None | Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam => 0.0,
+            Baseline::None | Baseline::Current | Baseline::PerStep | Baseline::PerStepPerTeam | Baseline::Critic => 0.0,
         };
         let lr = self.settings.learning_rate;
         let entropy = self.entropy_now();

@@ -5,6 +5,8 @@
 //! the point: many policy steps per simulated step.
 
 use super::{Abandon, Trainer, all_finite, dot, finite};
+use crate::engine::critic::CriticShape;
+use crate::engine::problem::Baseline;
 use crate::engine::train::{CurvePoint, StopReason};
 
 /// Adam's constants, as in [`super::adam`].
@@ -27,6 +29,13 @@ impl Trainer<'_> {
         if self.state.moments.len() != 2 * k {
             self.state.moments = vec![0.0; 2 * k];
         }
+        let critic = (self.problem.baseline == Baseline::Critic)
+            .then_some(CriticShape { inputs: self.problem.shape.inputs, hidden: self.problem.shape.hidden });
+        if let Some(c) = critic.filter(|c| self.state.critic.len() != c.params()) {
+            // Drawn only by critic runs, so every other run keeps its stream.
+            self.state.critic = c.init(self.problem.init_scale, &mut self.state.rng);
+            self.state.critic_moments = vec![0.0; 2 * c.params()];
+        }
         let tracked = self.tracked_baseline();
         let entropy = self.entropy_now();
         let rollouts = self.settings.rollouts.max(self.training.teams());
@@ -35,7 +44,12 @@ impl Trainer<'_> {
             self.batch.simulate(self.problem, self.training, &self.state.theta, &seeds, self.threads, self.stop)?;
         self.note_estimate(stats.mean_return_to_go, stats.steps);
         finite(stats.mean_reward)?;
-        self.batch.set_normalised_advantages(self.problem.baseline, tracked, &stats);
+        match critic {
+            // Advantages from the critic as it stood before this batch, which
+            // it is fitted to only afterwards.
+            Some(c) => self.batch.set_normalised_critic_advantages(c, &self.state.critic, self.threads, self.stop)?,
+            None => self.batch.set_normalised_advantages(self.problem.baseline, tracked, &stats),
+        }
         let lr = ppo.learning_rate_at(self.settings.learning_rate, self.state.updates, self.settings.max_updates);
         let steps = ppo.steps() as u64;
         let mut first_norm = None;
@@ -79,6 +93,34 @@ impl Trainer<'_> {
             all_finite(&self.state.theta)?;
         }
         all_finite(&self.state.moments)?;
+        if let Some(c) = critic {
+            self.fit_critic(c, lr, steps)?;
+        }
         Ok(Some(self.finish_update(&stats, first_norm.unwrap_or(0.0), lr)))
+    }
+
+    /// The critic's share of a PPO update: over the same minibatches, one
+    /// Adam step down the mean squared error (V(x) - J(t+1))^2 / 2 each.
+    fn fit_critic(&mut self, c: CriticShape, lr: f64, steps: u64) -> Result<(), Abandon> {
+        let ppo = self.settings.ppo.unwrap_or_default();
+        let k = c.params();
+        let mut g = vec![0.0; k];
+        for i in 0..steps {
+            let part = (i as usize % ppo.minibatches, ppo.minibatches);
+            if self.batch.critic_gradient(c, &self.state.critic, part, self.threads, &mut g, self.stop)? == 0 {
+                continue;
+            }
+            finite(dot(&g, &g))?;
+            let t = (self.state.updates * steps + i + 1).min(1_000_000) as i32;
+            let (c1, c2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
+            let (m, v) = self.state.critic_moments.split_at_mut(k);
+            for (((ph, g), m), v) in self.state.critic.iter_mut().zip(&g).zip(m).zip(v) {
+                *m = BETA1 * *m + (1.0 - BETA1) * g;
+                *v = BETA2 * *v + (1.0 - BETA2) * g * g;
+                *ph -= lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
+            }
+        }
+        all_finite(&self.state.critic)?;
+        all_finite(&self.state.critic_moments)
     }
 }
