@@ -44,7 +44,7 @@ const FIELDS: &[Field] = &[
     Field {
         path: "baseline",
         label: "baseline",
-        choices: &["", "none", "previous", "current", "filtered", "per_step"],
+        choices: &["", "none", "previous", "current", "filtered", "per_step", "per_step_per_team", "critic"],
         number: false,
     },
     Field { path: "sensor_window", label: "sensor window radius", choices: &[], number: true },
@@ -188,6 +188,21 @@ pub async fn submit(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every select offers exactly the values the spec's JSON Schema allows
+    /// (after the blank that leaves the field out), so the form cannot fall
+    /// behind the enums.
+    #[test]
+    fn selects_offer_every_value_the_schema_allows() {
+        let schema: serde_json::Value =
+            serde_json::from_str(include_str!("../../../schema/experiment-spec.schema.json")).unwrap();
+        for (path, def) in [("baseline", "Baseline"), ("reward", "RewardScheme"), ("optimizer.method", "Method")] {
+            let field = FIELDS.iter().find(|f| f.path == path).unwrap();
+            let allowed: Vec<&str> =
+                schema["$defs"][def]["enum"].as_array().unwrap().iter().filter_map(|v| v.as_str()).collect();
+            assert_eq!(field.choices, [&[""][..], &allowed].concat(), "{path}");
+        }
+    }
 
     #[test]
     fn fields_become_a_spec_with_blank_ones_left_out() {
