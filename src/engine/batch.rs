@@ -84,9 +84,9 @@ pub struct EstimateWeights {
 #[derive(Default)]
 struct Rollout {
     record: Record,
+    /// This rollout's gradient (estimate, surrogate or critic, whichever
+    /// was taken last).
     grad: Vec<f64>,
-    /// The critic's gradient over this rollout's share of a minibatch.
-    critic_grad: Vec<f64>,
     /// Sum and sum of squares of the advantages last set.
     advantage_sums: (f64, f64),
     stats: EstimateStats,
@@ -290,23 +290,29 @@ impl Batch {
         let k = out.len();
         let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
         for_each(&mut self.rollouts, threads, |r| {
-            r.critic_grad.resize(k, 0.0);
+            r.grad.resize(k, 0.0);
             let range = share(r.record.rows());
-            r.interrupted = r.record.critic_gradient(shape, phi, range, &mut r.critic_grad, stop).is_err();
+            r.interrupted = r.record.critic_gradient(shape, phi, range, &mut r.grad, stop).is_err();
         });
         if self.rollouts.iter().any(|r| r.interrupted) {
             return Err(Interrupted);
         }
+        Ok(self.mean_of_shares(share, out))
+    }
+
+    /// Writes into `out` the rollouts' gradients summed in rollout order and
+    /// divided by the rows of their shares; returns those rows.
+    fn mean_of_shares(&self, share: impl Fn(usize) -> std::ops::Range<usize>, out: &mut [f64]) -> usize {
         let rows: usize = self.rollouts.iter().map(|r| share(r.record.rows()).len()).sum();
         out.fill(0.0);
         for r in &self.rollouts {
-            for (o, g) in out.iter_mut().zip(&r.critic_grad) {
+            for (o, g) in out.iter_mut().zip(&r.grad) {
                 *o += g;
             }
         }
         let scale = 1.0 / rows.max(1) as f64;
         out.iter_mut().for_each(|o| *o *= scale);
-        Ok(rows)
+        rows
     }
 
     /// Normalises the advantages last set to mean 0 and standard deviation
@@ -353,15 +359,6 @@ impl Batch {
         if self.rollouts.iter().any(|r| r.interrupted) {
             return Err(Interrupted);
         }
-        let rows: usize = self.rollouts.iter().map(|r| share(r.record.rows()).len()).sum();
-        out.fill(0.0);
-        for r in &self.rollouts {
-            for (o, g) in out.iter_mut().zip(&r.grad) {
-                *o += g;
-            }
-        }
-        let scale = 1.0 / rows.max(1) as f64;
-        out.iter_mut().for_each(|o| *o *= scale);
-        Ok(rows)
+        Ok(self.mean_of_shares(share, out))
     }
 }

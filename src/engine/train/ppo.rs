@@ -4,15 +4,11 @@
 //! with the spec's baseline, normalised over the batch. The sample reuse is
 //! the point: many policy steps per simulated step.
 
+use super::adam::adam_step;
 use super::{Abandon, Trainer, all_finite, dot, finite};
 use crate::engine::critic::CriticShape;
 use crate::engine::problem::Baseline;
 use crate::engine::train::{CurvePoint, StopReason};
-
-/// Adam's constants, as in [`super::adam`].
-const BETA1: f64 = 0.9;
-const BETA2: f64 = 0.999;
-const EPS: f64 = 1e-8;
 
 impl Trainer<'_> {
     /// One PPO update. The curve point reports the simulation (at theta
@@ -83,13 +79,7 @@ impl Trainer<'_> {
             }
             // Bias corrections reach 1 long before the exponent would overflow.
             let t = (self.state.updates * steps + i + 1).min(1_000_000) as i32;
-            let (c1, c2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
-            let (m, v) = self.state.moments.split_at_mut(k);
-            for (((th, g), m), v) in self.state.theta.iter_mut().zip(&self.delta).zip(m).zip(v) {
-                *m = BETA1 * *m + (1.0 - BETA1) * g;
-                *v = BETA2 * *v + (1.0 - BETA2) * g * g;
-                *th += lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
-            }
+            adam_step(&mut self.state.theta, &mut self.state.moments, &self.delta, lr, t);
             all_finite(&self.state.theta)?;
         }
         all_finite(&self.state.moments)?;
@@ -112,13 +102,7 @@ impl Trainer<'_> {
             }
             finite(dot(&g, &g))?;
             let t = (self.state.updates * steps + i + 1).min(1_000_000) as i32;
-            let (c1, c2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
-            let (m, v) = self.state.critic_moments.split_at_mut(k);
-            for (((ph, g), m), v) in self.state.critic.iter_mut().zip(&g).zip(m).zip(v) {
-                *m = BETA1 * *m + (1.0 - BETA1) * g;
-                *v = BETA2 * *v + (1.0 - BETA2) * g * g;
-                *ph -= lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
-            }
+            adam_step(&mut self.state.critic, &mut self.state.critic_moments, &g, -lr, t);
         }
         all_finite(&self.state.critic)?;
         all_finite(&self.state.critic_moments)
