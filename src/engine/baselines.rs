@@ -89,9 +89,55 @@ pub fn lawnmower_steps(map: &Map, starts: &[usize]) -> usize {
     (0..map.cells()).filter(|&c| map.targets()[c]).map(|c| first_visit[c]).max().unwrap_or(0)
 }
 
+/// The greedy oracle's goal for a robot at `pos` on a `width` x `height`
+/// grid: the nearest cell still to search (`left`; Manhattan distance, the
+/// lowest cell among equals), skipping those `chosen` by an earlier robot
+/// this step while others are left. Searched ring by ring outward, so a
+/// robot inside a blob looks at a handful of cells, not the whole grid.
+fn greedy_goal(
+    width: usize,
+    height: usize,
+    pos: usize,
+    left: impl Fn(usize) -> bool,
+    chosen: &[bool],
+) -> Option<usize> {
+    let (x, y) = ((pos % width) as i64, (pos / width) as i64);
+    let (w, h) = (width as i64, height as i64);
+    // The nearest left cell, chosen or not: the goal when every left cell is chosen.
+    let mut fallback = None;
+    for d in 0..w + h - 1 {
+        let mut best: Option<usize> = None;
+        let mut nearest_any: Option<usize> = None;
+        for dy in -d..=d {
+            let cy = y + dy;
+            if !(0..h).contains(&cy) {
+                continue;
+            }
+            let dx = d - dy.abs();
+            for cx in [x - dx, x + dx] {
+                if !(0..w).contains(&cx) {
+                    continue;
+                }
+                let c = (cy * w + cx) as usize;
+                if left(c) {
+                    nearest_any = Some(nearest_any.map_or(c, |b: usize| b.min(c)));
+                    if !chosen[c] {
+                        best = Some(best.map_or(c, |b: usize| b.min(c)));
+                    }
+                }
+            }
+        }
+        if best.is_some() {
+            return best;
+        }
+        fallback = fallback.or(nearest_any);
+    }
+    fallback
+}
+
 /// Steps of the greedy oracle from `starts`.
 pub fn greedy_oracle_steps(map: &Map, starts: &[usize]) -> usize {
-    let w = map.width();
+    let (w, h) = (map.width(), map.height());
     let mut left: Vec<bool> = map.targets().to_vec();
     let mut positions = starts.to_vec();
     for &p in &positions {
@@ -100,16 +146,16 @@ pub fn greedy_oracle_steps(map: &Map, starts: &[usize]) -> usize {
     let mut remaining = left.iter().filter(|&&t| t).count();
     let mut steps = 0;
     let mut chosen = vec![false; map.cells()];
+    let mut goals = Vec::with_capacity(positions.len());
     while remaining > 0 {
-        chosen.fill(false);
+        for g in goals.drain(..) {
+            chosen[g] = false;
+        }
         for p in positions.iter_mut() {
-            let (x, y) = (*p % w, *p / w);
-            let distance = |c: usize| x.abs_diff(c % w) + y.abs_diff(c / w);
-            let nearest = |skip_chosen: bool| {
-                (0..left.len()).filter(|&c| left[c] && !(skip_chosen && chosen[c])).min_by_key(|&c| (distance(c), c))
-            };
-            let Some(goal) = nearest(true).or_else(|| nearest(false)) else { break };
+            let Some(goal) = greedy_goal(w, h, *p, |c| left[c], &chosen) else { break };
             chosen[goal] = true;
+            goals.push(goal);
+            let (x, y) = (*p % w, *p / w);
             let (gx, gy) = (goal % w, goal / w);
             *p = if gx != x {
                 if gx < x { *p - 1 } else { *p + 1 }
@@ -128,6 +174,30 @@ pub fn greedy_oracle_steps(map: &Map, starts: &[usize]) -> usize {
         }
     }
     steps
+}
+
+/// The greedy oracle's choice as a set of moves: per robot (in order), a
+/// bit mask over the actions (bit u for action u: 0 up, 1 left, 2 down,
+/// 3 right) of the moves that bring it one step nearer the target the
+/// oracle heads for, given the cells still to search (`left`). The oracle
+/// itself takes the horizontal one first; either is as short. `chosen` is
+/// scratch of one flag per cell, all false (and left so).
+pub fn greedy_oracle_moves(
+    width: usize,
+    height: usize,
+    left: impl Fn(usize) -> bool,
+    positions: &[usize],
+    chosen: &mut [bool],
+    masks: &mut [u8],
+) {
+    for (mask, &p) in masks.iter_mut().zip(positions) {
+        *mask = 0;
+        let Some(goal) = greedy_goal(width, height, p, &left, chosen) else { continue };
+        chosen[goal] = true;
+        let (x, y, gx, gy) = (p % width, p / width, goal % width, goal / width);
+        *mask = u8::from(gy < y) | u8::from(gx < x) << 1 | u8::from(gy > y) << 2 | u8::from(gx > x) << 3;
+    }
+    chosen.fill(false);
 }
 
 /// Both baselines and the lower bound averaged over the same start tuples
@@ -171,6 +241,100 @@ mod tests {
 
     fn map(rows: &[&str]) -> Map {
         Map::from_rows(rows).unwrap_or_else(|e| panic!("{rows:?}: {e}"))
+    }
+
+    /// The oracle's moves by hand. On a row `#.R.#` (targets at cells 0
+    /// and 4, equally near) a lone robot heads for the lower cell, 0: left.
+    /// Two robots there: the second takes the other target: right. On a
+    /// 3x3 grid with the one target at the far corner, both shortest moves.
+    #[test]
+    fn greedy_oracle_moves_by_hand() {
+        let (up, left, down, right) = (1u8, 2u8, 4u8, 8u8);
+        let mut chosen = vec![false; 9];
+        let mut masks = [9u8; 2];
+        greedy_oracle_moves(5, 1, |c| [0, 4].contains(&c), &[2], &mut chosen, &mut masks[..1]);
+        assert_eq!(masks[0], left);
+        greedy_oracle_moves(5, 1, |c| [0, 4].contains(&c), &[2, 2], &mut chosen, &mut masks);
+        assert_eq!(masks, [left, right]);
+        // One target for two robots: both head for it.
+        greedy_oracle_moves(5, 1, |c| c == 4, &[2, 0], &mut chosen, &mut masks);
+        assert_eq!(masks, [right, right]);
+        greedy_oracle_moves(3, 3, |c| c == 8, &[4], &mut chosen, &mut masks[..1]);
+        assert_eq!(masks[0], down | right);
+        greedy_oracle_moves(3, 3, |c| c == 0, &[8], &mut chosen, &mut masks[..1]);
+        assert_eq!(masks[0], up | left);
+        greedy_oracle_moves(3, 3, |_| false, &[8], &mut chosen, &mut masks[..1]);
+        assert_eq!(masks[0], 0, "no target left, no move");
+        assert!(chosen.iter().all(|&c| !c), "the scratch is left clear");
+    }
+
+    /// The oracle written plainly: every robot scans every cell for its goal.
+    fn scanning_oracle_steps(map: &Map, starts: &[usize]) -> usize {
+        let w = map.width();
+        let mut left: Vec<bool> = map.targets().to_vec();
+        let mut positions = starts.to_vec();
+        positions.iter().for_each(|&p| left[p] = false);
+        let mut steps = 0;
+        while left.iter().any(|&t| t) {
+            let mut chosen = vec![false; map.cells()];
+            for p in positions.iter_mut() {
+                let (x, y) = (*p % w, *p / w);
+                let distance = |c: usize| x.abs_diff(c % w) + y.abs_diff(c / w);
+                let nearest = |skip: bool| {
+                    (0..left.len()).filter(|&c| left[c] && !(skip && chosen[c])).min_by_key(|&c| (distance(c), c))
+                };
+                let Some(goal) = nearest(true).or_else(|| nearest(false)) else { break };
+                chosen[goal] = true;
+                let (gx, gy) = (goal % w, goal / w);
+                *p = if gx != x {
+                    if gx < x { *p - 1 } else { *p + 1 }
+                } else if gy < y {
+                    *p - w
+                } else {
+                    *p + w
+                };
+            }
+            steps += 1;
+            positions.iter().for_each(|&p| left[p] = false);
+        }
+        steps
+    }
+
+    /// Taking the horizontal one of the oracle's moves first (as the oracle
+    /// does) replays `greedy_oracle_steps` exactly, and both equal the
+    /// oracle written as a scan of every cell, on random maps and teams:
+    /// the moves a policy imitates are the baseline's.
+    #[test]
+    fn following_the_oracle_moves_replays_the_oracle() {
+        let mut rng = Rng::new(5, 0);
+        for _ in 0..300 {
+            let (w, h) = (2 + rng.below(11) as usize, 1 + rng.below(11) as usize);
+            let rows: Vec<String> =
+                (0..h).map(|_| (0..w).map(|_| if rng.below(3) == 0 { '#' } else { '.' }).collect()).collect();
+            let Ok(m) = Map::from_rows(&rows) else { continue };
+            let agents = 1 + rng.below(3) as usize;
+            let starts: Vec<usize> = (0..agents).map(|_| rng.below(m.cells() as u32) as usize).collect();
+            let mut positions = starts.clone();
+            let mut left: Vec<bool> = m.targets().to_vec();
+            positions.iter().for_each(|&p| left[p] = false);
+            let (mut chosen, mut masks, mut steps) = (vec![false; m.cells()], vec![0u8; agents], 0);
+            while left.iter().any(|&t| t) {
+                greedy_oracle_moves(w, h, |c| left[c], &positions, &mut chosen, &mut masks);
+                for (p, &mask) in positions.iter_mut().zip(&masks) {
+                    *p = match mask {
+                        m if m & 2 != 0 => *p - 1,
+                        m if m & 8 != 0 => *p + 1,
+                        m if m & 1 != 0 => *p - w,
+                        m if m & 4 != 0 => *p + w,
+                        _ => panic!("{rows:?}: no move with targets left"),
+                    };
+                }
+                positions.iter().for_each(|&p| left[p] = false);
+                steps += 1;
+            }
+            assert_eq!(steps, greedy_oracle_steps(&m, &starts), "{rows:?} from {starts:?}");
+            assert_eq!(steps, scanning_oracle_steps(&m, &starts), "{rows:?} from {starts:?}");
+        }
     }
 
     /// A row of three targets: from an end both take 2 steps; from the

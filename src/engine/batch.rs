@@ -98,6 +98,8 @@ struct Rollout {
 #[derive(Default)]
 pub struct Batch {
     rollouts: Vec<Rollout>,
+    /// Simulations record the greedy oracle's moves ([`Batch::imitation_gradient`]).
+    demonstrations: bool,
 }
 
 /// Runs `f` on every item, on up to `threads` scoped threads, in fixed
@@ -185,7 +187,9 @@ impl Batch {
             .enumerate()
             .map(|(i, (r, s))| (r, s, training.pick(problem, i, s)))
             .collect();
+        let demonstrations = self.demonstrations;
         for_each(&mut work, threads, |(r, seed, p)| {
+            r.record.set_demonstrations(demonstrations);
             match r.record.simulate_with_stop(p, theta, &mut Rng::new(*seed, ROLLOUT_STREAM), stop) {
                 Ok(stats) => (r.stats, r.interrupted) = (stats, false),
                 Err(Interrupted) => r.interrupted = true,
@@ -208,6 +212,37 @@ impl Batch {
         pooled.mean_reward = reward / rows.max(1) as f64;
         pooled.mean_return_to_go = to_go / rows.max(1) as f64;
         Ok(pooled)
+    }
+
+    /// Records the greedy oracle's moves in the simulations from now on.
+    pub fn set_demonstrations(&mut self, on: bool) {
+        self.demonstrations = on;
+    }
+
+    /// Writes into `out` the gradient of log P(oracle moves) at `theta` (see
+    /// [`Record::imitation_gradient`]), averaged over minibatch `part.0` of
+    /// `part.1` (the shares [`Batch::surrogate`] takes); returns the rows
+    /// it covered. Needs a simulation with demonstrations on.
+    pub fn imitation_gradient(
+        &mut self,
+        shape: Shape,
+        theta: &[f64],
+        (part, parts): (usize, usize),
+        threads: usize,
+        out: &mut [f64],
+        stop: Option<&AtomicBool>,
+    ) -> Result<usize, Interrupted> {
+        let k = out.len();
+        let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
+        for_each(&mut self.rollouts, threads, |r| {
+            r.grad.resize(k, 0.0);
+            let range = share(r.record.rows());
+            r.interrupted = r.record.imitation_gradient(shape, theta, range, &mut r.grad, stop).is_err();
+        });
+        if self.rollouts.iter().any(|r| r.interrupted) {
+            return Err(Interrupted);
+        }
+        Ok(self.mean_of_shares(share, out))
     }
 
     /// The records of the last simulation, in rollout order.

@@ -11,13 +11,16 @@
 
 use std::sync::atomic::AtomicBool;
 
+use super::baselines::greedy_oracle_moves;
 use super::env::EnvState;
 use super::outer::outer_sum;
 use super::policy::{self, OUTPUTS, Policy};
 use super::problem::{Baseline, EpisodeMode, Problem};
 use super::rng::Rng;
+use super::sensor::TARGET_VALUE;
 use super::{Interrupted, STOP_CHECK_STEPS, check_stop};
 
+mod imitation;
 mod ppo;
 
 /// What one gradient estimate measured besides the gradient itself.
@@ -76,6 +79,12 @@ pub struct Record {
     dhs: Vec<f64>,
     /// Clipped-surrogate scratch (advantages, activations at the new theta).
     surrogate: ppo::Scratch,
+    /// Record the greedy oracle's moves too ([`Record::set_demonstrations`]).
+    demonstrate: bool,
+    /// Per row, with `demonstrate`: the oracle's moves as an action bit mask.
+    oracle_moves: Vec<u8>,
+    /// Scratch of the oracle: one flag per cell.
+    oracle_chosen: Vec<bool>,
 }
 
 impl Record {
@@ -96,6 +105,12 @@ impl Record {
         self.episode_step.resize(t, 0);
         self.actions_now.resize(n, 0);
         self.rewards_now.resize(n, 0.0);
+        if self.demonstrate {
+            self.oracle_moves.resize(t * n, 0);
+            self.oracle_chosen.resize(problem.world.map.cells(), false);
+        } else {
+            self.oracle_moves.clear();
+        }
         if self.env.as_ref().is_none_or(|e| e.positions.len() != n || e.values.len() != problem.world.map.cells()) {
             self.env = Some(EnvState::new(&problem.world));
         }
@@ -171,6 +186,13 @@ impl Record {
                 problem.sensor.observe_cells(env.cells(), &env.positions, a, env.last_move(a), x);
                 let h = &mut self.hs[k * nh..(k + 1) * nh];
                 net.forward(x, h, &mut self.ps[k]);
+            }
+            if self.demonstrate {
+                let moves = &mut self.oracle_moves[t * n..(t + 1) * n];
+                let (width, height) = (problem.world.map.width(), problem.world.map.height());
+                let values = env.cells().values;
+                let left = |c: usize| values[c] == TARGET_VALUE;
+                greedy_oracle_moves(width, height, left, &env.positions, &mut self.oracle_chosen, moves);
             }
             for a in 0..n {
                 let k = t * n + a;

@@ -91,6 +91,7 @@ fn resume_from_bytes_equals_uninterrupted_run() {
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 2, "max_updates": 60, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
         r#"{"map": "thesis-6x6", "agents": 2, "observe_others": "density", "baseline": "per_step", "optimizer": {"method": "ppo", "rollouts": 2, "max_updates": 60, "ppo": {"epochs": 2, "minibatches": 3}, "entropy": {"coefficient": 0.1, "anneal_updates": 40}}}"#,
         r#"{"map": "thesis-6x6", "baseline": "critic", "hidden": 8, "optimizer": {"method": "ppo", "rollouts": 2, "max_updates": 50, "ppo": {"epochs": 2, "minibatches": 3}}}"#,
+        r#"{"map": "thesis-6x6", "agents": 2, "hidden": 8, "optimizer": {"method": "ppo", "rollouts": 2, "max_updates": 50, "ppo": {"epochs": 2, "minibatches": 3, "imitation_updates": 30}}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();
@@ -121,6 +122,7 @@ fn batched_rollouts_do_not_depend_on_threads() {
         r#"{"map": "thesis-6x6", "baseline": "per_step", "optimizer": {"method": "adam", "rollouts": 5, "max_updates": 30}}"#,
         r#"{"map": "thesis-6x6", "agents": 2, "baseline": "current", "optimizer": {"rollouts": 4, "max_updates": 10}}"#,
         r#"{"map": "thesis-6x6", "baseline": "critic", "hidden": 8, "optimizer": {"method": "ppo", "rollouts": 5, "max_updates": 10}}"#,
+        r#"{"map": "thesis-6x6", "hidden": 8, "optimizer": {"method": "ppo", "rollouts": 5, "max_updates": 10, "ppo": {"imitation_updates": 6}}}"#,
     ] {
         let exp = experiment(spec);
         let problem = exp.problem();

@@ -17,6 +17,7 @@ mod dbcopy;
 mod distribution;
 mod engine;
 mod faults;
+mod imitation;
 mod limits;
 mod paths;
 mod ppo;

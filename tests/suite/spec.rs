@@ -173,6 +173,11 @@ fn every_rule_names_field_value_and_rule() {
             "at least 0 and at most 10",
         ),
         (
+            r##"{"map": "thesis-3x3", "optimizer": {"method": "ppo", "max_updates": 20, "ppo": {"imitation_updates": 21}}}"##,
+            "optimizer.ppo.imitation_updates",
+            "at most optimizer.max_updates (20)",
+        ),
+        (
             r##"{"map": "thesis-3x3", "optimizer": {"method": "ppo", "ppo": {"lambda": 1}}}"##,
             "optimizer.ppo.lambda",
             "unknown field",

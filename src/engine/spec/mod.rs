@@ -139,6 +139,13 @@ pub struct PpoSpec {
     /// Where the step size ends, moving linearly from `learning_rate` over
     /// `max_updates` (0 to 10; default: constant).
     pub final_learning_rate: Option<f64>,
+    /// A warm start by imitation: the first this many updates (at most
+    /// `max_updates`; default 0) take their Adam steps up the
+    /// log-probability of the greedy oracle's moves (toward the nearest
+    /// target left) on the states the policy itself visits, instead of up
+    /// the clipped surrogate. The oracle is needed only in training: the
+    /// policy still acts on its sensor alone.
+    pub imitation_updates: Option<u64>,
 }
 
 /// The spec's form of [`MapDistribution`]: every field but the size optional.

@@ -341,7 +341,15 @@ impl ExperimentSpec {
                         Some(r)
                     }
                 };
-                Some(PpoSettings { epochs, minibatches, clip, final_learning_rate })
+                let imitation_updates = spec.imitation_updates.unwrap_or(0);
+                if imitation_updates > max_updates {
+                    return Err(err(
+                        "optimizer.ppo.imitation_updates",
+                        imitation_updates,
+                        format!("must be at most optimizer.max_updates ({max_updates})"),
+                    ));
+                }
+                Some(PpoSettings { epochs, minibatches, clip, final_learning_rate, imitation_updates })
             }
             (_, Some(_)) => {
                 return Err(err("optimizer.ppo", "{…}", "is only read with optimizer.method \"ppo\""));

@@ -2,7 +2,9 @@
 //! `epochs` passes over its rows, each cut into `minibatches` shares, one
 //! Adam step on the clipped surrogate per share. Advantages are J(t+1) - b
 //! with the spec's baseline, normalised over the batch. The sample reuse is
-//! the point: many policy steps per simulated step.
+//! the point: many policy steps per simulated step. The first
+//! `imitation_updates` take the same Adam steps up log P(the greedy
+//! oracle's moves) on the batch's states instead (a warm start).
 
 use super::adam::adam_step;
 use super::{Abandon, Trainer, all_finite, dot, finite};
@@ -34,6 +36,8 @@ impl Trainer<'_> {
         }
         let tracked = self.tracked_baseline();
         let entropy = self.entropy_now();
+        let imitating = self.state.updates < ppo.imitation_updates;
+        self.batch.set_demonstrations(imitating);
         let rollouts = self.settings.rollouts.max(self.training.teams());
         let seeds: Vec<u64> = (0..rollouts).map(|_| self.state.rng.next_u64()).collect();
         let stats =
@@ -41,6 +45,7 @@ impl Trainer<'_> {
         self.note_estimate(stats.mean_return_to_go, stats.steps);
         finite(stats.mean_reward)?;
         match critic {
+            _ if imitating => {}
             // Advantages from the critic as it stood before this batch, which
             // it is fitted to only afterwards.
             Some(c) => self.batch.set_normalised_critic_advantages(c, &self.state.critic, self.threads, self.stop)?,
@@ -53,16 +58,11 @@ impl Trainer<'_> {
             let part = (i as usize % ppo.minibatches, ppo.minibatches);
             let shape = self.problem.shape;
             let theta = &self.state.theta;
-            let rows = self.batch.surrogate(
-                shape,
-                theta,
-                ppo.clip,
-                entropy,
-                part,
-                self.threads,
-                &mut self.delta,
-                self.stop,
-            )?;
+            let rows = if imitating {
+                self.batch.imitation_gradient(shape, theta, part, self.threads, &mut self.delta, self.stop)?
+            } else {
+                self.batch.surrogate(shape, theta, ppo.clip, entropy, part, self.threads, &mut self.delta, self.stop)?
+            };
             if rows == 0 {
                 // Short records (non-repeating episodes) left this share empty.
                 continue;
@@ -71,8 +71,9 @@ impl Trainer<'_> {
             finite(norm)?;
             if first_norm.is_none() {
                 first_norm = Some(norm);
-                // As Adam's: the estimate at theta_old is below the tolerance.
-                if norm < self.settings.gradient_tolerance {
+                // As Adam's: the estimate at theta_old is below the tolerance
+                // (a policy gradient's, so not while imitating).
+                if norm < self.settings.gradient_tolerance && !imitating {
                     self.state.stopped = Some(StopReason::GradientTolerance);
                     return Ok(None);
                 }

@@ -73,11 +73,20 @@ pub struct PpoSettings {
     /// the run's `max_updates` (absent: constant).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub final_learning_rate: Option<f64>,
+    /// The first this many updates step up log P(the greedy oracle's moves)
+    /// on the policy's own simulated states instead of the clipped
+    /// surrogate (a warm start by imitation; 0 = none).
+    #[serde(default, skip_serializing_if = "is_zero_updates")]
+    pub imitation_updates: u64,
+}
+
+fn is_zero_updates(n: &u64) -> bool {
+    *n == 0
 }
 
 impl Default for PpoSettings {
     fn default() -> Self {
-        PpoSettings { epochs: 4, minibatches: 4, clip: 0.2, final_learning_rate: None }
+        PpoSettings { epochs: 4, minibatches: 4, clip: 0.2, final_learning_rate: None, imitation_updates: 0 }
     }
 }
 
