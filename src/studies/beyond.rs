@@ -172,6 +172,10 @@ pub fn shorten(e: &mut Experiment) {
     if let Some(bonus) = e.optimizer.entropy.as_mut() {
         bonus.anneal_updates = bonus.anneal_updates.map(|n| (n * e.optimizer.max_updates / full).max(1));
     }
+    // So does the warm start by imitation.
+    if let Some(ppo) = e.optimizer.ppo.as_mut().filter(|p| p.imitation_updates > 0) {
+        ppo.imitation_updates = (ppo.imitation_updates * e.optimizer.max_updates / full).max(1);
+    }
 }
 
 pub fn plan(quick: bool) -> Vec<BeyondPlan> {
