@@ -232,17 +232,9 @@ impl Batch {
         out: &mut [f64],
         stop: Option<&AtomicBool>,
     ) -> Result<usize, Interrupted> {
-        let k = out.len();
-        let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
-        for_each(&mut self.rollouts, threads, |r| {
-            r.grad.resize(k, 0.0);
-            let range = share(r.record.rows());
-            r.interrupted = r.record.imitation_gradient(shape, theta, range, &mut r.grad, stop).is_err();
-        });
-        if self.rollouts.iter().any(|r| r.interrupted) {
-            return Err(Interrupted);
-        }
-        Ok(self.mean_of_shares(share, out))
+        self.minibatch_gradient((part, parts), threads, out, |record, range, grad| {
+            record.imitation_gradient(shape, theta, range, grad, stop)
+        })
     }
 
     /// The records of the last simulation, in rollout order.
@@ -322,12 +314,28 @@ impl Batch {
         out: &mut [f64],
         stop: Option<&AtomicBool>,
     ) -> Result<usize, Interrupted> {
+        self.minibatch_gradient((part, parts), threads, out, |record, range, grad| {
+            record.critic_gradient(shape, phi, range, grad, stop)
+        })
+    }
+
+    /// Writes into `out` the mean over minibatch `part.0` of `part.1` (the
+    /// same contiguous share of every rollout's rows) of the per-row
+    /// gradient that `gradient` sums over a record's range, each rollout on
+    /// its own thread; returns the rows it covered.
+    fn minibatch_gradient(
+        &mut self,
+        (part, parts): (usize, usize),
+        threads: usize,
+        out: &mut [f64],
+        gradient: impl Fn(&mut Record, std::ops::Range<usize>, &mut [f64]) -> Result<(), Interrupted> + Sync,
+    ) -> Result<usize, Interrupted> {
         let k = out.len();
         let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
         for_each(&mut self.rollouts, threads, |r| {
             r.grad.resize(k, 0.0);
             let range = share(r.record.rows());
-            r.interrupted = r.record.critic_gradient(shape, phi, range, &mut r.grad, stop).is_err();
+            r.interrupted = gradient(&mut r.record, range, &mut r.grad).is_err();
         });
         if self.rollouts.iter().any(|r| r.interrupted) {
             return Err(Interrupted);
@@ -384,16 +392,8 @@ impl Batch {
         out: &mut [f64],
         stop: Option<&AtomicBool>,
     ) -> Result<usize, Interrupted> {
-        let k = out.len();
-        let share = |rows: usize| rows * part / parts..rows * (part + 1) / parts;
-        for_each(&mut self.rollouts, threads, |r| {
-            r.grad.resize(k, 0.0);
-            let range = share(r.record.rows());
-            r.interrupted = r.record.surrogate_gradient(shape, theta, range, clip, entropy, &mut r.grad, stop).is_err();
-        });
-        if self.rollouts.iter().any(|r| r.interrupted) {
-            return Err(Interrupted);
-        }
-        Ok(self.mean_of_shares(share, out))
+        self.minibatch_gradient((part, parts), threads, out, |record, range, grad| {
+            record.surrogate_gradient(shape, theta, range, clip, entropy, grad, stop)
+        })
     }
 }

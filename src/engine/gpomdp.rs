@@ -14,7 +14,7 @@ use std::sync::atomic::AtomicBool;
 use super::baselines::greedy_oracle_moves;
 use super::env::EnvState;
 use super::outer::outer_sum;
-use super::policy::{self, OUTPUTS, Policy};
+use super::policy::{self, OUTPUTS, Policy, Shape};
 use super::problem::{Baseline, EpisodeMode, Problem};
 use super::rng::Rng;
 use super::sensor::TARGET_VALUE;
@@ -116,6 +116,18 @@ impl Record {
         }
     }
 
+    /// The record's network set to `theta` (its buffers reused when the
+    /// shape matches); give it back by putting it in `self.policy`.
+    fn take_policy(&mut self, shape: Shape, theta: &[f64]) -> Policy {
+        match self.policy.take() {
+            Some(mut p) if p.shape() == shape => {
+                p.set_theta(theta);
+                p
+            }
+            _ => Policy::new(shape, theta),
+        }
+    }
+
     /// Simulates up to T steps of `theta` and records them.
     pub fn simulate(&mut self, problem: &Problem, theta: &[f64], rng: &mut Rng) -> EstimateStats {
         match self.simulate_with_stop(problem, theta, rng, None) {
@@ -136,13 +148,7 @@ impl Record {
     ) -> Result<EstimateStats, Interrupted> {
         self.prepare(problem);
         let Some(mut env) = self.env.take() else { unreachable!("prepared above") };
-        let net = match self.policy.take() {
-            Some(mut p) if p.shape() == problem.shape => {
-                p.set_theta(theta);
-                p
-            }
-            _ => Policy::new(problem.shape, theta),
-        };
+        let net = self.take_policy(problem.shape, theta);
         let result = self.record_steps(problem, &mut env, &net, rng, stop);
         self.env = Some(env);
         self.policy = Some(net);

@@ -1,6 +1,7 @@
 //! PPO's warm start by imitation of the greedy oracle
 //! (`optimizer.ppo.imitation_updates`).
 
+use crate::common::gradients::assert_matches_finite_differences;
 use sweep::engine::gpomdp::Record;
 use sweep::engine::problem::Problem;
 use sweep::engine::rng::Rng;
@@ -58,18 +59,7 @@ fn imitation_gradient_matches_finite_differences() {
         let mut analytic = vec![0.0; k];
         record.imitation_gradient(problem.shape, &theta, range.clone(), &mut analytic, None).unwrap();
         let value = |t: &[f64]| record.imitation_value(problem.shape, t, range.clone());
-        let h = 1e-6;
-        let (mut worst, mut size) = (0.0f64, 0.0f64);
-        for i in 0..k {
-            let (mut up, mut down) = (theta.clone(), theta.clone());
-            up[i] += h;
-            down[i] -= h;
-            let numeric = (value(&up) - value(&down)) / (2.0 * h);
-            worst = worst.max((analytic[i] - numeric).abs());
-            size = size.max(numeric.abs());
-        }
-        assert!(size > 1e-2, "{spec}: the gradient vanished");
-        assert!(worst <= 1e-5 * size.max(1.0), "{spec}: max diff {worst:e} vs size {size:e}");
+        assert_matches_finite_differences(&theta, &analytic, value, 1e-2, spec);
     }
 }
 

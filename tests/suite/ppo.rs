@@ -1,5 +1,6 @@
 //! PPO's clipped surrogate and its training runs.
 
+use crate::common::gradients::assert_matches_finite_differences;
 use sweep::engine::experiment::{Quiet, run_experiment};
 use sweep::engine::gpomdp::{Offset, Record, fast_estimate};
 use sweep::engine::problem::Problem;
@@ -73,18 +74,7 @@ fn clipped_surrogate_gradient_matches_finite_differences() {
         let clipped = record.surrogate_value(problem.shape, &theta, range.clone(), clip, 0.0);
         let unclipped = record.surrogate_value(problem.shape, &theta, range.clone(), 10.0, 0.0);
         assert_ne!(clipped, unclipped, "{spec}: nothing was clipped");
-        let h = 1e-6;
-        let (mut worst, mut size) = (0.0f64, 0.0f64);
-        for i in 0..k {
-            let (mut up, mut down) = (theta.clone(), theta.clone());
-            up[i] += h;
-            down[i] -= h;
-            let numeric = (value(&up) - value(&down)) / (2.0 * h);
-            worst = worst.max((analytic[i] - numeric).abs());
-            size = size.max(numeric.abs());
-        }
-        assert!(size > 1e-3, "{spec}: the surrogate's gradient vanished");
-        assert!(worst <= 1e-5 * size.max(1.0), "{spec}: max diff {worst:e} vs size {size:e}");
+        assert_matches_finite_differences(&theta, &analytic, value, 1e-3, spec);
     }
 }
 

@@ -51,13 +51,7 @@ impl Record {
         stop: Option<&AtomicBool>,
     ) -> Result<(), Interrupted> {
         let ni = self.inputs;
-        let net = match self.policy.take() {
-            Some(mut p) if p.shape() == shape => {
-                p.set_theta(theta);
-                p
-            }
-            _ => Policy::new(shape, theta),
-        };
+        let net = self.take_policy(shape, theta);
         let mut hidden = [0.0; MAX_HIDDEN];
         let mut probs = [0.0; OUTPUTS];
         grad.fill(0.0);

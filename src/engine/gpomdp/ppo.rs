@@ -109,16 +109,10 @@ impl Record {
     ) -> Result<(), Interrupted> {
         let (ni, nh) = (self.inputs, self.hidden);
         let rows = self.rows();
+        let net = self.take_policy(shape, theta);
         let scratch = &mut self.surrogate;
         scratch.hs.resize(rows * nh, 0.0);
         scratch.ps.resize(rows, [0.0; OUTPUTS]);
-        let net = match self.policy.take() {
-            Some(mut p) if p.shape() == shape => {
-                p.set_theta(theta);
-                p
-            }
-            _ => Policy::new(shape, theta),
-        };
         for k in range.clone() {
             if k % STOP_CHECK_STEPS == 0 && check_stop(stop).is_err() {
                 self.policy = Some(net);
