@@ -19,7 +19,12 @@ pub struct NetArgs {
     /// Open connections per port at most; more are closed at once.
     #[arg(long, env = "SWEEP_MAX_CONNECTIONS", default_value_t = 1024)]
     pub max_connections: usize,
-    /// Time for a TLS handshake and for an HTTP/1 request's headers, in seconds.
+    /// Open connections per port from one address at most; more are closed
+    /// at once (robots behind one NAT share an address).
+    #[arg(long, env = "SWEEP_MAX_CONNECTIONS_PER_ADDRESS", default_value_t = 256)]
+    pub max_connections_per_address: usize,
+    /// Time for a TLS handshake, for an HTTP/1 request's headers, and for a
+    /// new connection's first request, in seconds.
     #[arg(long, env = "SWEEP_HEADER_TIMEOUT_SECONDS", default_value_t = 10.0)]
     pub header_timeout_seconds: f64,
     /// Time for a request body to arrive in full, in seconds (408 past it).
@@ -59,6 +64,10 @@ pub struct NetArgs {
     /// Act requests per second per caller.
     #[arg(long, env = "SWEEP_RATE_ACT", default_value_t = 100_000.0)]
     pub rate_act: f64,
+    /// Watch streams (WatchExperiment, WatchPolicy, SSE) one caller may hold
+    /// open at once.
+    #[arg(long, env = "SWEEP_MAX_STREAMS_PER_CALLER", default_value_t = 256)]
+    pub max_streams_per_caller: usize,
 }
 
 /// Whether `--auth` asks for tokens on these binds, or refuses to start.
@@ -87,8 +96,16 @@ impl NetArgs {
         if !(1..=1_000_000).contains(&self.max_connections) {
             bail!("--max-connections {}: must be between 1 and 1000000", self.max_connections);
         }
+        if !(1..=self.max_connections).contains(&self.max_connections_per_address) {
+            bail!(
+                "--max-connections-per-address {}: must be between 1 and --max-connections ({})",
+                self.max_connections_per_address,
+                self.max_connections
+            );
+        }
         let limits = ConnLimits {
             max_connections: self.max_connections,
+            max_connections_per_address: self.max_connections_per_address,
             header_timeout: seconds("header-timeout-seconds", self.header_timeout_seconds, 3600.0)?,
             body_timeout: seconds("body-timeout-seconds", self.body_timeout_seconds, 3600.0)?,
             idle_timeout: seconds("idle-timeout-seconds", self.idle_timeout_seconds, 86_400.0)?,
@@ -102,6 +119,9 @@ impl NetArgs {
         if let Some(files) = &tls {
             // Fail at start-up, not at the first connection.
             crate::service::tls::acceptor(files, crate::service::conn::Protocol::Http)?;
+        }
+        if !(1..=1_000_000).contains(&self.max_streams_per_caller) {
+            bail!("--max-streams-per-caller {}: must be between 1 and 1000000", self.max_streams_per_caller);
         }
         for (flag, v) in [("rate-submit", self.rate_submit), ("rate-act", self.rate_act)] {
             if !(v.is_finite() && v > 0.0 && v <= 1e9) {
@@ -127,6 +147,7 @@ impl NetArgs {
             auth_required: auth_required(self.auth, self.insecure, &[http, grpc])?,
             allowed_hosts,
             rates: RateLimits { submit_per_second: self.rate_submit, act_per_second: self.rate_act },
+            max_streams_per_caller: self.max_streams_per_caller,
         })
     }
 }

@@ -38,7 +38,15 @@ pub enum Metered {
     Act,
 }
 
+/// Unknown or revoked tokens one address may present per second (and at
+/// once) before its further lookups are refused unread: each costs a
+/// database query, and a client needs no token to send random ones.
+const UNKNOWN_TOKENS_PER_SECOND: f64 = 10.0;
+const UNKNOWN_TOKEN_BURST: f64 = 20.0;
+
 const CACHE_TTL: Duration = Duration::from_secs(1);
+/// How long a token once found valid is exempt from the unknown-token limit.
+const KNOWN_TTL: Duration = Duration::from_secs(600);
 const MAX_CACHED: usize = 4096;
 const MAX_BUCKETS: usize = 16_384;
 
@@ -51,6 +59,8 @@ pub struct Access {
     buckets: Mutex<HashMap<(String, Metered), Bucket>>,
     /// token id -> (when checked, still live), for long-lived streams.
     live: Mutex<HashMap<String, (Instant, bool)>>,
+    /// Per address: how many more unknown tokens it may present.
+    unknown: Mutex<HashMap<IpAddr, Bucket>>,
 }
 
 struct Bucket {
@@ -70,6 +80,7 @@ impl Access {
             cache: Mutex::new(HashMap::new()),
             buckets: Mutex::new(HashMap::new()),
             live: Mutex::new(HashMap::new()),
+            unknown: Mutex::new(HashMap::new()),
         }
     }
 
@@ -113,7 +124,7 @@ impl Access {
             if !well_formed {
                 return Err(ServiceError::Unauthenticated("the token is unknown or revoked".into()));
             }
-            return match self.lookup(store, secret).await? {
+            return match self.lookup(store, secret, peer.map(|p| p.addr.ip())).await? {
                 Some(identity) => Ok(identity),
                 None => Err(ServiceError::Unauthenticated("the token is unknown or revoked".into())),
             };
@@ -134,18 +145,30 @@ impl Access {
         Ok(Identity::open())
     }
 
-    async fn lookup(&self, store: &Store, secret: &str) -> Result<Option<Identity>> {
+    async fn lookup(&self, store: &Store, secret: &str, peer: Option<IpAddr>) -> Result<Option<Identity>> {
         let key = sha256_hex(secret.as_bytes());
+        // A token seen valid lately is looked up again (it may have been
+        // revoked) whatever its address's count of unknown ones.
+        let mut known = false;
         if let Ok(cache) = self.cache.lock()
             && let Some((at, identity)) = cache.get(&key)
-            && at.elapsed() < CACHE_TTL
         {
-            return Ok(identity.clone());
+            if at.elapsed() < CACHE_TTL {
+                return Ok(identity.clone());
+            }
+            known = identity.is_some() && at.elapsed() < KNOWN_TTL;
+        }
+        if let (false, Some(ip)) = (known, peer) {
+            self.unknown_tokens_allowed(ip)?;
         }
         let identity = store.token_by_secret(secret).await?.map(|t| Identity::from_token(&t));
+        if let (None, Some(ip)) = (&identity, peer) {
+            self.unknown_token_seen(ip);
+        }
         if let Ok(mut cache) = self.cache.lock() {
             if cache.len() >= MAX_CACHED {
-                cache.retain(|_, (at, _)| at.elapsed() < CACHE_TTL);
+                // Unknown tokens go first: they cannot crowd out known ones.
+                cache.retain(|_, (at, identity)| identity.is_some() && at.elapsed() < KNOWN_TTL);
                 if cache.len() >= MAX_CACHED {
                     cache.clear();
                 }
@@ -153,6 +176,41 @@ impl Access {
             cache.insert(key, (Instant::now(), identity.clone()));
         }
         Ok(identity)
+    }
+
+    /// Refuses a lookup from an address that has used up its unknown tokens.
+    fn unknown_tokens_allowed(&self, ip: IpAddr) -> Result<()> {
+        let Ok(mut unknown) = self.unknown.lock() else { return Ok(()) };
+        let Some(bucket) = unknown.get_mut(&ip) else { return Ok(()) };
+        refill(bucket, UNKNOWN_TOKENS_PER_SECOND, UNKNOWN_TOKEN_BURST);
+        if bucket.tokens >= 1.0 {
+            return Ok(());
+        }
+        let wait = ((1.0 - bucket.tokens) / UNKNOWN_TOKENS_PER_SECOND).ceil().max(1.0) as u64;
+        Err(ServiceError::ResourceExhausted {
+            message: format!(
+                "more than {UNKNOWN_TOKENS_PER_SECOND} unknown or revoked tokens per second from this address; retry in {wait} s"
+            ),
+            retry_after_seconds: wait,
+        })
+    }
+
+    /// Counts an unknown or revoked token against `ip`.
+    fn unknown_token_seen(&self, ip: IpAddr) {
+        let Ok(mut unknown) = self.unknown.lock() else { return };
+        if unknown.len() >= MAX_BUCKETS && !unknown.contains_key(&ip) {
+            // Full buckets are the same as absent ones.
+            unknown.retain(|_, b| {
+                refill(b, UNKNOWN_TOKENS_PER_SECOND, UNKNOWN_TOKEN_BURST);
+                b.tokens < UNKNOWN_TOKEN_BURST
+            });
+            if unknown.len() >= MAX_BUCKETS {
+                unknown.clear();
+            }
+        }
+        let bucket = unknown.entry(ip).or_insert(Bucket { tokens: UNKNOWN_TOKEN_BURST, at: Instant::now() });
+        refill(bucket, UNKNOWN_TOKENS_PER_SECOND, UNKNOWN_TOKEN_BURST);
+        bucket.tokens = (bucket.tokens - 1.0).max(0.0);
     }
 
     /// The CSRF token the dashboard's forms carry for `identity`: a keyed
@@ -183,10 +241,8 @@ impl Access {
                 buckets.clear();
             }
         }
-        let now = Instant::now();
-        let bucket = buckets.entry((who, what)).or_insert(Bucket { tokens: burst, at: now });
-        bucket.tokens = (bucket.tokens + now.duration_since(bucket.at).as_secs_f64() * rate).min(burst);
-        bucket.at = now;
+        let bucket = buckets.entry((who, what)).or_insert(Bucket { tokens: burst, at: Instant::now() });
+        refill(bucket, rate, burst);
         if bucket.tokens >= cost {
             bucket.tokens -= cost;
             return Ok(());
@@ -207,6 +263,13 @@ impl Access {
             retry_after_seconds: wait,
         })
     }
+}
+
+/// Adds what `bucket` earned since it was last touched, up to `burst`.
+fn refill(bucket: &mut Bucket, rate: f64, burst: f64) {
+    let now = Instant::now();
+    bucket.tokens = (bucket.tokens + now.duration_since(bucket.at).as_secs_f64() * rate).min(burst);
+    bucket.at = now;
 }
 
 fn rate_of(rates: &RateLimits, what: Metered) -> f64 {

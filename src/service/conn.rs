@@ -1,14 +1,15 @@
-//! Both ports accept connections here: a cap on open connections, optional
-//! TLS (client certificates included), header and idle timeouts, and a drain
-//! on shutdown. Each connection is served by hyper with the port's router;
+//! Both ports accept connections here: caps on open connections (in all and
+//! per address), optional TLS (client certificates included), header,
+//! first-request and idle timeouts, and a drain on shutdown. Each connection is served by hyper with the port's router;
 //! requests carry a [`Peer`] extension (address, TLS client identity).
 
+use std::collections::HashMap;
 use std::io;
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::panic::AssertUnwindSafe;
 use std::pin::Pin;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
@@ -27,7 +28,11 @@ use tracing::debug;
 pub struct ConnLimits {
     /// Open connections at most; further ones are closed at once.
     pub max_connections: usize,
-    /// Time for a TLS handshake, and for an HTTP/1 request's headers.
+    /// Open connections from one address at most.
+    pub max_connections_per_address: usize,
+    /// Time for a TLS handshake, for an HTTP/1 request's headers, and for a
+    /// new connection's first request: a socket that asks nothing must not
+    /// hold a slot for the whole idle timeout.
     pub header_timeout: Duration,
     /// A connection with no open request for this long is closed.
     pub idle_timeout: Duration,
@@ -39,6 +44,7 @@ impl Default for ConnLimits {
     fn default() -> Self {
         ConnLimits {
             max_connections: 1024,
+            max_connections_per_address: 256,
             header_timeout: Duration::from_secs(10),
             idle_timeout: Duration::from_secs(300),
             body_timeout: Duration::from_secs(30),
@@ -81,6 +87,7 @@ pub async fn serve_port(
     mut stop: watch::Receiver<bool>,
 ) {
     let slots = Arc::new(Semaphore::new(limits.max_connections));
+    let per_address: PerAddress = Arc::default();
     loop {
         let (tcp, addr) = tokio::select! {
             accepted = listener.accept() => match accepted {
@@ -99,6 +106,11 @@ pub async fn serve_port(
             drop(tcp);
             continue;
         };
+        let Some(address_slot) = AddressSlot::take(&per_address, addr.ip(), limits.max_connections_per_address) else {
+            counters.refused.fetch_add(1, Ordering::Relaxed);
+            drop(tcp);
+            continue;
+        };
         // Small request/response pairs must not wait for Nagle's algorithm.
         let _ = tcp.set_nodelay(true);
         let (router, tls, counters, stop) = (router.clone(), tls.clone(), counters.clone(), stop.clone());
@@ -106,6 +118,7 @@ pub async fn serve_port(
             counters.open.fetch_add(1, Ordering::Relaxed);
             serve_connection(tcp, addr, router, protocol, limits, tls, stop).await;
             counters.open.fetch_sub(1, Ordering::Relaxed);
+            drop(address_slot);
             drop(slot);
         });
     }
@@ -173,6 +186,8 @@ async fn serve_connection(
         .keep_alive_timeout(Duration::from_secs(10));
     let conn = builder.serve_connection_with_upgrades(io, service);
     tokio::pin!(conn);
+    let first_request = tokio::time::sleep(limits.header_timeout);
+    tokio::pin!(first_request);
     let mut closing = false;
     let mut streams = FuturesUnordered::new();
     loop {
@@ -187,6 +202,11 @@ async fn serve_connection(
                 if let Err(e) = result {
                     debug!(%addr, error = %e, "connection ended with an error");
                 }
+                break;
+            }
+            // Nothing to finish on a connection that never asked anything.
+            _ = &mut first_request, if !activity.asked() => {
+                debug!(%addr, "closing a connection that sent no request in time");
                 break;
             }
             _ = activity.idle_for(limits.idle_timeout), if !closing => {
@@ -264,6 +284,42 @@ impl Drop for InlineStream {
     }
 }
 
+/// Open connections by peer address, of one port.
+type PerAddress = Arc<Mutex<HashMap<IpAddr, usize>>>;
+
+/// One open connection counted against its address, until dropped.
+struct AddressSlot {
+    per_address: PerAddress,
+    ip: IpAddr,
+}
+
+impl AddressSlot {
+    /// None when `ip` already holds `cap` connections.
+    fn take(per_address: &PerAddress, ip: IpAddr, cap: usize) -> Option<AddressSlot> {
+        let mut open = per_address.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let count = open.entry(ip).or_insert(0);
+        if *count >= cap {
+            return None;
+        }
+        *count += 1;
+        Some(AddressSlot { per_address: per_address.clone(), ip })
+    }
+}
+
+impl Drop for AddressSlot {
+    fn drop(&mut self) {
+        let mut open = self.per_address.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        // The map holds only addresses with open connections: its size is
+        // bounded by the connection cap.
+        if let Some(count) = open.get_mut(&self.ip) {
+            *count -= 1;
+            if *count == 0 {
+                open.remove(&self.ip);
+            }
+        }
+    }
+}
+
 async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
@@ -275,11 +331,22 @@ struct Activity {
     epoch: Instant,
     last_millis: AtomicU64,
     in_flight: AtomicU64,
+    requests: AtomicU64,
 }
 
 impl Activity {
     fn new() -> Activity {
-        Activity { epoch: Instant::now(), last_millis: AtomicU64::new(0), in_flight: AtomicU64::new(0) }
+        Activity {
+            epoch: Instant::now(),
+            last_millis: AtomicU64::new(0),
+            in_flight: AtomicU64::new(0),
+            requests: AtomicU64::new(0),
+        }
+    }
+
+    /// Whether any request has started on this connection.
+    fn asked(&self) -> bool {
+        self.requests.load(Ordering::Relaxed) > 0
     }
 
     fn touch(&self) {
@@ -314,6 +381,7 @@ struct Busy(Arc<Activity>);
 impl Busy {
     fn new(activity: Arc<Activity>) -> Busy {
         activity.in_flight.fetch_add(1, Ordering::Relaxed);
+        activity.requests.fetch_add(1, Ordering::Relaxed);
         activity.touch();
         Busy(activity)
     }

@@ -290,6 +290,7 @@ impl PolicyService for Api {
         let identity = identity(&req)?;
         let channel = req.into_inner().channel;
         identity.require_channel(&channel)?;
+        let slot = self.app.open_stream(&identity)?;
         let mut published = self.app.published.subscribe();
         // A plain channel name streams every version it promotes, in order,
         // even two promoted moments apart: the audit trail is the record.
@@ -300,6 +301,7 @@ impl PolicyService for Api {
         let current = self.app.policy_uncached(&channel, "", 0).await?;
         let app = self.app.clone();
         let stream = async_stream(move |tx| async move {
+            let _slot = slot;
             use tokio::sync::broadcast::error::RecvError;
             let mut last = (current.row.channel.clone(), current.row.version);
             if tx.send(Ok(policy_pb(&current))).await.is_err() {

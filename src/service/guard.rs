@@ -214,7 +214,8 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
         .await
         .map_err(|_| ServiceError::invalid("", "the path must be UTF-8"))?;
     if let Some((_, channel)) = params.iter().find(|(k, _)| *k == "channel") {
-        if method == Method::GET {
+        // Act reads what the channel serves, over REST as over gRPC.
+        if method == Method::GET || path == "/v1/policies/{channel}/act" {
             identity.require_channel(channel)?;
         } else {
             identity.require_channel_change(channel)?;

@@ -314,7 +314,8 @@ async fn retry(
 #[derive(Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 struct CurveQuery {
-    /// Points per run at most (buckets averaged); 0 = every point; default 1000.
+    /// Points per run at most (buckets averaged); default 1000; 0 or above
+    /// 10000 = 10000, the most one answer carries.
     max_points: Option<u32>,
 }
 

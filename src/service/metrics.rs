@@ -104,7 +104,7 @@ impl Metrics {
         }
         let _ = writeln!(
             out,
-            "# HELP sweep_connections_refused_total Connections closed at once because the port had --max-connections open.\n# TYPE sweep_connections_refused_total counter"
+            "# HELP sweep_connections_refused_total Connections closed at once because the port had --max-connections open, or their address --max-connections-per-address.\n# TYPE sweep_connections_refused_total counter"
         );
         for (port, (_, refused)) in ["http", "grpc"].iter().zip(gauges.connections) {
             let _ = writeln!(out, "sweep_connections_refused_total{{port=\"{port}\"}} {refused}");

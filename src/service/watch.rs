@@ -10,7 +10,7 @@ use std::time::Duration;
 use tokio::sync::broadcast::error::{RecvError, TryRecvError};
 use tokio::sync::broadcast::{self};
 
-use super::app::{App, Event};
+use super::app::{App, Event, StreamSlot};
 use super::auth::Identity;
 use super::error::{Result, ServiceError};
 use super::store::ExperimentRow;
@@ -39,6 +39,7 @@ pub struct Watch {
     first: Option<ExperimentRow>,
     coalesce: Option<Duration>,
     done: bool,
+    _slot: StreamSlot,
 }
 
 impl Watch {
@@ -47,10 +48,11 @@ impl Watch {
     /// another are sent as one (training notifies on every policy update,
     /// far faster than a browser reads).
     pub async fn start(app: Arc<App>, id: String, identity: Identity, coalesce: Option<Duration>) -> Result<Watch> {
+        let slot = app.open_stream(&identity)?;
         // Subscribe before the first read, so no change between the two is lost.
         let changes = app.events.subscribe();
         let first = app.experiment(&id).await?;
-        Ok(Watch { app, id, identity, changes, first: Some(first), coalesce, done: false })
+        Ok(Watch { app, id, identity, changes, first: Some(first), coalesce, done: false, _slot: slot })
     }
 
     /// The next change; `None` once the experiment has ended (after the

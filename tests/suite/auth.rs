@@ -281,6 +281,36 @@ async fn submissions_beyond_the_rate_limit_are_told_when_to_retry() {
     server.stop().await;
 }
 
+/// Random well-formed tokens cost a database query each: past a burst, an
+/// address sending unknown ones is told to wait, over both transports,
+/// while a known token is still served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_address_guessing_tokens_is_slowed_down() {
+    let server = start_with_net("auth-guessing", test_settings(0), required()).await;
+    let (known, _) = token(&server, Role::Viewer, &[]).await;
+    let url = format!("{}/v1/experiments", server.http);
+    assert_eq!(rest("GET", &url, Some(&known), None).await.0, 200, "the known token, cached");
+    let mut statuses = Vec::new();
+    for _ in 0..25 {
+        statuses.push(rest("GET", &url, Some(&new_secret().unwrap()), None).await.0);
+    }
+    let refused = statuses.iter().position(|&s| s == 429).expect("guessing was slowed down");
+    assert!((15..=21).contains(&refused), "refused after {refused}: {statuses:?}");
+    assert!(
+        statuses[..refused].iter().all(|&s| s == 401) && statuses[refused..].iter().all(|&s| s == 429),
+        "{statuses:?}"
+    );
+    let mut exp = server.experiments().await;
+    let status = exp
+        .list_experiments(authed(pb::ListExperimentsRequest::default(), Some(&new_secret().unwrap())))
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    assert!(status.message().contains("unknown or revoked tokens"), "{status:?}");
+    assert_eq!(rest("GET", &url, Some(&known), None).await.0, 200, "the known token, still cached");
+    server.stop().await;
+}
+
 #[test]
 fn auth_off_on_a_network_address_refuses_to_start() {
     let bin = env!("CARGO_BIN_EXE_sweep");

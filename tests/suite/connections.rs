@@ -1,5 +1,6 @@
-//! Protocol limits on both ports: the connection cap, and the header, body
-//! and idle timeouts, seen by raw TCP clients.
+//! Protocol limits on both ports: the connection caps (in all and per
+//! address), and the header, first-request, body and idle timeouts, seen by
+//! raw TCP clients.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -64,6 +65,64 @@ async fn connections_beyond_the_cap_are_closed_and_counted() {
     tokio::time::sleep(Duration::from_millis(200)).await;
     let metrics = reqwest::get(format!("{}/metrics", server.http)).await.unwrap().text().await.unwrap();
     assert!(metrics.contains("sweep_connections_refused_total{port=\"http\"} 1"), "{metrics}");
+    server.stop().await;
+}
+
+/// A client socket bound to `local` (any 127.x address is this machine).
+async fn connect_from(local: [u8; 4], server: &str) -> TcpStream {
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.bind((std::net::Ipv4Addr::from(local), 0).into()).unwrap();
+    socket.connect(server.parse().unwrap()).await.unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_address_cannot_take_every_connection() {
+    let limits = ConnLimits { max_connections: 8, max_connections_per_address: 2, ..Default::default() };
+    let server = start_with_net("conn-per-address", test_settings(0), net(limits)).await;
+    let http = addr(&server.http);
+    let held = vec![connect_from([127, 0, 0, 2], &http).await, connect_from([127, 0, 0, 2], &http).await];
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut third = connect_from([127, 0, 0, 2], &http).await;
+    let _ = third.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n").await;
+    let (text, closed) = read_until_closed(&mut third, Duration::from_secs(3)).await;
+    assert!(closed && text.is_empty(), "a third connection from one address was served: {text:?}");
+    // Another address is served meanwhile, and the first again once it lets go.
+    assert!(get_healthz(&http).await.starts_with("HTTP/1.1 200"), "another address is refused");
+    drop(held);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut again = connect_from([127, 0, 0, 2], &http).await;
+    again.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").await.unwrap();
+    let (text, _) = read_until_closed(&mut again, Duration::from_secs(5)).await;
+    assert!(text.starts_with("HTTP/1.1 200"), "{text:?}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_that_asks_nothing_is_closed_after_the_header_timeout() {
+    let limits = ConnLimits {
+        header_timeout: Duration::from_millis(300),
+        idle_timeout: Duration::from_secs(60),
+        ..Default::default()
+    };
+    let server = start_with_net("conn-first-request", test_settings(0), net(limits)).await;
+    for port in [&server.grpc, &server.http] {
+        let mut silent = TcpStream::connect(addr(port)).await.unwrap();
+        let started = Instant::now();
+        let (_, closed) = read_until_closed(&mut silent, Duration::from_secs(5)).await;
+        assert!(
+            closed && started.elapsed() < Duration::from_secs(3),
+            "{port}: closed {closed} after {:?}",
+            started.elapsed()
+        );
+    }
+    // A connection that has asked stays open past that time, until its idle
+    // timeout: a gRPC client's connection after one call, a second later.
+    let mut client = server.experiments().await;
+    client.list_experiments(sweep::service::grpc::pb::ListExperimentsRequest::default()).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let metrics = reqwest::get(format!("{}/metrics", server.http)).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("sweep_connections_open{port=\"grpc\"} 1"), "{metrics}");
+    drop(client);
     server.stop().await;
 }
 

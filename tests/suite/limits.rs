@@ -286,3 +286,66 @@ async fn costly_specs_are_refused_at_submission() {
     assert!(status.message().contains("optimizer.max_updates"), "{}", status.message());
     server.stop().await;
 }
+
+/// One caller's watch streams are capped over gRPC and SSE together; a
+/// closed stream frees its place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_caller_cannot_hold_unbounded_watch_streams() {
+    let net = sweep::service::NetSettings { max_streams_per_caller: 2, ..Default::default() };
+    let server = common::start_with_net("streams-cap", test_settings(0), net).await;
+    let spec = r#"{"map": "thesis-3x3", "runs": 1, "optimizer": {"max_updates": 5}}"#;
+    let (_, created, _) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    let id = created["id"].as_str().unwrap().to_string();
+    let watch = || pb::WatchExperimentRequest { id: id.clone() };
+    let mut exp = server.experiments().await;
+    let mut first = exp.watch_experiment(watch()).await.unwrap().into_inner();
+    first.message().await.unwrap().expect("the queued experiment as it is");
+    // No worker: the experiment stays queued and the feed stays open.
+    let sse = reqwest::get(format!("{}/v1/experiments/{id}/events", server.http)).await.unwrap();
+    assert_eq!(sse.status().as_u16(), 200);
+    let refused = exp.watch_experiment(watch()).await.unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    assert!(refused.message().contains("--max-streams-per-caller"), "{refused:?}");
+    let third = reqwest::get(format!("{}/v1/experiments/{id}/events", server.http)).await.unwrap();
+    assert_eq!(third.status().as_u16(), 429);
+    drop(first);
+    let mut reopened = None;
+    for _ in 0..50 {
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        if let Ok(stream) = exp.watch_experiment(watch()).await {
+            reopened = Some(stream);
+            break;
+        }
+    }
+    assert!(reopened.is_some(), "a closed stream's place was never freed");
+    drop(sse);
+    server.stop().await;
+}
+
+/// A learning curve answer carries at most 10 000 points per run, whatever
+/// `max_points` asks (0 over REST included).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_curve_answer_is_bounded() {
+    let server = start_with("curve-cap", test_settings(1)).await;
+    let spec = r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 10, "steps_per_estimate": 10,
+        "optimizer": {"method": "adam", "max_updates": 10050, "gradient_tolerance": 0}}"#;
+    let (_, created, _) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    let id = created["id"].as_str().unwrap().to_string();
+    assert_eq!(watch_to_end(&server, &id).await.state_name, "succeeded");
+    let points = |max: &str| {
+        let url = format!("{}/v1/experiments/{id}/curve?max_points={max}", server.http);
+        async move {
+            let v: Value = reqwest::get(url).await.unwrap().json().await.unwrap();
+            v["runs"][0]["points"].as_array().unwrap().len()
+        }
+    };
+    let most = points("10000").await;
+    assert!((5000..=10_000).contains(&most), "{most}");
+    assert_eq!(points("0").await, most);
+    assert_eq!(points("4000000000").await, most);
+    let mut exp = server.experiments().await;
+    let curve =
+        exp.get_learning_curve(pb::GetLearningCurveRequest { id: id.clone(), max_points: u32::MAX }).await.unwrap();
+    assert_eq!(curve.into_inner().runs[0].points.len(), most);
+    server.stop().await;
+}

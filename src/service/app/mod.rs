@@ -23,7 +23,9 @@ use tokio::sync::{Notify, broadcast};
 use super::access::Access;
 use super::act::SensorCache;
 pub use super::act::{ActInput, ActOutput, LoadedPolicy};
+use super::auth::Identity;
 use super::conn::ConnCounters;
+use super::error::{Result, ServiceError};
 use super::fanout::Announcement;
 use super::metrics::Metrics;
 use super::store::Store;
@@ -70,9 +72,15 @@ pub struct App {
     /// in this process; entries expire after RESOLVE_TTL in any case, and
     /// at most `MAX_RESOLVED` are kept (clients choose the keys).
     resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Arc<LoadedPolicy>)>>,
-    /// Exact single-agent optima by map rows, for the dashboard's curves
-    /// (Held-Karp on 8x8 takes a fraction of a second: not per page view).
-    optima: Mutex<HashMap<Vec<String>, Option<f64>>>,
+    /// Exact single-agent optima by map rows, for the dashboard's curves.
+    /// One cell per map: viewers asking for the same map wait for one
+    /// solve instead of starting their own.
+    optima: Mutex<HashMap<Vec<String>, OptimumCell>>,
+    /// One exact solve at a time (a 20-target map's table is about 84 MB).
+    optimum_solver: tokio::sync::Semaphore,
+    /// Open watch streams (WatchExperiment, WatchPolicy, SSE) by caller:
+    /// each re-reads the database every few seconds.
+    streams: Arc<Mutex<HashMap<String, usize>>>,
 }
 
 /// (channel, experiment id, version) as asked.
@@ -85,6 +93,26 @@ const MAX_RESOLVED: usize = 1024;
 const MAX_LOADED: usize = 64;
 
 pub const MAX_BODY_BYTES: usize = 1 << 20;
+/// A map's exact single-agent optimum, once solved (None: beyond the solver).
+type OptimumCell = Arc<tokio::sync::OnceCell<Option<f64>>>;
+
+/// One open watch stream, counted against its caller until dropped.
+pub struct StreamSlot {
+    streams: Arc<Mutex<HashMap<String, usize>>>,
+    caller: String,
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        let mut open = self.streams.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(count) = open.get_mut(&self.caller) {
+            *count -= 1;
+            if *count == 0 {
+                open.remove(&self.caller);
+            }
+        }
+    }
+}
 
 /// Unique among the nodes (and among the servers one test process starts).
 fn new_node_id() -> String {
@@ -125,29 +153,52 @@ impl App {
             policies: Mutex::new(HashMap::new()),
             resolved: Mutex::new(HashMap::new()),
             optima: Mutex::new(HashMap::new()),
+            optimum_solver: tokio::sync::Semaphore::new(1),
+            streams: Arc::default(),
         })
     }
 
     /// The exact optimal average steps of one agent on `map`, if the exact
-    /// solver can handle it; computed on a blocking thread, then cached.
+    /// solver can handle it; computed once per map on a blocking thread,
+    /// one map at a time, then cached.
     pub async fn single_agent_optimum(&self, map: crate::engine::map::Map) -> Option<f64> {
-        let key = map.rows();
-        if let Some(v) = self.optima.lock().ok().and_then(|c| c.get(&key).copied()) {
-            return v;
-        }
-        let value = tokio::task::spawn_blocking(move || {
-            crate::engine::optimal::single_agent_average(&map).ok().map(|a| a.value())
-        })
-        .await
-        .ok()
-        .flatten();
-        if let Ok(mut cache) = self.optima.lock() {
-            if cache.len() >= 256 {
+        let cell = {
+            let Ok(mut cache) = self.optima.lock() else { return None };
+            let key = map.rows();
+            if cache.len() >= 256 && !cache.contains_key(&key) {
                 cache.clear();
             }
-            cache.insert(key, value);
+            cache.entry(key).or_default().clone()
+        };
+        *cell
+            .get_or_init(|| async {
+                let Ok(_turn) = self.optimum_solver.acquire().await else { return None };
+                tokio::task::spawn_blocking(move || {
+                    crate::engine::optimal::single_agent_average(&map).ok().map(|a| a.value())
+                })
+                .await
+                .ok()
+                .flatten()
+            })
+            .await
+    }
+
+    /// Counts a watch stream against its caller (a token; everyone on an
+    /// open server), or refuses it past `--max-streams-per-caller`.
+    pub fn open_stream(&self, identity: &Identity) -> Result<StreamSlot> {
+        let cap = self.net.max_streams_per_caller;
+        let mut open = self.streams.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let count = open.entry(identity.id.clone()).or_insert(0);
+        if *count >= cap {
+            return Err(ServiceError::ResourceExhausted {
+                message: format!(
+                    "this caller has {cap} watch streams open, the most allowed (--max-streams-per-caller); close one first"
+                ),
+                retry_after_seconds: 1,
+            });
         }
-        value
+        *count += 1;
+        Ok(StreamSlot { streams: self.streams.clone(), caller: identity.id.clone() })
     }
 
     pub fn notify(&self, experiment_id: &str, run: Option<usize>, point: Option<CurvePoint>) {

@@ -10,6 +10,10 @@ use crate::service::conn::Peer;
 use crate::service::error::Result;
 use crate::service::store::{ChannelRow, CheckpointInfo, ExperimentRow, PolicyVersion, State, SweepRow};
 
+/// The most points per run one curve answer carries (about 1 MB of JSON
+/// per run).
+pub const MAX_CURVE_POINTS: usize = 10_000;
+
 impl App {
     pub async fn experiment(&self, id: &str) -> Result<ExperimentRow> {
         self.store.get_experiment(id).await
@@ -19,8 +23,11 @@ impl App {
         self.store.get_sweep(id).await
     }
 
-    /// Each run's learning curve, downsampled to at most `max_points`.
+    /// Each run's learning curve, downsampled to at most `max_points`
+    /// (0, or more than [`MAX_CURVE_POINTS`], serves that many): a run may
+    /// hold millions of updates, and one answer must stay bounded.
     pub async fn curve(&self, id: &str, max_points: usize) -> Result<Vec<(usize, Vec<CurvePoint>)>> {
+        let max_points = if max_points == 0 { MAX_CURVE_POINTS } else { max_points.min(MAX_CURVE_POINTS) };
         self.store.curve(id, max_points).await
     }
 

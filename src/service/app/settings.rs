@@ -92,7 +92,7 @@ impl NodeRole {
 }
 
 /// How the two ports talk to the network (validated at start-up).
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct NetSettings {
     pub limits: ConnLimits,
     /// TLS on both ports when set.
@@ -102,4 +102,20 @@ pub struct NetSettings {
     /// Hosts the REST port answers for (`Host`, `Origin`); `None` = any.
     pub allowed_hosts: Option<Vec<String>>,
     pub rates: RateLimits,
+    /// Watch streams (WatchExperiment, WatchPolicy, SSE) one caller may
+    /// hold open at once.
+    pub max_streams_per_caller: usize,
+}
+
+impl Default for NetSettings {
+    fn default() -> Self {
+        NetSettings {
+            limits: ConnLimits::default(),
+            tls: None,
+            auth_required: false,
+            allowed_hosts: None,
+            rates: RateLimits::default(),
+            max_streams_per_caller: 256,
+        }
+    }
 }
