@@ -448,6 +448,13 @@ async fn a_channel_limited_operator_cannot_publish_elsewhere() {
         Code::PermissionDenied
     );
     assert_eq!(rest("GET", &format!("{url}/{}", theirs["id"].as_str().unwrap()), Some(&limited), None).await.0, 200);
+    // Act reads: another channel's is answered alike over both transports
+    // (nothing is published there yet).
+    let act_body = r##"{"rows": ["#..", "...", "..#"], "positions": [[1, 1]]}"##;
+    let act_url = format!("{}/v1/policies/team-b/act", server.http);
+    assert_eq!(rest("POST", &act_url, Some(&limited), Some(act_body)).await.0, 404);
+    let mut policies = server.policies().await;
+    assert_eq!(policies.act(authed(act("team-b"), Some(&limited))).await.unwrap_err().code(), Code::NotFound);
     assert_eq!(rest("POST", &cancel, Some(&other), None).await.0, 200);
     server.stop().await;
 }
