@@ -213,51 +213,21 @@ pub fn plan(quick: bool) -> Vec<PlannedRow> {
     rows
 }
 
-/// One unit of work on the reproduce pool.
-enum Job {
-    /// Row i's run j.
-    Train(usize, usize),
-    /// The exact optima of row i's map (the two-agent solver takes seconds
-    /// of one core on 8x8): solved beside the training, not after it.
-    Optima(usize),
-}
-
-/// Runs every run of every row on one pool, the costliest first, and
-/// solves each map's optima on the same pool.
+/// Runs every run of every row on one pool, the costliest first.
 pub fn run(plan: &[PlannedRow], threads: usize, hooks: &dyn RunHooks) -> Vec<ReproducedRow> {
     let problems: Vec<_> = plan.iter().map(|r| r.experiment.problem()).collect();
-    let mut trains: Vec<(usize, usize)> =
+    let mut jobs: Vec<(usize, usize)> =
         plan.iter().enumerate().flat_map(|(i, r)| (0..r.experiment.runs).map(move |j| (i, j))).collect();
     let cost = |&(i, _): &(usize, usize)| {
         let e = &plan[i].experiment;
         (e.steps_per_estimate * e.agents) as u64 * e.optimizer.max_updates * e.hidden as u64
     };
-    trains.sort_by_key(|j| std::cmp::Reverse(cost(j)));
-    // One optima job per distinct map and team (the cache answers the rest).
-    let mut keys = Vec::new();
-    let mut jobs: Vec<Job> = Vec::new();
-    for (i, row) in plan.iter().enumerate() {
-        let key = (row.experiment.map(), row.experiment.agents == 2);
-        if !keys.contains(&key) {
-            keys.push(key);
-            jobs.push(Job::Optima(i));
-        }
-    }
-    jobs.extend(trains.into_iter().map(|(i, j)| Job::Train(i, j)));
-    let outcomes: Vec<(usize, RunOutcome, f64)> = parallel_map(jobs, threads, |_, job| match job {
-        Job::Optima(i) => {
-            experiment::optima(&plan[i].experiment);
-            None
-        }
-        Job::Train(i, j) => {
-            let started = Instant::now();
-            let outcome = train_run(&problems[i], &plan[i].experiment, j, hooks);
-            Some((i, outcome, started.elapsed().as_secs_f64()))
-        }
-    })
-    .into_iter()
-    .flatten()
-    .collect();
+    jobs.sort_by_key(|j| std::cmp::Reverse(cost(j)));
+    let outcomes: Vec<(usize, RunOutcome, f64)> = parallel_map(jobs, threads, |_, (i, j)| {
+        let started = Instant::now();
+        let outcome = train_run(&problems[i], &plan[i].experiment, j, hooks);
+        (i, outcome, started.elapsed().as_secs_f64())
+    });
     plan.iter()
         .enumerate()
         .map(|(i, row)| {
