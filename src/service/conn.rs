@@ -205,9 +205,12 @@ async fn serve_connection(
                 break;
             }
             // Nothing to finish on a connection that never asked anything.
+            // (Asked again: a request may have begun since this wait did.)
             _ = &mut first_request, if !activity.asked() => {
-                debug!(%addr, "closing a connection that sent no request in time");
-                break;
+                if !activity.asked() {
+                    debug!(%addr, "closing a connection that sent no request in time");
+                    break;
+                }
             }
             _ = activity.idle_for(limits.idle_timeout), if !closing => {
                 debug!(%addr, "closing an idle connection");

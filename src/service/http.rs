@@ -396,7 +396,7 @@ async fn ready(State(app): State<Arc<App>>) -> Result<&'static str> {
 #[utoipa::path(get, path = "/metrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain")))]
 async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
-    let states = app.counts_by_state().await?;
+    let (states, queued) = app.queue_counts().await?;
     let states: Vec<(&str, i64)> = states.iter().map(|(s, n)| (s.as_str(), *n)).collect();
     let running = app.running.lock().map(|m| m.values().map(Vec::len).sum()).unwrap_or(0);
     let gauges = super::metrics::Gauges {
@@ -408,6 +408,6 @@ async fn metrics(State(app): State<Arc<App>>) -> Result<Response> {
             (c.open.load(std::sync::atomic::Ordering::Relaxed), c.refused.load(std::sync::atomic::Ordering::Relaxed))
         }),
     };
-    let text = app.metrics.render(&states, app.queued_runs().await?, running, &gauges);
+    let text = app.metrics.render(&states, queued, running, &gauges);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
 }

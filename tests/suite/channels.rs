@@ -62,6 +62,32 @@ async fn audit(server: &TestServer, channel: &str) -> Vec<Value> {
     a["entries"].as_array().unwrap().clone()
 }
 
+/// Act on a channel with nothing published is a remembered 404 (no query
+/// per request), forgotten the moment a version is published.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_channel_not_found_is_remembered_until_something_is_published() {
+    let server = start("negative-cache", 1).await;
+    let act = json!({"rows": ["##.", ".#.", "..."], "positions": [[0, 0]], "greedy": true}).to_string();
+    let url = format!("{}/v1/policies/later/act", server.http);
+    for _ in 0..3 {
+        let (status, body) = send(reqwest::Method::POST, &url, &act).await;
+        assert_eq!((status, body["error"]["code"].as_str()), (404, Some("not_found")), "{body}");
+    }
+    let mut policies = server.policies().await;
+    let req = pb::ActRequest {
+        channel: "later".into(),
+        rows: vec!["##.".into(), ".#.".into(), "...".into()],
+        positions: vec![pb::Position { x: 0, y: 0 }],
+        ..Default::default()
+    };
+    assert_eq!(policies.act(req.clone()).await.unwrap_err().code(), Code::NotFound);
+    publish(&server, "later", untrained()).await;
+    let (status, body) = send(reqwest::Method::POST, &url, &act).await;
+    assert_eq!(status, 200, "right after the publish: {body}");
+    policies.act(req).await.unwrap();
+    server.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn if_better_holds_a_worse_version_and_promotes_a_better_one() {
     let server = start("ifbetter", 1).await;

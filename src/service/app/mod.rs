@@ -71,7 +71,7 @@ pub struct App {
     /// Act must not query the database per request. Cleared on every publish
     /// in this process; entries expire after RESOLVE_TTL in any case, and
     /// at most `MAX_RESOLVED` are kept (clients choose the keys).
-    resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Arc<LoadedPolicy>)>>,
+    resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Resolved)>>,
     /// Exact single-agent optima by map rows, for the dashboard's curves.
     /// One cell per map: viewers asking for the same map wait for one
     /// solve instead of starting their own.
@@ -81,6 +81,8 @@ pub struct App {
     /// Open watch streams (WatchExperiment, WatchPolicy, SSE) by caller:
     /// each re-reads the database every few seconds.
     streams: Arc<Mutex<HashMap<String, usize>>>,
+    /// `/metrics`' last queue counts (see `App::queue_counts`).
+    queue_counts: tokio::sync::Mutex<Option<(std::time::Instant, QueueCounts)>>,
 }
 
 /// (channel, experiment id, version) as asked.
@@ -93,6 +95,12 @@ const MAX_RESOLVED: usize = 1024;
 const MAX_LOADED: usize = 64;
 
 pub const MAX_BODY_BYTES: usize = 1 << 20;
+/// Experiments by state, and the queued runs.
+type QueueCounts = (Vec<(super::store::State, i64)>, i64);
+
+/// A resolution: the policy, or what was not found (`ServiceError::NotFound`).
+type Resolved = std::result::Result<Arc<LoadedPolicy>, (&'static str, String)>;
+
 /// A map's exact single-agent optimum, once solved (None: beyond the solver).
 type OptimumCell = Arc<tokio::sync::OnceCell<Option<f64>>>;
 
@@ -155,6 +163,7 @@ impl App {
             optima: Mutex::new(HashMap::new()),
             optimum_solver: tokio::sync::Semaphore::new(1),
             streams: Arc::default(),
+            queue_counts: tokio::sync::Mutex::new(None),
         })
     }
 

@@ -10,6 +10,9 @@ use crate::service::conn::Peer;
 use crate::service::error::Result;
 use crate::service::store::{ChannelRow, CheckpointInfo, ExperimentRow, PolicyVersion, State, SweepRow};
 
+/// How long `/metrics` reuses its queue counts.
+const QUEUE_COUNTS_TTL: std::time::Duration = std::time::Duration::from_secs(1);
+
 /// The most points per run one curve answer carries (about 1 MB of JSON
 /// per run).
 pub const MAX_CURVE_POINTS: usize = 10_000;
@@ -62,12 +65,19 @@ impl App {
         self.store.last_audit_id(channel).await
     }
 
-    pub async fn counts_by_state(&self) -> Result<Vec<(State, i64)>> {
-        self.store.counts_by_state().await
-    }
-
-    pub async fn queued_runs(&self) -> Result<i64> {
-        self.store.queued_runs().await
+    /// Experiments by state and the queued runs, for `/metrics`: read at
+    /// most once a second, one read at a time, however often it is asked
+    /// (a worker node serves it without a token).
+    pub async fn queue_counts(&self) -> Result<(Vec<(State, i64)>, i64)> {
+        let mut last = self.queue_counts.lock().await;
+        if let Some((at, counts)) = last.as_ref()
+            && at.elapsed() < QUEUE_COUNTS_TTL
+        {
+            return Ok(counts.clone());
+        }
+        let counts = (self.store.counts_by_state().await?, self.store.queued_runs().await?);
+        *last = Some((std::time::Instant::now(), counts.clone()));
+        Ok(counts)
     }
 
     /// The store's last write succeeded (cheap: no I/O).

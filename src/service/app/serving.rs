@@ -15,19 +15,26 @@ impl App {
     /// serves) to a loaded policy.
     pub async fn policy(&self, channel: &str, experiment_id: &str, version: i64) -> Result<Arc<LoadedPolicy>> {
         let key = (channel.to_string(), experiment_id.to_string(), version);
-        if let Some((at, p)) = self.resolved.lock().ok().and_then(|m| m.get(&key).cloned())
+        if let Some((at, resolved)) = self.resolved.lock().ok().and_then(|m| m.get(&key).cloned())
             && at.elapsed() < RESOLVE_TTL
         {
-            return Ok(p);
+            return resolved.map_err(|(what, id)| ServiceError::NotFound { what, id });
         }
-        let loaded = self.resolve_policy(channel, experiment_id, version).await?;
-        if let Ok(mut m) = self.resolved.lock() {
+        let result = self.resolve_policy(channel, experiment_id, version).await;
+        // "Not found" is remembered as long as a policy is: a robot asking
+        // for a channel with nothing published must not query per request.
+        let remembered = match &result {
+            Ok(loaded) => Some(Ok(loaded.clone())),
+            Err(ServiceError::NotFound { what, id }) => Some(Err((*what, id.clone()))),
+            Err(_) => None,
+        };
+        if let (Some(resolved), Ok(mut m)) = (remembered, self.resolved.lock()) {
             if m.len() >= MAX_RESOLVED {
                 m.clear();
             }
-            m.insert(key, (std::time::Instant::now(), loaded.clone()));
+            m.insert(key, (std::time::Instant::now(), resolved));
         }
-        Ok(loaded)
+        result
     }
 
     /// Like [`App::policy`], but always asks the store: a watcher must see a
