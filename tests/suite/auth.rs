@@ -307,6 +307,13 @@ async fn an_address_guessing_tokens_is_slowed_down() {
         .unwrap_err();
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
     assert!(status.message().contains("unknown or revoked tokens"), "{status:?}");
+    let login = reqwest::Client::new()
+        .post(format!("{}/login", server.http))
+        .form(&[("token", new_secret().unwrap().as_str()), ("next", "/")])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(login.status().as_u16(), 429, "the sign-in form counts too");
     assert_eq!(rest("GET", &url, Some(&known), None).await.0, 200, "the known token, still cached");
     server.stop().await;
 }

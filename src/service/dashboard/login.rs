@@ -52,14 +52,19 @@ pub async fn login_page(Query(q): Query<HashMap<String, String>>) -> Html<String
 }
 
 /// `POST /login`: checks the token, sets the session cookie, goes on.
-#[utoipa::path(post, path = "/login", tag = "dashboard", operation_id = "form_login", request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "Signed in: a session cookie, on to `next`"), (status = 401, description = "The form again", content_type = "text/html", body = String)))]
-pub async fn login(AxState(app): AxState<Arc<App>>, axum::Form(form): axum::Form<HashMap<String, String>>) -> Response {
+#[utoipa::path(post, path = "/login", tag = "dashboard", operation_id = "form_login", request_body(content = inline(Object), content_type = "application/x-www-form-urlencoded", description = "The form's fields, with `csrf`"), responses((status = 303, description = "Signed in: a session cookie, on to `next`"), (status = 401, description = "The form again", content_type = "text/html", body = String), (status = 429, description = "The form again: this address presented too many unknown tokens", content_type = "text/html", body = String)))]
+pub async fn login(
+    AxState(app): AxState<Arc<App>>,
+    peer: Option<axum::Extension<crate::service::conn::Peer>>,
+    axum::Form(form): axum::Form<HashMap<String, String>>,
+) -> Response {
     let next = safe_next(form.get("next"));
     let token = form.get("token").map(|t| t.trim()).unwrap_or_default();
     if token.is_empty() || token.contains(|c: char| !c.is_ascii_graphic()) {
         return (StatusCode::UNAUTHORIZED, login_html(&next, Some("enter a token"))).into_response();
     }
-    match app.authenticate(Some(token), None).await {
+    // With the address: guessing tokens here is slowed down as anywhere.
+    match app.authenticate(Some(token), peer.as_ref().map(|p| &p.0)).await {
         Ok(_) => {
             let secure = if app.net.tls.is_some() { "; Secure" } else { "" };
             let cookie = format!("{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/{secure}");
@@ -69,7 +74,13 @@ pub async fn login(AxState(app): AxState<Arc<App>>, axum::Form(form): axum::Form
             }
             response
         }
-        Err(e) => (StatusCode::UNAUTHORIZED, login_html(&next, Some(&e.to_string()))).into_response(),
+        Err(e) => {
+            let status = match e {
+                crate::service::error::ServiceError::ResourceExhausted { .. } => StatusCode::TOO_MANY_REQUESTS,
+                _ => StatusCode::UNAUTHORIZED,
+            };
+            (status, login_html(&next, Some(&e.to_string()))).into_response()
+        }
     }
 }
 
