@@ -64,6 +64,11 @@ pub struct NetArgs {
     /// Act requests per second per caller.
     #[arg(long, env = "SWEEP_RATE_ACT", default_value_t = 100_000.0)]
     pub rate_act: f64,
+    /// Unknown or revoked bearer tokens one address may present per second
+    /// (bursts of twice that, at least 20) before its further lookups are
+    /// refused unread.
+    #[arg(long, env = "SWEEP_RATE_UNKNOWN_TOKENS", default_value_t = 10.0)]
+    pub rate_unknown_tokens: f64,
     /// Watch streams (WatchExperiment, WatchPolicy, SSE) one caller may hold
     /// open at once.
     #[arg(long, env = "SWEEP_MAX_STREAMS_PER_CALLER", default_value_t = 256)]
@@ -123,7 +128,11 @@ impl NetArgs {
         if !(1..=1_000_000).contains(&self.max_streams_per_caller) {
             bail!("--max-streams-per-caller {}: must be between 1 and 1000000", self.max_streams_per_caller);
         }
-        for (flag, v) in [("rate-submit", self.rate_submit), ("rate-act", self.rate_act)] {
+        for (flag, v) in [
+            ("rate-submit", self.rate_submit),
+            ("rate-act", self.rate_act),
+            ("rate-unknown-tokens", self.rate_unknown_tokens),
+        ] {
             if !(v.is_finite() && v > 0.0 && v <= 1e9) {
                 bail!("--{flag} {v}: must be above 0 and at most 1e9");
             }
@@ -146,7 +155,11 @@ impl NetArgs {
             tls,
             auth_required: auth_required(self.auth, self.insecure, &[http, grpc])?,
             allowed_hosts,
-            rates: RateLimits { submit_per_second: self.rate_submit, act_per_second: self.rate_act },
+            rates: RateLimits {
+                submit_per_second: self.rate_submit,
+                act_per_second: self.rate_act,
+                unknown_tokens_per_second: self.rate_unknown_tokens,
+            },
             max_streams_per_caller: self.max_streams_per_caller,
         })
     }

@@ -21,13 +21,18 @@ use super::store::{Store, sha256_hex};
 pub struct RateLimits {
     pub submit_per_second: f64,
     pub act_per_second: f64,
+    /// Unknown or revoked tokens one address may present per second before
+    /// its further lookups are refused unread (bursts of twice that, at
+    /// least 20): each costs a database query, and sending random ones
+    /// takes no token.
+    pub unknown_tokens_per_second: f64,
 }
 
 impl Default for RateLimits {
     fn default() -> Self {
         // Far above what this machine can serve (about 70 k Act/s): a
         // safety net against one runaway caller, not a quota.
-        RateLimits { submit_per_second: 200.0, act_per_second: 100_000.0 }
+        RateLimits { submit_per_second: 200.0, act_per_second: 100_000.0, unknown_tokens_per_second: 10.0 }
     }
 }
 
@@ -37,12 +42,6 @@ pub enum Metered {
     Submit,
     Act,
 }
-
-/// Unknown or revoked tokens one address may present per second (and at
-/// once) before its further lookups are refused unread: each costs a
-/// database query, and a client needs no token to send random ones.
-const UNKNOWN_TOKENS_PER_SECOND: f64 = 10.0;
-const UNKNOWN_TOKEN_BURST: f64 = 20.0;
 
 const CACHE_TTL: Duration = Duration::from_secs(1);
 /// How long a token once found valid is exempt from the unknown-token limit.
@@ -158,12 +157,15 @@ impl Access {
             }
             known = identity.is_some() && at.elapsed() < KNOWN_TTL;
         }
-        if let (false, Some(ip)) = (known, peer) {
-            self.unknown_tokens_allowed(ip)?;
-        }
+        // Taken before the lookup, so that lookups in flight count too;
+        // given back when the token turns out to be valid.
+        let counted = match (known, peer) {
+            (false, Some(ip)) => Some(self.take_unknown_token(ip)?),
+            _ => None,
+        };
         let identity = store.token_by_secret(secret).await?.map(|t| Identity::from_token(&t));
-        if let (None, Some(ip)) = (&identity, peer) {
-            self.unknown_token_seen(ip);
+        if let (Some(_), Some(ip)) = (&identity, counted) {
+            self.give_back_unknown_token(ip);
         }
         if let Ok(mut cache) = self.cache.lock() {
             if cache.len() >= MAX_CACHED {
@@ -178,39 +180,45 @@ impl Access {
         Ok(identity)
     }
 
-    /// Refuses a lookup from an address that has used up its unknown tokens.
-    fn unknown_tokens_allowed(&self, ip: IpAddr) -> Result<()> {
-        let Ok(mut unknown) = self.unknown.lock() else { return Ok(()) };
-        let Some(bucket) = unknown.get_mut(&ip) else { return Ok(()) };
-        refill(bucket, UNKNOWN_TOKENS_PER_SECOND, UNKNOWN_TOKEN_BURST);
-        if bucket.tokens >= 1.0 {
-            return Ok(());
-        }
-        let wait = ((1.0 - bucket.tokens) / UNKNOWN_TOKENS_PER_SECOND).ceil().max(1.0) as u64;
-        Err(ServiceError::ResourceExhausted {
-            message: format!(
-                "more than {UNKNOWN_TOKENS_PER_SECOND} unknown or revoked tokens per second from this address; retry in {wait} s"
-            ),
-            retry_after_seconds: wait,
-        })
-    }
-
-    /// Counts an unknown or revoked token against `ip`.
-    fn unknown_token_seen(&self, ip: IpAddr) {
-        let Ok(mut unknown) = self.unknown.lock() else { return };
+    /// Counts one possibly unknown token against `ip`, or refuses the lookup
+    /// when the address has used up its allowance.
+    fn take_unknown_token(&self, ip: IpAddr) -> Result<IpAddr> {
+        let (rate, burst) = unknown_token_rate(&self.rates);
+        let Ok(mut unknown) = self.unknown.lock() else { return Ok(ip) };
         if unknown.len() >= MAX_BUCKETS && !unknown.contains_key(&ip) {
             // Full buckets are the same as absent ones.
             unknown.retain(|_, b| {
-                refill(b, UNKNOWN_TOKENS_PER_SECOND, UNKNOWN_TOKEN_BURST);
-                b.tokens < UNKNOWN_TOKEN_BURST
+                refill(b, rate, burst);
+                b.tokens < burst
             });
             if unknown.len() >= MAX_BUCKETS {
                 unknown.clear();
             }
         }
-        let bucket = unknown.entry(ip).or_insert(Bucket { tokens: UNKNOWN_TOKEN_BURST, at: Instant::now() });
-        refill(bucket, UNKNOWN_TOKENS_PER_SECOND, UNKNOWN_TOKEN_BURST);
-        bucket.tokens = (bucket.tokens - 1.0).max(0.0);
+        let bucket = unknown.entry(ip).or_insert(Bucket { tokens: burst, at: Instant::now() });
+        refill(bucket, rate, burst);
+        if bucket.tokens >= 1.0 {
+            bucket.tokens -= 1.0;
+            return Ok(ip);
+        }
+        let wait = ((1.0 - bucket.tokens) / rate).ceil().max(1.0) as u64;
+        Err(ServiceError::ResourceExhausted {
+            message: format!(
+                "more than {rate} unknown or revoked tokens per second from this address (--rate-unknown-tokens); retry in {wait} s"
+            ),
+            retry_after_seconds: wait,
+        })
+    }
+
+    /// The token `ip` was counted for was valid.
+    fn give_back_unknown_token(&self, ip: IpAddr) {
+        let (rate, burst) = unknown_token_rate(&self.rates);
+        if let Ok(mut unknown) = self.unknown.lock()
+            && let Some(bucket) = unknown.get_mut(&ip)
+        {
+            refill(bucket, rate, burst);
+            bucket.tokens = (bucket.tokens + 1.0).min(burst);
+        }
     }
 
     /// The CSRF token the dashboard's forms carry for `identity`: a keyed
@@ -265,6 +273,12 @@ impl Access {
     }
 }
 
+/// The unknown-token allowance per address: (per second, burst).
+fn unknown_token_rate(rates: &RateLimits) -> (f64, f64) {
+    let rate = rates.unknown_tokens_per_second;
+    (rate, (rate * 2.0).max(20.0))
+}
+
 /// Adds what `bucket` earned since it was last touched, up to `burst`.
 fn refill(bucket: &mut Bucket, rate: f64, burst: f64) {
     let now = Instant::now();
@@ -289,7 +303,11 @@ mod tests {
 
     #[test]
     fn buckets_refill_at_their_rate() {
-        let access = Access::new(false, RateLimits { submit_per_second: 2.0, act_per_second: 1000.0 }, [7; 32]);
+        let access = Access::new(
+            false,
+            RateLimits { submit_per_second: 2.0, act_per_second: 1000.0, ..Default::default() },
+            [7; 32],
+        );
         let me = Identity::open();
         let ip = Some(IpAddr::from([10, 0, 0, 1]));
         for _ in 0..4 {

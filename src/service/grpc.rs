@@ -311,6 +311,9 @@ impl PolicyService for Api {
             let mut ticks = 0u32;
             loop {
                 let event = tokio::select! {
+                    // The client went away: end now, not at the next change
+                    // (a quiet channel would hold the caller's stream slot).
+                    _ = tx.closed() => break,
                     event = published.recv() => event,
                     _ = check.tick() => {
                         if !app.still_valid(&identity).await {

@@ -264,7 +264,8 @@ async fn the_dashboard_signs_in_with_a_token_and_a_strict_cookie() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn submissions_beyond_the_rate_limit_are_told_when_to_retry() {
-    let rates = sweep::service::access::RateLimits { submit_per_second: 2.0, act_per_second: 1000.0 };
+    let rates =
+        sweep::service::access::RateLimits { submit_per_second: 2.0, act_per_second: 1000.0, ..Default::default() };
     let server = start_with_net("auth-rate", test_settings(0), NetSettings { rates, ..Default::default() }).await;
     let url = format!("{}/v1/experiments", server.http);
     let mut statuses = Vec::new();
@@ -282,31 +283,28 @@ async fn submissions_beyond_the_rate_limit_are_told_when_to_retry() {
 }
 
 /// Random well-formed tokens cost a database query each: past a burst, an
-/// address sending unknown ones is told to wait, over both transports,
-/// while a known token is still served.
+/// address sending unknown ones is told to wait, over both transports and
+/// the sign-in form, while a token known to be valid is still looked up.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_address_guessing_tokens_is_slowed_down() {
-    let server = start_with_net("auth-guessing", test_settings(0), required()).await;
+    // Almost no refill: the burst of 20 is all there is during the test.
+    let rates = sweep::service::access::RateLimits { unknown_tokens_per_second: 0.01, ..Default::default() };
+    let server = start_with_net("auth-guessing", test_settings(0), NetSettings { rates, ..required() }).await;
     let (known, _) = token(&server, Role::Viewer, &[]).await;
     let url = format!("{}/v1/experiments", server.http);
-    assert_eq!(rest("GET", &url, Some(&known), None).await.0, 200, "the known token, cached");
+    assert_eq!(rest("GET", &url, Some(&known), None).await.0, 200);
     let mut statuses = Vec::new();
     for _ in 0..25 {
         statuses.push(rest("GET", &url, Some(&new_secret().unwrap()), None).await.0);
     }
-    let refused = statuses.iter().position(|&s| s == 429).expect("guessing was slowed down");
-    assert!((15..=21).contains(&refused), "refused after {refused}: {statuses:?}");
-    assert!(
-        statuses[..refused].iter().all(|&s| s == 401) && statuses[refused..].iter().all(|&s| s == 429),
-        "{statuses:?}"
-    );
+    assert_eq!(statuses, [[401; 20].as_slice(), &[429; 5]].concat(), "the burst, then refusals");
     let mut exp = server.experiments().await;
     let status = exp
         .list_experiments(authed(pb::ListExperimentsRequest::default(), Some(&new_secret().unwrap())))
         .await
         .unwrap_err();
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
-    assert!(status.message().contains("unknown or revoked tokens"), "{status:?}");
+    assert!(status.message().contains("--rate-unknown-tokens"), "{status:?}");
     let login = reqwest::Client::new()
         .post(format!("{}/login", server.http))
         .form(&[("token", new_secret().unwrap().as_str()), ("next", "/")])
@@ -314,7 +312,11 @@ async fn an_address_guessing_tokens_is_slowed_down() {
         .await
         .unwrap();
     assert_eq!(login.status().as_u16(), 429, "the sign-in form counts too");
-    assert_eq!(rest("GET", &url, Some(&known), None).await.0, 200, "the known token, still cached");
+    assert!(login.headers().get("retry-after").is_some());
+    // Past its one-second cache the known token is looked up again, and
+    // served although its address has no allowance left.
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    assert_eq!(rest("GET", &url, Some(&known), None).await.0, 200, "a known token is not locked out");
     server.stop().await;
 }
 

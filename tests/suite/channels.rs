@@ -62,10 +62,11 @@ async fn audit(server: &TestServer, channel: &str) -> Vec<Value> {
     a["entries"].as_array().unwrap().clone()
 }
 
-/// Act on a channel with nothing published is a remembered 404 (no query
-/// per request), forgotten the moment a version is published.
+/// Act on a channel with nothing published is a 404, remembered for a
+/// second (no query per request) but forgotten the moment a version is
+/// published: Act right after the publish is served.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_channel_not_found_is_remembered_until_something_is_published() {
+async fn act_right_after_a_publish_is_not_answered_by_a_remembered_not_found() {
     let server = start("negative-cache", 1).await;
     let act = json!({"rows": ["##.", ".#.", "..."], "positions": [[0, 0]], "greedy": true}).to_string();
     let url = format!("{}/v1/policies/later/act", server.http);

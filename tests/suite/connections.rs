@@ -89,11 +89,17 @@ async fn one_address_cannot_take_every_connection() {
     // Another address is served meanwhile, and the first again once it lets go.
     assert!(get_healthz(&http).await.starts_with("HTTP/1.1 200"), "another address is refused");
     drop(held);
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let mut again = connect_from([127, 0, 0, 2], &http).await;
-    again.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").await.unwrap();
-    let (text, _) = read_until_closed(&mut again, Duration::from_secs(5)).await;
-    assert!(text.starts_with("HTTP/1.1 200"), "{text:?}");
+    let mut served = String::new();
+    for _ in 0..50 {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let mut again = connect_from([127, 0, 0, 2], &http).await;
+        let _ = again.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").await;
+        served = read_until_closed(&mut again, Duration::from_secs(5)).await.0;
+        if served.starts_with("HTTP/1.1 200") {
+            break;
+        }
+    }
+    assert!(served.starts_with("HTTP/1.1 200"), "the address's slots never came back: {served:?}");
     server.stop().await;
 }
 

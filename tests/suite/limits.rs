@@ -349,3 +349,30 @@ async fn a_curve_answer_is_bounded() {
     assert_eq!(curve.into_inner().runs[0].points.len(), most);
     server.stop().await;
 }
+
+/// A WatchPolicy stream the client drops gives its place back although the
+/// channel stays quiet (nothing is sent that could fail).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dropped_policy_watch_frees_its_place_on_a_quiet_channel() {
+    let net = sweep::service::NetSettings { max_streams_per_caller: 1, ..Default::default() };
+    let server = common::start_with_net("streams-policy", test_settings(1), net).await;
+    let spec = r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {"max_updates": 1}, "policy_channel": "quiet"}"#;
+    let (_, created, _) = post(&format!("{}/v1/experiments", server.http), spec).await;
+    assert_eq!(watch_to_end(&server, created["id"].as_str().unwrap()).await.state_name, "succeeded");
+    let mut policies = server.policies().await;
+    let watch = || pb::WatchPolicyRequest { channel: "quiet".into() };
+    let mut first = policies.watch_policy(watch()).await.unwrap().into_inner();
+    first.message().await.unwrap().expect("the version served now");
+    assert_eq!(policies.watch_policy(watch()).await.unwrap_err().code(), Code::ResourceExhausted);
+    drop(first);
+    let mut reopened = false;
+    for _ in 0..50 {
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        if policies.watch_policy(watch()).await.is_ok() {
+            reopened = true;
+            break;
+        }
+    }
+    assert!(reopened, "the dropped watch kept its place");
+    server.stop().await;
+}

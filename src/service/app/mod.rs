@@ -72,12 +72,15 @@ pub struct App {
     /// in this process; entries expire after RESOLVE_TTL in any case, and
     /// at most `MAX_RESOLVED` are kept (clients choose the keys).
     resolved: Mutex<HashMap<ResolveKey, (std::time::Instant, Resolved)>>,
+    /// Counts the forgettings of `resolved`: a resolution read before one
+    /// must not be remembered after it.
+    resolved_generation: std::sync::atomic::AtomicU64,
     /// Exact single-agent optima by map rows, for the dashboard's curves.
     /// One cell per map: viewers asking for the same map wait for one
     /// solve instead of starting their own.
     optima: Mutex<HashMap<Vec<String>, OptimumCell>>,
     /// One exact solve at a time (a 20-target map's table is about 84 MB).
-    optimum_solver: tokio::sync::Semaphore,
+    optimum_solver: Arc<tokio::sync::Semaphore>,
     /// Open watch streams (WatchExperiment, WatchPolicy, SSE) by caller:
     /// each re-reads the database every few seconds.
     streams: Arc<Mutex<HashMap<String, usize>>>,
@@ -160,8 +163,9 @@ impl App {
             running: Mutex::new(HashMap::new()),
             policies: Mutex::new(HashMap::new()),
             resolved: Mutex::new(HashMap::new()),
+            resolved_generation: std::sync::atomic::AtomicU64::new(0),
             optima: Mutex::new(HashMap::new()),
-            optimum_solver: tokio::sync::Semaphore::new(1),
+            optimum_solver: Arc::new(tokio::sync::Semaphore::new(1)),
             streams: Arc::default(),
             queue_counts: tokio::sync::Mutex::new(None),
         })
@@ -179,17 +183,27 @@ impl App {
             }
             cache.entry(key).or_default().clone()
         };
-        *cell
-            .get_or_init(|| async {
-                let Ok(_turn) = self.optimum_solver.acquire().await else { return None };
-                tokio::task::spawn_blocking(move || {
-                    crate::engine::optimal::single_agent_average(&map).ok().map(|a| a.value())
+        if let Some(value) = cell.get() {
+            return *value;
+        }
+        // On a task of its own: a viewer who leaves mid-solve neither stops
+        // it nor frees its turn, and the next one waits for its answer.
+        let solver = self.optimum_solver.clone();
+        let solve = tokio::spawn(async move {
+            *cell
+                .get_or_init(|| async move {
+                    let Ok(turn) = solver.acquire_owned().await else { return None };
+                    tokio::task::spawn_blocking(move || {
+                        let _turn = turn;
+                        crate::engine::optimal::single_agent_average(&map).ok().map(|a| a.value())
+                    })
+                    .await
+                    .ok()
+                    .flatten()
                 })
                 .await
-                .ok()
-                .flatten()
-            })
-            .await
+        });
+        solve.await.ok().flatten()
     }
 
     /// Counts a watch stream against its caller (a token; everyone on an

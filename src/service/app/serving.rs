@@ -2,6 +2,7 @@
 //! (two bounded caches), and Act on it.
 
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use super::{App, MAX_LOADED, MAX_RESOLVED, RESOLVE_TTL};
 use crate::engine::policy::Policy;
@@ -20,6 +21,7 @@ impl App {
         {
             return resolved.map_err(|(what, id)| ServiceError::NotFound { what, id });
         }
+        let generation = self.resolved_generation.load(Ordering::Acquire);
         let result = self.resolve_policy(channel, experiment_id, version).await;
         // "Not found" is remembered as long as a policy is: a robot asking
         // for a channel with nothing published must not query per request.
@@ -28,7 +30,9 @@ impl App {
             Err(ServiceError::NotFound { what, id }) => Some(Err((*what, id.clone()))),
             Err(_) => None,
         };
-        if let (Some(resolved), Ok(mut m)) = (remembered, self.resolved.lock()) {
+        if let (Some(resolved), Ok(mut m)) = (remembered, self.resolved.lock())
+            && self.resolved_generation.load(Ordering::Acquire) == generation
+        {
             if m.len() >= MAX_RESOLVED {
                 m.clear();
             }
@@ -52,6 +56,7 @@ impl App {
 
     pub(super) fn forget_resolutions(&self, channel: String, version: i64) {
         if let Ok(mut m) = self.resolved.lock() {
+            self.resolved_generation.fetch_add(1, Ordering::AcqRel);
             m.clear();
         }
         let _ = self.published.send((channel, version));

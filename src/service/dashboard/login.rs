@@ -75,11 +75,14 @@ pub async fn login(
             response
         }
         Err(e) => {
-            let status = match e {
-                crate::service::error::ServiceError::ResourceExhausted { .. } => StatusCode::TOO_MANY_REQUESTS,
-                _ => StatusCode::UNAUTHORIZED,
-            };
-            (status, login_html(&next, Some(&e.to_string()))).into_response()
+            let page = login_html(&next, Some(&e.to_string()));
+            match e {
+                crate::service::error::ServiceError::ResourceExhausted { retry_after_seconds, .. } => {
+                    (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, retry_after_seconds.to_string())], page)
+                        .into_response()
+                }
+                _ => (StatusCode::UNAUTHORIZED, page).into_response(),
+            }
         }
     }
 }
