@@ -129,8 +129,8 @@ impl Access {
             };
         }
         if let Some(name) = peer.and_then(|p| p.client_name.as_deref()) {
-            return match store.robot_token_by_name(name).await? {
-                Some(token) => Ok(Identity::from_token(&token)),
+            return match self.robot_by_name(store, name).await? {
+                Some(identity) => Ok(identity),
                 None => Err(ServiceError::Unauthenticated(format!(
                     "the client certificate's common name {name:?} is no robot token's name (sweep token create --role robot --name ...)"
                 ))),
@@ -167,9 +167,33 @@ impl Access {
         if let (Some(_), Some(ip)) = (&identity, counted) {
             self.give_back_unknown_token(ip);
         }
+        self.remember(key, &identity);
+        Ok(identity)
+    }
+
+    /// The robot a verified client certificate's common name stands for,
+    /// cached like a bearer token (a second, so a revocation still takes
+    /// effect within about one): a robot under mutual TLS must not cost a
+    /// query per request.
+    async fn robot_by_name(&self, store: &Store, name: &str) -> Result<Option<Identity>> {
+        // Token hashes are hex: a key with ':' cannot collide with them.
+        let key = format!("cn:{name}");
+        if let Ok(cache) = self.cache.lock()
+            && let Some((at, identity)) = cache.get(&key)
+            && at.elapsed() < CACHE_TTL
+        {
+            return Ok(identity.clone());
+        }
+        let identity = store.robot_token_by_name(name).await?.map(|t| Identity::from_token(&t));
+        self.remember(key, &identity);
+        Ok(identity)
+    }
+
+    /// Caches a lookup's answer; unknown ones are evicted first, so they
+    /// cannot crowd out known ones.
+    fn remember(&self, key: String, identity: &Option<Identity>) {
         if let Ok(mut cache) = self.cache.lock() {
             if cache.len() >= MAX_CACHED {
-                // Unknown tokens go first: they cannot crowd out known ones.
                 cache.retain(|_, (at, identity)| identity.is_some() && at.elapsed() < KNOWN_TTL);
                 if cache.len() >= MAX_CACHED {
                     cache.clear();
@@ -177,7 +201,6 @@ impl Access {
             }
             cache.insert(key, (Instant::now(), identity.clone()));
         }
-        Ok(identity)
     }
 
     /// Counts one possibly unknown token against `ip`, or refuses the lookup

@@ -154,7 +154,7 @@ async fn a_robot_certificate_stands_for_its_token_and_no_certificate_is_refused(
     let net = NetSettings { tls: Some(pki.files(true)), auth_required: true, ..Default::default() };
     let server = start_with_net("mtls", test_settings(0), net).await;
     let secret = new_secret().unwrap();
-    server.app.store.create_token(&secret, "robot-1", Role::Robot, &[]).await.unwrap();
+    let token = server.app.store.create_token(&secret, "robot-1", Role::Robot, &[]).await.unwrap();
 
     let refused = match pki.channel(&server.grpc, None).await {
         Err(_) => true,
@@ -179,6 +179,15 @@ async fn a_robot_certificate_stands_for_its_token_and_no_certificate_is_refused(
         .unwrap_err();
     assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
     assert!(status.message().contains("stranger"), "{}", status.message());
+
+    // The certificate's robot is cached for a second at most: revoked, it
+    // is refused soon after.
+    server.app.store.revoke_token(&token.id).await.unwrap();
+    let started = std::time::Instant::now();
+    while policies.list_keys(pb::ListKeysRequest::default()).await.is_ok() {
+        assert!(started.elapsed() < std::time::Duration::from_secs(5), "a revoked robot's certificate is still served");
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
     server.stop().await;
 }
 
