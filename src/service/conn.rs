@@ -3,13 +3,12 @@
 //! first-request and idle timeouts, and a drain on shutdown. Each connection is served by hyper with the port's router;
 //! requests carry a [`Peer`] extension (address, TLS client identity).
 
-use std::collections::HashMap;
 use std::io;
 use std::net::{IpAddr, SocketAddr};
 use std::panic::AssertUnwindSafe;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
@@ -22,6 +21,8 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_rustls::TlsAcceptor;
 use tower::ServiceExt;
 use tracing::debug;
+
+use super::counted::PerKey;
 
 /// Bounds of one port's connections.
 #[derive(Clone, Copy, Debug)]
@@ -87,7 +88,7 @@ pub async fn serve_port(
     mut stop: watch::Receiver<bool>,
 ) {
     let slots = Arc::new(Semaphore::new(limits.max_connections));
-    let per_address: PerAddress = Arc::default();
+    let per_address: PerKey<IpAddr> = PerKey::default();
     loop {
         let (tcp, addr) = tokio::select! {
             accepted = listener.accept() => match accepted {
@@ -106,7 +107,7 @@ pub async fn serve_port(
             drop(tcp);
             continue;
         };
-        let Some(address_slot) = AddressSlot::take(&per_address, addr.ip(), limits.max_connections_per_address) else {
+        let Some(address_slot) = per_address.take(addr.ip(), limits.max_connections_per_address) else {
             counters.refused.fetch_add(1, Ordering::Relaxed);
             drop(tcp);
             continue;
@@ -284,42 +285,6 @@ struct InlineStream(Arc<AtomicU64>);
 impl Drop for InlineStream {
     fn drop(&mut self) {
         self.0.fetch_sub(1, Ordering::AcqRel);
-    }
-}
-
-/// Open connections by peer address, of one port.
-type PerAddress = Arc<Mutex<HashMap<IpAddr, usize>>>;
-
-/// One open connection counted against its address, until dropped.
-struct AddressSlot {
-    per_address: PerAddress,
-    ip: IpAddr,
-}
-
-impl AddressSlot {
-    /// None when `ip` already holds `cap` connections.
-    fn take(per_address: &PerAddress, ip: IpAddr, cap: usize) -> Option<AddressSlot> {
-        let mut open = per_address.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        let count = open.entry(ip).or_insert(0);
-        if *count >= cap {
-            return None;
-        }
-        *count += 1;
-        Some(AddressSlot { per_address: per_address.clone(), ip })
-    }
-}
-
-impl Drop for AddressSlot {
-    fn drop(&mut self) {
-        let mut open = self.per_address.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        // The map holds only addresses with open connections: its size is
-        // bounded by the connection cap.
-        if let Some(count) = open.get_mut(&self.ip) {
-            *count -= 1;
-            if *count == 0 {
-                open.remove(&self.ip);
-            }
-        }
     }
 }
 

@@ -13,6 +13,7 @@ pub mod channels;
 pub mod clock;
 pub mod codec;
 pub mod conn;
+pub mod counted;
 pub mod dashboard;
 pub mod error;
 pub mod fanout;

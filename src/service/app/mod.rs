@@ -83,7 +83,7 @@ pub struct App {
     optimum_solver: Arc<tokio::sync::Semaphore>,
     /// Open watch streams (WatchExperiment, WatchPolicy, SSE) by caller:
     /// each re-reads the database every few seconds.
-    streams: Arc<Mutex<HashMap<String, usize>>>,
+    streams: super::counted::PerKey<String>,
     /// `/metrics`' last queue counts (see `App::queue_counts`).
     queue_counts: tokio::sync::Mutex<Option<(std::time::Instant, QueueCounts)>>,
 }
@@ -108,22 +108,7 @@ type Resolved = std::result::Result<Arc<LoadedPolicy>, (&'static str, String)>;
 type OptimumCell = Arc<tokio::sync::OnceCell<Option<f64>>>;
 
 /// One open watch stream, counted against its caller until dropped.
-pub struct StreamSlot {
-    streams: Arc<Mutex<HashMap<String, usize>>>,
-    caller: String,
-}
-
-impl Drop for StreamSlot {
-    fn drop(&mut self) {
-        let mut open = self.streams.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        if let Some(count) = open.get_mut(&self.caller) {
-            *count -= 1;
-            if *count == 0 {
-                open.remove(&self.caller);
-            }
-        }
-    }
-}
+pub type StreamSlot = super::counted::Slot<String>;
 
 /// Unique among the nodes (and among the servers one test process starts).
 fn new_node_id() -> String {
@@ -166,7 +151,7 @@ impl App {
             resolved_generation: std::sync::atomic::AtomicU64::new(0),
             optima: Mutex::new(HashMap::new()),
             optimum_solver: Arc::new(tokio::sync::Semaphore::new(1)),
-            streams: Arc::default(),
+            streams: Default::default(),
             queue_counts: tokio::sync::Mutex::new(None),
         })
     }
@@ -210,18 +195,12 @@ impl App {
     /// open server), or refuses it past `--max-streams-per-caller`.
     pub fn open_stream(&self, identity: &Identity) -> Result<StreamSlot> {
         let cap = self.net.max_streams_per_caller;
-        let mut open = self.streams.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        let count = open.entry(identity.id.clone()).or_insert(0);
-        if *count >= cap {
-            return Err(ServiceError::ResourceExhausted {
-                message: format!(
-                    "this caller has {cap} watch streams open, the most allowed (--max-streams-per-caller); close one first"
-                ),
-                retry_after_seconds: 1,
-            });
-        }
-        *count += 1;
-        Ok(StreamSlot { streams: self.streams.clone(), caller: identity.id.clone() })
+        self.streams.take(identity.id.clone(), cap).ok_or_else(|| ServiceError::ResourceExhausted {
+            message: format!(
+                "this caller has {cap} watch streams open, the most allowed (--max-streams-per-caller); close one first"
+            ),
+            retry_after_seconds: 1,
+        })
     }
 
     pub fn notify(&self, experiment_id: &str, run: Option<usize>, point: Option<CurvePoint>) {
