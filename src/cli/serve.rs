@@ -8,8 +8,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 
 use crate::engine::cost::CostLimits;
-use crate::service::store::Store;
 use crate::service::store::{Backend, backend_of, redact_url};
+use crate::service::store::{Store, StoreOptions};
 use crate::service::{App, JobSettings, NodeRole, serve};
 
 #[derive(Clone, Copy, Debug, ValueEnum, serde::Serialize)]
@@ -91,6 +91,18 @@ pub struct ServeArgs {
     /// policies of all its runs), in MiB.
     #[arg(long, env = "SWEEP_MAX_STORED_MIB", default_value_t = 2048)]
     pub max_stored_mib: u64,
+    /// A database write that has not committed within this many seconds is
+    /// answered 503 / UNAVAILABLE, never as a success, and its connection is
+    /// closed (e.g. PostgreSQL waiting in COMMIT for a synchronous standby
+    /// that is gone).
+    #[arg(long, env = "SWEEP_WRITE_TIMEOUT_SECONDS", default_value_t = 30.0)]
+    pub write_timeout_seconds: f64,
+    /// PostgreSQL only: acknowledge nothing until a synchronous standby has
+    /// flushed it, so acknowledged work survives the loss of the primary's
+    /// disk. Refuses to start when the server names no synchronous standby;
+    /// a write is refused (503) whenever it would not wait for one.
+    #[arg(long, env = "SWEEP_REQUIRE_SYNCHRONOUS_STANDBY", value_parser = clap::builder::BoolishValueParser::new())]
+    pub require_synchronous_standby: bool,
     /// Time allowed for checkpointing and draining on SIGTERM.
     #[arg(long, env = "SWEEP_GRACE_SECONDS", default_value_t = 20.0)]
     pub grace_seconds: f64,
@@ -106,6 +118,21 @@ pub struct ServeArgs {
 }
 
 impl ServeArgs {
+    fn store_options(&self) -> Result<StoreOptions> {
+        if !(0.5..=3600.0).contains(&self.write_timeout_seconds) {
+            bail!("--write-timeout-seconds {}: must be between 0.5 and 3600", self.write_timeout_seconds);
+        }
+        if self.require_synchronous_standby && backend_of(&self.db) == Backend::Sqlite {
+            bail!(
+                "--require-synchronous-standby: needs a PostgreSQL --db whose server has a synchronous standby; a SQLite file lives on one disk"
+            );
+        }
+        Ok(StoreOptions {
+            write_timeout: Duration::from_secs_f64(self.write_timeout_seconds),
+            require_synchronous_standby: self.require_synchronous_standby,
+        })
+    }
+
     fn settings(&self) -> Result<JobSettings> {
         let workers = self.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
         if self.role != NodeRole::All && backend_of(&self.db) == Backend::Sqlite {
@@ -214,6 +241,7 @@ async fn signals() {
 
 pub fn run(args: ServeArgs) -> Result<()> {
     let settings = args.settings()?;
+    let store_options = args.store_options()?;
     let net = args.net.settings(args.http, args.grpc)?;
     if args.print_config {
         let mut doc = serde_json::to_value(&args)?;
@@ -227,7 +255,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let grace = Duration::from_secs_f64(args.grace_seconds);
     let shown_db = redact_url(&args.db);
     let result = runtime.block_on(async {
-        let store = Store::open(&args.db).await?;
+        let store = Store::open_with(&args.db, store_options).await?;
         if net.auth_required && !store.has_admin_token().await.unwrap_or(true) {
             tracing::warn!(
                 "tokens are required and none is an admin's: create one with `sweep token create --db {} --role admin` (it prints the secret once)",

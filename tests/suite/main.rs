@@ -22,6 +22,7 @@ mod limits;
 mod paths;
 mod ppo;
 mod properties;
+mod replication;
 mod service;
 mod signing;
 mod spec;

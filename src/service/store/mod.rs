@@ -72,6 +72,29 @@ pub struct Store {
     /// the committer's own copy.
     submitter: Option<std::sync::Arc<group::Submitter>>,
     group_stats: std::sync::Arc<GroupStats>,
+    options: StoreOptions,
+}
+
+/// How long a write may take and what it must reach before it counts as
+/// committed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StoreOptions {
+    /// A write that has not committed within this time is answered as a
+    /// storage fault (503), never as a success, and its connection is
+    /// closed. A database that stops answering, or a synchronous standby
+    /// that went away (PostgreSQL then waits in COMMIT for as long as it
+    /// takes), must not hold requests and connections forever.
+    pub write_timeout: Duration,
+    /// PostgreSQL only: every write's COMMIT waits until a synchronous
+    /// standby has flushed it, so what is acknowledged survives the loss of
+    /// the primary's disk. Checked at start-up and in every write.
+    pub require_synchronous_standby: bool,
+}
+
+impl Default for StoreOptions {
+    fn default() -> StoreOptions {
+        StoreOptions { write_timeout: Duration::from_secs(30), require_synchronous_standby: false }
+    }
 }
 
 /// Which database holds the store. The SQL is shared; the few places the
@@ -113,6 +136,10 @@ struct WriteHealth {
 
 /// Probes of writability are at least this far apart.
 const PROBE_EVERY: Duration = Duration::from_secs(1);
+/// A probe that has not committed by then counts as a failed write, so
+/// readiness turns within seconds when commits stall (a lost synchronous
+/// standby), not after the full write timeout.
+const PROBE_TIMEOUT: Duration = Duration::from_secs(3);
 
 /// The writer connection inside a transaction. Dropped while still open (an
 /// error, or the request's future cancelled), the connection is closed
@@ -203,7 +230,13 @@ impl Store {
     /// (`postgres://` or `postgresql://`), else a SQLite file path, created
     /// if missing (`sqlite://` in front is allowed).
     pub async fn open(location: &str) -> anyhow::Result<Store> {
-        let mut store = Store::open_bare(location).await?;
+        Store::open_with(location, StoreOptions::default()).await
+    }
+
+    /// [`Store::open`] with `options` (validated here: a synchronous
+    /// standby can only be required of PostgreSQL).
+    pub async fn open_with(location: &str, options: StoreOptions) -> anyhow::Result<Store> {
+        let mut store = Store::open_bare_with(location, options).await?;
         store.ensure_signing_key().await.context("creating the signing key")?;
         store.csrf_key = store.derived_key(b"sweep csrf v1").await.context("deriving the CSRF key")?;
         // Unsigned versions stay unsigned (robots refuse them) rather than
@@ -220,15 +253,24 @@ impl Store {
     /// nothing is signed (`sweep db copy` needs an empty destination and an
     /// untouched source).
     pub async fn open_bare(location: &str) -> anyhow::Result<Store> {
+        Store::open_bare_with(location, StoreOptions::default()).await
+    }
+
+    async fn open_bare_with(location: &str, options: StoreOptions) -> anyhow::Result<Store> {
         // Installing twice is refused; the first installation is the same.
         let _ = sqlx::any::install_drivers(&[sqlx::sqlite::any::DRIVER, sqlx::postgres::any::DRIVER]);
         match backend_of(location) {
-            Backend::Postgres => Store::open_postgres(location).await,
-            Backend::Sqlite => Store::open_sqlite(location.strip_prefix("sqlite://").unwrap_or(location)).await,
+            Backend::Postgres => Store::open_postgres(location, options).await,
+            Backend::Sqlite if options.require_synchronous_standby => anyhow::bail!(
+                "--require-synchronous-standby: needs a PostgreSQL --db with a synchronous standby; a SQLite file lives on one disk"
+            ),
+            Backend::Sqlite => {
+                Store::open_sqlite(location.strip_prefix("sqlite://").unwrap_or(location), options).await
+            }
         }
     }
 
-    async fn open_sqlite(path: &str) -> anyhow::Result<Store> {
+    async fn open_sqlite(path: &str, options: StoreOptions) -> anyhow::Result<Store> {
         if path.is_empty() || path.contains('?') {
             anyhow::bail!("database path {path:?}: give a file path (no '?' options)");
         }
@@ -250,26 +292,54 @@ impl Store {
             .connect(&url("ro"))
             .await
             .with_context(|| format!("opening the database {path} to read"))?;
-        Ok(Store::with_pools(writer, reader, Backend::Sqlite))
+        Ok(Store::with_pools(writer, reader, Backend::Sqlite, options))
     }
 
-    async fn open_postgres(url: &str) -> anyhow::Result<Store> {
+    async fn open_postgres(url: &str, options: StoreOptions) -> anyhow::Result<Store> {
         let shown = redact_url(url);
+        let require_standby = options.require_synchronous_standby;
         let pool = AnyPoolOptions::new()
             .max_connections(POSTGRES_CONNECTIONS)
             .acquire_timeout(Duration::from_secs(10))
+            .after_connect(move |c, _| {
+                Box::pin(async move {
+                    if require_standby {
+                        // This session's commits wait for the standby's
+                        // flush whatever the server's or the role's default
+                        // (remote_apply, stricter still, is kept). And no
+                        // statement timeout: one that fires while COMMIT
+                        // waits for the standby makes PostgreSQL report the
+                        // COMMIT as done, with only a warning, although the
+                        // standby may not have it.
+                        c.execute(sqlx::raw_sql(
+                            "SELECT set_config('synchronous_commit', CASE current_setting('synchronous_commit') \
+                             WHEN 'remote_apply' THEN 'remote_apply' ELSE 'on' END, false); \
+                             SET statement_timeout = 0",
+                        ))
+                        .await?;
+                    }
+                    Ok(())
+                })
+            })
             .connect(url)
             .await
             .with_context(|| format!("connecting to {shown}"))?;
+        if require_standby {
+            let mut c = pool.acquire().await.with_context(|| format!("connecting to {shown}"))?;
+            let problem = standby_problem(&mut c).await.with_context(|| format!("reading the settings of {shown}"))?;
+            if let Some(problem) = problem {
+                anyhow::bail!("--require-synchronous-standby: {problem}");
+            }
+        }
         // Several nodes may start at once: sqlx's migrator takes an
         // advisory lock on PostgreSQL, so only one of them migrates.
         sqlx::migrate!("./migrations/postgres").run(&pool).await.context("migrating the database")?;
-        let mut store = Store::with_pools(pool.clone(), pool, Backend::Postgres);
+        let mut store = Store::with_pools(pool.clone(), pool, Backend::Postgres, options);
         store.postgres_url = Some(url.into());
         Ok(store)
     }
 
-    fn with_pools(writer: AnyPool, reader: AnyPool, backend: Backend) -> Store {
+    fn with_pools(writer: AnyPool, reader: AnyPool, backend: Backend, options: StoreOptions) -> Store {
         let health = WriteHealth { writable: AtomicBool::new(true), ..WriteHealth::default() };
         let mut store = Store {
             writer,
@@ -280,6 +350,7 @@ impl Store {
             health: std::sync::Arc::new(health),
             submitter: None,
             group_stats: std::sync::Arc::default(),
+            options,
         };
         store.submitter = Some(std::sync::Arc::new(group::Submitter::start(store.clone())));
         store
@@ -322,7 +393,22 @@ impl Store {
         isolation: Isolation,
         body: impl AsyncFnOnce(&mut AnyConnection) -> Result<T>,
     ) -> Result<T> {
-        let result = async {
+        self.write_within(op, isolation, self.options.write_timeout, body).await
+    }
+
+    /// The transaction of [`Store::write_isolated`], given up after
+    /// `timeout`: the dropped [`OpenTx`] closes its connection, and the
+    /// caller is told the write is not acknowledged. (On PostgreSQL a
+    /// COMMIT already sent may still complete later, e.g. when a standby
+    /// returns; a retried submission finds it by its idempotency key.)
+    async fn write_within<T>(
+        &self,
+        op: &'static str,
+        isolation: Isolation,
+        timeout: Duration,
+        body: impl AsyncFnOnce(&mut AnyConnection) -> Result<T>,
+    ) -> Result<T> {
+        let transaction = async {
             let mut tx = OpenTx { conn: self.writer.acquire().await.db(op)?, open: true };
             match self.backend {
                 Backend::Sqlite => {
@@ -341,6 +427,12 @@ impl Store {
             }
             match body(&mut tx.conn).await {
                 Ok(value) => {
+                    if self.options.require_synchronous_standby
+                        && let Some(problem) = standby_problem(&mut tx.conn).await.db(op)?
+                    {
+                        // Dropping the open transaction rolls it back.
+                        return Err(ServiceError::StorageUnavailable(anyhow::anyhow!("{op}: {problem}")));
+                    }
                     sqlx::query("COMMIT").execute(&mut *tx.conn).await.db(op)?;
                     tx.open = false;
                     Ok(value)
@@ -354,8 +446,14 @@ impl Store {
                     Err(e)
                 }
             }
-        }
-        .await;
+        };
+        let result = match tokio::time::timeout(timeout, transaction).await {
+            Ok(result) => result,
+            Err(_) => Err(ServiceError::StorageUnavailable(anyhow::anyhow!(
+                "{op}: not committed within {:.1} s, so not acknowledged (on PostgreSQL with a synchronous standby: is the standby connected?)",
+                timeout.as_secs_f64()
+            ))),
+        };
         self.note_write(op, &result);
         result
     }
@@ -408,8 +506,9 @@ impl Store {
             Err(_) => true,
         };
         if due {
+            let timeout = self.options.write_timeout.min(PROBE_TIMEOUT);
             let _ = self
-                .write("write probe", async |c| {
+                .write_within("write probe", Isolation::Serial, timeout, async |c| {
                     sqlx::query("UPDATE store_probe SET at_ms = $1 WHERE id = 1")
                         .bind(now_ms())
                         .execute(&mut *c)
@@ -426,6 +525,29 @@ impl Store {
         sqlx::query("SELECT 1").execute(&self.reader).await.db("SELECT 1")?;
         Ok(())
     }
+}
+
+/// Why this session's COMMIT would not wait for a synchronous standby's
+/// flush, if it would not: no standby named in `synchronous_standby_names`
+/// (a reload may empty it at any time), a `synchronous_commit` that does
+/// not wait for the standby's disk, or a statement timeout that would cut
+/// the wait short.
+async fn standby_problem(c: &mut AnyConnection) -> std::result::Result<Option<String>, sqlx::Error> {
+    let (names, commit, timeout): (String, String, String) = sqlx::query_as(
+        "SELECT current_setting('synchronous_standby_names'), current_setting('synchronous_commit'), \
+         current_setting('statement_timeout')",
+    )
+    .fetch_one(&mut *c)
+    .await?;
+    Ok(if names.trim().is_empty() {
+        Some("the server's synchronous_standby_names is empty, so a COMMIT would wait for no standby; name one (see docs/operations.md)".to_string())
+    } else if !matches!(commit.as_str(), "on" | "remote_apply") {
+        Some(format!("synchronous_commit is {commit:?} in this session, which does not wait for the standby's flush"))
+    } else if timeout != "0" {
+        Some(format!("statement_timeout is {timeout:?} in this session: it would end COMMIT's wait for the standby"))
+    } else {
+        None
+    })
 }
 
 /// Connections each node keeps to PostgreSQL (writes and reads share them).

@@ -3,6 +3,7 @@
 
 pub mod child;
 pub mod gradients;
+pub mod pgnode;
 pub mod postgres;
 
 use std::path::PathBuf;

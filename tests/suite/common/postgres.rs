@@ -46,7 +46,7 @@ pub async fn fresh_database(tag: &str) -> String {
     format!("{}/{name}", server_url())
 }
 
-fn pg_bin(tool: &str) -> PathBuf {
+pub fn pg_bin(tool: &str) -> PathBuf {
     if let Ok(dir) = std::env::var("SWEEP_PG_BIN") {
         return Path::new(&dir).join(tool);
     }
@@ -59,7 +59,7 @@ fn pg_bin(tool: &str) -> PathBuf {
 
 /// PostgreSQL refuses to run as root: as root, run it as the `postgres`
 /// user the Debian package creates.
-fn as_server_user(cmd: &mut Command) -> Option<(u32, u32)> {
+pub fn as_server_user(cmd: &mut Command) -> Option<(u32, u32)> {
     let is_root = Command::new("id").arg("-u").output().is_ok_and(|o| o.stdout.starts_with(b"0\n"));
     if !is_root {
         return None;
