@@ -15,38 +15,70 @@ use common::child::{Server, get, post, request, start, wait_for};
 use common::pgnode::PgNode;
 use serde_json::Value;
 
-/// The primary names its standby as synchronous; the standby is called
-/// that through its cluster name, which its WAL receiver reports.
+/// A primary whose COMMITs wait for the standby named `standby1`, and that
+/// standby, streaming. Set up as docs/operations.md says: the name with
+/// ALTER SYSTEM (so the standby's copy carries it too), then the base backup.
 fn replicated_pair(tag: &str) -> (PgNode, PgNode) {
-    let primary = PgNode::primary(&format!("{tag}-primary"), &["synchronous_standby_names=standby1"]);
+    let primary = PgNode::primary(&format!("{tag}-primary"), &[]);
+    execute(&primary, "ALTER SYSTEM SET synchronous_standby_names = 'standby1'");
+    execute(&primary, "SELECT pg_reload_conf()");
     let standby = PgNode::standby_of(&primary, &format!("{tag}-standby"), &["cluster_name=standby1"]);
-    create_database(&primary, "sweep");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while query_one(&primary, "SELECT count(*) FROM pg_stat_replication WHERE sync_state = 'sync'") != 1 {
+        assert!(Instant::now() < deadline, "the standby never became synchronous: {}", standby.log());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    execute(&primary, "CREATE DATABASE sweep");
     (primary, standby)
 }
 
-fn create_database(node: &PgNode, name: &str) {
-    execute(node, &format!("CREATE DATABASE \"{name}\""));
-}
-
-/// One statement on `node`'s maintenance database.
-fn execute(node: &PgNode, sql: &str) {
-    let (url, sql) = (node.url("postgres"), sql.to_string());
+/// Runs `f` on a connection to `node`'s maintenance database, within 30 s.
+fn on_node<T: Send + 'static>(node: &PgNode, f: impl AsyncFnOnce(&mut sqlx::PgConnection) -> T + Send + 'static) -> T {
+    let url = node.url("postgres");
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap().block_on(async move {
         use sqlx::Connection;
-        let mut c = sqlx::PgConnection::connect(&url).await.expect("connect to the primary");
-        sqlx::query(&sql).execute(&mut c).await.unwrap_or_else(|e| panic!("{sql}: {e}"));
-    });
+        let work = async {
+            let mut c = sqlx::PgConnection::connect(&url).await.expect("connect to the PostgreSQL node");
+            f(&mut c).await
+        };
+        tokio::time::timeout(Duration::from_secs(30), work).await.expect("the statement did not finish within 30 s")
+    })
 }
 
-/// `sweep serve` that is expected to refuse to start: its exit status and stderr.
+fn execute(node: &PgNode, sql: &'static str) {
+    on_node(node, async move |c| sqlx::query(sql).execute(c).await.map(|_| ()).unwrap_or_else(|e| panic!("{sql}: {e}")))
+}
+
+fn query_one(node: &PgNode, sql: &'static str) -> i64 {
+    on_node(node, async move |c| sqlx::query_scalar(sql).fetch_one(c).await.unwrap_or_else(|e| panic!("{sql}: {e}")))
+}
+
+/// `sweep serve` that is expected to refuse to start: whether it ran on
+/// (killed after 60 s) or exited 0, and its stderr.
 fn refused_start(db: &str, extra: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_sweep"))
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sweep"))
         .args(["serve", "--db", db, "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0", "--workers", "1"])
         .args(extra)
         .stdin(Stdio::null())
-        .output()
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
         .expect("run sweep serve");
-    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break Some(status);
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+    (status.is_none_or(|s| s.success()), stderr)
 }
 
 fn submit(server: &Server, spec: &str, key: &str) -> (u16, Value) {
@@ -83,9 +115,11 @@ fn acknowledged_work_survives_the_loss_of_the_primary_disk() {
     primary.lose_disk();
     assert!(!primary.dir.exists());
     standby.promote();
-
-    // The promoted standby has no standby of its own, so a node that
+    // Its copy of the primary's settings names itself as its standby: reset,
+    // as the docs say. It has no standby of its own now, so a node that
     // requires one refuses to start, and says why.
+    execute(&standby, "ALTER SYSTEM RESET synchronous_standby_names");
+    execute(&standby, "SELECT pg_reload_conf()");
     let (started, stderr) = refused_start(&standby.url("sweep"), &[flag]);
     assert!(!started && stderr.contains("synchronous_standby_names"), "{stderr}");
 
@@ -133,6 +167,18 @@ fn without_its_standby_nothing_is_acknowledged_and_nothing_hangs() {
         assert!(Instant::now() < deadline, "/readyz stayed ready without the standby");
         std::thread::sleep(Duration::from_millis(200));
     }
+    // Further writes are refused at once, without a session each left
+    // waiting on the primary: those waiting there are bounded by the node's
+    // connections, whatever the number of refused writes.
+    let asked = Instant::now();
+    for n in 0..20 {
+        let (status, body) = submit(&server, spec, &format!("more{n}"));
+        assert_eq!(status, 503, "{body}");
+        let _ = ready(&server);
+    }
+    assert!(asked.elapsed() < Duration::from_secs(20), "20 refusals took {:?}", asked.elapsed());
+    let waiting = query_one(&primary, "SELECT count(*) FROM pg_stat_activity WHERE wait_event = 'SyncRep'");
+    assert!((1..=9).contains(&waiting), "{waiting} sessions wait for the standby");
 
     // The standby comes back: the node is ready again by itself, and the
     // refused submission, retried with its key, is stored exactly once
@@ -167,4 +213,41 @@ fn a_synchronous_standby_is_required_only_where_one_can_be() {
     assert!(!started && stderr.contains("synchronous_standby_names is empty"), "{stderr}");
     let (started, stderr) = refused_start(&url, &["--write-timeout-seconds", "0"]);
     assert!(!started && stderr.contains("--write-timeout-seconds"), "{stderr}");
+}
+
+/// A COMMIT given up on (the standby away) is visible on the primary alone
+/// once the primary restarts. Replaying that submission writes nothing, and
+/// PostgreSQL waits for the standby only at the COMMIT of a transaction
+/// that wrote: the store must still not acknowledge it before the standby
+/// has it. (In process, so that no readiness probe holds the serial lock.)
+#[test]
+fn a_replay_is_not_acknowledged_before_the_standby_has_it() {
+    use sweep::service::store::{Admission, Idempotency, Store, StoreOptions};
+    let (mut primary, mut standby) = replicated_pair("replay");
+    let options = StoreOptions { write_timeout: Duration::from_secs(2), require_synchronous_standby: true };
+    let exp = sweep::engine::spec::Experiment::from_json(r#"{"map": "thesis-3x3", "runs": 1}"#).unwrap();
+    let key = Idempotency { key: "k", request_sha256: "same request" };
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let url = primary.url("sweep");
+    let store = runtime.block_on(Store::open_with(&url, options)).unwrap();
+    standby.kill();
+    let first = runtime.block_on(store.create_experiment(&exp, None, 0, Some(key), Admission::default()));
+    assert!(first.is_err(), "acknowledged without the standby: {first:?}");
+    drop(store);
+    primary.kill();
+    primary.start();
+    let store = runtime.block_on(Store::open_with(&url, options)).unwrap();
+    let replay = runtime.block_on(store.create_experiment(&exp, None, 0, Some(key), Admission::default()));
+    assert!(replay.is_err(), "the replay acknowledged what only the primary has: {replay:?}");
+    standby.start();
+    // Writes are refused unsent until a probe commits (a node's readiness
+    // checks run one every second).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !runtime.block_on(store.probe_writable()) {
+        assert!(Instant::now() < deadline, "no probe committed after the standby returned");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let replay = runtime.block_on(store.create_experiment(&exp, None, 0, Some(key), Admission::default()));
+    let (row, created) = replay.expect("acknowledged once the standby is back");
+    assert!(!created, "the first submission was committed on the primary and is found: {row:?}");
 }

@@ -91,6 +91,20 @@ impl Store {
     /// Queues `submission` for the next group and answers once the COMMIT
     /// that holds it returned.
     pub(super) async fn submit_in_group(&self, submission: Submission) -> Result<(String, bool)> {
+        // The wait in the queue counts against the write timeout too: when
+        // commits stall, a submission behind many groups must not wait for
+        // each of their timeouts in turn.
+        let timeout = self.options.write_timeout;
+        match tokio::time::timeout(timeout, self.queue_and_wait(submission)).await {
+            Ok(answer) => answer,
+            Err(_) => Err(ServiceError::StorageUnavailable(anyhow::anyhow!(
+                "create experiment: not committed within {:.1} s, so not acknowledged",
+                timeout.as_secs_f64()
+            ))),
+        }
+    }
+
+    async fn queue_and_wait(&self, submission: Submission) -> Result<(String, bool)> {
         let (reply, answer) = oneshot::channel();
         let pending = Pending { submission, reply };
         match &self.submitter {

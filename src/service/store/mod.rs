@@ -132,14 +132,26 @@ struct WriteHealth {
     failures: AtomicU64,
     /// When the write probe last ran (readiness asks at most once a second).
     last_probe: Mutex<Option<Instant>>,
+    /// A probe is running (at most one at a time, on a task of its own).
+    probe_running: AtomicBool,
+    /// Set when a write did not commit in time; until a probe commits again,
+    /// other writes are refused without touching the database. A COMMIT
+    /// that waits for a missing standby cannot be called back, and each one
+    /// given up would otherwise leave a server session behind it.
+    stalled: AtomicBool,
 }
 
 /// Probes of writability are at least this far apart.
 const PROBE_EVERY: Duration = Duration::from_secs(1);
-/// A probe that has not committed by then counts as a failed write, so
+/// A probe that has not committed by then marks the store stalled, so
 /// readiness turns within seconds when commits stall (a lost synchronous
-/// standby), not after the full write timeout.
+/// standby), not after the full write timeout. The probe itself goes on
+/// waiting, up to [`PROBE_LIMIT`]: its COMMIT is how the store learns that
+/// writes go through again.
 const PROBE_TIMEOUT: Duration = Duration::from_secs(3);
+/// A probe is given up after this (a connection the kernel has not yet
+/// found dead); at most one server session per such period is left behind.
+const PROBE_LIMIT: Duration = Duration::from_secs(3600);
 
 /// The writer connection inside a transaction. Dropped while still open (an
 /// error, or the request's future cancelled), the connection is closed
@@ -326,7 +338,8 @@ impl Store {
             .with_context(|| format!("connecting to {shown}"))?;
         if require_standby {
             let mut c = pool.acquire().await.with_context(|| format!("connecting to {shown}"))?;
-            let problem = standby_problem(&mut c).await.with_context(|| format!("reading the settings of {shown}"))?;
+            let problem =
+                standby_problem(&mut c, false).await.with_context(|| format!("reading the settings of {shown}"))?;
             if let Some(problem) = problem {
                 anyhow::bail!("--require-synchronous-standby: {problem}");
             }
@@ -367,8 +380,24 @@ impl Store {
     /// Sends a notification to every node listening on `channel`
     /// (PostgreSQL's NOTIFY, outside any transaction).
     pub async fn notify_nodes(&self, channel: &str, payload: &str) -> Result<()> {
-        sqlx::query("SELECT pg_notify($1, $2)").bind(channel).bind(payload).execute(&self.writer).await.db("NOTIFY")?;
-        Ok(())
+        // A NOTIFY commits like a write (and waits for a synchronous
+        // standby): bounded the same way, its connection closed if given up.
+        let mut conn = self.writer.acquire().await.db("NOTIFY")?;
+        let sent = sqlx::query("SELECT pg_notify($1, $2)").bind(channel).bind(payload).execute(&mut *conn);
+        let outcome = tokio::time::timeout(self.options.write_timeout, sent).await;
+        match outcome {
+            Ok(sent) => {
+                sent.db("NOTIFY")?;
+                Ok(())
+            }
+            Err(_) => {
+                conn.close_on_drop();
+                Err(ServiceError::StorageUnavailable(
+                    anyhow::Error::new(NotCommittedInTime { timeout: self.options.write_timeout, standby: false })
+                        .context("NOTIFY"),
+                ))
+            }
+        }
     }
 
     /// Claims skip runs another worker is claiming this instant (PostgreSQL;
@@ -393,7 +422,19 @@ impl Store {
         isolation: Isolation,
         body: impl AsyncFnOnce(&mut AnyConnection) -> Result<T>,
     ) -> Result<T> {
-        self.write_within(op, isolation, self.options.write_timeout, body).await
+        if self.health.stalled.load(Ordering::Relaxed) {
+            let result = Err(ServiceError::StorageUnavailable(anyhow::anyhow!(
+                "{op}: refused unsent: an earlier write did not commit within {:.1} s, and no probe has committed since",
+                self.options.write_timeout.as_secs_f64()
+            )));
+            self.note_write(op, &result);
+            return result;
+        }
+        let result = self.write_within(op, isolation, self.options.write_timeout, body).await;
+        if matches!(&result, Err(ServiceError::StorageUnavailable(cause)) if cause.is::<NotCommittedInTime>()) {
+            self.health.stalled.store(true, Ordering::Relaxed);
+        }
+        result
     }
 
     /// The transaction of [`Store::write_isolated`], given up after
@@ -428,9 +469,11 @@ impl Store {
             match body(&mut tx.conn).await {
                 Ok(value) => {
                     if self.options.require_synchronous_standby
-                        && let Some(problem) = standby_problem(&mut tx.conn).await.db(op)?
+                        && let Some(problem) = standby_problem(&mut tx.conn, true).await.db(op)?
                     {
-                        // Dropping the open transaction rolls it back.
+                        if sqlx::query("ROLLBACK").execute(&mut *tx.conn).await.is_ok() {
+                            tx.open = false;
+                        }
                         return Err(ServiceError::StorageUnavailable(anyhow::anyhow!("{op}: {problem}")));
                     }
                     sqlx::query("COMMIT").execute(&mut *tx.conn).await.db(op)?;
@@ -449,10 +492,10 @@ impl Store {
         };
         let result = match tokio::time::timeout(timeout, transaction).await {
             Ok(result) => result,
-            Err(_) => Err(ServiceError::StorageUnavailable(anyhow::anyhow!(
-                "{op}: not committed within {:.1} s, so not acknowledged (on PostgreSQL with a synchronous standby: is the standby connected?)",
-                timeout.as_secs_f64()
-            ))),
+            Err(_) => Err(ServiceError::StorageUnavailable(
+                anyhow::Error::new(NotCommittedInTime { timeout, standby: self.options.require_synchronous_standby })
+                    .context(op),
+            )),
         };
         self.note_write(op, &result);
         result
@@ -492,8 +535,11 @@ impl Store {
         self.health.failures.load(Ordering::Relaxed)
     }
 
-    /// A real write, at most once per second: commits a tiny row and reports
-    /// whether the database can be written (readiness, idle workers).
+    /// A real write, at most once per second and one at a time: commits a
+    /// tiny row and reports whether the database can be written (readiness,
+    /// idle workers). It runs on a task of its own and is waited for up to
+    /// [`PROBE_TIMEOUT`]; one still waiting then marks the store stalled
+    /// and goes on, and its COMMIT ends the stall.
     pub async fn probe_writable(&self) -> bool {
         let due = match self.health.last_probe.lock() {
             Ok(mut last) => {
@@ -505,18 +551,36 @@ impl Store {
             }
             Err(_) => true,
         };
-        if due {
-            let timeout = self.options.write_timeout.min(PROBE_TIMEOUT);
-            let _ = self
-                .write_within("write probe", Isolation::Serial, timeout, async |c| {
-                    sqlx::query("UPDATE store_probe SET at_ms = $1 WHERE id = 1")
-                        .bind(now_ms())
-                        .execute(&mut *c)
-                        .await
-                        .db("UPDATE store_probe")?;
-                    Ok(())
-                })
-                .await;
+        if due && !self.health.probe_running.swap(true, Ordering::Relaxed) {
+            let store = self.clone();
+            let probe = tokio::spawn(async move {
+                let _running = ProbeRunning(store.health.clone());
+                let result = store
+                    .write_within("write probe", Isolation::Serial, PROBE_LIMIT, async |c| {
+                        sqlx::query("UPDATE store_probe SET at_ms = $1 WHERE id = 1")
+                            .bind(now_ms())
+                            .execute(&mut *c)
+                            .await
+                            .db("UPDATE store_probe")?;
+                        Ok(())
+                    })
+                    .await;
+                if result.is_ok() && store.health.stalled.swap(false, Ordering::Relaxed) {
+                    tracing::info!("a write probe committed: writes are sent again");
+                }
+            });
+            let waited = self.options.write_timeout.min(PROBE_TIMEOUT);
+            if tokio::time::timeout(waited, probe).await.is_err() {
+                self.health.stalled.store(true, Ordering::Relaxed);
+                let result: Result<()> = Err(ServiceError::StorageUnavailable(
+                    anyhow::Error::new(NotCommittedInTime {
+                        timeout: waited,
+                        standby: self.options.require_synchronous_standby,
+                    })
+                    .context("write probe"),
+                ));
+                self.note_write("write probe", &result);
+            }
         }
         self.writable()
     }
@@ -527,18 +591,49 @@ impl Store {
     }
 }
 
+/// Marks the probe finished however its task ends.
+struct ProbeRunning(std::sync::Arc<WriteHealth>);
+
+impl Drop for ProbeRunning {
+    fn drop(&mut self) {
+        self.0.probe_running.store(false, Ordering::Relaxed);
+    }
+}
+
+/// A write given up on its deadline: not acknowledged, though on PostgreSQL
+/// its COMMIT, once sent, may still complete.
+#[derive(Debug, thiserror::Error)]
+#[error("not committed within {:.1} s, so not acknowledged{}", timeout.as_secs_f64(),
+    if *standby { " (is the synchronous standby connected?)" } else { "" })]
+struct NotCommittedInTime {
+    timeout: Duration,
+    standby: bool,
+}
+
 /// Why this session's COMMIT would not wait for a synchronous standby's
 /// flush, if it would not: no standby named in `synchronous_standby_names`
 /// (a reload may empty it at any time), a `synchronous_commit` that does
 /// not wait for the standby's disk, or a statement timeout that would cut
-/// the wait short.
-async fn standby_problem(c: &mut AnyConnection) -> std::result::Result<Option<String>, sqlx::Error> {
-    let (names, commit, timeout): (String, String, String) = sqlx::query_as(
+/// the wait short. In a write transaction, also makes sure its COMMIT will
+/// wait.
+async fn standby_problem(
+    c: &mut AnyConnection,
+    in_transaction: bool,
+) -> std::result::Result<Option<String>, sqlx::Error> {
+    let (names, commit, timeout, wrote_nothing): (String, String, String, bool) = sqlx::query_as(
         "SELECT current_setting('synchronous_standby_names'), current_setting('synchronous_commit'), \
-         current_setting('statement_timeout')",
+         current_setting('statement_timeout'), txid_current_if_assigned() IS NULL",
     )
     .fetch_one(&mut *c)
     .await?;
+    if in_transaction && wrote_nothing {
+        // PostgreSQL waits for the standby only at the COMMIT of a
+        // transaction that wrote. One that only read (an idempotent replay)
+        // could otherwise acknowledge a row whose own COMMIT, given up on
+        // earlier, is visible here but not yet on the standby; a write of
+        // its own makes this COMMIT wait for everything before it.
+        sqlx::query("UPDATE store_probe SET at_ms = at_ms WHERE id = 1").execute(&mut *c).await?;
+    }
     Ok(if names.trim().is_empty() {
         Some("the server's synchronous_standby_names is empty, so a COMMIT would wait for no standby; name one (see docs/operations.md)".to_string())
     } else if !matches!(commit.as_str(), "on" | "remote_apply") {

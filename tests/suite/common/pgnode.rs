@@ -15,8 +15,8 @@ pub struct PgNode {
     pub dir: PathBuf,
     pub port: u16,
     options: Vec<String>,
-    /// The process group of the server and the shell watching it.
-    group: Option<u32>,
+    /// The postmaster, leader of its process group.
+    server: Option<std::process::Child>,
 }
 
 fn run_as_server_user(mut cmd: Command, what: &str) {
@@ -69,36 +69,46 @@ impl PgNode {
 
     fn started(dir: PathBuf, options: &[&str]) -> PgNode {
         let mut node =
-            PgNode { dir, port: free_port(), options: options.iter().map(|o| o.to_string()).collect(), group: None };
+            PgNode { dir, port: free_port(), options: options.iter().map(|o| o.to_string()).collect(), server: None };
         node.start();
         node
     }
 
     /// Starts the server on its folder and port; returns once it answers.
     pub fn start(&mut self) {
-        assert!(self.group.is_none(), "already running");
-        let options: String = self.options.iter().map(|o| format!(" -c {o}")).collect();
-        // The shell stays beside the server and stops it once this test
-        // process is gone, so nothing outlives the tests.
-        let script = format!(
-            "{postgres} -D {dir}/data -p {port} -k {dir} -c listen_addresses=127.0.0.1 -c fsync=off{options} \
-             >>{dir}/log 2>&1 & pg=$!; \
-             while [ -d /proc/{parent} ] && kill -0 $pg 2>/dev/null; do sleep 1; done; kill -INT $pg 2>/dev/null; wait $pg",
-            postgres = pg_bin("postgres").display(),
-            dir = self.dir.display(),
-            port = self.port,
+        assert!(self.server.is_none(), "already running");
+        let log = std::fs::OpenOptions::new().create(true).append(true).open(self.dir.join("log")).expect("the log");
+        let mut postgres = Command::new(pg_bin("postgres"));
+        postgres.arg("-D").arg(self.dir.join("data")).args(["-p", &self.port.to_string(), "-k"]).arg(&self.dir);
+        postgres.args(["-c", "listen_addresses=127.0.0.1", "-c", "fsync=off"]);
+        for option in &self.options {
+            postgres.args(["-c", option]);
+        }
+        postgres.stdin(Stdio::null()).stdout(log.try_clone().expect("the log")).stderr(log);
+        // Its own process group, so that a kill reaches every backend too;
+        // and this process its parent, which reaps it (the container's
+        // init may not, and a dead postmaster left a zombie would hold its
+        // lock file against a restart).
+        std::os::unix::process::CommandExt::process_group(&mut postgres, 0);
+        as_server_user(&mut postgres);
+        let server = postgres.spawn().expect("start postgres");
+        // A watcher stops the server once this test process is gone, so
+        // nothing outlives the tests.
+        let watcher = format!(
+            "while [ -d /proc/{parent} ]; do sleep 1; kill -0 {pid} 2>/dev/null || exit 0; done; kill -INT {pid}",
             parent = std::process::id(),
+            pid = server.id(),
         );
-        let mut server = Command::new("sh");
-        server.args(["-c", &script]).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
-        std::os::unix::process::CommandExt::process_group(&mut server, 0);
-        as_server_user(&mut server);
-        let mut child = server.spawn().expect("start postgres");
-        self.group = Some(child.id());
-        std::thread::spawn(move || child.wait());
+        let _ = Command::new("sh")
+            .args(["-c", &watcher])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn();
+        self.server = Some(server);
         let deadline = Instant::now() + Duration::from_secs(30);
         while !self.answers() {
-            assert!(Instant::now() < deadline, "postgres did not start; see {}/log", self.dir.display());
+            assert!(Instant::now() < deadline, "postgres did not start; its log:\n{}", self.log());
             std::thread::sleep(Duration::from_millis(100));
         }
     }
@@ -114,8 +124,9 @@ impl PgNode {
 
     /// SIGKILL to the server and every backend: no shutdown path runs.
     pub fn kill(&mut self) {
-        if let Some(group) = self.group.take() {
-            let _ = Command::new("kill").args(["-KILL", "--", &format!("-{group}")]).status();
+        if let Some(mut server) = self.server.take() {
+            let _ = Command::new("kill").args(["-KILL", "--", &format!("-{}", server.id())]).status();
+            let _ = server.wait();
             // The backends notice the postmaster's death within moments; the
             // port is free once they are gone.
             let deadline = Instant::now() + Duration::from_secs(10);
