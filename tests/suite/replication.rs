@@ -120,6 +120,12 @@ fn acknowledged_work_survives_the_loss_of_the_primary_disk() {
     // requires one refuses to start, and says why.
     execute(&standby, "ALTER SYSTEM RESET synchronous_standby_names");
     execute(&standby, "SELECT pg_reload_conf()");
+    // The reload is signalled, not awaited: wait until sessions see it.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while query_one(&standby, "SELECT length(current_setting('synchronous_standby_names'))::bigint") != 0 {
+        assert!(Instant::now() < deadline, "the reload never took effect");
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let (started, stderr) = refused_start(&standby.url("sweep"), &[flag]);
     assert!(!started && stderr.contains("synchronous_standby_names"), "{stderr}");
 
@@ -242,11 +248,18 @@ fn a_replay_is_not_acknowledged_before_the_standby_has_it() {
     standby.start();
     // Writes are refused unsent until a probe commits (a node's readiness
     // checks run one every second).
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while !runtime.block_on(store.probe_writable()) {
-        assert!(Instant::now() < deadline, "no probe committed after the standby returned");
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    // One block_on for the whole wait, so that the probe's own task runs.
+    let healed = runtime.block_on(async {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while Instant::now() < deadline {
+            if store.probe_writable().await {
+                return true;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        false
+    });
+    assert!(healed, "no probe committed after the standby returned");
     let replay = runtime.block_on(store.create_experiment(&exp, None, 0, Some(key), Admission::default()));
     let (row, created) = replay.expect("acknowledged once the standby is back");
     assert!(!created, "the first submission was committed on the primary and is found: {row:?}");

@@ -121,7 +121,14 @@ impl Store {
         answer.await.unwrap_or(Err(ServiceError::Unavailable))
     }
 
-    async fn commit_group(&self, group: Vec<Pending>) {
+    async fn commit_group(&self, mut group: Vec<Pending>) {
+        // A submitter that gave up (its wait timed out, its client left) was
+        // answered 503: storing it now would only make a duplicate of its
+        // retry without a key.
+        group.retain(|p| !p.reply.is_closed());
+        if group.is_empty() {
+            return;
+        }
         let outcome = self
             .write("create experiments", async |c| {
                 let mut answers = Vec::with_capacity(group.len());

@@ -92,8 +92,10 @@ pub struct StoreOptions {
 }
 
 impl Default for StoreOptions {
+    /// For one-off tools (`sweep token`, `sweep db copy`): a day per write,
+    /// so a long copy is not cut short. `sweep serve` sets its own.
     fn default() -> StoreOptions {
-        StoreOptions { write_timeout: Duration::from_secs(30), require_synchronous_standby: false }
+        StoreOptions { write_timeout: Duration::from_secs(86_400), require_synchronous_standby: false }
     }
 }
 
@@ -134,10 +136,14 @@ struct WriteHealth {
     last_probe: Mutex<Option<Instant>>,
     /// A probe is running (at most one at a time, on a task of its own).
     probe_running: AtomicBool,
-    /// Set when a write did not commit in time; until a probe commits again,
-    /// other writes are refused without touching the database. A COMMIT
-    /// that waits for a missing standby cannot be called back, and each one
-    /// given up would otherwise leave a server session behind it.
+    /// The running probe has sent its COMMIT.
+    probe_committing: AtomicBool,
+    /// Set when a PostgreSQL COMMIT did not return in time; until a probe
+    /// commits again, other writes are refused without touching the
+    /// database. Such a COMMIT (one waiting for a missing standby) cannot be
+    /// called back, and each one given up would leave a server session
+    /// behind it. Slowness before COMMIT (the pool, locks, SQLite's single
+    /// writer) only fails its own write.
     stalled: AtomicBool,
 }
 
@@ -149,9 +155,10 @@ const PROBE_EVERY: Duration = Duration::from_secs(1);
 /// waiting, up to [`PROBE_LIMIT`]: its COMMIT is how the store learns that
 /// writes go through again.
 const PROBE_TIMEOUT: Duration = Duration::from_secs(3);
-/// A probe is given up after this (a connection the kernel has not yet
-/// found dead); at most one server session per such period is left behind.
-const PROBE_LIMIT: Duration = Duration::from_secs(3600);
+/// A probe is given up after this (on a connection the kernel has not found
+/// dead, e.g. to a server that vanished): the store then tries a new one,
+/// and at most one server session per such period is left behind.
+const PROBE_LIMIT: Duration = Duration::from_secs(300);
 
 /// The writer connection inside a transaction. Dropped while still open (an
 /// error, or the request's future cancelled), the connection is closed
@@ -343,6 +350,18 @@ impl Store {
             if let Some(problem) = problem {
                 anyhow::bail!("--require-synchronous-standby: {problem}");
             }
+            // Roles without pg_read_all_stats see no sync_state: a warning,
+            // not a refusal (every write checks what it can see anyway).
+            let synchronous: i64 =
+                sqlx::query_scalar("SELECT COUNT(*) FROM pg_stat_replication WHERE sync_state IN ('sync', 'quorum')")
+                    .fetch_one(&mut *c)
+                    .await
+                    .unwrap_or(0);
+            if synchronous == 0 {
+                tracing::warn!(
+                    "no synchronous standby is streaming from {shown} (or this role may not see pg_stat_replication): writes will be refused until one is"
+                );
+            }
         }
         // Several nodes may start at once: sqlx's migrator takes an
         // advisory lock on PostgreSQL, so only one of them migrates.
@@ -380,8 +399,8 @@ impl Store {
     /// Sends a notification to every node listening on `channel`
     /// (PostgreSQL's NOTIFY, outside any transaction).
     pub async fn notify_nodes(&self, channel: &str, payload: &str) -> Result<()> {
-        // A NOTIFY commits like a write (and waits for a synchronous
-        // standby): bounded the same way, its connection closed if given up.
+        // Bounded like a write (a server that stops answering), its
+        // connection closed if given up.
         let mut conn = self.writer.acquire().await.db("NOTIFY")?;
         let sent = sqlx::query("SELECT pg_notify($1, $2)").bind(channel).bind(payload).execute(&mut *conn);
         let outcome = tokio::time::timeout(self.options.write_timeout, sent).await;
@@ -423,15 +442,19 @@ impl Store {
         body: impl AsyncFnOnce(&mut AnyConnection) -> Result<T>,
     ) -> Result<T> {
         if self.health.stalled.load(Ordering::Relaxed) {
-            let result = Err(ServiceError::StorageUnavailable(anyhow::anyhow!(
-                "{op}: refused unsent: an earlier write did not commit within {:.1} s, and no probe has committed since",
+            // Counted, not logged: the stall itself was logged once.
+            self.health.failures.fetch_add(1, Ordering::Relaxed);
+            return Err(ServiceError::StorageUnavailable(anyhow::anyhow!(
+                "{op}: refused unsent: an earlier COMMIT did not return within {:.1} s, and no probe has committed since",
                 self.options.write_timeout.as_secs_f64()
             )));
-            self.note_write(op, &result);
-            return result;
         }
-        let result = self.write_within(op, isolation, self.options.write_timeout, body).await;
-        if matches!(&result, Err(ServiceError::StorageUnavailable(cause)) if cause.is::<NotCommittedInTime>()) {
+        let committing = AtomicBool::new(false);
+        let result = self.write_within(op, isolation, self.options.write_timeout, &committing, body).await;
+        if self.backend == Backend::Postgres
+            && committing.load(Ordering::Relaxed)
+            && matches!(&result, Err(ServiceError::StorageUnavailable(cause)) if cause.is::<NotCommittedInTime>())
+        {
             self.health.stalled.store(true, Ordering::Relaxed);
         }
         result
@@ -447,6 +470,7 @@ impl Store {
         op: &'static str,
         isolation: Isolation,
         timeout: Duration,
+        committing: &AtomicBool,
         body: impl AsyncFnOnce(&mut AnyConnection) -> Result<T>,
     ) -> Result<T> {
         let transaction = async {
@@ -468,14 +492,19 @@ impl Store {
             }
             match body(&mut tx.conn).await {
                 Ok(value) => {
+                    // Serial writes include every one that answers a client
+                    // with rows committed earlier (replays); worker writes
+                    // that find nothing to do need no wait.
+                    let make_wait = isolation == Isolation::Serial;
                     if self.options.require_synchronous_standby
-                        && let Some(problem) = standby_problem(&mut tx.conn, true).await.db(op)?
+                        && let Some(problem) = standby_problem(&mut tx.conn, make_wait).await.db(op)?
                     {
                         if sqlx::query("ROLLBACK").execute(&mut *tx.conn).await.is_ok() {
                             tx.open = false;
                         }
                         return Err(ServiceError::StorageUnavailable(anyhow::anyhow!("{op}: {problem}")));
                     }
+                    committing.store(true, Ordering::Relaxed);
                     sqlx::query("COMMIT").execute(&mut *tx.conn).await.db(op)?;
                     tx.open = false;
                     Ok(value)
@@ -525,9 +554,9 @@ impl Store {
         }
     }
 
-    /// Whether the last write (or probe) committed.
+    /// Whether the last write (or probe) committed and writes are sent.
     pub fn writable(&self) -> bool {
-        self.health.writable.load(Ordering::Relaxed)
+        self.health.writable.load(Ordering::Relaxed) && !self.health.stalled.load(Ordering::Relaxed)
     }
 
     /// Writes that failed for storage reasons since start.
@@ -553,25 +582,40 @@ impl Store {
         };
         if due && !self.health.probe_running.swap(true, Ordering::Relaxed) {
             let store = self.clone();
+            let running = ProbeRunning(self.health.clone());
             let probe = tokio::spawn(async move {
-                let _running = ProbeRunning(store.health.clone());
+                let _running = running;
                 let result = store
-                    .write_within("write probe", Isolation::Serial, PROBE_LIMIT, async |c| {
-                        sqlx::query("UPDATE store_probe SET at_ms = $1 WHERE id = 1")
-                            .bind(now_ms())
-                            .execute(&mut *c)
-                            .await
-                            .db("UPDATE store_probe")?;
-                        Ok(())
-                    })
+                    .write_within(
+                        "write probe",
+                        Isolation::Serial,
+                        PROBE_LIMIT,
+                        &store.health.probe_committing,
+                        async |c| {
+                            let updated = sqlx::query("UPDATE store_probe SET at_ms = $1 WHERE id = 1")
+                                .bind(now_ms())
+                                .execute(&mut *c)
+                                .await
+                                .db("UPDATE store_probe")?;
+                            if updated.rows_affected() != 1 {
+                                return Err(internal(anyhow::anyhow!("store_probe has no row 1")));
+                            }
+                            Ok(())
+                        },
+                    )
                     .await;
                 if result.is_ok() && store.health.stalled.swap(false, Ordering::Relaxed) {
                     tracing::info!("a write probe committed: writes are sent again");
                 }
             });
             let waited = self.options.write_timeout.min(PROBE_TIMEOUT);
-            if tokio::time::timeout(waited, probe).await.is_err() {
-                self.health.stalled.store(true, Ordering::Relaxed);
+            if tokio::time::timeout(waited, probe).await.is_err() && self.health.probe_running.load(Ordering::Relaxed) {
+                // A probe still waiting in COMMIT on PostgreSQL is the stall
+                // itself; one still waiting for a lock or the pool only
+                // means not ready.
+                if self.backend == Backend::Postgres && self.health.probe_committing.load(Ordering::Relaxed) {
+                    self.health.stalled.store(true, Ordering::Relaxed);
+                }
                 let result: Result<()> = Err(ServiceError::StorageUnavailable(
                     anyhow::Error::new(NotCommittedInTime {
                         timeout: waited,
@@ -596,6 +640,7 @@ struct ProbeRunning(std::sync::Arc<WriteHealth>);
 
 impl Drop for ProbeRunning {
     fn drop(&mut self) {
+        self.0.probe_committing.store(false, Ordering::Relaxed);
         self.0.probe_running.store(false, Ordering::Relaxed);
     }
 }
@@ -616,25 +661,27 @@ struct NotCommittedInTime {
 /// not wait for the standby's disk, or a statement timeout that would cut
 /// the wait short. In a write transaction, also makes sure its COMMIT will
 /// wait.
-async fn standby_problem(
-    c: &mut AnyConnection,
-    in_transaction: bool,
-) -> std::result::Result<Option<String>, sqlx::Error> {
-    let (names, commit, timeout, wrote_nothing): (String, String, String, bool) = sqlx::query_as(
+async fn standby_problem(c: &mut AnyConnection, make_wait: bool) -> std::result::Result<Option<String>, sqlx::Error> {
+    let (names, commit, timeout, senders, wrote_nothing): (String, String, String, String, bool) = sqlx::query_as(
         "SELECT current_setting('synchronous_standby_names'), current_setting('synchronous_commit'), \
-         current_setting('statement_timeout'), txid_current_if_assigned() IS NULL",
+         current_setting('statement_timeout'), current_setting('max_wal_senders'), txid_current_if_assigned() IS NULL",
     )
     .fetch_one(&mut *c)
     .await?;
-    if in_transaction && wrote_nothing {
+    if make_wait && wrote_nothing {
         // PostgreSQL waits for the standby only at the COMMIT of a
         // transaction that wrote. One that only read (an idempotent replay)
         // could otherwise acknowledge a row whose own COMMIT, given up on
         // earlier, is visible here but not yet on the standby; a write of
         // its own makes this COMMIT wait for everything before it.
-        sqlx::query("UPDATE store_probe SET at_ms = at_ms WHERE id = 1").execute(&mut *c).await?;
+        let updated = sqlx::query("UPDATE store_probe SET at_ms = at_ms WHERE id = 1").execute(&mut *c).await?;
+        if updated.rows_affected() != 1 {
+            return Ok(Some("store_probe has no row 1, so this COMMIT would not wait for the standby".to_string()));
+        }
     }
-    Ok(if names.trim().is_empty() {
+    Ok(if senders == "0" {
+        Some("max_wal_senders is 0 on the server: no standby can stream from it".to_string())
+    } else if names.trim().is_empty() {
         Some("the server's synchronous_standby_names is empty, so a COMMIT would wait for no standby; name one (see docs/operations.md)".to_string())
     } else if !matches!(commit.as_str(), "on" | "remote_apply") {
         Some(format!("synchronous_commit is {commit:?} in this session, which does not wait for the standby's flush"))

@@ -55,13 +55,16 @@ impl PgNode {
         PgNode::started(dir, options)
     }
 
-    /// A streaming standby of `primary` (pg_basebackup), started.
+    /// A streaming standby of `primary` (pg_basebackup, through a
+    /// replication slot named `standby1`: one standby per primary), started.
     pub fn standby_of(primary: &PgNode, tag: &str, options: &[&str]) -> PgNode {
         let dir = own_folder(tag);
         let mut backup = Command::new(pg_bin("pg_basebackup"));
         backup
             .args(["-h", "127.0.0.1", "-p", &primary.port.to_string(), "-U", "sweep"])
-            .args(["-X", "stream", "-R", "--no-sync", "-D"])
+            // A slot on the primary keeps the WAL the standby still needs
+            // while it is away.
+            .args(["-X", "stream", "-R", "-C", "-S", "standby1", "--no-sync", "-D"])
             .arg(dir.join("data"));
         run_as_server_user(backup, "pg_basebackup");
         PgNode::started(dir, options)
