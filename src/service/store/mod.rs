@@ -317,11 +317,19 @@ impl Store {
     async fn open_postgres(url: &str, options: StoreOptions) -> anyhow::Result<Store> {
         let shown = redact_url(url);
         let require_standby = options.require_synchronous_standby;
+        // A write given up mid-transaction on a connection the server cannot
+        // see closed (a partition) would leave its session idle in the
+        // transaction, holding the serial lock against every node; the
+        // server ends such a session a little after the node gave up on it.
+        let idle_ms = (options.write_timeout + Duration::from_secs(5)).as_millis().min(i32::MAX as u128);
+        let idle = format!("SET idle_in_transaction_session_timeout = {idle_ms}");
         let pool = AnyPoolOptions::new()
             .max_connections(POSTGRES_CONNECTIONS)
             .acquire_timeout(Duration::from_secs(10))
             .after_connect(move |c, _| {
+                let idle = idle.clone();
                 Box::pin(async move {
+                    c.execute(idle.as_str()).await?;
                     if require_standby {
                         // This session's commits wait for the standby's
                         // flush whatever the server's or the role's default
