@@ -122,11 +122,6 @@ impl ServeArgs {
         if !(0.5..=3600.0).contains(&self.write_timeout_seconds) {
             bail!("--write-timeout-seconds {}: must be between 0.5 and 3600", self.write_timeout_seconds);
         }
-        if self.require_synchronous_standby && backend_of(&self.db) == Backend::Sqlite {
-            bail!(
-                "--require-synchronous-standby: needs a PostgreSQL --db whose server has a synchronous standby; a SQLite file lives on one disk"
-            );
-        }
         Ok(StoreOptions {
             write_timeout: Duration::from_secs_f64(self.write_timeout_seconds),
             require_synchronous_standby: self.require_synchronous_standby,

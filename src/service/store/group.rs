@@ -97,10 +97,7 @@ impl Store {
         let timeout = self.options.write_timeout;
         match tokio::time::timeout(timeout, self.queue_and_wait(submission)).await {
             Ok(answer) => answer,
-            Err(_) => Err(ServiceError::StorageUnavailable(anyhow::anyhow!(
-                "create experiment: not committed within {:.1} s, so not acknowledged",
-                timeout.as_secs_f64()
-            ))),
+            Err(_) => Err(self.not_committed_in_time("create experiment", timeout)),
         }
     }
 

@@ -419,10 +419,7 @@ impl Store {
             }
             Err(_) => {
                 conn.close_on_drop();
-                Err(ServiceError::StorageUnavailable(
-                    anyhow::Error::new(NotCommittedInTime { timeout: self.options.write_timeout, standby: false })
-                        .context("NOTIFY"),
-                ))
+                Err(self.not_committed_in_time("NOTIFY", self.options.write_timeout))
             }
         }
     }
@@ -529,10 +526,7 @@ impl Store {
         };
         let result = match tokio::time::timeout(timeout, transaction).await {
             Ok(result) => result,
-            Err(_) => Err(ServiceError::StorageUnavailable(
-                anyhow::Error::new(NotCommittedInTime { timeout, standby: self.options.require_synchronous_standby })
-                    .context(op),
-            )),
+            Err(_) => Err(self.not_committed_in_time(op, timeout)),
         };
         self.note_write(op, &result);
         result
@@ -624,13 +618,7 @@ impl Store {
                 if self.backend == Backend::Postgres && self.health.probe_committing.load(Ordering::Relaxed) {
                     self.health.stalled.store(true, Ordering::Relaxed);
                 }
-                let result: Result<()> = Err(ServiceError::StorageUnavailable(
-                    anyhow::Error::new(NotCommittedInTime {
-                        timeout: waited,
-                        standby: self.options.require_synchronous_standby,
-                    })
-                    .context("write probe"),
-                ));
+                let result: Result<()> = Err(self.not_committed_in_time("write probe", waited));
                 self.note_write("write probe", &result);
             }
         }
@@ -661,6 +649,14 @@ impl Drop for ProbeRunning {
 struct NotCommittedInTime {
     timeout: Duration,
     standby: bool,
+}
+
+impl Store {
+    /// `op` given up after `timeout`, as the 503 its caller answers.
+    fn not_committed_in_time(&self, op: &'static str, timeout: Duration) -> ServiceError {
+        let standby = self.options.require_synchronous_standby;
+        ServiceError::StorageUnavailable(anyhow::Error::new(NotCommittedInTime { timeout, standby }).context(op))
+    }
 }
 
 /// Why this session's COMMIT would not wait for a synchronous standby's

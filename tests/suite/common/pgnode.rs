@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use sqlx::Connection;
 
-use super::postgres::{as_server_user, pg_bin};
+use super::postgres::{as_server_user, free_port, initdb, pg_bin, server_folder};
 
 pub struct PgNode {
     /// Holds the data folder, the socket and the log.
@@ -26,39 +26,18 @@ fn run_as_server_user(mut cmd: Command, what: &str) {
     assert!(out.status.success(), "{what} failed: {}", String::from_utf8_lossy(&out.stderr));
 }
 
-fn own_folder(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!(
-        "sweep-pgnode-{tag}-{}-{}",
-        std::process::id(),
-        sweep::service::clock::now_ms()
-    ));
-    std::fs::create_dir_all(&dir).expect("create the PostgreSQL folder");
-    let mut probe = Command::new("true");
-    if let Some((uid, gid)) = as_server_user(&mut probe) {
-        let status = Command::new("chown").arg(format!("{uid}:{gid}")).arg(&dir).status().expect("chown");
-        assert!(status.success(), "chown of the PostgreSQL folder failed");
-    }
-    dir
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port()
-}
-
 impl PgNode {
     /// A new primary (initdb, then started) with `options` (`name=value`).
     pub fn primary(tag: &str, options: &[&str]) -> PgNode {
-        let dir = own_folder(tag);
-        let mut initdb = Command::new(pg_bin("initdb"));
-        initdb.args(["-A", "trust", "-U", "sweep", "-E", "UTF8", "--no-sync", "-D"]).arg(dir.join("data"));
-        run_as_server_user(initdb, "initdb");
+        let dir = server_folder(&format!("sweep-pgnode-{tag}"));
+        initdb(&dir.join("data"));
         PgNode::started(dir, options)
     }
 
     /// A streaming standby of `primary` (pg_basebackup, through a
     /// replication slot named `standby1`: one standby per primary), started.
     pub fn standby_of(primary: &PgNode, tag: &str, options: &[&str]) -> PgNode {
-        let dir = own_folder(tag);
+        let dir = server_folder(&format!("sweep-pgnode-{tag}"));
         let mut backup = Command::new(pg_bin("pg_basebackup"));
         backup
             .args(["-h", "127.0.0.1", "-p", &primary.port.to_string(), "-U", "sweep"])

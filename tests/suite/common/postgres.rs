@@ -95,23 +95,38 @@ pub fn start_tls_only_server(cert: &str, key: &str) -> String {
     )
 }
 
-/// initdb, then `configure(data folder)` (returning files it wrote, which
-/// are handed to the server's user), then the server on a free port.
-fn start_server(configure: impl FnOnce(&Path) -> Vec<PathBuf>, options: &str) -> String {
-    let dir =
-        std::env::temp_dir().join(format!("sweep-test-pg-{}-{}", std::process::id(), sweep::service::clock::now_ms()));
+/// A fresh folder under the temporary directory, owned by the server's
+/// user.
+pub fn server_folder(prefix: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("{prefix}-{}-{}", std::process::id(), sweep::service::clock::now_ms()));
     std::fs::create_dir_all(&dir).expect("create the PostgreSQL folder");
     let mut probe = Command::new("true");
     if let Some((uid, gid)) = as_server_user(&mut probe) {
         let status = Command::new("chown").arg(format!("{uid}:{gid}")).arg(&dir).status().expect("chown");
         assert!(status.success(), "chown of the PostgreSQL folder failed");
     }
-    let data = dir.join("data");
+    dir
+}
+
+/// A new cluster in `data`, user `sweep`, trusted.
+pub fn initdb(data: &Path) {
     let mut initdb = Command::new(pg_bin("initdb"));
-    initdb.args(["-A", "trust", "-U", "sweep", "-E", "UTF8", "--no-sync", "-D"]).arg(&data);
+    initdb.args(["-A", "trust", "-U", "sweep", "-E", "UTF8", "--no-sync", "-D"]).arg(data);
     as_server_user(&mut initdb);
     let out = initdb.output().expect("run initdb (install Debian's postgresql, or run ./scripts/test)");
     assert!(out.status.success(), "initdb failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port()
+}
+
+/// initdb, then `configure(data folder)` (returning files it wrote, which
+/// are handed to the server's user), then the server on a free port.
+fn start_server(configure: impl FnOnce(&Path) -> Vec<PathBuf>, options: &str) -> String {
+    let dir = server_folder("sweep-test-pg");
+    let data = dir.join("data");
+    initdb(&data);
     let written = configure(&data);
     let mut probe = Command::new("true");
     if let Some((uid, gid)) = as_server_user(&mut probe) {
@@ -124,7 +139,7 @@ fn start_server(configure: impl FnOnce(&Path) -> Vec<PathBuf>, options: &str) ->
         // The server refuses a key others can read.
         let _ = Command::new("chmod").arg("600").arg(file).status();
     }
-    let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port();
+    let port = free_port();
     // The shell stays beside the server and stops it (and removes its
     // folder) once this test process is gone, so nothing outlives the tests.
     let script = format!(
