@@ -237,20 +237,23 @@ impl<'p> Evaluator<'p> {
         Ok(tally.finish(tuples))
     }
 
-    /// One episode from given start cells; the cells visited step by step
-    /// (index 0 is the start), for replays and tests.
+    /// One episode from given start cells, cut after `max_steps` moves (and
+    /// at the problem's episode cap); the cells visited step by step (index
+    /// 0 is the start), for replays and tests.
     pub fn trajectory(
         &mut self,
         theta: &[f64],
         starts: &[usize],
         choice: ActionChoice,
         rng: &mut Rng,
+        max_steps: usize,
     ) -> Vec<Vec<usize>> {
         let net = Policy::new(self.problem.shape, theta);
         self.env.reset_at(&self.problem.world, starts);
         let mut path = vec![self.env.positions.clone()];
         let p = self.problem;
-        while !self.env.done() && self.env.steps < p.max_episode_steps {
+        let limit = p.max_episode_steps.min(max_steps);
+        while !self.env.done() && self.env.steps < limit {
             self.choose_actions(&net, choice, rng);
             self.env.step(&p.world, &self.actions, &mut self.rewards);
             path.push(self.env.positions.clone());

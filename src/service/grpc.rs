@@ -399,10 +399,14 @@ impl PolicyService for Api {
 
     async fn act_stream(&self, req: Request<tonic::Streaming<pb::ActRequest>>) -> Result<Response<ActStream>, Status> {
         let identity = identity(&req)?;
+        // Counted as the watch streams are: a robot's stream lasts as long
+        // as it likes, so their number per caller is bounded.
+        let slot = self.app.open_stream(&identity)?;
         let peer = req.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip());
         let mut incoming = req.into_inner();
         let app = self.app.clone();
         let stream = async_stream(move |tx| async move {
+            let _slot = slot;
             let mut first = true;
             while let Ok(Some(r)) = incoming.message().await {
                 if !app.still_valid(&identity).await {
@@ -479,14 +483,39 @@ fn identity<T>(req: &Request<T>) -> Result<Identity, Status> {
         .ok_or_else(|| Status::internal("the request passed no authentication layer"))
 }
 
+/// How long a server stream's task waits for room to send (its 64 replies
+/// all unread) before it gives the stream up: a client that stops reading
+/// cannot hold a task and a stream slot for ever.
+pub const STALLED_READER: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// The client stopped reading (or left): end the stream.
+struct Gone;
+
+/// The sending half of a server stream (see [`STALLED_READER`]).
+struct Replies<T>(tokio::sync::mpsc::Sender<T>);
+
+impl<T> Replies<T> {
+    /// Resolves once the client has gone.
+    async fn closed(&self) {
+        self.0.closed().await;
+    }
+
+    async fn send(&self, item: T) -> std::result::Result<(), Gone> {
+        match tokio::time::timeout(STALLED_READER, self.0.send(item)).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(_)) | Err(_) => Err(Gone),
+        }
+    }
+}
+
 /// A stream fed by a task through a channel (no macro crate needed).
 fn async_stream<T, F, Fut>(body: F) -> Pin<Box<dyn Stream<Item = T> + Send>>
 where
     T: Send + 'static,
-    F: FnOnce(tokio::sync::mpsc::Sender<T>) -> Fut,
+    F: FnOnce(Replies<T>) -> Fut,
     Fut: std::future::Future<Output = ()> + Send + 'static,
 {
     let (tx, rx) = tokio::sync::mpsc::channel(64);
-    tokio::spawn(body(tx));
+    tokio::spawn(body(Replies(tx)));
     Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
 }

@@ -19,8 +19,8 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::act::ActOutput;
-use super::app::{ActInput, App, MAX_BODY_BYTES};
-use super::auth::Identity;
+use super::app::{ActInput, App, MAX_BODY_BYTES, MAX_OPEN_BODY_BYTES};
+use super::auth::{Identity, Need};
 use super::error::{Result, ServiceError};
 use super::resources::{
     ActBody, Curves, ErrorBody, ExperimentPage, PolicyDocument, RunCurve, Submission, SweepSubmission,
@@ -120,8 +120,9 @@ pub fn probe_router(app: Arc<App>) -> Router {
 }
 
 /// Reads every request body in full before its handler runs, within the
-/// port's body timeout (408) and the size limit (413): a client that sends
-/// slowly cannot hold a handler, and handlers see a complete body.
+/// port's body timeout (408) and the size limit (413; a few KiB on the
+/// routes open to anyone): a client that sends slowly cannot hold a
+/// handler, and handlers see a complete body.
 pub async fn read_body_in_time(
     State(limits): State<super::conn::ConnLimits>,
     request: Request,
@@ -131,11 +132,14 @@ pub async fn read_body_in_time(
     if matches!(*request.method(), Method::GET | Method::HEAD | Method::OPTIONS) {
         return next.run(request).await;
     }
+    let path = request.extensions().get::<axum::extract::MatchedPath>().map(|m| m.as_str().to_string());
+    let open = super::guard::route_need(request.method(), path.as_deref().unwrap_or_default()) == Need::Open;
+    let limit = if open { MAX_OPEN_BODY_BYTES } else { MAX_BODY_BYTES };
     let (parts, body) = request.into_parts();
     let seconds = limits.body_timeout.as_secs().max(1);
-    let bytes = match tokio::time::timeout(limits.body_timeout, to_bytes(body, MAX_BODY_BYTES)).await {
+    let bytes = match tokio::time::timeout(limits.body_timeout, to_bytes(body, limit)).await {
         Err(_) => return ServiceError::RequestTimeout { seconds }.into_response(),
-        Ok(Err(_)) => return ServiceError::PayloadTooLarge { limit: MAX_BODY_BYTES }.into_response(),
+        Ok(Err(_)) => return ServiceError::PayloadTooLarge { limit }.into_response(),
         Ok(Ok(bytes)) => bytes,
     };
     next.run(Request::from_parts(parts, Body::from(bytes))).await

@@ -104,11 +104,14 @@ pub async fn serve(
     let http_router = if serves_api { http::router(app.clone()) } else { http::probe_router(app.clone()) }
         .layer(axum::middleware::from_fn_with_state(app.clone(), guard::browser_guard))
         .layer(tower_http::trace::TraceLayer::new_for_http());
-    let mut grpc_routes = tonic::service::Routes::new(health_service);
+    // What anyone may call without a token decodes only small messages: a
+    // declared length is reserved before a byte of it has arrived.
+    let open = app::MAX_OPEN_BODY_BYTES;
+    let mut grpc_routes = tonic::service::Routes::new(health_service.max_decoding_message_size(open));
     if serves_api {
         grpc_routes = grpc_routes
-            .add_service(reflection)
-            .add_service(reflection_v1alpha)
+            .add_service(reflection.max_decoding_message_size(open))
+            .add_service(reflection_v1alpha.max_decoding_message_size(open))
             // Message caps equal REST's body limit.
             .add_service(
                 ExperimentServiceServer::new(grpc::Api { app: app.clone() })

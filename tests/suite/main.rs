@@ -6,6 +6,7 @@
 mod common;
 
 mod auth;
+mod bounded;
 mod channels;
 mod cli;
 mod cluster;

@@ -81,8 +81,11 @@ pub struct App {
     optima: Mutex<HashMap<Vec<String>, OptimumCell>>,
     /// One exact solve at a time (a 20-target map's table is about 84 MB).
     optimum_solver: Arc<tokio::sync::Semaphore>,
-    /// Open watch streams (WatchExperiment, WatchPolicy, SSE) by caller:
-    /// each re-reads the database every few seconds.
+    /// Replays being computed (see `dashboard::replay`).
+    pub replays: Arc<tokio::sync::Semaphore>,
+    /// Open long-lived streams (WatchExperiment, WatchPolicy, SSE,
+    /// ActStream) by caller: the watches re-read the database every few
+    /// seconds.
     streams: super::counted::PerKey<String>,
     /// `/metrics`' last queue counts (see `App::queue_counts`).
     queue_counts: tokio::sync::Mutex<Option<(std::time::Instant, QueueCounts)>>,
@@ -98,6 +101,10 @@ const MAX_RESOLVED: usize = 1024;
 const MAX_LOADED: usize = 64;
 
 pub const MAX_BODY_BYTES: usize = 1 << 20;
+/// The body or message limit of what anyone may call without a token (the
+/// login form, gRPC health and reflection): a token and a path, a service
+/// or symbol name. Small, because nothing has checked the caller yet.
+pub const MAX_OPEN_BODY_BYTES: usize = 4 << 10;
 /// Experiments by state, and the queued runs.
 type QueueCounts = (Vec<(super::store::State, i64)>, i64);
 
@@ -151,6 +158,7 @@ impl App {
             resolved_generation: std::sync::atomic::AtomicU64::new(0),
             optima: Mutex::new(HashMap::new()),
             optimum_solver: Arc::new(tokio::sync::Semaphore::new(1)),
+            replays: Arc::new(tokio::sync::Semaphore::new(crate::service::dashboard::MAX_REPLAYS)),
             streams: Default::default(),
             queue_counts: tokio::sync::Mutex::new(None),
         })
@@ -191,13 +199,14 @@ impl App {
         solve.await.ok().flatten()
     }
 
-    /// Counts a watch stream against its caller (a token; everyone on an
-    /// open server), or refuses it past `--max-streams-per-caller`.
+    /// Counts a long-lived stream (a watch or an ActStream) against its
+    /// caller (a token; everyone on an open server), or refuses it past
+    /// `--max-streams-per-caller`.
     pub fn open_stream(&self, identity: &Identity) -> Result<StreamSlot> {
         let cap = self.net.max_streams_per_caller;
         self.streams.take(identity.id.clone(), cap).ok_or_else(|| ServiceError::ResourceExhausted {
             message: format!(
-                "this caller has {cap} watch streams open, the most allowed (--max-streams-per-caller); close one first"
+                "this caller has {cap} streams open (watches and ActStream), the most allowed (--max-streams-per-caller); close one first"
             ),
             retry_after_seconds: 1,
         })

@@ -16,6 +16,9 @@ const QUEUE_COUNTS_TTL: std::time::Duration = std::time::Duration::from_secs(1);
 /// The most points per run one curve answer carries (about 1 MB of JSON
 /// per run).
 pub const MAX_CURVE_POINTS: usize = 10_000;
+/// The most points one curve answer carries over all its runs (about 10 MB
+/// of JSON): with many runs, each gets its share.
+pub const MAX_CURVE_POINTS_TOTAL: usize = 100_000;
 
 impl App {
     pub async fn experiment(&self, id: &str) -> Result<ExperimentRow> {
@@ -27,11 +30,12 @@ impl App {
     }
 
     /// Each run's learning curve, downsampled to at most `max_points`
-    /// (0, or more than [`MAX_CURVE_POINTS`], serves that many): a run may
+    /// (0, or more than [`MAX_CURVE_POINTS`], serves that many; fewer when
+    /// the runs' [`MAX_CURVE_POINTS_TOTAL`] shares are smaller): a run may
     /// hold millions of updates, and one answer must stay bounded.
     pub async fn curve(&self, id: &str, max_points: usize) -> Result<Vec<(usize, Vec<CurvePoint>)>> {
         let max_points = if max_points == 0 { MAX_CURVE_POINTS } else { max_points.min(MAX_CURVE_POINTS) };
-        self.store.curve(id, max_points).await
+        self.store.curve(id, max_points, MAX_CURVE_POINTS_TOTAL).await
     }
 
     pub async fn evaluation(&self, id: &str) -> Result<serde_json::Value> {

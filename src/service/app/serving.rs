@@ -25,18 +25,26 @@ impl App {
         let result = self.resolve_policy(channel, experiment_id, version).await;
         // "Not found" is remembered as long as a policy is: a robot asking
         // for a channel with nothing published must not query per request.
+        // Not for an explicit version: counting up versions would fill the
+        // cache with misses.
+        let explicit_version = version != 0 || channel.contains('@');
         let remembered = match &result {
             Ok(loaded) => Some(Ok(loaded.clone())),
-            Err(ServiceError::NotFound { what, id }) => Some(Err((*what, id.clone()))),
+            Err(ServiceError::NotFound { what, id }) if !explicit_version => Some(Err((*what, id.clone()))),
             Err(_) => None,
         };
         if let (Some(resolved), Ok(mut m)) = (remembered, self.resolved.lock())
             && self.resolved_generation.load(Ordering::Acquire) == generation
         {
+            // Full: forget what is past its TTL; still full, do not remember
+            // this one. Never everything at once, so that one caller's many
+            // names cannot make every other caller ask the store again.
             if m.len() >= MAX_RESOLVED {
-                m.clear();
+                m.retain(|_, (at, _)| at.elapsed() < RESOLVE_TTL);
             }
-            m.insert(key, (std::time::Instant::now(), resolved));
+            if m.len() < MAX_RESOLVED {
+                m.insert(key, (std::time::Instant::now(), resolved));
+            }
         }
         result
     }

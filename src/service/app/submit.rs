@@ -205,7 +205,7 @@ impl App {
             return Err(ServiceError::Unavailable);
         }
         self.require_experiment_channel(identity, id).await?;
-        let row = self.store.retry(id).await?;
+        let row = self.store.retry(id, self.admission()).await?;
         self.work_queued();
         self.notify(id, None, None);
         Ok(row)

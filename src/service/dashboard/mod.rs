@@ -17,7 +17,7 @@ pub use channels::{channels, pin, set_rule, unpin};
 pub use compare::{compare, sweep};
 pub use experiment::{cancel, curve_fragment, experiment};
 pub use login::{login, login_page, logout};
-pub use replay::replay;
+pub use replay::{MAX_REPLAYS, replay};
 pub use submit::{submit, submit_form};
 
 use std::sync::Arc;

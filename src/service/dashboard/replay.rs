@@ -10,9 +10,18 @@ use crate::service::error::{Result, ServiceError};
 use crate::service::http::Params;
 use crate::service::resources::Replay;
 
+/// Replays computed at once; a request waits up to [`REPLAY_WAIT`] for its
+/// turn, then gets 429.
+pub const MAX_REPLAYS: usize = 2;
+const REPLAY_WAIT: std::time::Duration = std::time::Duration::from_secs(5);
+/// Most moves in a replay (an episode not done by then is cut): at the
+/// player's pace of 300 ms a move, 25 minutes.
+pub const MAX_REPLAY_STEPS: usize = 5_000;
+
 /// `GET /v1/experiments/{id}/replay?starts=x,y;x,y&greedy=true&seed=N`: one
-/// episode of the experiment's published policy, for the replay player.
-/// Without `starts`, start cells are drawn from `seed`.
+/// episode of the experiment's published policy, for the replay player,
+/// cut after [`MAX_REPLAY_STEPS`] moves. Without `starts`, start cells are
+/// drawn from `seed`.
 #[derive(serde::Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct ReplayQuery {
@@ -66,12 +75,21 @@ pub async fn replay(
         }
     };
     let theta = policy.row.theta.clone();
+    // Bounded: a few replays at once, each cut at MAX_REPLAY_STEPS, so that
+    // viewers cannot fill the blocking threads or the memory.
+    let Ok(Ok(slot)) = tokio::time::timeout(REPLAY_WAIT, app.replays.clone().acquire_owned()).await else {
+        return Err(ServiceError::ResourceExhausted {
+            message: format!("{MAX_REPLAYS} replays are being computed; retry in a moment"),
+            retry_after_seconds: 1,
+        });
+    };
     let steps = tokio::task::spawn_blocking(move || {
+        let _slot = slot;
         let problem = exp.problem();
         let mut evaluator = crate::engine::eval::Evaluator::new(&problem);
         let choice =
             if greedy { crate::engine::eval::ActionChoice::Greedy } else { crate::engine::eval::ActionChoice::Sampled };
-        evaluator.trajectory(&theta, &starts, choice, &mut rng)
+        evaluator.trajectory(&theta, &starts, choice, &mut rng, MAX_REPLAY_STEPS)
     })
     .await
     .map_err(|e| ServiceError::Internal(e.into()))?;

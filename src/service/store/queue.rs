@@ -108,7 +108,10 @@ impl Store {
     /// Queues a failed or cancelled experiment again: its unfinished runs
     /// resume from their newest checkpoints, with fresh attempt counts and
     /// wall-time budgets; finished runs are kept.
-    pub async fn retry(&self, id: &str) -> Result<ExperimentRow> {
+    /// The runs queued again count against `--max-queued-runs` as a new
+    /// submission's do, so cancelling and retrying cannot grow the queue
+    /// past its cap.
+    pub async fn retry(&self, id: &str, admission: Admission) -> Result<ExperimentRow> {
         self.write("retry", async |c| {
             let state = experiment_state(c, id).await?;
             if !matches!(state.as_str(), "failed" | "cancelled") {
@@ -116,6 +119,14 @@ impl Store {
                     "experiment {id} is {state}; only failed or cancelled experiments can be retried"
                 )));
             }
+            let requeued: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM runs WHERE experiment_id = $1 AND state IN ('failed', 'cancelled', 'running')",
+            )
+            .bind(id)
+            .fetch_one(&mut *c)
+            .await
+            .db("SELECT runs to retry")?;
+            admit(c, requeued, admission).await?;
             sqlx::query(
                 "UPDATE runs SET state = 'queued', lock_by = NULL, lock_until = NULL, failures = 0, train_ms = 0, error = NULL \
                  WHERE experiment_id = $1 AND state IN ('failed', 'cancelled', 'running')",

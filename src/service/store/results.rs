@@ -67,9 +67,12 @@ impl Store {
     /// averaging buckets of equal update ranges (thesis 5.1's plotting;
     /// 0 = every point). Runs store one point per update, so this equals
     /// [`downsample`]. SQLite does the bucketing: a long curve never crosses
-    /// into Rust point by point.
-    pub async fn curve(&self, id: &str, max_points: usize) -> Result<Vec<(usize, Vec<CurvePoint>)>> {
+    /// into Rust point by point. With `max_total` over all runs, each run
+    /// gets at most its equal share of it.
+    pub async fn curve(&self, id: &str, max_points: usize, max_total: usize) -> Result<Vec<(usize, Vec<CurvePoint>)>> {
         let exp = self.get_experiment(id).await?;
+        let share = (max_total / exp.runs_total.max(1) as usize).max(1);
+        let max_points = if max_points == 0 { share } else { max_points.min(share) };
         let mut out = Vec::new();
         for run in 0..exp.runs_total {
             let (first, last): (Option<i64>, Option<i64>) = sqlx::query_as(
