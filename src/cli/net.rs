@@ -58,7 +58,8 @@ pub struct NetArgs {
     /// machine's hostname and the bind address.
     #[arg(long, env = "SWEEP_ALLOWED_HOSTS", value_delimiter = ',')]
     pub allowed_hosts: Vec<String>,
-    /// Submissions per second per caller (a token, or an address when open).
+    /// Submissions and other writes (cancel, retry, pin, rules, tokens) per
+    /// second per caller (a token, or an address when open).
     #[arg(long, env = "SWEEP_RATE_SUBMIT", default_value_t = 200.0)]
     pub rate_submit: f64,
     /// Act requests per second per caller.
@@ -69,8 +70,8 @@ pub struct NetArgs {
     /// refused unread.
     #[arg(long, env = "SWEEP_RATE_UNKNOWN_TOKENS", default_value_t = 10.0)]
     pub rate_unknown_tokens: f64,
-    /// Watch streams (WatchExperiment, WatchPolicy, SSE) one caller may hold
-    /// open at once.
+    /// Long-lived streams (WatchExperiment, WatchPolicy, SSE, ActStream)
+    /// one caller may hold open at once.
     #[arg(long, env = "SWEEP_MAX_STREAMS_PER_CALLER", default_value_t = 256)]
     pub max_streams_per_caller: usize,
 }

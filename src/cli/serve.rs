@@ -73,6 +73,14 @@ pub struct ServeArgs {
     /// Queued runs beyond which submissions are refused (429 / RESOURCE_EXHAUSTED).
     #[arg(long, env = "SWEEP_MAX_QUEUED_RUNS", default_value_t = 10_000)]
     pub max_queued_runs: i64,
+    /// Database size in MiB beyond which new work (submissions, retries) is
+    /// refused with 429; 0 = no limit.
+    #[arg(long, env = "SWEEP_MAX_STORE_MIB", default_value_t = 0)]
+    pub max_store_mib: u64,
+    /// Free MiB kept on the SQLite file's disk for the work already
+    /// accepted: below it new work is refused with 429; 0 = not checked.
+    #[arg(long, env = "SWEEP_MIN_FREE_DISK_MIB", default_value_t = 512)]
+    pub min_free_disk_mib: u64,
     /// Largest grid side Act accepts (its sensor table grows as side^4).
     #[arg(long, env = "SWEEP_ACT_MAX_SIDE", default_value_t = 32)]
     pub act_max_side: usize,
@@ -164,6 +172,11 @@ impl ServeArgs {
         if self.max_queued_runs < 1 {
             bail!("--max-queued-runs {}: must be at least 1", self.max_queued_runs);
         }
+        for (flag, mib) in [("max-store-mib", self.max_store_mib), ("min-free-disk-mib", self.min_free_disk_mib)] {
+            if mib > 1 << 30 {
+                bail!("--{flag} {mib}: must be at most 2^30 (a PiB)");
+            }
+        }
         if !(1..=crate::engine::map::MAX_SIDE).contains(&self.act_max_side) {
             bail!("--act-max-side {}: must be between 1 and {}", self.act_max_side, crate::engine::map::MAX_SIDE);
         }
@@ -190,6 +203,10 @@ impl ServeArgs {
             max_attempts: self.max_attempts,
             run_wall_budget: Duration::from_secs_f64(self.run_wall_seconds),
             max_queued_runs: self.max_queued_runs,
+            space: crate::service::store::SpaceLimits {
+                max_store_bytes: self.max_store_mib << 20,
+                min_free_disk_bytes: self.min_free_disk_mib << 20,
+            },
             act_max_side: self.act_max_side,
             sensor_cache_bytes: self.sensor_cache_mib << 20,
             cost_limits: CostLimits {

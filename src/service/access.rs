@@ -39,7 +39,8 @@ impl Default for RateLimits {
 /// What a rate limit counts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Metered {
-    Submit,
+    /// Submissions and every other write (`--rate-submit`).
+    Write,
     Act,
 }
 
@@ -283,11 +284,11 @@ impl Access {
             message: format!(
                 "rate limit: at most {rate} {} per second for this caller (--rate-{}); retry in {wait} s",
                 match what {
-                    Metered::Submit => "submissions",
+                    Metered::Write => "submissions and other writes",
                     Metered::Act => "Act requests",
                 },
                 match what {
-                    Metered::Submit => "submit",
+                    Metered::Write => "submit",
                     Metered::Act => "act",
                 }
             ),
@@ -311,7 +312,7 @@ fn refill(bucket: &mut Bucket, rate: f64, burst: f64) {
 
 fn rate_of(rates: &RateLimits, what: Metered) -> f64 {
     match what {
-        Metered::Submit => rates.submit_per_second,
+        Metered::Write => rates.submit_per_second,
         Metered::Act => rates.act_per_second,
     }
 }
@@ -334,14 +335,14 @@ mod tests {
         let me = Identity::open();
         let ip = Some(IpAddr::from([10, 0, 0, 1]));
         for _ in 0..4 {
-            access.meter(&me, ip, Metered::Submit, 1.0).expect("within the burst");
+            access.meter(&me, ip, Metered::Write, 1.0).expect("within the burst");
         }
-        let e = access.meter(&me, ip, Metered::Submit, 1.0).expect_err("over");
+        let e = access.meter(&me, ip, Metered::Write, 1.0).expect_err("over");
         assert!(matches!(e, ServiceError::ResourceExhausted { retry_after_seconds: 1, .. }), "{e:?}");
         // Another address has its own bucket; Act is counted apart.
-        access.meter(&me, Some(IpAddr::from([10, 0, 0, 2])), Metered::Submit, 1.0).expect("other caller");
+        access.meter(&me, Some(IpAddr::from([10, 0, 0, 2])), Metered::Write, 1.0).expect("other caller");
         access.meter(&me, ip, Metered::Act, 1.0).expect("other class");
         std::thread::sleep(Duration::from_millis(600));
-        access.meter(&me, ip, Metered::Submit, 1.0).expect("refilled");
+        access.meter(&me, ip, Metered::Write, 1.0).expect("refilled");
     }
 }

@@ -69,6 +69,11 @@ pub fn method_need(path: &str) -> Need {
     }
 }
 
+/// Methods that change nothing.
+fn read_only(method: &Method) -> bool {
+    matches!(*method, Method::GET | Method::HEAD | Method::OPTIONS)
+}
+
 fn host_of(authority: &str) -> &str {
     let authority = authority.trim();
     if let Some(rest) = authority.strip_prefix('[') {
@@ -245,12 +250,12 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
         }
         request = Request::from_parts(parts, Body::from(bytes));
     }
-    let metered = match (method == Method::POST, path.as_str()) {
-        (true, "/v1/policies/{channel}/act") => Some(super::access::Metered::Act),
-        (true, "/v1/experiments" | "/v1/sweeps" | "/submit" | "/v1/experiments/{id}/retry") => {
-            Some(super::access::Metered::Submit)
-        }
-        _ => None,
+    // Every write is a durable transaction through the store's writer:
+    // submissions and the rest (cancel, pin, rules, tokens) share one rate.
+    let metered = match (read_only(&method), path.as_str()) {
+        (false, "/v1/policies/{channel}/act") => Some(super::access::Metered::Act),
+        (false, _) => Some(super::access::Metered::Write),
+        (true, _) => None,
     };
     if let Some(what) = metered {
         app.access.meter(&identity, peer.map(|p| p.addr.ip()), what, 1.0)?;
@@ -294,7 +299,8 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
         identity.require(need)?;
         let metered = match path.rsplit('/').next().unwrap_or_default() {
             "Act" | "ActBatch" | "ActStream" => Some(super::access::Metered::Act),
-            "CreateExperiment" | "CreateSweep" | "RetryExperiment" => Some(super::access::Metered::Submit),
+            "CreateExperiment" | "CreateSweep" | "CancelExperiment" | "RetryExperiment" | "PinPolicy"
+            | "UnpinPolicy" | "SetPublishRule" => Some(super::access::Metered::Write),
             _ => None,
         };
         if let Some(what) = metered {

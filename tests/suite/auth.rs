@@ -279,6 +279,19 @@ async fn submissions_beyond_the_rate_limit_are_told_when_to_retry() {
     let mut exp = server.experiments().await;
     let status = exp.create_experiment(authed(create(SPEC), None)).await.unwrap_err();
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    // Every other write shares the rate: each is a durable transaction too.
+    let (_, listed) = rest("GET", &url, None, None).await;
+    let id = listed["experiments"][0]["id"].as_str().unwrap().to_string();
+    let (status, body) = rest("POST", &format!("{url}/{id}/cancel"), None, None).await;
+    assert_eq!(status, 429, "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("--rate-submit"), "{body}");
+    let cancel = authed(pb::CancelExperimentRequest { id: id.clone() }, None);
+    assert_eq!(exp.cancel_experiment(cancel).await.unwrap_err().code(), Code::ResourceExhausted);
+    let mut policies = server.policies().await;
+    let pin = authed(pb::PinPolicyRequest { channel: "c".into(), version: 1 }, None);
+    assert_eq!(policies.pin_policy(pin).await.unwrap_err().code(), Code::ResourceExhausted);
+    // Reads are not metered.
+    assert_eq!(rest("GET", &format!("{url}/{id}"), None, None).await.0, 200);
     server.stop().await;
 }
 

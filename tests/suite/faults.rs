@@ -138,7 +138,11 @@ fn storage_fault(fault: Fault) {
     };
     let db = mount.dir.join("sweep.db");
     let db = db.to_str().unwrap();
-    let server = start(db, &[]);
+    // No free-space floor: on this small disk it would refuse the first
+    // submission; here the disk fills to the last byte, the case the floor
+    // is there to keep away, and writes must still fail honestly.
+    let no_floor = ["--min-free-disk-mib", "0"];
+    let server = start(db, &no_floor);
     let submit = |server: &Server, n: usize| {
         request(
             "POST",
@@ -203,7 +207,7 @@ fn storage_fault(fault: Fault) {
         None => {
             server.kill();
             mount.repair();
-            start(db, &[])
+            start(db, &no_floor)
         }
     };
     let healed = Instant::now();
@@ -229,7 +233,7 @@ fn storage_fault(fault: Fault) {
     server.kill();
 
     // After a restart: everything acknowledged is there, once.
-    let server = start(db, &[]);
+    let server = start(db, &no_floor);
     let unique: HashSet<&String> = acknowledged.iter().collect();
     assert_eq!(unique.len(), acknowledged.len(), "an id was given twice");
     for id in &acknowledged {
@@ -252,4 +256,40 @@ fn disk_full_refuses_writes_honestly_and_recovers_without_restart() {
 #[test]
 fn read_only_remount_refuses_writes_honestly_and_recovers_without_restart() {
     storage_fault(Fault::ReadOnly);
+}
+
+/// With a free-space floor, a disk filling up refuses new work (429 naming
+/// the flag) while writes still succeed, so the job already accepted trains
+/// on, checkpoints and finishes; space coming back admits work again.
+#[test]
+fn a_filling_disk_refuses_new_work_before_it_fails_accepted_work() {
+    let mount = match Mount::tmpfs("floor", 48) {
+        Ok(m) => m,
+        Err(why) => {
+            eprintln!("SKIPPED free-space floor test: {why}");
+            return;
+        }
+    };
+    let db = mount.dir.join("sweep.db");
+    let server = start(db.to_str().unwrap(), &["--min-free-disk-mib", "16"]);
+    let url = format!("{}/v1/experiments", server.http);
+    let long = post(&url, LONG)["id"].as_str().unwrap().to_string();
+    wait_for(&server, &long, "a checkpoint", |e| e["checkpoints"].as_u64().unwrap_or(0) >= 1);
+    // Leave about 8 MiB free: under the floor, far from full.
+    let filler = mount.dir.join("filler");
+    let free = rustix::fs::statvfs(&mount.dir).map(|s| s.f_bavail * s.f_frsize).unwrap();
+    std::fs::write(&filler, vec![0u8; (free - (8 << 20)) as usize]).unwrap();
+    // A check that passed is trusted for a second.
+    std::thread::sleep(Duration::from_millis(1100));
+    let (status, body) = request("POST", &url, Some(SMALL), &[]);
+    assert_eq!(status, 429, "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("--min-free-disk-mib"), "{body}");
+    assert_eq!(ready(&server), 200, "writes still work");
+    let done = wait_for(&server, &long, "the long job", |e| e["state"] != "running" && e["state"] != "queued");
+    assert_eq!(done["state"], "succeeded", "{done}");
+    std::fs::remove_file(&filler).unwrap();
+    std::thread::sleep(Duration::from_millis(1100));
+    let (status, body) = request("POST", &url, Some(SMALL), &[]);
+    assert_eq!(status, 201, "{body}");
+    server.kill();
 }

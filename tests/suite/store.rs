@@ -14,7 +14,7 @@ use common::{Backend, SMALL_SPEC, fresh_store, start_on, test_settings, watch_to
 use serde_json::Value;
 use sweep::engine::spec::Experiment;
 use sweep::service::auth::Role;
-use sweep::service::store::{Admission, State, Store};
+use sweep::service::store::{Admission, SpaceLimits, State, Store};
 use sweep::service::{JobSettings, NetSettings};
 
 /// One test per backend, named `<test>::sqlite` and `<test>::postgres`.
@@ -42,6 +42,7 @@ on_both_backends!(
     tokens_channels_and_audit,
     sweeps_commit_all_children_or_none,
     concurrent_submissions_keep_their_own_answers,
+    new_work_waits_for_room_in_the_store,
 );
 
 async fn post(url: &str, body: &str, key: Option<&str>) -> (u16, Value) {
@@ -58,6 +59,42 @@ async fn get(url: &str) -> (u16, Value) {
     let r = reqwest::get(url).await.unwrap();
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(Value::Null))
+}
+
+/// Past `--max-store-mib` (either backend) or under `--min-free-disk-mib`
+/// (SQLite's disk; PostgreSQL's is its server's) a submission is refused
+/// with 429 naming the flag; within them it is accepted.
+async fn new_work_waits_for_room_in_the_store(backend: Backend) {
+    let location = fresh_store(backend, "space").await;
+    let with = |space: SpaceLimits| JobSettings { workers: 0, space, ..test_settings(0) };
+    let tiny = SpaceLimits { max_store_bytes: 1, min_free_disk_bytes: 0 };
+    let server = start_on(&location, with(tiny), NetSettings::default()).await;
+    assert!(server.app.store.size_bytes().await.unwrap() > 1 << 10);
+    let (status, refused) = post(&format!("{}/v1/experiments", server.http), SMALL_SPEC, None).await;
+    assert_eq!(status, 429, "{refused}");
+    assert!(refused["error"]["message"].as_str().unwrap().contains("--max-store-mib"), "{refused}");
+    let mut grpc = server.experiments().await;
+    let req = sweep::service::grpc::pb::CreateExperimentRequest { spec_json: SMALL_SPEC.into(), ..Default::default() };
+    assert_eq!(grpc.create_experiment(req).await.unwrap_err().code(), tonic::Code::ResourceExhausted);
+    server.stop().await;
+
+    let no_disk = SpaceLimits { max_store_bytes: 0, min_free_disk_bytes: u64::MAX >> 1 };
+    let server = start_on(&location, with(no_disk), NetSettings::default()).await;
+    let (status, answer) = post(&format!("{}/v1/experiments", server.http), SMALL_SPEC, None).await;
+    match backend {
+        Backend::Sqlite => {
+            assert_eq!(status, 429, "{answer}");
+            assert!(answer["error"]["message"].as_str().unwrap().contains("--min-free-disk-mib"), "{answer}");
+        }
+        Backend::Postgres => assert_eq!(status, 201, "{answer}"),
+    }
+    server.stop().await;
+
+    let roomy = SpaceLimits { max_store_bytes: 1 << 40, min_free_disk_bytes: 1 << 20 };
+    let server = start_on(&location, with(roomy), NetSettings::default()).await;
+    let (status, created) = post(&format!("{}/v1/experiments", server.http), SMALL_SPEC, None).await;
+    assert_eq!(status, 201, "{created}");
+    server.stop().await;
 }
 
 async fn an_experiment_trains_publishes_and_reads_back(backend: Backend) {

@@ -81,6 +81,8 @@ pub struct App {
     optima: Mutex<HashMap<Vec<String>, OptimumCell>>,
     /// One exact solve at a time (a 20-target map's table is about 84 MB).
     optimum_solver: Arc<tokio::sync::Semaphore>,
+    /// When the store last had room for new work (ms; see `admit_space`).
+    space_ok_at: std::sync::atomic::AtomicI64,
     /// Replays being computed (see `dashboard::replay`).
     pub replays: Arc<tokio::sync::Semaphore>,
     /// Open long-lived streams (WatchExperiment, WatchPolicy, SSE,
@@ -158,6 +160,7 @@ impl App {
             resolved_generation: std::sync::atomic::AtomicU64::new(0),
             optima: Mutex::new(HashMap::new()),
             optimum_solver: Arc::new(tokio::sync::Semaphore::new(1)),
+            space_ok_at: std::sync::atomic::AtomicI64::new(0),
             replays: Arc::new(tokio::sync::Semaphore::new(crate::service::dashboard::MAX_REPLAYS)),
             streams: Default::default(),
             queue_counts: tokio::sync::Mutex::new(None),

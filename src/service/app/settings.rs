@@ -31,6 +31,8 @@ pub struct JobSettings {
     pub run_wall_budget: Duration,
     /// Queued runs beyond which submissions are refused with 429.
     pub max_queued_runs: i64,
+    /// Room the store may take before new work is refused with 429.
+    pub space: crate::service::store::SpaceLimits,
     /// Largest grid side Act accepts (its sensor table grows as side^4).
     pub act_max_side: usize,
     /// Bound on the bytes of cached sensor tables.
@@ -52,6 +54,7 @@ impl Default for JobSettings {
             max_attempts: 3,
             run_wall_budget: Duration::from_secs(24 * 3600),
             max_queued_runs: 10_000,
+            space: Default::default(),
             act_max_side: 32,
             sensor_cache_bytes: 64 << 20,
             cost_limits: CostLimits::default(),

@@ -23,6 +23,20 @@ impl App {
         Admission { max_queued_runs: self.settings.max_queued_runs }
     }
 
+    /// Refuses new work while the store is short of room
+    /// (`--max-store-mib`, `--min-free-disk-mib`); a check that passed is
+    /// trusted for a second, so that a burst of submissions asks once.
+    async fn admit_space(&self) -> Result<()> {
+        let now = crate::service::clock::now_ms();
+        let last = self.space_ok_at.load(Ordering::Relaxed);
+        if (0..1000).contains(&(now - last)) {
+            return Ok(());
+        }
+        self.store.check_space(self.settings.space).await?;
+        self.space_ok_at.store(now, Ordering::Relaxed);
+        Ok(())
+    }
+
     /// Validates a submission body (the engine spec plus `policy_channel`
     /// and `priority`) and commits it before answering. A retry with the
     /// same `idempotency_key` and body returns the first submission's
@@ -88,6 +102,7 @@ impl App {
         }
         let experiment = Experiment::from_json(&doc.to_string())?;
         self.admit_cost(&experiment)?;
+        self.admit_space().await?;
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
         let (row, created) = self
             .store
@@ -147,6 +162,7 @@ impl App {
                 other => other,
             })?;
         }
+        self.admit_space().await?;
         let name = doc.get("name").and_then(Value::as_str);
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
         let (row, created) =
@@ -205,6 +221,7 @@ impl App {
             return Err(ServiceError::Unavailable);
         }
         self.require_experiment_channel(identity, id).await?;
+        self.admit_space().await?;
         let row = self.store.retry(id, self.admission()).await?;
         self.work_queued();
         self.notify(id, None, None);

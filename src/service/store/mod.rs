@@ -30,6 +30,7 @@ mod policies;
 mod queue;
 mod results;
 mod rows;
+mod space;
 mod submission;
 mod tokens;
 
@@ -43,6 +44,7 @@ pub use rows::{
     Admission, CheckpointInfo, Claim, ExperimentRow, Idempotency, PolicyRow, PolicyVersion, State, SweepRow,
 };
 use rows::{experiment_row, parse_experiment};
+pub use space::SpaceLimits;
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
