@@ -74,6 +74,10 @@ pub struct NetArgs {
     /// one caller may hold open at once.
     #[arg(long, env = "SWEEP_MAX_STREAMS_PER_CALLER", default_value_t = 256)]
     pub max_streams_per_caller: usize,
+    /// MiB of request bodies the server holds at once over all connections
+    /// of both ports; a body past it waits, then gets 429.
+    #[arg(long, env = "SWEEP_MAX_INFLIGHT_BODY_MIB", default_value_t = 256)]
+    pub max_inflight_body_mib: usize,
 }
 
 /// Whether `--auth` asks for tokens on these binds, or refuses to start.
@@ -126,6 +130,12 @@ impl NetArgs {
             // Fail at start-up, not at the first connection.
             crate::service::tls::acceptor(files, crate::service::conn::Protocol::Http)?;
         }
+        if !(2..=65_536).contains(&self.max_inflight_body_mib) {
+            bail!(
+                "--max-inflight-body-mib {}: must be between 2 and 65536 (a request may be 1 MiB)",
+                self.max_inflight_body_mib
+            );
+        }
         if !(1..=1_000_000).contains(&self.max_streams_per_caller) {
             bail!("--max-streams-per-caller {}: must be between 1 and 1000000", self.max_streams_per_caller);
         }
@@ -162,6 +172,7 @@ impl NetArgs {
                 unknown_tokens_per_second: self.rate_unknown_tokens,
             },
             max_streams_per_caller: self.max_streams_per_caller,
+            max_inflight_body_bytes: self.max_inflight_body_mib << 20,
         })
     }
 }

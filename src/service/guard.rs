@@ -9,7 +9,7 @@
 use std::sync::Arc;
 
 use axum::RequestExt;
-use axum::body::{Body, to_bytes};
+use axum::body::Body;
 use axum::extract::{MatchedPath, RawPathParams, Request, State};
 use axum::http::{HeaderMap, Method, header};
 use axum::middleware::Next;
@@ -19,6 +19,9 @@ use super::app::{App, MAX_BODY_BYTES};
 use super::auth::{Identity, Need, bearer};
 use super::conn::Peer;
 use super::error::ServiceError;
+
+/// A body's bytes held in the server's body budget (`budget`).
+type BodyPermit = tokio::sync::OwnedSemaphorePermit;
 
 /// The dashboard's session cookie (holds the token; `HttpOnly`,
 /// `SameSite=Strict`).
@@ -173,7 +176,9 @@ fn is_form(headers: &HeaderMap) -> bool {
 /// routing, so it knows the route's pattern and parameters).
 pub async fn auth_guard(State(app): State<Arc<App>>, request: Request, next: Next) -> Response {
     match check(&app, request).await {
-        Ok(request) => next.run(request).await,
+        // A form's body, read for its CSRF token, stays counted in the body
+        // budget until the handler is done.
+        Ok((request, _held)) => next.run(request).await,
         Err(Refusal::Login(path)) => Redirect::to(&format!("/login?next={}", encode(&path))).into_response(),
         Err(Refusal::Error(e)) => e.into_response(),
     }
@@ -191,12 +196,12 @@ impl From<ServiceError> for Refusal {
     }
 }
 
-async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
+async fn check(app: &App, mut request: Request) -> Result<(Request, Option<BodyPermit>), Refusal> {
     let path = request.extensions().get::<MatchedPath>().map(|m| m.as_str().to_string()).unwrap_or_default();
     let method = request.method().clone();
     let need = route_need(&method, &path);
     if need == Need::Open {
-        return Ok(request);
+        return Ok((request, None));
     }
     let peer = request.extensions().get::<Peer>().cloned();
     let headers = request.headers();
@@ -226,16 +231,13 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
             identity.require_channel_change(channel)?;
         }
     }
+    let mut held = None;
     // A form post is what a cross-site page can make a browser send with
     // the user's cookie: it must carry the token of a page of ours.
     if method == Method::POST && (by_cookie || !path.starts_with("/v1/") || is_form(request.headers())) {
         let (parts, body) = request.into_parts();
-        let limit = app.net.limits.body_timeout;
-        let bytes = match tokio::time::timeout(limit, to_bytes(body, MAX_BODY_BYTES)).await {
-            Err(_) => return Err(ServiceError::RequestTimeout { seconds: limit.as_secs().max(1) }.into()),
-            Ok(Err(_)) => return Err(ServiceError::PayloadTooLarge { limit: MAX_BODY_BYTES }.into()),
-            Ok(Ok(bytes)) => bytes,
-        };
+        let (bytes, permit) = app.bodies.read(body, MAX_BODY_BYTES, app.net.limits.body_timeout).await?;
+        held = permit;
         let sent = parts.headers.get("x-csrf-token").and_then(|v| v.to_str().ok()).map(str::to_string).or_else(|| {
             std::str::from_utf8(&bytes)
                 .ok()
@@ -261,7 +263,7 @@ async fn check(app: &App, mut request: Request) -> Result<Request, Refusal> {
         app.access.meter(&identity, peer.map(|p| p.addr.ip()), what, 1.0)?;
     }
     request.extensions_mut().insert(identity);
-    Ok(request)
+    Ok((request, held))
 }
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {

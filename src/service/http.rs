@@ -40,7 +40,7 @@ pub fn router_and_doc(app: Arc<App>) -> (Router, serde_json::Value) {
         .layer(Extension(OpenApiText(text)))
         // Bodies are read only once the caller is known (the later layer
         // runs first): an anonymous client cannot make the server buffer.
-        .route_layer(axum::middleware::from_fn_with_state(app.net.limits, read_body_in_time))
+        .route_layer(axum::middleware::from_fn_with_state(app.clone(), read_body_in_time))
         .route_layer(axum::middleware::from_fn_with_state(app.clone(), super::guard::auth_guard))
         .fallback(|| async { ServiceError::NotFound { what: "route", id: String::new() } })
         .with_state(app);
@@ -120,11 +120,11 @@ pub fn probe_router(app: Arc<App>) -> Router {
 }
 
 /// Reads every request body in full before its handler runs, within the
-/// port's body timeout (408) and the size limit (413; a few KiB on the
-/// routes open to anyone): a client that sends slowly cannot hold a
-/// handler, and handlers see a complete body.
+/// port's body timeout (408), the size limit (413; a few KiB on the routes
+/// open to anyone) and the server's body budget (429): a client that sends
+/// slowly cannot hold a handler, and handlers see a complete body.
 pub async fn read_body_in_time(
-    State(limits): State<super::conn::ConnLimits>,
+    State(app): State<Arc<App>>,
     request: Request,
     next: axum::middleware::Next,
 ) -> Response {
@@ -136,11 +136,10 @@ pub async fn read_body_in_time(
     let open = super::guard::route_need(request.method(), path.as_deref().unwrap_or_default()) == Need::Open;
     let limit = if open { MAX_OPEN_BODY_BYTES } else { MAX_BODY_BYTES };
     let (parts, body) = request.into_parts();
-    let seconds = limits.body_timeout.as_secs().max(1);
-    let bytes = match tokio::time::timeout(limits.body_timeout, to_bytes(body, limit)).await {
-        Err(_) => return ServiceError::RequestTimeout { seconds }.into_response(),
-        Ok(Err(_)) => return ServiceError::PayloadTooLarge { limit }.into_response(),
-        Ok(Ok(bytes)) => bytes,
+    // The body's bytes stay counted in the budget until its handler is done.
+    let (bytes, _held) = match app.bodies.read(body, limit, app.net.limits.body_timeout).await {
+        Ok(read) => read,
+        Err(e) => return e.into_response(),
     };
     next.run(Request::from_parts(parts, Body::from(bytes))).await
 }

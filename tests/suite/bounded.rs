@@ -179,3 +179,131 @@ async fn a_curve_answer_shares_its_total_among_the_runs() {
     assert_eq!(lengths(store.curve(&row.id, 1000, 40).await.unwrap()), [10; 4]);
     assert_eq!(lengths(store.curve(&row.id, 5, 40).await.unwrap()), [5; 4]);
 }
+
+/// A REST body stalled part-way, on a raw connection: the bytes it sent are
+/// held in the server's body budget until the connection goes.
+async fn stalled_post(http: &str, sent: usize) -> tokio::net::TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let mut s = tokio::net::TcpStream::connect(http.trim_start_matches("http://")).await.unwrap();
+    let head = format!(
+        "POST /v1/experiments HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        1000 << 10
+    );
+    s.write_all(head.as_bytes()).await.unwrap();
+    s.write_all(&vec![b' '; sent]).await.unwrap();
+    s
+}
+
+/// Waits until the budget holds `bytes`.
+async fn held_becomes(server: &common::TestServer, bytes: usize) {
+    for _ in 0..100 {
+        if server.app.bodies.held() == bytes {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("the body budget holds {} bytes, not {bytes}", server.app.bodies.held());
+}
+
+/// Request bodies together hold at most `--max-inflight-body-mib`: past
+/// it a REST body waits, then gets 429 naming the flag; what a closed
+/// connection held is given back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rest_bodies_share_one_bounded_budget() {
+    let net = sweep::service::NetSettings { max_inflight_body_bytes: 2 << 20, ..Default::default() };
+    let server = common::start_with_net("body-budget", test_settings(0), net).await;
+    let part = 800 << 10;
+    let a = stalled_post(&server.http, part).await;
+    let b = stalled_post(&server.http, part).await;
+    held_becomes(&server, 2 * part).await;
+    // The third gets what is left, then waits for room and is refused.
+    let (status, body) = post(
+        &format!("{}/v1/experiments", server.http),
+        "application/json",
+        format!(r#"{{"map": "thesis-3x3", "name": "{}"}}"#, "n".repeat(600 << 10)),
+    )
+    .await;
+    assert_eq!(status, 429, "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("--max-inflight-body-mib"), "{body}");
+    assert!(server.app.bodies.held() <= 2 << 20);
+    drop((a, b));
+    held_becomes(&server, 0).await;
+    let (status, body) =
+        post(&format!("{}/v1/experiments", server.http), "application/json", r#"{"map": "thesis-3x3"}"#.into()).await;
+    assert_eq!(status, 201, "{body}");
+    server.stop().await;
+}
+
+/// A gRPC request body that declares a message, sends 16 bytes of it and
+/// no more, until its `end` sender is dropped: then it fails, and the
+/// client resets the stream.
+struct Declared {
+    first: Option<u32>,
+    end: tokio::sync::oneshot::Receiver<()>,
+}
+
+impl http_body::Body for Declared {
+    type Data = axum::body::Bytes;
+    type Error = std::io::Error;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        use std::future::Future;
+        if let Some(len) = self.first.take() {
+            let mut frame = vec![0u8];
+            frame.extend_from_slice(&len.to_be_bytes());
+            frame.extend_from_slice(&[0u8; 16]);
+            return std::task::Poll::Ready(Some(Ok(http_body::Frame::data(frame.into()))));
+        }
+        match std::pin::Pin::new(&mut self.end).poll(cx) {
+            std::task::Poll::Pending => std::task::Poll::Pending,
+            std::task::Poll::Ready(_) => std::task::Poll::Ready(Some(Err(std::io::Error::other("ended by the test")))),
+        }
+    }
+}
+
+/// An open ActStream whose first message declared `len` bytes; dropping
+/// the sender ends it.
+async fn declared_stream(
+    grpc: &str,
+    len: u32,
+) -> (tokio::sync::oneshot::Sender<()>, axum::http::Response<tonic::body::Body>) {
+    use tower::ServiceExt;
+    let channel = tonic::transport::Channel::from_shared(grpc.to_string()).unwrap().connect().await.unwrap();
+    let (end_tx, end) = tokio::sync::oneshot::channel();
+    let request = axum::http::Request::builder()
+        .method("POST")
+        .uri(format!("{grpc}/sweep.v1.PolicyService/ActStream"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(tonic::body::Body::new(Declared { first: Some(len), end }))
+        .unwrap();
+    let response = channel.oneshot(request).await.unwrap();
+    (end_tx, response)
+}
+
+/// A gRPC stream holds the length its message declared (tonic reserves it
+/// at the header) until it ends; past the budget a stream waits for room.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_messages_hold_what_they_declare_in_the_budget() {
+    let net = sweep::service::NetSettings { max_inflight_body_bytes: 3 << 20, ..Default::default() };
+    let server = common::start_with_net("grpc-budget", test_settings(0), net).await;
+    // The largest message allowed: three of them are just over 3 MiB.
+    let declared: u32 = 1 << 20;
+    let each = declared as usize + 5;
+    let first = declared_stream(&server.grpc, declared).await;
+    let second = declared_stream(&server.grpc, declared).await;
+    held_becomes(&server, 2 * each).await;
+    let third = declared_stream(&server.grpc, declared).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // The third cannot have its 1 MiB: it waits, holding what was left (the
+    // budget, never more).
+    assert_eq!(server.app.bodies.held(), 3 << 20, "the third waits for room");
+    drop(first);
+    held_becomes(&server, 2 * each).await;
+    drop((second, third));
+    held_becomes(&server, 0).await;
+    server.stop().await;
+}

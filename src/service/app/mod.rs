@@ -81,6 +81,8 @@ pub struct App {
     optima: Mutex<HashMap<Vec<String>, OptimumCell>>,
     /// One exact solve at a time (a 20-target map's table is about 84 MB).
     optimum_solver: Arc<tokio::sync::Semaphore>,
+    /// The bytes of request bodies held at once (`--max-inflight-body-mib`).
+    pub bodies: crate::service::budget::BodyBudget,
     /// When the store last had room for new work (ms; see `admit_space`).
     space_ok_at: std::sync::atomic::AtomicI64,
     /// Replays being computed (see `dashboard::replay`).
@@ -140,6 +142,7 @@ impl App {
 
     pub fn with_net(store: Store, settings: JobSettings, net: NetSettings) -> Arc<App> {
         let csrf_key = store.csrf_key();
+        let bodies = crate::service::budget::BodyBudget::new(net.max_inflight_body_bytes);
         Arc::new(App {
             store,
             access: Access::new(net.auth_required, net.rates, csrf_key),
@@ -161,6 +164,7 @@ impl App {
             optima: Mutex::new(HashMap::new()),
             optimum_solver: Arc::new(tokio::sync::Semaphore::new(1)),
             space_ok_at: std::sync::atomic::AtomicI64::new(0),
+            bodies,
             replays: Arc::new(tokio::sync::Semaphore::new(crate::service::dashboard::MAX_REPLAYS)),
             streams: Default::default(),
             queue_counts: tokio::sync::Mutex::new(None),

@@ -105,9 +105,11 @@ pub struct NetSettings {
     /// Hosts the REST port answers for (`Host`, `Origin`); `None` = any.
     pub allowed_hosts: Option<Vec<String>>,
     pub rates: RateLimits,
-    /// Watch streams (WatchExperiment, WatchPolicy, SSE) one caller may
-    /// hold open at once.
+    /// Long-lived streams (WatchExperiment, WatchPolicy, SSE, ActStream)
+    /// one caller may hold open at once.
     pub max_streams_per_caller: usize,
+    /// Bytes of request bodies held at once over both ports.
+    pub max_inflight_body_bytes: usize,
 }
 
 impl Default for NetSettings {
@@ -119,6 +121,7 @@ impl Default for NetSettings {
             allowed_hosts: None,
             rates: RateLimits::default(),
             max_streams_per_caller: 256,
+            max_inflight_body_bytes: 256 << 20,
         }
     }
 }
