@@ -58,8 +58,9 @@ pub struct NetArgs {
     /// machine's hostname and the bind address.
     #[arg(long, env = "SWEEP_ALLOWED_HOSTS", value_delimiter = ',')]
     pub allowed_hosts: Vec<String>,
-    /// Submissions and other writes (cancel, retry, pin, rules, tokens) per
-    /// second per caller (a token, or an address when open).
+    /// Submissions and other writes (cancel, retry, pin, unpin, publish
+    /// rules, dashboard forms) per second per caller (a token, or an
+    /// address when open).
     #[arg(long, env = "SWEEP_RATE_SUBMIT", default_value_t = 200.0)]
     pub rate_submit: f64,
     /// Act requests per second per caller.
@@ -71,11 +72,13 @@ pub struct NetArgs {
     #[arg(long, env = "SWEEP_RATE_UNKNOWN_TOKENS", default_value_t = 10.0)]
     pub rate_unknown_tokens: f64,
     /// Long-lived streams (WatchExperiment, WatchPolicy, SSE, ActStream)
-    /// one caller may hold open at once.
+    /// one caller (a token; an address on an open server) may hold open at
+    /// once.
     #[arg(long, env = "SWEEP_MAX_STREAMS_PER_CALLER", default_value_t = 256)]
     pub max_streams_per_caller: usize,
-    /// MiB of request bodies the server holds at once over all connections
-    /// of both ports; a body past it waits, then gets 429.
+    /// MiB of request bodies the server holds while they arrive, over all
+    /// connections of both ports, a quarter of it per caller; past it a body
+    /// waits up to 5 s, then gets 429.
     #[arg(long, env = "SWEEP_MAX_INFLIGHT_BODY_MIB", default_value_t = 256)]
     pub max_inflight_body_mib: usize,
 }

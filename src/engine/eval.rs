@@ -239,7 +239,8 @@ impl<'p> Evaluator<'p> {
 
     /// One episode from given start cells, cut after `max_steps` moves (and
     /// at the problem's episode cap); the cells visited step by step (index
-    /// 0 is the start), for replays and tests.
+    /// 0 is the start), for replays and tests; `true` when every target was
+    /// searched (else the episode was cut).
     pub fn trajectory(
         &mut self,
         theta: &[f64],
@@ -247,7 +248,7 @@ impl<'p> Evaluator<'p> {
         choice: ActionChoice,
         rng: &mut Rng,
         max_steps: usize,
-    ) -> Vec<Vec<usize>> {
+    ) -> (Vec<Vec<usize>>, bool) {
         let net = Policy::new(self.problem.shape, theta);
         self.env.reset_at(&self.problem.world, starts);
         let mut path = vec![self.env.positions.clone()];
@@ -258,6 +259,6 @@ impl<'p> Evaluator<'p> {
             self.env.step(&p.world, &self.actions, &mut self.rewards);
             path.push(self.env.positions.clone());
         }
-        path
+        (path, self.env.done())
     }
 }

@@ -258,10 +258,7 @@ impl Access {
     /// Takes `cost` from the caller's bucket, or says how long to wait.
     pub fn meter(&self, identity: &Identity, peer: Option<IpAddr>, what: Metered, cost: f64) -> Result<()> {
         let rate = rate_of(&self.rates, what);
-        let who = match (identity.id.as_str(), peer) {
-            ("open", Some(ip)) => format!("ip:{ip}"),
-            (id, _) => id.to_string(),
-        };
+        let who = caller_key(Some(identity), peer);
         let burst = burst_of(&self.rates, what);
         let Ok(mut buckets) = self.buckets.lock() else { return Ok(()) };
         if buckets.len() >= MAX_BUCKETS {
@@ -294,6 +291,16 @@ impl Access {
             ),
             retry_after_seconds: wait,
         })
+    }
+}
+
+/// Who a per-caller limit counts: the token, or on an open server (where
+/// everyone is `open`) the address.
+pub fn caller_key(identity: Option<&Identity>, peer: Option<IpAddr>) -> String {
+    match (identity.map(|i| i.id.as_str()), peer) {
+        (None | Some("open"), Some(ip)) => format!("ip:{ip}"),
+        (Some(id), _) => id.to_string(),
+        (None, None) => "open".to_string(),
     }
 }
 

@@ -1,44 +1,143 @@
-//! One bound on the memory that request bodies hold, over every connection
-//! and stream of both ports (`--max-inflight-body-mib`). The per-request
-//! limits bound one request; this bounds their sum, which connection and
-//! stream caps alone leave at caps x streams x 1 MiB.
+//! One bound on the memory that request bodies hold while they arrive, over
+//! every connection and stream of both ports (`--max-inflight-body-mib`),
+//! and a quarter of it per caller. The per-request limits bound one
+//! request; this bounds their sum, which connection and stream caps alone
+//! leave at caps x streams x 1 MiB, against clients that send slowly.
 //!
-//! A REST body takes its bytes from the budget as they arrive and gives them
-//! back when its handler is done. A gRPC request body takes, per stream, the
+//! A REST body takes its length from the budget as it starts and gives it
+//! back when its handler is done. An authenticated gRPC stream takes the
 //! largest message length it has declared (tonic reserves that much as soon
-//! as a message's 5-byte header arrives) and gives it back when the stream's
-//! body is dropped.
+//! as a message's 5-byte header arrives) and gives it back when its body is
+//! dropped: for a unary call, once the message is decoded. What anyone may
+//! call without a token is not counted here: its messages are 4 KiB at most.
 
+use std::collections::HashMap;
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
 use axum::body::{Body, Bytes};
 use http_body::Frame;
-use tokio::sync::{AcquireError, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::error::ServiceError;
 
-/// How long a REST body waits for room in the budget before it is refused.
+/// How long a body waits for room in the budget before it is refused.
 const WAIT_FOR_ROOM: Duration = Duration::from_secs(5);
+/// One caller may hold at most this share of the budget (1/4), and never
+/// less than one largest request.
+const CALLER_SHARE: usize = 4;
+const ONE_REQUEST: usize = super::app::MAX_BODY_BYTES + 5;
 
 /// The bytes of request bodies the server may hold at once.
 #[derive(Clone, Debug)]
 pub struct BodyBudget {
     room: Arc<Semaphore>,
     bytes: usize,
+    /// Bytes held per caller (only callers holding some).
+    callers: Arc<Mutex<HashMap<String, usize>>>,
+}
+
+/// Bytes of the budget held for one caller; given back when dropped.
+#[derive(Debug)]
+pub struct Held {
+    permit: OwnedSemaphorePermit,
+    caller: String,
+    callers: Arc<Mutex<HashMap<String, usize>>>,
+}
+
+impl Held {
+    fn bytes(&self) -> usize {
+        self.permit.num_permits()
+    }
+
+    /// Adds `other`, taken for the same caller (left empty, its drop gives
+    /// nothing back).
+    fn merge(&mut self, mut other: Held) {
+        if let Some(permit) = other.permit.split(other.permit.num_permits()) {
+            self.permit.merge(permit);
+        }
+    }
+}
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        give_back(&self.callers, &self.caller, self.permit.num_permits());
+    }
+}
+
+/// Takes `n` off `caller`'s count.
+fn give_back(callers: &Mutex<HashMap<String, usize>>, caller: &str, n: usize) {
+    if n == 0 {
+        return;
+    }
+    if let Ok(mut callers) = callers.lock()
+        && let Some(held) = callers.get_mut(caller)
+    {
+        *held = held.saturating_sub(n);
+        if *held == 0 {
+            callers.remove(caller);
+        }
+    }
+}
+
+/// A caller's count raised before its permits are granted: given back if
+/// they never are (refused, or the waiting request went away).
+struct Promised<'a> {
+    callers: &'a Mutex<HashMap<String, usize>>,
+    caller: &'a str,
+    n: usize,
+}
+
+impl Drop for Promised<'_> {
+    fn drop(&mut self) {
+        give_back(self.callers, self.caller, self.n);
+    }
 }
 
 impl BodyBudget {
     pub fn new(bytes: usize) -> BodyBudget {
-        BodyBudget { room: Arc::new(Semaphore::new(bytes)), bytes }
+        BodyBudget { room: Arc::new(Semaphore::new(bytes)), bytes, callers: Default::default() }
     }
 
-    /// Bytes of the budget held now.
+    /// Bytes of the budget held or promised to a waiting body now.
     pub fn held(&self) -> usize {
         self.bytes - self.room.available_permits()
+    }
+
+    /// Takes `n` bytes for `caller`, waiting up to [`WAIT_FOR_ROOM`] for
+    /// room in the whole budget; refused at once past the caller's share.
+    async fn take(&self, caller: &str, n: usize) -> Result<Held, ServiceError> {
+        let share = (self.bytes / CALLER_SHARE).max(ONE_REQUEST);
+        {
+            let Ok(mut callers) = self.callers.lock() else { return Err(self.refusal()) };
+            let held = callers.entry(caller.to_string()).or_insert(0);
+            if *held + n > share {
+                let mine = *held;
+                if mine == 0 {
+                    callers.remove(caller);
+                }
+                return Err(ServiceError::ResourceExhausted {
+                    message: format!(
+                        "this caller's request bodies hold {} KiB; one caller may hold {} MiB (a quarter of --max-inflight-body-mib, at least one request)",
+                        mine >> 10,
+                        share >> 20
+                    ),
+                    retry_after_seconds: 1,
+                });
+            }
+            *held += n;
+        }
+        let mut promised = Promised { callers: &self.callers, caller, n };
+        match tokio::time::timeout(WAIT_FOR_ROOM, self.room.clone().acquire_many_owned(n as u32)).await {
+            Ok(Ok(permit)) => {
+                promised.n = 0;
+                Ok(Held { permit, caller: caller.to_string(), callers: self.callers.clone() })
+            }
+            Ok(Err(_)) | Err(_) => Err(self.refusal()),
+        }
     }
 
     fn refusal(&self) -> ServiceError {
@@ -52,19 +151,31 @@ impl BodyBudget {
     }
 
     /// Reads a REST body of at most `limit` bytes within `timeout`, its
-    /// bytes taken from the budget; the permit gives them back when dropped.
+    /// declared length (else each chunk as it comes) taken from the budget
+    /// for `caller`; `None` takes nothing (a body already counted).
     pub async fn read(
         &self,
         body: Body,
         limit: usize,
         timeout: Duration,
-    ) -> Result<(Bytes, Option<OwnedSemaphorePermit>), ServiceError> {
+        caller: Option<&str>,
+        declared: Option<usize>,
+    ) -> Result<(Bytes, Option<Held>), ServiceError> {
         use tokio_stream::StreamExt;
         let seconds = timeout.as_secs().max(1);
         let deadline = tokio::time::Instant::now() + timeout;
+        let mut held: Option<Held> = None;
+        if let (Some(caller), Some(n)) = (caller, declared) {
+            if n > limit {
+                return Err(ServiceError::PayloadTooLarge { limit });
+            }
+            // All at once, so that bodies half-read cannot wait on each other.
+            if n > 0 {
+                held = Some(self.take(caller, n).await?);
+            }
+        }
         let mut chunks = body.into_data_stream();
         let mut bytes = Vec::new();
-        let mut held: Option<OwnedSemaphorePermit> = None;
         loop {
             let data = match tokio::time::timeout_at(deadline, chunks.next()).await {
                 Err(_) => return Err(ServiceError::RequestTimeout { seconds }),
@@ -75,29 +186,29 @@ impl BodyBudget {
             if bytes.len() + data.len() > limit {
                 return Err(ServiceError::PayloadTooLarge { limit });
             }
-            if !data.is_empty() {
-                let wait = WAIT_FOR_ROOM.min(deadline.saturating_duration_since(tokio::time::Instant::now()));
-                let more = self.room.clone().acquire_many_owned(data.len() as u32);
-                let permit = match tokio::time::timeout(wait, more).await {
-                    Ok(Ok(permit)) => permit,
-                    Ok(Err(_)) | Err(_) => return Err(self.refusal()),
-                };
+            bytes.extend_from_slice(&data);
+            let counted = held.as_ref().map_or(0, Held::bytes);
+            if let Some(caller) = caller
+                && bytes.len() > counted
+            {
+                let more = self.take(caller, bytes.len() - counted).await?;
                 match held.as_mut() {
-                    Some(h) => h.merge(permit),
-                    None => held = Some(permit),
+                    Some(h) => h.merge(more),
+                    None => held = Some(more),
                 }
             }
-            bytes.extend_from_slice(&data);
         }
         Ok((Bytes::from(bytes), held))
     }
 
-    /// A gRPC request body that holds its declared message lengths (at most
-    /// `cap` each: longer ones tonic refuses before reserving) in the budget.
-    pub fn grpc_body(&self, inner: Body, cap: usize) -> Body {
+    /// An authenticated gRPC request body that holds its declared message
+    /// lengths (at most `cap` each: longer ones tonic refuses before
+    /// reserving) in the budget for `caller`.
+    pub fn grpc_body(&self, inner: Body, cap: usize, caller: String) -> Body {
         Body::new(GrpcBody {
             inner,
-            room: self.room.clone(),
+            budget: self.clone(),
+            caller,
             cap,
             framing: Framing::default(),
             held: None,
@@ -106,7 +217,16 @@ impl BodyBudget {
     }
 }
 
-type Acquire = Pin<Box<dyn Future<Output = Result<OwnedSemaphorePermit, AcquireError>> + Send>>;
+/// Marks a request whose body is already counted in the budget.
+#[derive(Clone, Copy, Debug)]
+pub struct BodyCounted;
+
+/// A request's `Content-Length`, if it gives one.
+pub fn declared_length(headers: &axum::http::HeaderMap) -> Option<usize> {
+    headers.get(axum::http::header::CONTENT_LENGTH)?.to_str().ok()?.trim().parse().ok()
+}
+
+type Acquire = Pin<Box<dyn Future<Output = Result<Held, ServiceError>> + Send>>;
 
 /// Where a stream is in gRPC's length-prefixed framing.
 #[derive(Default)]
@@ -146,25 +266,27 @@ impl Framing {
 
 struct GrpcBody {
     inner: Body,
-    room: Arc<Semaphore>,
+    budget: BodyBudget,
+    caller: String,
     cap: usize,
     framing: Framing,
-    held: Option<OwnedSemaphorePermit>,
+    held: Option<Held>,
     /// A frame passed on once the budget has room for what it declared.
     waiting: Option<(Frame<Bytes>, Acquire)>,
 }
 
 impl GrpcBody {
-    fn held(&self) -> usize {
-        self.held.as_ref().map_or(0, OwnedSemaphorePermit::num_permits)
-    }
-
-    fn keep(&mut self, permit: OwnedSemaphorePermit) {
+    fn keep(&mut self, more: Held) {
         match self.held.as_mut() {
-            Some(h) => h.merge(permit),
-            None => self.held = Some(permit),
+            Some(h) => h.merge(more),
+            None => self.held = Some(more),
         }
     }
+}
+
+/// A refusal as the error of a request body: tonic answers with its status.
+fn body_error(e: ServiceError) -> axum::Error {
+    axum::Error::new(tonic::Status::from(e))
 }
 
 impl http_body::Body for GrpcBody {
@@ -173,50 +295,34 @@ impl http_body::Body for GrpcBody {
 
     fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<Bytes>, axum::Error>>> {
         let this = &mut *self;
-        if let Some((_, acquire)) = this.waiting.as_mut() {
-            let permit = match acquire.as_mut().poll(cx) {
-                Poll::Pending => return Poll::Pending,
-                Poll::Ready(Ok(permit)) => permit,
-                Poll::Ready(Err(e)) => return Poll::Ready(Some(Err(axum::Error::new(e)))),
+        if this.waiting.is_none() {
+            let frame = match Pin::new(&mut this.inner).poll_frame(cx) {
+                Poll::Ready(Some(Ok(frame))) => frame,
+                other => return other,
             };
-            this.keep(permit);
-            let Some((frame, _)) = this.waiting.take() else { unreachable!("waiting checked above") };
-            return Poll::Ready(Some(Ok(frame)));
-        }
-        let frame = match Pin::new(&mut this.inner).poll_frame(cx) {
-            Poll::Ready(Some(Ok(frame))) => frame,
-            other => return other,
-        };
-        let need = match frame.data_ref() {
-            Some(data) => this.framing.feed(data).min(this.cap),
-            None => 0,
-        };
-        let more = need.saturating_sub(this.held());
-        if more == 0 {
-            return Poll::Ready(Some(Ok(frame)));
-        }
-        match this.room.clone().try_acquire_many_owned(more as u32) {
-            Ok(permit) => {
-                this.keep(permit);
-                Poll::Ready(Some(Ok(frame)))
+            let need = match frame.data_ref() {
+                Some(data) => this.framing.feed(data).min(this.cap),
+                None => 0,
+            };
+            let more = need.saturating_sub(this.held.as_ref().map_or(0, Held::bytes));
+            if more == 0 {
+                return Poll::Ready(Some(Ok(frame)));
             }
-            Err(_) => {
-                // Wait for room; the port's body timeout ends a wait that
-                // lasts too long.
-                let mut acquire: Acquire = Box::pin(this.room.clone().acquire_many_owned(more as u32));
-                match acquire.as_mut().poll(cx) {
-                    Poll::Ready(Ok(permit)) => {
-                        this.keep(permit);
-                        Poll::Ready(Some(Ok(frame)))
-                    }
-                    Poll::Ready(Err(e)) => Poll::Ready(Some(Err(axum::Error::new(e)))),
-                    Poll::Pending => {
-                        this.waiting = Some((frame, acquire));
-                        Poll::Pending
-                    }
-                }
-            }
+            let (budget, caller) = (this.budget.clone(), this.caller.clone());
+            this.waiting = Some((frame, Box::pin(async move { budget.take(&caller, more).await })));
         }
+        let Some((_, acquire)) = this.waiting.as_mut() else { unreachable!("set above") };
+        let more = match acquire.as_mut().poll(cx) {
+            Poll::Pending => return Poll::Pending,
+            Poll::Ready(Ok(more)) => more,
+            Poll::Ready(Err(e)) => {
+                this.waiting = None;
+                return Poll::Ready(Some(Err(body_error(e))));
+            }
+        };
+        this.keep(more);
+        let Some((frame, _)) = this.waiting.take() else { unreachable!("checked above") };
+        Poll::Ready(Some(Ok(frame)))
     }
 
     fn is_end_stream(&self) -> bool {

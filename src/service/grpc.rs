@@ -204,8 +204,9 @@ impl ExperimentService for Api {
         req: Request<pb::WatchExperimentRequest>,
     ) -> Result<Response<EventStream>, Status> {
         let identity = identity(&req)?;
+        let peer = peer_ip(&req);
         let id = req.into_inner().id;
-        let mut watch = Watch::start(self.app.clone(), id, identity, None).await?;
+        let mut watch = Watch::start(self.app.clone(), id, identity, peer, None).await?;
         let stream = async_stream(move |tx| async move {
             while let Some(change) = watch.next().await {
                 let msg = change.map_err(Status::from).map(|c| pb::ExperimentEvent {
@@ -288,9 +289,10 @@ impl PolicyService for Api {
 
     async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<PolicyStream>, Status> {
         let identity = identity(&req)?;
+        let peer = peer_ip(&req);
         let channel = req.into_inner().channel;
         identity.require_channel(&channel)?;
-        let slot = self.app.open_stream(&identity)?;
+        let slot = self.app.open_stream(&identity, peer)?;
         let mut published = self.app.published.subscribe();
         // A plain channel name streams every version it promotes, in order,
         // even two promoted moments apart: the audit trail is the record.
@@ -401,8 +403,8 @@ impl PolicyService for Api {
         let identity = identity(&req)?;
         // Counted as the watch streams are: a robot's stream lasts as long
         // as it likes, so their number per caller is bounded.
-        let slot = self.app.open_stream(&identity)?;
-        let peer = req.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip());
+        let peer = peer_ip(&req);
+        let slot = self.app.open_stream(&identity, peer)?;
         let mut incoming = req.into_inner();
         let app = self.app.clone();
         let stream = async_stream(move |tx| async move {
@@ -506,6 +508,11 @@ impl<T> Replies<T> {
             Ok(Err(_)) | Err(_) => Err(Gone),
         }
     }
+}
+
+/// The caller's address, as the connection layer recorded it.
+fn peer_ip<T>(req: &Request<T>) -> Option<std::net::IpAddr> {
+    req.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip())
 }
 
 /// A stream fed by a task through a channel (no macro crate needed).

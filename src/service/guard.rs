@@ -20,8 +20,8 @@ use super::auth::{Identity, Need, bearer};
 use super::conn::Peer;
 use super::error::ServiceError;
 
-/// A body's bytes held in the server's body budget (`budget`).
-type BodyPermit = tokio::sync::OwnedSemaphorePermit;
+use super::access::caller_key;
+use super::budget::{BodyCounted, Held as BodyPermit, declared_length};
 
 /// The dashboard's session cookie (holds the token; `HttpOnly`,
 /// `SameSite=Strict`).
@@ -235,9 +235,13 @@ async fn check(app: &App, mut request: Request) -> Result<(Request, Option<BodyP
     // A form post is what a cross-site page can make a browser send with
     // the user's cookie: it must carry the token of a page of ours.
     if method == Method::POST && (by_cookie || !path.starts_with("/v1/") || is_form(request.headers())) {
-        let (parts, body) = request.into_parts();
-        let (bytes, permit) = app.bodies.read(body, MAX_BODY_BYTES, app.net.limits.body_timeout).await?;
+        let (mut parts, body) = request.into_parts();
+        let caller = caller_key(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
+        let declared = declared_length(&parts.headers);
+        let timeout = app.net.limits.body_timeout;
+        let (bytes, permit) = app.bodies.read(body, MAX_BODY_BYTES, timeout, Some(&caller), declared).await?;
         held = permit;
+        parts.extensions.insert(BodyCounted);
         let sent = parts.headers.get("x-csrf-token").and_then(|v| v.to_str().ok()).map(str::to_string).or_else(|| {
             std::str::from_utf8(&bytes)
                 .ok()
@@ -313,7 +317,10 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
     .await;
     match result {
         Ok(identity) => {
+            // Its messages count in the body budget, for this caller.
+            let caller = caller_key(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
             request.extensions_mut().insert(identity);
+            let request = request.map(|body| app.bodies.grpc_body(body, MAX_BODY_BYTES + 5, caller));
             next.run(request).await
         }
         Err(e) => tonic::Status::from(e).into_http::<Body>().into_response(),

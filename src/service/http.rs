@@ -18,9 +18,11 @@ use utoipa::IntoParams;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use super::access::caller_key;
 use super::act::ActOutput;
 use super::app::{ActInput, App, MAX_BODY_BYTES, MAX_OPEN_BODY_BYTES};
 use super::auth::{Identity, Need};
+use super::budget::{BodyCounted, declared_length};
 use super::error::{Result, ServiceError};
 use super::resources::{
     ActBody, Curves, ErrorBody, ExperimentPage, PolicyDocument, RunCurve, Submission, SweepSubmission,
@@ -135,9 +137,17 @@ pub async fn read_body_in_time(
     let path = request.extensions().get::<axum::extract::MatchedPath>().map(|m| m.as_str().to_string());
     let open = super::guard::route_need(request.method(), path.as_deref().unwrap_or_default()) == Need::Open;
     let limit = if open { MAX_OPEN_BODY_BYTES } else { MAX_BODY_BYTES };
+    // Counted for its caller (the token, else the address) unless the
+    // guard already did, to read a form's CSRF token.
+    let caller = (request.extensions().get::<BodyCounted>().is_none()).then(|| {
+        let peer = request.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip());
+        caller_key(request.extensions().get::<Identity>(), peer)
+    });
+    let declared = declared_length(request.headers());
     let (parts, body) = request.into_parts();
     // The body's bytes stay counted in the budget until its handler is done.
-    let (bytes, _held) = match app.bodies.read(body, limit, app.net.limits.body_timeout).await {
+    let timeout = app.net.limits.body_timeout;
+    let (bytes, _held) = match app.bodies.read(body, limit, timeout, caller.as_deref(), declared).await {
         Ok(read) => read,
         Err(e) => return e.into_response(),
     };

@@ -32,9 +32,11 @@ fn event(row: &ExperimentRow) -> Result<Event> {
 pub async fn experiment_events(
     State(app): State<Arc<App>>,
     axum::Extension(identity): axum::Extension<crate::service::auth::Identity>,
+    peer: Option<axum::Extension<crate::service::conn::Peer>>,
     Path(id): Path<String>,
 ) -> Result<impl axum::response::IntoResponse> {
-    let mut watch = Watch::start(app, id, identity, Some(COALESCE)).await?;
+    let peer = peer.map(|p| p.addr.ip());
+    let mut watch = Watch::start(app, id, identity, peer, Some(COALESCE)).await?;
     let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<Event, Infallible>>(4);
     tokio::spawn(async move {
         // An error (revoked token, store down) ends the stream: the browser

@@ -127,16 +127,7 @@ pub async fn serve(
         .into_axum_router()
         .layer(axum::middleware::from_fn_with_state(app.clone(), guard::grpc_guard))
         // A stalled request stream ends; server streams are not affected.
-        // (Inside the budget's layer, so that a wait for room is timed too.)
         .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(net.limits.body_timeout))
-        .layer(tower::util::MapRequestLayer::new({
-            let budget = app.bodies.clone();
-            move |request: axum::extract::Request| {
-                let open = request.uri().path().starts_with("/grpc.");
-                let cap = if open { app::MAX_OPEN_BODY_BYTES } else { app::MAX_BODY_BYTES } + 5;
-                request.map(|body| budget.grpc_body(body, cap))
-            }
-        }))
         .layer(tower_http::trace::TraceLayer::new_for_grpc());
     let http_task = tokio::spawn(conn::serve_port(
         http_listener,

@@ -162,6 +162,9 @@ pub struct Replay {
     pub version: i64,
     /// Per step, each agent's [x, y]; the first entry is the start.
     pub steps: Vec<Vec<[usize; 2]>>,
+    /// The episode was cut (at 5 000 moves, or the spec's
+    /// `max_episode_steps`) before every target was searched.
+    pub cut: bool,
 }
 
 /// One server-sent event of `GET /v1/experiments/{id}/events`.

@@ -47,8 +47,14 @@ impl Watch {
     /// With `coalesce`, the changes that arrive within that time of one
     /// another are sent as one (training notifies on every policy update,
     /// far faster than a browser reads).
-    pub async fn start(app: Arc<App>, id: String, identity: Identity, coalesce: Option<Duration>) -> Result<Watch> {
-        let slot = app.open_stream(&identity)?;
+    pub async fn start(
+        app: Arc<App>,
+        id: String,
+        identity: Identity,
+        peer: Option<std::net::IpAddr>,
+        coalesce: Option<Duration>,
+    ) -> Result<Watch> {
+        let slot = app.open_stream(&identity, peer)?;
         // Subscribe before the first read, so no change between the two is lost.
         let changes = app.events.subscribe();
         let first = app.experiment(&id).await?;

@@ -264,15 +264,17 @@ async fn the_dashboard_signs_in_with_a_token_and_a_strict_cookie() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn submissions_beyond_the_rate_limit_are_told_when_to_retry() {
+    // One write in the burst, the next one 10 s later: the test's writes
+    // after the first all fall within that.
     let rates =
-        sweep::service::access::RateLimits { submit_per_second: 2.0, act_per_second: 1000.0, ..Default::default() };
+        sweep::service::access::RateLimits { submit_per_second: 0.1, act_per_second: 1000.0, ..Default::default() };
     let server = start_with_net("auth-rate", test_settings(0), NetSettings { rates, ..Default::default() }).await;
     let url = format!("{}/v1/experiments", server.http);
     let mut statuses = Vec::new();
-    for _ in 0..5 {
+    for _ in 0..3 {
         statuses.push(rest("POST", &url, None, Some(SPEC)).await.0);
     }
-    assert_eq!(statuses, [201, 201, 201, 201, 429], "a burst of two seconds' worth");
+    assert_eq!(statuses, [201, 429, 429], "a burst of two seconds' worth, at least one");
     let r =
         reqwest::Client::new().post(&url).header("content-type", "application/json").body(SPEC).send().await.unwrap();
     assert!(r.headers().get("retry-after").is_some());

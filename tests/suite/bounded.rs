@@ -151,6 +151,7 @@ async fn a_replay_is_cut_at_its_step_bound() {
         .unwrap();
     let steps = replay["steps"].as_array().unwrap_or_else(|| panic!("{replay}")).len();
     assert_eq!(steps, 5_001, "the start and 5 000 moves");
+    assert_eq!(replay["cut"], true, "{}", replay["cut"]);
     server.stop().await;
 }
 
@@ -180,11 +181,13 @@ async fn a_curve_answer_shares_its_total_among_the_runs() {
     assert_eq!(lengths(store.curve(&row.id, 5, 40).await.unwrap()), [5; 4]);
 }
 
-/// A REST body stalled part-way, on a raw connection: the bytes it sent are
-/// held in the server's body budget until the connection goes.
-async fn stalled_post(http: &str, sent: usize) -> tokio::net::TcpStream {
+/// A REST body of 1000 KiB stalled after `sent` bytes, on a raw connection
+/// from `from` (any 127.x address is this machine's).
+async fn stalled_post(http: &str, from: [u8; 4], sent: usize) -> tokio::net::TcpStream {
     use tokio::io::AsyncWriteExt;
-    let mut s = tokio::net::TcpStream::connect(http.trim_start_matches("http://")).await.unwrap();
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.bind((std::net::Ipv4Addr::from(from), 0).into()).unwrap();
+    let mut s = socket.connect(http.trim_start_matches("http://").parse().unwrap()).await.unwrap();
     let head = format!(
         "POST /v1/experiments HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
         1000 << 10
@@ -192,6 +195,21 @@ async fn stalled_post(http: &str, sent: usize) -> tokio::net::TcpStream {
     s.write_all(head.as_bytes()).await.unwrap();
     s.write_all(&vec![b' '; sent]).await.unwrap();
     s
+}
+
+/// A submission from `from` with a body of `size` bytes.
+async fn post_from(http: &str, from: [u8; 4], size: usize) -> (u16, Value) {
+    let client = reqwest::Client::builder().local_address(std::net::IpAddr::from(from)).build().unwrap();
+    let body = format!(r#"{{"map": "thesis-3x3", "name": "{}"}}"#, "n".repeat(size.saturating_sub(40)));
+    let r = client
+        .post(format!("{http}/v1/experiments"))
+        .header("content-type", "application/json")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
 }
 
 /// Waits until the budget holds `bytes`.
@@ -205,31 +223,32 @@ async fn held_becomes(server: &common::TestServer, bytes: usize) {
     panic!("the body budget holds {} bytes, not {bytes}", server.app.bodies.held());
 }
 
-/// Request bodies together hold at most `--max-inflight-body-mib`: past
-/// it a REST body waits, then gets 429 naming the flag; what a closed
-/// connection held is given back.
+/// Request bodies together hold at most `--max-inflight-body-mib`, one
+/// caller (here: an address) at most a quarter of it and at least one
+/// request: past either a REST body gets 429 naming the flag; what a
+/// closed connection held is given back.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rest_bodies_share_one_bounded_budget() {
     let net = sweep::service::NetSettings { max_inflight_body_bytes: 2 << 20, ..Default::default() };
     let server = common::start_with_net("body-budget", test_settings(0), net).await;
-    let part = 800 << 10;
-    let a = stalled_post(&server.http, part).await;
-    let b = stalled_post(&server.http, part).await;
-    held_becomes(&server, 2 * part).await;
-    // The third gets what is left, then waits for room and is refused.
-    let (status, body) = post(
-        &format!("{}/v1/experiments", server.http),
-        "application/json",
-        format!(r#"{{"map": "thesis-3x3", "name": "{}"}}"#, "n".repeat(600 << 10)),
-    )
-    .await;
+    let declared = 1000 << 10;
+    // Each holds its declared length from the start, though it sent 10 KiB.
+    let a = stalled_post(&server.http, [127, 0, 0, 1], 10 << 10).await;
+    held_becomes(&server, declared).await;
+    // The same caller again: past its share at once.
+    let (status, body) = post_from(&server.http, [127, 0, 0, 1], 200 << 10).await;
     assert_eq!(status, 429, "{body}");
-    assert!(body["error"]["message"].as_str().unwrap().contains("--max-inflight-body-mib"), "{body}");
-    assert!(server.app.bodies.held() <= 2 << 20);
+    assert!(body["error"]["message"].as_str().unwrap().contains("a quarter of --max-inflight-body-mib"), "{body}");
+    let b = stalled_post(&server.http, [127, 0, 0, 2], 10 << 10).await;
+    held_becomes(&server, 2 * declared).await;
+    // A third caller finds the budget full: it waits, then is refused.
+    let (status, body) = post_from(&server.http, [127, 0, 0, 3], 100 << 10).await;
+    assert_eq!(status, 429, "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("the most it may (--max-inflight-body-mib)"), "{body}");
     drop((a, b));
     held_becomes(&server, 0).await;
-    let (status, body) =
-        post(&format!("{}/v1/experiments", server.http), "application/json", r#"{"map": "thesis-3x3"}"#.into()).await;
+    let small = r#"{"map": "thesis-3x3"}"#;
+    let (status, body) = post(&format!("{}/v1/experiments", server.http), "application/json", small.into()).await;
     assert_eq!(status, 201, "{body}");
     server.stop().await;
 }
@@ -264,14 +283,16 @@ impl http_body::Body for Declared {
     }
 }
 
-/// An open ActStream whose first message declared `len` bytes; dropping
-/// the sender ends it.
+/// An ActStream from `from` whose first message declared `len` bytes;
+/// dropping the sender ends it. Its replies, if the server answered.
 async fn declared_stream(
     grpc: &str,
+    from: [u8; 4],
     len: u32,
 ) -> (tokio::sync::oneshot::Sender<()>, axum::http::Response<tonic::body::Body>) {
     use tower::ServiceExt;
-    let channel = tonic::transport::Channel::from_shared(grpc.to_string()).unwrap().connect().await.unwrap();
+    let endpoint = tonic::transport::Channel::from_shared(grpc.to_string()).unwrap();
+    let channel = endpoint.local_address(Some(std::net::IpAddr::from(from))).connect().await.unwrap();
     let (end_tx, end) = tokio::sync::oneshot::channel();
     let request = axum::http::Request::builder()
         .method("POST")
@@ -293,14 +314,13 @@ async fn grpc_messages_hold_what_they_declare_in_the_budget() {
     // The largest message allowed: three of them are just over 3 MiB.
     let declared: u32 = 1 << 20;
     let each = declared as usize + 5;
-    let first = declared_stream(&server.grpc, declared).await;
-    let second = declared_stream(&server.grpc, declared).await;
+    let first = declared_stream(&server.grpc, [127, 0, 0, 1], declared).await;
+    let second = declared_stream(&server.grpc, [127, 0, 0, 2], declared).await;
     held_becomes(&server, 2 * each).await;
-    let third = declared_stream(&server.grpc, declared).await;
-    tokio::time::sleep(Duration::from_millis(300)).await;
     // The third cannot have its 1 MiB: it waits, holding what was left (the
-    // budget, never more).
-    assert_eq!(server.app.bodies.held(), 3 << 20, "the third waits for room");
+    // budget, never more), until the first goes.
+    let third = declared_stream(&server.grpc, [127, 0, 0, 3], declared).await;
+    held_becomes(&server, 3 << 20).await;
     drop(first);
     held_becomes(&server, 2 * each).await;
     drop((second, third));

@@ -207,11 +207,12 @@ impl App {
     }
 
     /// Counts a long-lived stream (a watch or an ActStream) against its
-    /// caller (a token; everyone on an open server), or refuses it past
+    /// caller (a token; the address on an open server), or refuses it past
     /// `--max-streams-per-caller`.
-    pub fn open_stream(&self, identity: &Identity) -> Result<StreamSlot> {
+    pub fn open_stream(&self, identity: &Identity, peer: Option<std::net::IpAddr>) -> Result<StreamSlot> {
         let cap = self.net.max_streams_per_caller;
-        self.streams.take(identity.id.clone(), cap).ok_or_else(|| ServiceError::ResourceExhausted {
+        let caller = crate::service::access::caller_key(Some(identity), peer);
+        self.streams.take(caller, cap).ok_or_else(|| ServiceError::ResourceExhausted {
             message: format!(
                 "this caller has {cap} streams open (watches and ActStream), the most allowed (--max-streams-per-caller); close one first"
             ),

@@ -36,13 +36,16 @@ impl App {
         if let (Some(resolved), Ok(mut m)) = (remembered, self.resolved.lock())
             && self.resolved_generation.load(Ordering::Acquire) == generation
         {
-            // Full: forget what is past its TTL; still full, do not remember
-            // this one. Never everything at once, so that one caller's many
-            // names cannot make every other caller ask the store again.
-            if m.len() >= MAX_RESOLVED {
+            // Misses (names anyone can make up) take at most half the room,
+            // so they never keep a found policy out; a full cache forgets what
+            // is past its TTL for a found one, and otherwise remembers
+            // nothing new. Never everything at once: one caller's many names
+            // must not make every other caller ask the store again.
+            let room = if resolved.is_ok() { MAX_RESOLVED } else { MAX_RESOLVED / 2 };
+            if m.len() >= room && resolved.is_ok() {
                 m.retain(|_, (at, _)| at.elapsed() < RESOLVE_TTL);
             }
-            if m.len() < MAX_RESOLVED {
+            if m.len() < room {
                 m.insert(key, (std::time::Instant::now(), resolved));
             }
         }

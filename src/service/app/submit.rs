@@ -25,16 +25,25 @@ impl App {
 
     /// Refuses new work while the store is short of room
     /// (`--max-store-mib`, `--min-free-disk-mib`); a check that passed is
-    /// trusted for a second, so that a burst of submissions asks once.
-    async fn admit_space(&self) -> Result<()> {
+    /// trusted for a second, so that a burst of submissions asks once. A
+    /// resend of a submission already committed (its idempotency key is
+    /// stored) is let through: the store answers it with the first one.
+    async fn admit_space(&self, resend: Option<(&'static str, &str)>) -> Result<()> {
         let now = crate::service::clock::now_ms();
         let last = self.space_ok_at.load(Ordering::Relaxed);
         if (0..1000).contains(&(now - last)) {
             return Ok(());
         }
-        self.store.check_space(self.settings.space).await?;
-        self.space_ok_at.store(now, Ordering::Relaxed);
-        Ok(())
+        match self.store.check_space(self.settings.space).await {
+            Ok(()) => {
+                self.space_ok_at.store(now, Ordering::Relaxed);
+                Ok(())
+            }
+            Err(e) => match resend {
+                Some((table, key)) if self.store.key_used(table, key).await? => Ok(()),
+                _ => Err(e),
+            },
+        }
     }
 
     /// Validates a submission body (the engine spec plus `policy_channel`
@@ -102,7 +111,7 @@ impl App {
         }
         let experiment = Experiment::from_json(&doc.to_string())?;
         self.admit_cost(&experiment)?;
-        self.admit_space().await?;
+        self.admit_space(key.map(|k| ("experiments", k))).await?;
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
         let (row, created) = self
             .store
@@ -162,7 +171,7 @@ impl App {
                 other => other,
             })?;
         }
-        self.admit_space().await?;
+        self.admit_space(key.map(|k| ("sweeps", k))).await?;
         let name = doc.get("name").and_then(Value::as_str);
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
         let (row, created) =
@@ -221,7 +230,7 @@ impl App {
             return Err(ServiceError::Unavailable);
         }
         self.require_experiment_channel(identity, id).await?;
-        self.admit_space().await?;
+        self.admit_space(None).await?;
         let row = self.store.retry(id, self.admission()).await?;
         self.work_queued();
         self.notify(id, None, None);

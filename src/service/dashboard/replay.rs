@@ -83,7 +83,7 @@ pub async fn replay(
             retry_after_seconds: 1,
         });
     };
-    let steps = tokio::task::spawn_blocking(move || {
+    let (steps, finished) = tokio::task::spawn_blocking(move || {
         let _slot = slot;
         let problem = exp.problem();
         let mut evaluator = crate::engine::eval::Evaluator::new(&problem);
@@ -102,6 +102,7 @@ pub async fn replay(
         greedy,
         version: policy.row.version,
         steps: path,
+        cut: !finished,
     }))
 }
 
@@ -129,7 +130,7 @@ window.sweepReplay = function () {
     });
     svg.setAttribute('width', data.width * s); svg.setAttribute('height', data.height * s);
     svg.innerHTML = out;
-    info.textContent = `step ${t} of ${data.steps.length - 1} · policy version ${data.version}`;
+    info.textContent = `step ${t} of ${data.steps.length - 1}${data.cut ? ' (cut: the map was not covered by then)' : ''} · policy version ${data.version}`;
   }
   function load() {
     const greedy = document.getElementById('replay-greedy').checked;

@@ -41,6 +41,18 @@ impl Store {
         Ok(bytes.max(0) as u64)
     }
 
+    /// Whether `table` (`experiments` or `sweeps`) holds a submission made
+    /// with the idempotency key `key`.
+    pub async fn key_used(&self, table: &'static str, key: &str) -> Result<bool> {
+        let sql = if table == "sweeps" {
+            "SELECT COUNT(*) FROM sweeps WHERE idempotency_key = $1"
+        } else {
+            "SELECT COUNT(*) FROM experiments WHERE idempotency_key = $1"
+        };
+        let n: i64 = sqlx::query_scalar(sql).bind(key).fetch_one(&self.reader).await.map_err(internal)?;
+        Ok(n > 0)
+    }
+
     /// Refuses (429 / `RESOURCE_EXHAUSTED`, naming the flag) when the
     /// store is past `limits`.
     pub async fn check_space(&self, limits: SpaceLimits) -> Result<()> {
