@@ -107,29 +107,25 @@ impl BodyBudget {
         self.bytes - self.room.available_permits()
     }
 
+    /// [`BodyBudget::take`] without waiting: `None` when the whole budget
+    /// has no room now (the caller's count is left as it was).
+    fn try_take(&self, caller: &str, n: usize) -> Option<Result<Held, ServiceError>> {
+        if let Err(e) = self.promise(caller, n) {
+            return Some(Err(e));
+        }
+        match self.room.clone().try_acquire_many_owned(n as u32) {
+            Ok(permit) => Some(Ok(Held { permit, caller: caller.to_string(), callers: self.callers.clone() })),
+            Err(_) => {
+                give_back(&self.callers, caller, n);
+                None
+            }
+        }
+    }
+
     /// Takes `n` bytes for `caller`, waiting up to [`WAIT_FOR_ROOM`] for
     /// room in the whole budget; refused at once past the caller's share.
     async fn take(&self, caller: &str, n: usize) -> Result<Held, ServiceError> {
-        let share = (self.bytes / CALLER_SHARE).max(ONE_REQUEST);
-        {
-            let Ok(mut callers) = self.callers.lock() else { return Err(self.refusal()) };
-            let held = callers.entry(caller.to_string()).or_insert(0);
-            if *held + n > share {
-                let mine = *held;
-                if mine == 0 {
-                    callers.remove(caller);
-                }
-                return Err(ServiceError::ResourceExhausted {
-                    message: format!(
-                        "this caller's request bodies hold {} KiB; one caller may hold {} MiB (a quarter of --max-inflight-body-mib, at least one request)",
-                        mine >> 10,
-                        share >> 20
-                    ),
-                    retry_after_seconds: 1,
-                });
-            }
-            *held += n;
-        }
+        self.promise(caller, n)?;
         let mut promised = Promised { callers: &self.callers, caller, n };
         match tokio::time::timeout(WAIT_FOR_ROOM, self.room.clone().acquire_many_owned(n as u32)).await {
             Ok(Ok(permit)) => {
@@ -138,6 +134,30 @@ impl BodyBudget {
             }
             Ok(Err(_)) | Err(_) => Err(self.refusal()),
         }
+    }
+
+    /// Counts `n` more for `caller`, or refuses past its share.
+    fn promise(&self, caller: &str, n: usize) -> Result<(), ServiceError> {
+        let share = (self.bytes / CALLER_SHARE).max(ONE_REQUEST);
+        let Ok(mut callers) = self.callers.lock() else { return Err(self.refusal()) };
+        let mine = callers.get(caller).copied().unwrap_or(0);
+        if mine + n > share {
+            return Err(ServiceError::ResourceExhausted {
+                message: format!(
+                    "this caller's request bodies hold {} KiB; one caller may hold {} MiB (a quarter of --max-inflight-body-mib, at least one request)",
+                    mine >> 10,
+                    share >> 20
+                ),
+                retry_after_seconds: 1,
+            });
+        }
+        match callers.get_mut(caller) {
+            Some(held) => *held += n,
+            None => {
+                callers.insert(caller.to_string(), n);
+            }
+        }
+        Ok(())
     }
 
     fn refusal(&self) -> ServiceError {
@@ -307,6 +327,15 @@ impl http_body::Body for GrpcBody {
             let more = need.saturating_sub(this.held.as_ref().map_or(0, Held::bytes));
             if more == 0 {
                 return Poll::Ready(Some(Ok(frame)));
+            }
+            // Room now (the common case): no future to build.
+            match this.budget.try_take(&this.caller, more) {
+                Some(Ok(more)) => {
+                    this.keep(more);
+                    return Poll::Ready(Some(Ok(frame)));
+                }
+                Some(Err(e)) => return Poll::Ready(Some(Err(body_error(e)))),
+                None => {}
             }
             let (budget, caller) = (this.budget.clone(), this.caller.clone());
             this.waiting = Some((frame, Box::pin(async move { budget.take(&caller, more).await })));
