@@ -136,6 +136,20 @@ impl BodyBudget {
         }
     }
 
+    /// [`BodyBudget::take`] within a request's body `deadline` (408 past it).
+    async fn take_by(
+        &self,
+        caller: &str,
+        n: usize,
+        deadline: tokio::time::Instant,
+        seconds: u64,
+    ) -> Result<Held, ServiceError> {
+        match tokio::time::timeout_at(deadline, self.take(caller, n)).await {
+            Ok(taken) => taken,
+            Err(_) => Err(ServiceError::RequestTimeout { seconds }),
+        }
+    }
+
     /// Counts `n` more for `caller`, or refuses past its share.
     fn promise(&self, caller: &str, n: usize) -> Result<(), ServiceError> {
         let share = (self.bytes / CALLER_SHARE).max(ONE_REQUEST);
@@ -185,13 +199,26 @@ impl BodyBudget {
         let seconds = timeout.as_secs().max(1);
         let deadline = tokio::time::Instant::now() + timeout;
         let mut held: Option<Held> = None;
-        if let (Some(caller), Some(n)) = (caller, declared) {
-            if n > limit {
-                return Err(ServiceError::PayloadTooLarge { limit });
+        if declared.is_some_and(|n| n > limit) {
+            // Read (and drop) up to the limit first, as for a body found too
+            // long on the way: a client still sending is not cut off before
+            // it can read the answer. Nothing is kept, so nothing is counted.
+            let mut chunks = body.into_data_stream();
+            let mut seen = 0;
+            while seen <= limit {
+                match tokio::time::timeout_at(deadline, chunks.next()).await {
+                    Ok(Some(Ok(data))) => seen += data.len(),
+                    _ => break,
+                }
             }
-            // All at once, so that bodies half-read cannot wait on each other.
+            return Err(ServiceError::PayloadTooLarge { limit });
+        }
+        if let Some(caller) = caller {
+            // All at once, so that bodies half-read cannot wait on each
+            // other: the declared length, or the limit when none is given.
+            let n = declared.unwrap_or(limit);
             if n > 0 {
-                held = Some(self.take(caller, n).await?);
+                held = Some(self.take_by(caller, n, deadline, seconds).await?);
             }
         }
         let mut chunks = body.into_data_stream();
@@ -211,7 +238,7 @@ impl BodyBudget {
             if let Some(caller) = caller
                 && bytes.len() > counted
             {
-                let more = self.take(caller, bytes.len() - counted).await?;
+                let more = self.take_by(caller, bytes.len() - counted, deadline, seconds).await?;
                 match held.as_mut() {
                     Some(h) => h.merge(more),
                     None => held = Some(more),
@@ -321,9 +348,14 @@ impl http_body::Body for GrpcBody {
                 other => return other,
             };
             let need = match frame.data_ref() {
-                Some(data) => this.framing.feed(data).min(this.cap),
+                Some(data) => this.framing.feed(data),
                 None => 0,
             };
+            // Longer than the service takes: tonic refuses it (OUT_OF_RANGE)
+            // before reserving anything, so there is nothing to count.
+            if need > this.cap {
+                return Poll::Ready(Some(Ok(frame)));
+            }
             let more = need.saturating_sub(this.held.as_ref().map_or(0, Held::bytes));
             if more == 0 {
                 return Poll::Ready(Some(Ok(frame)));

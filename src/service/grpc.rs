@@ -410,7 +410,17 @@ impl PolicyService for Api {
         let stream = async_stream(move |tx| async move {
             let _slot = slot;
             let mut first = true;
-            while let Ok(Some(r)) = incoming.message().await {
+            loop {
+                let r = match incoming.message().await {
+                    Ok(Some(r)) => r,
+                    Ok(None) => break,
+                    // A refused or stalled request stream (the body budget,
+                    // the body timeout) ends with its reason, not with OK.
+                    Err(status) => {
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
+                };
                 if !app.still_valid(&identity).await {
                     let _ = tx.send(Err(Status::unauthenticated("the token was revoked"))).await;
                     break;

@@ -15,7 +15,7 @@ use axum::http::{HeaderMap, Method, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Redirect, Response};
 
-use super::app::{App, MAX_BODY_BYTES};
+use super::app::{App, MAX_BODY_BYTES, MAX_OPEN_BODY_BYTES};
 use super::auth::{Identity, Need, bearer};
 use super::conn::Peer;
 use super::error::ServiceError;
@@ -288,10 +288,14 @@ fn encode(s: &str) -> String {
 pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next: Next) -> Response {
     let path = request.uri().path().to_string();
     let need = method_need(&path);
+    let peer = request.extensions().get::<Peer>().cloned();
     if need == Need::Open {
+        // Health and reflection: a budget of their own, per address, so
+        // that no one without a token can fill the callers' budget.
+        let caller = caller_key(None, peer.as_ref().map(|p| p.addr.ip()));
+        let request = request.map(|body| app.open_bodies.grpc_body(body, MAX_OPEN_BODY_BYTES + 5, caller));
         return next.run(request).await;
     }
-    let peer = request.extensions().get::<Peer>().cloned();
     let secret = bearer_header(request.headers()).map(str::to_string);
     // gRPC clients send neither an Origin nor another content type; a
     // browser's cross-site request would.

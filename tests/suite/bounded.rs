@@ -235,8 +235,8 @@ async fn rest_bodies_share_one_bounded_budget() {
     // Each holds its declared length from the start, though it sent 10 KiB.
     let a = stalled_post(&server.http, [127, 0, 0, 1], 10 << 10).await;
     held_becomes(&server, declared).await;
-    // The same caller again: past its share at once.
-    let (status, body) = post_from(&server.http, [127, 0, 0, 1], 200 << 10).await;
+    // The same caller again: past its share (here one request) at once.
+    let (status, body) = post_from(&server.http, [127, 0, 0, 1], 30 << 10).await;
     assert_eq!(status, 429, "{body}");
     assert!(body["error"]["message"].as_str().unwrap().contains("a quarter of --max-inflight-body-mib"), "{body}");
     let b = stalled_post(&server.http, [127, 0, 0, 2], 10 << 10).await;
@@ -315,6 +315,17 @@ async fn grpc_messages_hold_what_they_declare_in_the_budget() {
     let declared: u32 = 1 << 20;
     let each = declared as usize + 5;
     let first = declared_stream(&server.grpc, [127, 0, 0, 1], declared).await;
+    held_becomes(&server, each).await;
+    // Its caller's share (one largest request) is full: another ActStream
+    // from the same address is refused at its first message.
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(pb::ActRequest { channel: "none".into(), ..Default::default() }).await.unwrap();
+    let mut replies =
+        server.policies().await.act_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
+    let refused = replies.get_mut().message().await.unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    assert!(refused.message().contains("--max-inflight-body-mib"), "{refused:?}");
+    drop((tx, replies));
     let second = declared_stream(&server.grpc, [127, 0, 0, 2], declared).await;
     held_becomes(&server, 2 * each).await;
     // The third cannot have its 1 MiB: it waits, holding what was left (the

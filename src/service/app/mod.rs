@@ -83,6 +83,9 @@ pub struct App {
     optimum_solver: Arc<tokio::sync::Semaphore>,
     /// The bytes of request bodies held at once (`--max-inflight-body-mib`).
     pub bodies: crate::service::budget::BodyBudget,
+    /// The same for gRPC health and reflection, which anyone may call:
+    /// [`OPEN_BODY_BUDGET`] bytes of their own.
+    pub open_bodies: crate::service::budget::BodyBudget,
     /// When the store last had room for new work (ms; see `admit_space`).
     space_ok_at: std::sync::atomic::AtomicI64,
     /// Replays being computed (see `dashboard::replay`).
@@ -109,6 +112,9 @@ pub const MAX_BODY_BYTES: usize = 1 << 20;
 /// login form, gRPC health and reflection): a token and a path, a service
 /// or symbol name. Small, because nothing has checked the caller yet.
 pub const MAX_OPEN_BODY_BYTES: usize = 4 << 10;
+/// What health and reflection messages may hold at once, over all callers
+/// (a quarter per address): thousands of probes' worth.
+pub const OPEN_BODY_BUDGET: usize = 16 << 20;
 /// Experiments by state, and the queued runs.
 type QueueCounts = (Vec<(super::store::State, i64)>, i64);
 
@@ -165,6 +171,7 @@ impl App {
             optimum_solver: Arc::new(tokio::sync::Semaphore::new(1)),
             space_ok_at: std::sync::atomic::AtomicI64::new(0),
             bodies,
+            open_bodies: crate::service::budget::BodyBudget::new(OPEN_BODY_BUDGET),
             replays: Arc::new(tokio::sync::Semaphore::new(crate::service::dashboard::MAX_REPLAYS)),
             streams: Default::default(),
             queue_counts: tokio::sync::Mutex::new(None),

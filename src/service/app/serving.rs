@@ -41,11 +41,13 @@ impl App {
             // is past its TTL for a found one, and otherwise remembers
             // nothing new. Never everything at once: one caller's many names
             // must not make every other caller ask the store again.
-            let room = if resolved.is_ok() { MAX_RESOLVED } else { MAX_RESOLVED / 2 };
-            if m.len() >= room && resolved.is_ok() {
-                m.retain(|_, (at, _)| at.elapsed() < RESOLVE_TTL);
+            let found = resolved.is_ok();
+            let room = if found { MAX_RESOLVED } else { MAX_RESOLVED / 2 };
+            if m.len() >= room {
+                // A miss makes room only among expired misses.
+                m.retain(|_, (at, r)| at.elapsed() < RESOLVE_TTL || (!found && r.is_ok()));
             }
-            if m.len() < room {
+            if m.len() < room || m.contains_key(&key) {
                 m.insert(key, (std::time::Instant::now(), resolved));
             }
         }
