@@ -37,15 +37,15 @@ pub struct BodyBudget {
     room: Arc<Semaphore>,
     bytes: usize,
     /// Bytes held per caller (only callers holding some).
-    callers: Arc<Mutex<HashMap<String, usize>>>,
+    callers: Arc<Mutex<HashMap<Caller, usize>>>,
 }
 
 /// Bytes of the budget held for one caller; given back when dropped.
 #[derive(Debug)]
 pub struct Held {
     permit: OwnedSemaphorePermit,
-    caller: String,
-    callers: Arc<Mutex<HashMap<String, usize>>>,
+    caller: Caller,
+    callers: Arc<Mutex<HashMap<Caller, usize>>>,
 }
 
 impl Held {
@@ -64,21 +64,21 @@ impl Held {
 
 impl Drop for Held {
     fn drop(&mut self) {
-        give_back(&self.callers, &self.caller, self.permit.num_permits());
+        give_back(&self.callers, self.caller, self.permit.num_permits());
     }
 }
 
 /// Takes `n` off `caller`'s count.
-fn give_back(callers: &Mutex<HashMap<String, usize>>, caller: &str, n: usize) {
+fn give_back(callers: &Mutex<HashMap<Caller, usize>>, caller: Caller, n: usize) {
     if n == 0 {
         return;
     }
     if let Ok(mut callers) = callers.lock()
-        && let Some(held) = callers.get_mut(caller)
+        && let Some(held) = callers.get_mut(&caller)
     {
         *held = held.saturating_sub(n);
         if *held == 0 {
-            callers.remove(caller);
+            callers.remove(&caller);
         }
     }
 }
@@ -86,8 +86,8 @@ fn give_back(callers: &Mutex<HashMap<String, usize>>, caller: &str, n: usize) {
 /// A caller's count raised before its permits are granted: given back if
 /// they never are (refused, or the waiting request went away).
 struct Promised<'a> {
-    callers: &'a Mutex<HashMap<String, usize>>,
-    caller: &'a str,
+    callers: &'a Mutex<HashMap<Caller, usize>>,
+    caller: Caller,
     n: usize,
 }
 
@@ -109,12 +109,12 @@ impl BodyBudget {
 
     /// [`BodyBudget::take`] without waiting: `None` when the whole budget
     /// has no room now (the caller's count is left as it was).
-    fn try_take(&self, caller: &str, n: usize) -> Option<Result<Held, ServiceError>> {
+    fn try_take(&self, caller: Caller, n: usize) -> Option<Result<Held, ServiceError>> {
         if let Err(e) = self.promise(caller, n) {
             return Some(Err(e));
         }
         match self.room.clone().try_acquire_many_owned(n as u32) {
-            Ok(permit) => Some(Ok(Held { permit, caller: caller.to_string(), callers: self.callers.clone() })),
+            Ok(permit) => Some(Ok(Held { permit, caller, callers: self.callers.clone() })),
             Err(_) => {
                 give_back(&self.callers, caller, n);
                 None
@@ -124,13 +124,13 @@ impl BodyBudget {
 
     /// Takes `n` bytes for `caller`, waiting up to [`WAIT_FOR_ROOM`] for
     /// room in the whole budget; refused at once past the caller's share.
-    async fn take(&self, caller: &str, n: usize) -> Result<Held, ServiceError> {
+    async fn take(&self, caller: Caller, n: usize) -> Result<Held, ServiceError> {
         self.promise(caller, n)?;
         let mut promised = Promised { callers: &self.callers, caller, n };
         match tokio::time::timeout(WAIT_FOR_ROOM, self.room.clone().acquire_many_owned(n as u32)).await {
             Ok(Ok(permit)) => {
                 promised.n = 0;
-                Ok(Held { permit, caller: caller.to_string(), callers: self.callers.clone() })
+                Ok(Held { permit, caller, callers: self.callers.clone() })
             }
             Ok(Err(_)) | Err(_) => Err(self.refusal()),
         }
@@ -139,7 +139,7 @@ impl BodyBudget {
     /// [`BodyBudget::take`] within a request's body `deadline` (408 past it).
     async fn take_by(
         &self,
-        caller: &str,
+        caller: Caller,
         n: usize,
         deadline: tokio::time::Instant,
         seconds: u64,
@@ -151,10 +151,10 @@ impl BodyBudget {
     }
 
     /// Counts `n` more for `caller`, or refuses past its share.
-    fn promise(&self, caller: &str, n: usize) -> Result<(), ServiceError> {
+    fn promise(&self, caller: Caller, n: usize) -> Result<(), ServiceError> {
         let share = (self.bytes / CALLER_SHARE).max(ONE_REQUEST);
         let Ok(mut callers) = self.callers.lock() else { return Err(self.refusal()) };
-        let mine = callers.get(caller).copied().unwrap_or(0);
+        let mine = callers.get(&caller).copied().unwrap_or(0);
         if mine + n > share {
             return Err(ServiceError::ResourceExhausted {
                 message: format!(
@@ -165,12 +165,7 @@ impl BodyBudget {
                 retry_after_seconds: 1,
             });
         }
-        match callers.get_mut(caller) {
-            Some(held) => *held += n,
-            None => {
-                callers.insert(caller.to_string(), n);
-            }
-        }
+        *callers.entry(caller).or_insert(0) += n;
         Ok(())
     }
 
@@ -192,7 +187,7 @@ impl BodyBudget {
         body: Body,
         limit: usize,
         timeout: Duration,
-        caller: Option<&str>,
+        caller: Option<Caller>,
         declared: Option<usize>,
     ) -> Result<(Bytes, Option<Held>), ServiceError> {
         use tokio_stream::StreamExt;
@@ -251,7 +246,7 @@ impl BodyBudget {
     /// An authenticated gRPC request body that holds its declared message
     /// lengths (at most `cap` each: longer ones tonic refuses before
     /// reserving) in the budget for `caller`.
-    pub fn grpc_body(&self, inner: Body, cap: usize, caller: String) -> Body {
+    pub fn grpc_body(&self, inner: Body, cap: usize, caller: Caller) -> Body {
         Body::new(GrpcBody {
             inner,
             budget: self.clone(),
@@ -262,6 +257,22 @@ impl BodyBudget {
             waiting: None,
         })
     }
+}
+
+/// Who a share counts (see [`caller`]).
+pub type Caller = u64;
+
+/// The caller a share counts, as `access::caller_key` names it (the token,
+/// else the address), hashed: no string is built per request.
+pub fn caller(identity: Option<&super::auth::Identity>, peer: Option<std::net::IpAddr>) -> Caller {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    match (identity.map(|i| i.id.as_str()), peer) {
+        (None | Some("open"), Some(ip)) => ("ip", ip).hash(&mut h),
+        (Some(id), _) => ("token", id).hash(&mut h),
+        (None, None) => "open".hash(&mut h),
+    }
+    h.finish()
 }
 
 /// Marks a request whose body is already counted in the budget.
@@ -314,7 +325,7 @@ impl Framing {
 struct GrpcBody {
     inner: Body,
     budget: BodyBudget,
-    caller: String,
+    caller: Caller,
     cap: usize,
     framing: Framing,
     held: Option<Held>,
@@ -361,7 +372,7 @@ impl http_body::Body for GrpcBody {
                 return Poll::Ready(Some(Ok(frame)));
             }
             // Room now (the common case): no future to build.
-            match this.budget.try_take(&this.caller, more) {
+            match this.budget.try_take(this.caller, more) {
                 Some(Ok(more)) => {
                     this.keep(more);
                     return Poll::Ready(Some(Ok(frame)));
@@ -369,8 +380,8 @@ impl http_body::Body for GrpcBody {
                 Some(Err(e)) => return Poll::Ready(Some(Err(body_error(e)))),
                 None => {}
             }
-            let (budget, caller) = (this.budget.clone(), this.caller.clone());
-            this.waiting = Some((frame, Box::pin(async move { budget.take(&caller, more).await })));
+            let (budget, caller) = (this.budget.clone(), this.caller);
+            this.waiting = Some((frame, Box::pin(async move { budget.take(caller, more).await })));
         }
         let Some((_, acquire)) = this.waiting.as_mut() else { unreachable!("set above") };
         let more = match acquire.as_mut().poll(cx) {

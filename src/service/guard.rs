@@ -20,7 +20,6 @@ use super::auth::{Identity, Need, bearer};
 use super::conn::Peer;
 use super::error::ServiceError;
 
-use super::access::caller_key;
 use super::budget::{BodyCounted, Held as BodyPermit, declared_length};
 
 /// The dashboard's session cookie (holds the token; `HttpOnly`,
@@ -236,10 +235,10 @@ async fn check(app: &App, mut request: Request) -> Result<(Request, Option<BodyP
     // the user's cookie: it must carry the token of a page of ours.
     if method == Method::POST && (by_cookie || !path.starts_with("/v1/") || is_form(request.headers())) {
         let (mut parts, body) = request.into_parts();
-        let caller = caller_key(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
+        let caller = super::budget::caller(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
         let declared = declared_length(&parts.headers);
         let timeout = app.net.limits.body_timeout;
-        let (bytes, permit) = app.bodies.read(body, MAX_BODY_BYTES, timeout, Some(&caller), declared).await?;
+        let (bytes, permit) = app.bodies.read(body, MAX_BODY_BYTES, timeout, Some(caller), declared).await?;
         held = permit;
         parts.extensions.insert(BodyCounted);
         let sent = parts.headers.get("x-csrf-token").and_then(|v| v.to_str().ok()).map(str::to_string).or_else(|| {
@@ -292,7 +291,7 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
     if need == Need::Open {
         // Health and reflection: a budget of their own, per address, so
         // that no one without a token can fill the callers' budget.
-        let caller = caller_key(None, peer.as_ref().map(|p| p.addr.ip()));
+        let caller = super::budget::caller(None, peer.as_ref().map(|p| p.addr.ip()));
         let request = request.map(|body| app.open_bodies.grpc_body(body, MAX_OPEN_BODY_BYTES + 5, caller));
         return next.run(request).await;
     }
@@ -322,7 +321,7 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
     match result {
         Ok(identity) => {
             // Its messages count in the body budget, for this caller.
-            let caller = caller_key(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
+            let caller = super::budget::caller(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
             request.extensions_mut().insert(identity);
             let request = request.map(|body| app.bodies.grpc_body(body, MAX_BODY_BYTES + 5, caller));
             next.run(request).await

@@ -18,7 +18,6 @@ use utoipa::IntoParams;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::access::caller_key;
 use super::act::ActOutput;
 use super::app::{ActInput, App, MAX_BODY_BYTES, MAX_OPEN_BODY_BYTES};
 use super::auth::{Identity, Need};
@@ -141,13 +140,13 @@ pub async fn read_body_in_time(
     // guard already did, to read a form's CSRF token.
     let caller = (request.extensions().get::<BodyCounted>().is_none()).then(|| {
         let peer = request.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip());
-        caller_key(request.extensions().get::<Identity>(), peer)
+        super::budget::caller(request.extensions().get::<Identity>(), peer)
     });
     let declared = declared_length(request.headers());
     let (parts, body) = request.into_parts();
     // The body's bytes stay counted in the budget until its handler is done.
     let timeout = app.net.limits.body_timeout;
-    let (bytes, _held) = match app.bodies.read(body, limit, timeout, caller.as_deref(), declared).await {
+    let (bytes, _held) = match app.bodies.read(body, limit, timeout, caller, declared).await {
         Ok(read) => read,
         Err(e) => return e.into_response(),
     };
