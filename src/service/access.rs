@@ -56,7 +56,7 @@ pub struct Access {
     csrf_key: [u8; 32],
     /// sha256(secret) -> (when looked up, the identity or None if unknown).
     cache: Mutex<HashMap<String, (Instant, Option<Identity>)>>,
-    buckets: Mutex<HashMap<(String, Metered), Bucket>>,
+    buckets: Mutex<HashMap<(Caller, Metered), Bucket>>,
     /// token id -> (when checked, still live), for long-lived streams.
     live: Mutex<HashMap<String, (Instant, bool)>>,
     /// Per address: how many more unknown tokens it may present.
@@ -258,7 +258,7 @@ impl Access {
     /// Takes `cost` from the caller's bucket, or says how long to wait.
     pub fn meter(&self, identity: &Identity, peer: Option<IpAddr>, what: Metered, cost: f64) -> Result<()> {
         let rate = rate_of(&self.rates, what);
-        let who = caller_key(Some(identity), peer);
+        let who = caller(Some(identity), peer);
         let burst = burst_of(&self.rates, what);
         let Ok(mut buckets) = self.buckets.lock() else { return Ok(()) };
         if buckets.len() >= MAX_BUCKETS {
@@ -294,14 +294,21 @@ impl Access {
     }
 }
 
-/// Who a per-caller limit counts: the token, or on an open server (where
-/// everyone is `open`) the address.
-pub fn caller_key(identity: Option<&Identity>, peer: Option<IpAddr>) -> String {
+/// Who a per-caller limit (rates, streams, the body budget) counts.
+pub type Caller = u64;
+
+/// The caller of a request: its token, or its address where there is none
+/// (an open server, where everyone is `open`; the sign-in form). Hashed, so
+/// that no string is built per request.
+pub fn caller(identity: Option<&Identity>, peer: Option<IpAddr>) -> Caller {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
     match (identity.map(|i| i.id.as_str()), peer) {
-        (None | Some("open"), Some(ip)) => format!("ip:{ip}"),
-        (Some(id), _) => id.to_string(),
-        (None, None) => "open".to_string(),
+        (None | Some("open"), Some(ip)) => ("ip", ip).hash(&mut h),
+        (Some(id), _) => ("token", id).hash(&mut h),
+        (None, None) => "open".hash(&mut h),
     }
+    h.finish()
 }
 
 /// The unknown-token allowance per address: (per second, burst).

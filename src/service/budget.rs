@@ -4,12 +4,13 @@
 //! request; this bounds their sum, which connection and stream caps alone
 //! leave at caps x streams x 1 MiB, against clients that send slowly.
 //!
-//! A REST body takes its length from the budget as it starts and gives it
-//! back when its handler is done. An authenticated gRPC stream takes the
-//! largest message length it has declared (tonic reserves that much as soon
-//! as a message's 5-byte header arrives) and gives it back when its body is
-//! dropped: for a unary call, once the message is decoded. What anyone may
-//! call without a token is not counted here: its messages are 4 KiB at most.
+//! A REST body takes its declared length (the limit when it declares none)
+//! from the budget as it starts and gives it back when its handler is done.
+//! A gRPC stream takes the largest message length it has declared (tonic
+//! reserves that much as soon as a message's 5-byte header arrives) and
+//! gives it back when its body is dropped: for a unary call, once the
+//! message is decoded. What anyone may call over gRPC without a token has a
+//! budget of its own (`App::open_bodies`), so it cannot fill the callers'.
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -22,6 +23,7 @@ use axum::body::{Body, Bytes};
 use http_body::Frame;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+use super::access::Caller;
 use super::error::ServiceError;
 
 /// How long a body waits for room in the budget before it is refused.
@@ -180,8 +182,8 @@ impl BodyBudget {
     }
 
     /// Reads a REST body of at most `limit` bytes within `timeout`, its
-    /// declared length (else each chunk as it comes) taken from the budget
-    /// for `caller`; `None` takes nothing (a body already counted).
+    /// declared length (else the limit) taken from the budget for `caller`
+    /// up front; `None` takes nothing (a body already counted).
     pub async fn read(
         &self,
         body: Body,
@@ -243,8 +245,7 @@ impl BodyBudget {
         Ok((Bytes::from(bytes), held))
     }
 
-    /// An authenticated gRPC request body that holds its declared message
-    /// lengths (at most `cap` each: longer ones tonic refuses before
+    /// A gRPC request body that holds its declared message lengths (at most `cap` each: longer ones tonic refuses before
     /// reserving) in the budget for `caller`.
     pub fn grpc_body(&self, inner: Body, cap: usize, caller: Caller) -> Body {
         Body::new(GrpcBody {
@@ -257,22 +258,6 @@ impl BodyBudget {
             waiting: None,
         })
     }
-}
-
-/// Who a share counts (see [`caller`]).
-pub type Caller = u64;
-
-/// The caller a share counts, as `access::caller_key` names it (the token,
-/// else the address), hashed: no string is built per request.
-pub fn caller(identity: Option<&super::auth::Identity>, peer: Option<std::net::IpAddr>) -> Caller {
-    use std::hash::{Hash, Hasher};
-    let mut h = std::collections::hash_map::DefaultHasher::new();
-    match (identity.map(|i| i.id.as_str()), peer) {
-        (None | Some("open"), Some(ip)) => ("ip", ip).hash(&mut h),
-        (Some(id), _) => ("token", id).hash(&mut h),
-        (None, None) => "open".hash(&mut h),
-    }
-    h.finish()
 }
 
 /// Marks a request whose body is already counted in the budget.

@@ -17,10 +17,9 @@ use axum::response::{IntoResponse, Redirect, Response};
 
 use super::app::{App, MAX_BODY_BYTES, MAX_OPEN_BODY_BYTES};
 use super::auth::{Identity, Need, bearer};
+use super::budget::{BodyCounted, Held as BodyPermit, declared_length};
 use super::conn::Peer;
 use super::error::ServiceError;
-
-use super::budget::{BodyCounted, Held as BodyPermit, declared_length};
 
 /// The dashboard's session cookie (holds the token; `HttpOnly`,
 /// `SameSite=Strict`).
@@ -235,7 +234,7 @@ async fn check(app: &App, mut request: Request) -> Result<(Request, Option<BodyP
     // the user's cookie: it must carry the token of a page of ours.
     if method == Method::POST && (by_cookie || !path.starts_with("/v1/") || is_form(request.headers())) {
         let (mut parts, body) = request.into_parts();
-        let caller = super::budget::caller(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
+        let caller = super::access::caller(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
         let declared = declared_length(&parts.headers);
         let timeout = app.net.limits.body_timeout;
         let (bytes, permit) = app.bodies.read(body, MAX_BODY_BYTES, timeout, Some(caller), declared).await?;
@@ -256,7 +255,7 @@ async fn check(app: &App, mut request: Request) -> Result<(Request, Option<BodyP
         request = Request::from_parts(parts, Body::from(bytes));
     }
     // Every write is a durable transaction through the store's writer:
-    // submissions and the rest (cancel, pin, rules, tokens) share one rate.
+    // submissions and the rest (cancel, pin, rules, forms) share one rate.
     let metered = match (read_only(&method), path.as_str()) {
         (false, "/v1/policies/{channel}/act") => Some(super::access::Metered::Act),
         (false, _) => Some(super::access::Metered::Write),
@@ -291,7 +290,7 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
     if need == Need::Open {
         // Health and reflection: a budget of their own, per address, so
         // that no one without a token can fill the callers' budget.
-        let caller = super::budget::caller(None, peer.as_ref().map(|p| p.addr.ip()));
+        let caller = super::access::caller(None, peer.as_ref().map(|p| p.addr.ip()));
         let request = request.map(|body| app.open_bodies.grpc_body(body, MAX_OPEN_BODY_BYTES + 5, caller));
         return next.run(request).await;
     }
@@ -321,7 +320,7 @@ pub async fn grpc_guard(State(app): State<Arc<App>>, mut request: Request, next:
     match result {
         Ok(identity) => {
             // Its messages count in the body budget, for this caller.
-            let caller = super::budget::caller(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
+            let caller = super::access::caller(Some(&identity), peer.as_ref().map(|p| p.addr.ip()));
             request.extensions_mut().insert(identity);
             let request = request.map(|body| app.bodies.grpc_body(body, MAX_BODY_BYTES + 5, caller));
             next.run(request).await

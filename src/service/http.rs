@@ -140,7 +140,7 @@ pub async fn read_body_in_time(
     // guard already did, to read a form's CSRF token.
     let caller = (request.extensions().get::<BodyCounted>().is_none()).then(|| {
         let peer = request.extensions().get::<super::conn::Peer>().map(|p| p.addr.ip());
-        super::budget::caller(request.extensions().get::<Identity>(), peer)
+        super::access::caller(request.extensions().get::<Identity>(), peer)
     });
     let declared = declared_length(request.headers());
     let (parts, body) = request.into_parts();

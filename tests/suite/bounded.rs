@@ -87,9 +87,7 @@ async fn a_retry_counts_against_the_queue_cap() {
 async fn act_streams_count_against_the_stream_cap() {
     let net = sweep::service::NetSettings { max_streams_per_caller: 1, ..Default::default() };
     let server = common::start_with_net("act-streams", test_settings(1), net).await;
-    let spec = r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {"max_updates": 1}, "policy_channel": "s"}"#;
-    let (_, created) = post(&format!("{}/v1/experiments", server.http), "application/json", spec.into()).await;
-    assert_eq!(watch_to_end(&server, created["id"].as_str().unwrap()).await.state_name, "succeeded");
+    common::publish_small_policy(&server, "s").await;
     let act = pb::ActRequest {
         channel: "s".into(),
         rows: vec!["#..".into(), "...".into(), "..#".into()],

@@ -356,9 +356,7 @@ async fn a_curve_answer_is_bounded() {
 async fn a_dropped_policy_watch_frees_its_place_on_a_quiet_channel() {
     let net = sweep::service::NetSettings { max_streams_per_caller: 1, ..Default::default() };
     let server = common::start_with_net("streams-policy", test_settings(1), net).await;
-    let spec = r#"{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {"max_updates": 1}, "policy_channel": "quiet"}"#;
-    let (_, created, _) = post(&format!("{}/v1/experiments", server.http), spec).await;
-    assert_eq!(watch_to_end(&server, created["id"].as_str().unwrap()).await.state_name, "succeeded");
+    common::publish_small_policy(&server, "quiet").await;
     let mut policies = server.policies().await;
     let watch = || pb::WatchPolicyRequest { channel: "quiet".into() };
     let mut first = policies.watch_policy(watch()).await.unwrap().into_inner();

@@ -93,7 +93,7 @@ pub struct App {
     /// Open long-lived streams (WatchExperiment, WatchPolicy, SSE,
     /// ActStream) by caller: the watches re-read the database every few
     /// seconds.
-    streams: super::counted::PerKey<String>,
+    streams: super::counted::PerKey<crate::service::access::Caller>,
     /// `/metrics`' last queue counts (see `App::queue_counts`).
     queue_counts: tokio::sync::Mutex<Option<(std::time::Instant, QueueCounts)>>,
 }
@@ -125,7 +125,7 @@ type Resolved = std::result::Result<Arc<LoadedPolicy>, (&'static str, String)>;
 type OptimumCell = Arc<tokio::sync::OnceCell<Option<f64>>>;
 
 /// One open watch stream, counted against its caller until dropped.
-pub type StreamSlot = super::counted::Slot<String>;
+pub type StreamSlot = super::counted::Slot<crate::service::access::Caller>;
 
 /// Unique among the nodes (and among the servers one test process starts).
 fn new_node_id() -> String {
@@ -218,7 +218,7 @@ impl App {
     /// `--max-streams-per-caller`.
     pub fn open_stream(&self, identity: &Identity, peer: Option<std::net::IpAddr>) -> Result<StreamSlot> {
         let cap = self.net.max_streams_per_caller;
-        let caller = crate::service::access::caller_key(Some(identity), peer);
+        let caller = crate::service::access::caller(Some(identity), peer);
         self.streams.take(caller, cap).ok_or_else(|| ServiceError::ResourceExhausted {
             message: format!(
                 "this caller has {cap} streams open (watches and ActStream), the most allowed (--max-streams-per-caller); close one first"

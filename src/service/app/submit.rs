@@ -28,7 +28,7 @@ impl App {
     /// trusted for a second, so that a burst of submissions asks once. A
     /// resend of a submission already committed (its idempotency key is
     /// stored) is let through: the store answers it with the first one.
-    async fn admit_space(&self, resend: Option<(&'static str, &str)>) -> Result<()> {
+    async fn admit_space(&self, resend: Option<(&'static str, Idempotency<'_>)>) -> Result<()> {
         let now = crate::service::clock::now_ms();
         let last = self.space_ok_at.load(Ordering::Relaxed);
         if (0..1000).contains(&(now - last)) {
@@ -40,7 +40,7 @@ impl App {
                 Ok(())
             }
             Err(e) => match resend {
-                Some((table, key)) if self.store.key_used(table, key).await? => Ok(()),
+                Some((table, key)) if self.store.earlier_submission(table, key).await?.is_some() => Ok(()),
                 _ => Err(e),
             },
         }
@@ -111,8 +111,8 @@ impl App {
         }
         let experiment = Experiment::from_json(&doc.to_string())?;
         self.admit_cost(&experiment)?;
-        self.admit_space(key.map(|k| ("experiments", k))).await?;
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
+        self.admit_space(idempotency.map(|k| ("experiments", k))).await?;
         let (row, created) = self
             .store
             .create_experiment(&experiment, channel.as_deref(), priority, idempotency, self.admission())
@@ -171,9 +171,9 @@ impl App {
                 other => other,
             })?;
         }
-        self.admit_space(key.map(|k| ("sweeps", k))).await?;
-        let name = doc.get("name").and_then(Value::as_str);
         let idempotency = key.map(|key| Idempotency { key, request_sha256: &request_sha256 });
+        self.admit_space(idempotency.map(|k| ("sweeps", k))).await?;
+        let name = doc.get("name").and_then(Value::as_str);
         let (row, created) =
             self.store.create_sweep(name, &doc.to_string(), &experiments, idempotency, self.admission()).await?;
         if created {

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use super::{Backend, Store, internal};
+use super::{Backend, Idempotency, Store, internal};
 use crate::service::error::{Result, ServiceError};
 
 /// How long a refusal for want of room asks the client to wait.
@@ -41,16 +41,12 @@ impl Store {
         Ok(bytes.max(0) as u64)
     }
 
-    /// Whether `table` (`experiments` or `sweeps`) holds a submission made
-    /// with the idempotency key `key`.
-    pub async fn key_used(&self, table: &'static str, key: &str) -> Result<bool> {
-        let sql = if table == "sweeps" {
-            "SELECT COUNT(*) FROM sweeps WHERE idempotency_key = $1"
-        } else {
-            "SELECT COUNT(*) FROM experiments WHERE idempotency_key = $1"
-        };
-        let n: i64 = sqlx::query_scalar(sql).bind(key).fetch_one(&self.reader).await.map_err(internal)?;
-        Ok(n > 0)
+    /// The submission `table` (`experiments` or `sweeps`) holds for the
+    /// idempotency key, read as a submission reads it (a key reused for a
+    /// different request is refused).
+    pub async fn earlier_submission(&self, table: &'static str, key: Idempotency<'_>) -> Result<Option<String>> {
+        let mut c = self.reader.acquire().await.map_err(internal)?;
+        super::submission::earlier_submission(&mut c, table, key).await
     }
 
     /// Refuses (429 / `RESOURCE_EXHAUSTED`, naming the flag) when the

@@ -171,3 +171,13 @@ pub async fn submit(base: &str, spec: &str, token: Option<&str>) -> String {
     let created: serde_json::Value = req.send().await.unwrap().json().await.unwrap();
     created["id"].as_str().unwrap_or_else(|| panic!("no experiment id in {created}")).to_string()
 }
+
+/// Trains a one-update 3x3 policy and waits until it is published to
+/// `channel`: something to serve, quickly.
+pub async fn publish_small_policy(server: &TestServer, channel: &str) {
+    let spec = format!(
+        r#"{{"map": "thesis-3x3", "runs": 1, "evaluation_episodes": 20, "optimizer": {{"max_updates": 1}}, "policy_channel": "{channel}"}}"#
+    );
+    let id = submit(&server.http, &spec, None).await;
+    assert_eq!(watch_to_end(server, &id).await.state_name, "succeeded");
+}
